@@ -1,0 +1,36 @@
+"""One place that imports and initialises Warp for the whole project.
+
+The kernel cache lives in ``$WAMWARP_CACHE`` (default ``~/.cache/wamwarp/warp``; ``./dev`` sets it to
+``<repo>/.cache/warp``) so the CLI, the tests and CI reuse compiled modules instead of paying the
+4–7 s first compile of every module again.
+"""
+
+from __future__ import annotations
+
+import os
+
+import warp as wp
+
+_initialised = False
+
+
+def init_warp() -> None:
+    """Point Warp's kernel cache at the project's cache directory and initialise Warp once."""
+    global _initialised
+    if _initialised:
+        return
+    cache = os.environ.get("WAMWARP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "wamwarp", "warp")
+    os.makedirs(cache, exist_ok=True)
+    wp.config.kernel_cache_dir = cache
+    wp.config.quiet = True
+    wp.init()
+    _initialised = True
+
+
+def resolve_device(device=None) -> "wp.context.Device":
+    """``None`` → Warp's default device (CPU here, CUDA where present); strings like ``"cpu"``/``"cuda:0"`` accepted."""
+    init_warp()
+    return wp.get_device(device)
+
+
+init_warp()
