@@ -1,0 +1,686 @@
+"""KITTI readers: tracking (labels, calib, poses, oxts, images, velodyne), KITTI-MOTS, KITTI raw.
+
+Conventions (the project's, DESIGN.md):
+
+* Camera frame: the **rectified camera-2 frame** (left colour camera; OpenCV axes x right, y down, z forward).
+  KITTI labels give 3D boxes in the rectified camera-0 frame; camera 2 differs from it by a pure translation
+  (``P2[:, 3] / fx``, about 6 cm), see :meth:`TrackingCalib.cam2_from_rect`.
+* World frame of a sequence = camera-2 frame of its first frame.  Every pose array returned here is
+  ``world_from_cam`` ``[N, 4, 4]`` for camera 2, normalised so that pose 0 is the identity.
+* Pose sources, in order of preference: ``poses_orbslam3/SSSS.txt`` (stereo ORB-SLAM3 on image_02/image_03, so
+  already camera 2), ``poses/SSSS.txt`` (odometry-style files, e.g. the synthetic generator's; camera 2),
+  ``oxts/SSSS.txt`` (GPS/IMU, converted by the devkit rule, :func:`oxts_to_poses`).  A pose file whose camera
+  is another one must be converted in :func:`_to_camera2` — the only place that knows about pose cameras.
+* Lengths in metres, angles in radians, pixel coordinates with the OpenCV continuous convention.
+
+Public API (one import path per symbol)::
+
+    read_tracking_labels(path) -> TrackingLabels
+    read_tracking_calib(path)  -> TrackingCalib
+    read_pose_file(path)       -> [N, 4, 4]
+    read_oxts(path_or_folder)  -> Oxts          ; oxts_to_poses(oxts, imu_to_cam) -> [N, 4, 4]
+    read_velodyne(path)        -> [P, 4] float32 (x, y, z, reflectance)
+    KittiTracking(root)        .sequence_ids() / .sequence(sid) -> TrackingSequence
+    read_mots_txt(path), decode_rle(...), read_mots_png(path)   (KITTI-MOTS)
+    KittiRaw(root)             .drive_ids() / .drive(did) -> RawDrive; read_raw_calib(date_folder)
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from ._text import numbered_files, parse_floats, parse_int, read_lines, require_file
+
+__all__ = [
+    "TrackingLabels",
+    "read_tracking_labels",
+    "TrackingCalib",
+    "read_tracking_calib",
+    "read_pose_file",
+    "Oxts",
+    "read_oxts",
+    "oxts_to_poses",
+    "read_velodyne",
+    "read_image",
+    "KittiTracking",
+    "TrackingSequence",
+    "KITTI_CLASSES",
+    # re-exported from the MOTS / raw helpers (defined in private modules, one public path: here)
+    "MotsMasks",
+    "read_mots_txt",
+    "read_mots_png",
+    "decode_rle",
+    "encode_rle",
+    "RawCalib",
+    "read_raw_calib",
+    "KittiRaw",
+    "RawDrive",
+]
+
+KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+
+
+# ============================================================================================ tracking labels
+@dataclass(frozen=True)
+class TrackingLabels:
+    """KITTI tracking labels, one row per label line (DontCare rows kept; see :meth:`without_dontcare`).
+
+    Attributes (M rows):
+        frame ``[M] int64`` frame index; track_id ``[M] int64`` (−1 for DontCare);
+        cls ``[M] str`` class name (``KITTI_CLASSES``); truncated ``[M] float64`` (tracking: 0/1/2 level,
+        object benchmark: fraction); occluded ``[M] int64`` (0 visible … 3 unknown);
+        alpha ``[M]`` observation angle (rad); bbox ``[M, 4]`` 2D box (left, top, right, bottom) in pixels of
+        image 2; dims ``[M, 3]`` (h, w, l) metres; location ``[M, 3]`` bottom centre of the 3D box in the
+        rectified camera-0 frame (metres, as KITTI); rotation_y ``[M]`` yaw about the camera y axis (rad);
+        score ``[M]`` detection score, NaN when the file has none.
+        path: the file read.
+    """
+
+    frame: np.ndarray
+    track_id: np.ndarray
+    cls: np.ndarray
+    truncated: np.ndarray
+    occluded: np.ndarray
+    alpha: np.ndarray
+    bbox: np.ndarray
+    dims: np.ndarray
+    location: np.ndarray
+    rotation_y: np.ndarray
+    score: np.ndarray
+    path: Path | None = None
+
+    def __len__(self) -> int:
+        return int(self.frame.shape[0])
+
+    @property
+    def is_dontcare(self) -> np.ndarray:
+        """``[M] bool``: rows of class DontCare."""
+        return self.cls == "DontCare"
+
+    def select(self, mask) -> "TrackingLabels":
+        """Rows where ``mask`` (bool ``[M]`` or index array) holds."""
+        fields = {k: getattr(self, k)[mask] for k in _LABEL_FIELDS}
+        return TrackingLabels(**fields, path=self.path)
+
+    def without_dontcare(self) -> "TrackingLabels":
+        return self.select(~self.is_dontcare)
+
+    def at_frame(self, frame: int) -> "TrackingLabels":
+        return self.select(self.frame == frame)
+
+    def track_ids(self) -> np.ndarray:
+        """Sorted distinct track ids other than −1."""
+        ids = np.unique(self.track_id)
+        return ids[ids >= 0]
+
+    def centers(self) -> np.ndarray:
+        """``[M, 3]`` geometric 3D box centres (camera-0 rect frame): the bottom centre raised by h/2 (−y)."""
+        c = self.location.copy()
+        c[:, 1] -= self.dims[:, 0] / 2
+        return c
+
+    def corners(self) -> np.ndarray:
+        """``[M, 8, 3]`` 3D box corners in the rectified camera-0 frame (devkit order: bottom 4, then top 4)."""
+        h, w, l = self.dims[:, 0], self.dims[:, 1], self.dims[:, 2]
+        x = np.stack([l / 2, l / 2, -l / 2, -l / 2, l / 2, l / 2, -l / 2, -l / 2], -1)
+        y = np.stack([np.zeros_like(h)] * 4 + [-h] * 4, -1)
+        z = np.stack([w / 2, -w / 2, -w / 2, w / 2, w / 2, -w / 2, -w / 2, w / 2], -1)
+        c, s = np.cos(self.rotation_y)[:, None], np.sin(self.rotation_y)[:, None]
+        xr = c * x + s * z
+        zr = -s * x + c * z
+        return np.stack([xr, y, zr], -1) + self.location[:, None, :]
+
+
+_LABEL_FIELDS = ("frame", "track_id", "cls", "truncated", "occluded", "alpha", "bbox", "dims", "location",
+                 "rotation_y", "score")
+
+
+def read_tracking_labels(path) -> TrackingLabels:
+    """Read a KITTI tracking label file ``label_02/SSSS.txt``.
+
+    Line format: ``frame track_id type truncated occluded alpha l t r b h w l x y z rotation_y [score]``
+    (17 or 18 fields).  Empty lines are skipped; a short or non-numeric line raises ValueError naming file
+    and line.  An empty file gives zero rows.
+    """
+    lines = read_lines(path, "tracking labels")
+    frame, tid, cls, nums, score = [], [], [], [], []
+    for no, line in enumerate(lines, 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) not in (17, 18):
+            raise ValueError(f"{path}:{no}: expected 17 or 18 fields (frame id type trunc occ alpha bbox[4] "
+                             f"dims[3] loc[3] rot_y [score]), got {len(tok)}")
+        frame.append(parse_int(tok[0], path, no, "frame"))
+        tid.append(parse_int(tok[1], path, no, "track id"))
+        cls.append(tok[2])
+        nums.append(parse_floats(tok[3:17], path, no, "label field"))
+        score.append(float(parse_floats(tok[17:18], path, no, "score")[0]) if len(tok) == 18 else np.nan)
+        if frame[-1] < 0:
+            raise ValueError(f"{path}:{no}: negative frame index {frame[-1]}")
+    n = np.array(nums, dtype=np.float64).reshape(-1, 14)
+    if n.size and not np.isfinite(n).all():
+        bad = int(np.nonzero(~np.isfinite(n).all(1))[0][0])
+        raise ValueError(f"{path}: a label line holds NaN/inf (row {bad + 1} of the non-empty lines)")
+    return TrackingLabels(
+        frame=np.array(frame, dtype=np.int64),
+        track_id=np.array(tid, dtype=np.int64),
+        cls=np.array(cls, dtype=object).astype(str) if cls else np.zeros(0, dtype="<U14"),
+        truncated=n[:, 0].copy(),
+        occluded=n[:, 1].astype(np.int64),
+        alpha=n[:, 2].copy(),
+        bbox=n[:, 3:7].copy(),
+        dims=n[:, 7:10].copy(),
+        location=n[:, 10:13].copy(),
+        rotation_y=n[:, 13].copy(),
+        score=np.array(score, dtype=np.float64),
+        path=Path(path),
+    )
+
+
+# ============================================================================================ calibration
+_CALIB_ALIASES = {
+    "R0_rect": "R_rect",
+    "R_rect": "R_rect",
+    "Tr_velo_to_cam": "Tr_velo_cam",
+    "Tr_velo_cam": "Tr_velo_cam",
+    "Tr_imu_to_velo": "Tr_imu_velo",
+    "Tr_imu_velo": "Tr_imu_velo",
+    "P0": "P0", "P1": "P1", "P2": "P2", "P3": "P3",
+}
+_CALIB_SIZES = {"P0": 12, "P1": 12, "P2": 12, "P3": 12, "R_rect": 9, "Tr_velo_cam": 12, "Tr_imu_velo": 12}
+
+
+def _hom(M34: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[: M34.shape[0], : M34.shape[1]] = M34
+    return out
+
+
+@dataclass(frozen=True)
+class TrackingCalib:
+    """Calibration of one KITTI tracking sequence (or object-benchmark frame).
+
+    Attributes:
+        P0..P3 ``[3, 4]`` rectified projection matrices (camera i pixels from rectified camera-0 coordinates);
+        R_rect ``[3, 3]`` rectifying rotation (camera-0 unrectified → rectified);
+        Tr_velo_cam ``[3, 4]`` velodyne → camera-0 (unrectified); Tr_imu_velo ``[3, 4]`` IMU → velodyne.
+        The last three are None when the file lacks them (P0, P1, P3 too); P2 is required.
+        path: the file read.
+    """
+
+    P2: np.ndarray
+    P0: np.ndarray | None = None
+    P1: np.ndarray | None = None
+    P3: np.ndarray | None = None
+    R_rect: np.ndarray | None = None
+    Tr_velo_cam: np.ndarray | None = None
+    Tr_imu_velo: np.ndarray | None = None
+    path: Path | None = None
+
+    # ---------------------------------------------------------------- intrinsics
+    @property
+    def K2(self) -> np.ndarray:
+        """``[3, 3]`` intrinsics of camera 2 (left colour), the project's camera."""
+        return self.P2[:, :3].copy()
+
+    def K(self, cam: int = 2) -> np.ndarray:
+        P = self._P(cam)
+        return P[:, :3].copy()
+
+    def _P(self, cam: int) -> np.ndarray:
+        P = getattr(self, f"P{cam}")
+        if P is None:
+            raise ValueError(f"{self.path}: calibration has no P{cam}")
+        return P
+
+    def cam_from_rect(self, cam: int = 2) -> np.ndarray:
+        """``[4, 4]`` rectified camera-0 frame → rectified camera-``cam`` frame (a translation: P[:, 3] = K·t)."""
+        P = self._P(cam)
+        t = np.linalg.solve(P[:, :3], P[:, 3])
+        out = np.eye(4)
+        out[:3, 3] = t
+        return out
+
+    def cam2_from_rect(self) -> np.ndarray:
+        """``[4, 4]`` rectified camera-0 → camera-2 (labels' frame → the project's camera frame)."""
+        return self.cam_from_rect(2)
+
+    @property
+    def baseline_23(self) -> float:
+        """Stereo baseline between cameras 2 and 3 in metres (positive)."""
+        return float(self.cam_from_rect(2)[0, 3] - self.cam_from_rect(3)[0, 3])
+
+    # ---------------------------------------------------------------- extrinsics
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        """``[4, 4]`` velodyne → rectified camera-0 (R_rect · Tr_velo_cam)."""
+        if self.Tr_velo_cam is None:
+            raise ValueError(f"{self.path}: calibration has no Tr_velo_cam / Tr_velo_to_cam")
+        R = np.eye(4) if self.R_rect is None else _hom(self.R_rect)
+        return R @ _hom(self.Tr_velo_cam)
+
+    @property
+    def velo_to_cam2(self) -> np.ndarray:
+        """``[4, 4]`` velodyne → rectified camera-2 frame."""
+        return self.cam2_from_rect() @ self.velo_to_rect
+
+    @property
+    def imu_to_velo(self) -> np.ndarray:
+        if self.Tr_imu_velo is None:
+            raise ValueError(f"{self.path}: calibration has no Tr_imu_velo / Tr_imu_to_velo")
+        return _hom(self.Tr_imu_velo)
+
+    @property
+    def imu_to_cam2(self) -> np.ndarray:
+        """``[4, 4]`` IMU → rectified camera-2 frame."""
+        return self.velo_to_cam2 @ self.imu_to_velo
+
+
+def read_tracking_calib(path) -> TrackingCalib:
+    """Read ``calib/SSSS.txt`` (tracking devkit keys ``R_rect``/``Tr_velo_cam``/``Tr_imu_velo`` or the object
+    benchmark's ``R0_rect``/``Tr_velo_to_cam``/``Tr_imu_to_velo``; with or without a colon after the key).
+
+    Unknown keys are ignored; a known key with the wrong number of values or a non-number → ValueError with
+    file and line; no P2 → ValueError.
+    """
+    lines = read_lines(path, "tracking calib")
+    found: dict[str, np.ndarray] = {}
+    for no, line in enumerate(lines, 1):
+        tok = line.split()
+        if not tok:
+            continue
+        key = tok[0].rstrip(":")
+        if key not in _CALIB_ALIASES:
+            continue
+        name = _CALIB_ALIASES[key]
+        vals = parse_floats(tok[1:], path, no, key)
+        if vals.size != _CALIB_SIZES[name]:
+            raise ValueError(f"{path}:{no}: {key}: expected {_CALIB_SIZES[name]} numbers, got {vals.size}")
+        if not np.isfinite(vals).all():
+            raise ValueError(f"{path}:{no}: {key}: contains NaN/inf")
+        found[name] = vals.reshape(3, 3) if name == "R_rect" else vals.reshape(3, 4)
+    if "P2" not in found:
+        raise ValueError(f"{path}: calibration has no P2 line (the left colour camera); keys found: "
+                         f"{sorted(found) or 'none'}")
+    if found["P2"][0, 0] <= 0 or found["P2"][1, 1] <= 0:
+        raise ValueError(f"{path}: P2 has non-positive focal length")
+    return TrackingCalib(**found, path=Path(path))
+
+
+# ============================================================================================ poses
+def _check_rotations(poses: np.ndarray, path, tol: float = 1e-3) -> None:
+    R = poses[:, :3, :3]
+    err = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.nonzero((err > tol) | (det < 0))[0]
+    if bad.size:
+        raise ValueError(f"{path}:{bad[0] + 1}: pose rotation is not a rotation matrix "
+                         f"(|RRᵀ−I| = {err[bad[0]]:.2e}, det = {det[bad[0]]:.3f})")
+
+
+def read_pose_file(path, *, normalize: bool = True) -> np.ndarray:
+    """Odometry-style pose file → ``[N, 4, 4]`` float64 ``world_from_cam``.
+
+    One pose per non-empty line: 12 numbers, the 3×4 matrix ``[R | t]`` row-major.  With ``normalize`` (the
+    default) poses are re-expressed so that pose 0 is the identity (world = camera frame of the first frame);
+    files that already start at the identity are unchanged.
+    """
+    lines = read_lines(path, "pose file")
+    rows = []
+    for no, line in enumerate(lines, 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) != 12:
+            raise ValueError(f"{path}:{no}: expected 12 numbers (3×4 row-major pose), got {len(tok)}")
+        v = parse_floats(tok, path, no, "pose")
+        if not np.isfinite(v).all():
+            raise ValueError(f"{path}:{no}: pose holds NaN/inf")
+        rows.append(v)
+    if not rows:
+        raise ValueError(f"{path}: pose file is empty")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = np.stack(rows).reshape(-1, 3, 4)
+    _check_rotations(poses, path)
+    if normalize:
+        poses = _normalize_first(poses)
+    return poses
+
+
+def _normalize_first(poses: np.ndarray) -> np.ndarray:
+    """world_from_cam ``[N,4,4]`` → the same with pose 0 = identity: P'_n = P_0⁻¹ · P_n."""
+    P0 = poses[0]
+    inv = np.eye(4)
+    inv[:3, :3] = P0[:3, :3].T
+    inv[:3, 3] = -P0[:3, :3].T @ P0[:3, 3]
+    return np.einsum("ij,njk->nik", inv, poses)
+
+
+def _to_camera2(poses_cam: np.ndarray, cam2_from_cam: np.ndarray) -> np.ndarray:
+    """Poses of another rigidly attached camera → camera-2 poses (world = camera-2 frame of frame 0).
+
+    world_from_cam2(n) = C · world_from_cam(n) · C⁻¹ with C = cam2_from_cam, when world was that camera's
+    frame 0.  The one place that converts pose cameras.
+    """
+    C = cam2_from_cam
+    Cinv = np.linalg.inv(C)
+    return np.einsum("ij,njk,kl->nil", C, poses_cam, Cinv)
+
+
+# ============================================================================================ oxts
+_OXTS_FIELDS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af",
+                "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy", "navstat",
+                "numsats", "posmode", "velmode", "orimode")
+
+
+@dataclass(frozen=True)
+class Oxts:
+    """GPS/IMU packets, one row per frame: ``data [N, 30]`` in the devkit's field order (``Oxts.FIELDS``);
+    ``lat``/``lon`` degrees, ``alt`` metres, ``roll``/``pitch``/``yaw`` radians; ``vf``/``vl``/``vu`` m/s."""
+
+    data: np.ndarray
+    path: Path | None = None
+    FIELDS = _OXTS_FIELDS
+
+    def __len__(self) -> int:
+        return int(self.data.shape[0])
+
+    def __getattr__(self, name):
+        if name in _OXTS_FIELDS:
+            return self.data[:, _OXTS_FIELDS.index(name)]
+        raise AttributeError(name)
+
+
+def read_oxts(path) -> Oxts:
+    """Read oxts packets: a tracking ``oxts/SSSS.txt`` (one line per frame) or a raw ``oxts/data`` folder (one
+    file per frame).  Each line needs 30 numbers."""
+    p = Path(path)
+    files = list(numbered_files(p, ".txt").values()) if p.is_dir() else [require_file(p, "oxts")]
+    if p.is_dir() and not files:
+        raise FileNotFoundError(f"oxts: no NNNNNNNNNN.txt files in {p}")
+    rows = []
+    for f in files:
+        for no, line in enumerate(read_lines(f, "oxts"), 1):
+            tok = line.split()
+            if not tok:
+                continue
+            if len(tok) != 30:
+                raise ValueError(f"{f}:{no}: expected 30 oxts fields, got {len(tok)}")
+            rows.append(parse_floats(tok, f, no, "oxts field"))
+    if not rows:
+        raise ValueError(f"{p}: no oxts packets")
+    return Oxts(data=np.stack(rows), path=p)
+
+
+_EARTH_RADIUS = 6378137.0
+
+
+def oxts_to_poses(oxts: Oxts, imu_to_cam: np.ndarray) -> np.ndarray:
+    """Devkit conversion: oxts packets → camera ``world_from_cam`` ``[N, 4, 4]``, pose 0 = identity.
+
+    IMU poses in a local metric frame use the Mercator projection with scale ``cos(lat₀)`` fixed by the first
+    packet (t = [s·r·lon·π/180, s·r·ln tan((90+lat)·π/360), alt]) and rotation R = Rz(yaw)·Ry(pitch)·Rx(roll);
+    they are then moved to the camera with ``imu_to_cam`` ([4, 4], e.g. :attr:`TrackingCalib.imu_to_cam2`):
+    world_from_cam(n) = C · imu₀_from_imu(n) · C⁻¹ with C = imu_to_cam.
+    """
+    lat, lon, alt = oxts.lat, oxts.lon, oxts.alt
+    scale = np.cos(lat[0] * np.pi / 180.0)
+    tx = scale * _EARTH_RADIUS * lon * np.pi / 180.0
+    ty = scale * _EARTH_RADIUS * np.log(np.tan((90.0 + lat) * np.pi / 360.0))
+    t = np.stack([tx, ty, alt], -1)
+    r, p, y = oxts.roll, oxts.pitch, oxts.yaw
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    n = len(oxts)
+    Rx = np.zeros((n, 3, 3)); Rx[:, 0, 0] = 1; Rx[:, 1, 1] = cr; Rx[:, 1, 2] = -sr; Rx[:, 2, 1] = sr; Rx[:, 2, 2] = cr
+    Ry = np.zeros((n, 3, 3)); Ry[:, 1, 1] = 1; Ry[:, 0, 0] = cp; Ry[:, 0, 2] = sp; Ry[:, 2, 0] = -sp; Ry[:, 2, 2] = cp
+    Rz = np.zeros((n, 3, 3)); Rz[:, 2, 2] = 1; Rz[:, 0, 0] = cy; Rz[:, 0, 1] = -sy; Rz[:, 1, 0] = sy; Rz[:, 1, 1] = cy
+    world_from_imu = np.tile(np.eye(4), (n, 1, 1))
+    world_from_imu[:, :3, :3] = Rz @ Ry @ Rx
+    world_from_imu[:, :3, 3] = t
+    imu0_from_imu = _normalize_first(world_from_imu)
+    return _to_camera2(imu0_from_imu, np.asarray(imu_to_cam, dtype=np.float64))
+
+
+# ============================================================================================ sensors
+def read_velodyne(path) -> np.ndarray:
+    """Velodyne scan ``.bin`` → ``[P, 4]`` float32 (x, y, z metres in the velodyne frame, reflectance)."""
+    p = require_file(path, "velodyne scan")
+    raw = np.fromfile(p, dtype=np.float32)
+    if raw.size % 4:
+        raise ValueError(f"{p}: size {raw.size * 4} bytes is not a multiple of 16 (x, y, z, r float32)")
+    pts = raw.reshape(-1, 4)
+    if not np.isfinite(pts).all():
+        warnings.warn(f"{p}: dropped {int((~np.isfinite(pts).all(1)).sum())} non-finite points", stacklevel=2)
+        pts = pts[np.isfinite(pts).all(1)]
+    return pts
+
+
+def read_image(path) -> np.ndarray:
+    """Image file → float32 ``[H, W, 3]`` RGB in [0, 1] (grey images are expanded to 3 channels)."""
+    import cv2
+
+    p = require_file(path, "image")
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"{p}: cannot decode image")
+    scale = 65535.0 if img.dtype == np.uint16 else 255.0
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = img[:, :, :3]
+    img = img[:, :, ::-1] if img.shape[2] == 3 else img
+    return np.ascontiguousarray(img, dtype=np.float32) / scale
+
+
+# ============================================================================================ dataset
+_POSE_DIRS = ("poses_orbslam3", "poses")
+
+
+class TrackingSequence:
+    """One KITTI tracking sequence; every part is read lazily on first access and cached.
+
+    Attributes / properties:
+        sid: "0000"…; root: the ``training`` folder.
+        labels: TrackingLabels or None (no ``label_02/SSSS.txt``).
+        calib: TrackingCalib (FileNotFoundError when ``calib/SSSS.txt`` is missing).
+        poses: ``[N, 4, 4]`` camera-2 world_from_cam, pose 0 = identity, or None; pose_source says which file.
+        mots: KITTI-MOTS masks from ``instances_txt/SSSS.txt`` (or ``instances/SSSS/*.png``) or None.
+        frame_count: number of frames (poses, else oxts, else the largest frame index seen + 1).
+        image_frames(cam): frame indices that have an image; image_path(frame, cam); image(frame, cam).
+        velodyne_frames(); velodyne_path(frame); velodyne(frame).
+    """
+
+    def __init__(self, root: Path, sid: str):
+        self.root = Path(root)
+        self.sid = sid
+
+    def __repr__(self) -> str:
+        return f"TrackingSequence({self.root}, {self.sid!r})"
+
+    # ---------------------------------------------------------------- files
+    @cached_property
+    def labels(self) -> TrackingLabels | None:
+        p = self.root / "label_02" / f"{self.sid}.txt"
+        return read_tracking_labels(p) if p.is_file() else None
+
+    @cached_property
+    def calib(self) -> TrackingCalib:
+        return read_tracking_calib(self.root / "calib" / f"{self.sid}.txt")
+
+    @property
+    def has_calib(self) -> bool:
+        return (self.root / "calib" / f"{self.sid}.txt").is_file()
+
+    @cached_property
+    def pose_source(self) -> Path | None:
+        """The file poses come from (``poses_orbslam3/``, ``poses/`` or ``oxts/``), None if there is none."""
+        for d in _POSE_DIRS:
+            p = self.root / d / f"{self.sid}.txt"
+            if p.is_file():
+                return p
+        p = self.root / "oxts" / f"{self.sid}.txt"
+        return p if p.is_file() else None
+
+    @cached_property
+    def poses(self) -> np.ndarray | None:
+        src = self.pose_source
+        if src is None:
+            return None
+        if src.parent.name == "oxts":
+            return oxts_to_poses(read_oxts(src), self.calib.imu_to_cam2)
+        # ORB-SLAM3 (stereo on image_02/03) and odometry-style files are camera-2 poses already.
+        return read_pose_file(src)
+
+    @cached_property
+    def oxts(self) -> Oxts | None:
+        p = self.root / "oxts" / f"{self.sid}.txt"
+        return read_oxts(p) if p.is_file() else None
+
+    @cached_property
+    def mots(self):
+        from ._mots import read_mots_png_folder, read_mots_txt
+
+        p = self.root / "instances_txt" / f"{self.sid}.txt"
+        if p.is_file():
+            return read_mots_txt(p)
+        d = self.root / "instances" / self.sid
+        if d.is_dir():
+            return read_mots_png_folder(d)
+        return None
+
+    # ---------------------------------------------------------------- frames
+    def image_dir(self, cam: int = 2) -> Path:
+        return self.root / f"image_{cam:02d}" / self.sid
+
+    @cached_property
+    def _images(self) -> dict[int, dict[int, Path]]:
+        return {}
+
+    def image_frames(self, cam: int = 2) -> list[int]:
+        """Frame indices that have an image file for camera ``cam``."""
+        return list(self._image_files(cam))
+
+    def _image_files(self, cam: int) -> dict[int, Path]:
+        if cam not in self._images:
+            self._images[cam] = numbered_files(self.image_dir(cam), ".png")
+        return self._images[cam]
+
+    def image_path(self, frame: int, cam: int = 2) -> Path:
+        """Path of ``image_0{cam}/SSSS/NNNNNN.png`` (FileNotFoundError if absent)."""
+        p = self.image_dir(cam) / f"{int(frame):06d}.png"
+        if not p.is_file():
+            raise FileNotFoundError(f"sequence {self.sid}: no image for frame {frame} of camera {cam}: {p}")
+        return p
+
+    def image(self, frame: int, cam: int = 2) -> np.ndarray:
+        """Float32 ``[H, W, 3]`` RGB in [0, 1], loaded now (not cached)."""
+        return read_image(self.image_path(frame, cam))
+
+    def velodyne_dir(self) -> Path:
+        return self.root / "velodyne" / self.sid
+
+    def velodyne_frames(self) -> list[int]:
+        return list(numbered_files(self.velodyne_dir(), ".bin"))
+
+    def velodyne_path(self, frame: int) -> Path:
+        p = self.velodyne_dir() / f"{int(frame):06d}.bin"
+        if not p.is_file():
+            raise FileNotFoundError(f"sequence {self.sid}: no velodyne scan for frame {frame}: {p}")
+        return p
+
+    def velodyne(self, frame: int) -> np.ndarray:
+        return read_velodyne(self.velodyne_path(frame))
+
+    @cached_property
+    def frame_count(self) -> int:
+        """Frames of the sequence, checked for agreement between sources.
+
+        The pose file (or oxts) fixes the count when present; labels, MOTS masks, images and scans must not
+        reference a frame beyond it, and a complete image folder (frames 0..K−1 contiguous) must hold exactly
+        that many.  Without poses/oxts: the largest frame index seen + 1.
+        """
+        fixed_by, n = None, None
+        if self.poses is not None:
+            fixed_by, n = self.pose_source, len(self.poses)
+        elif self.oxts is not None:
+            fixed_by, n = self.root / "oxts" / f"{self.sid}.txt", len(self.oxts)
+        seen: list[tuple[int, str]] = []
+        if self.labels is not None and len(self.labels):
+            seen.append((int(self.labels.frame.max()), str(self.labels.path)))
+        if self.mots is not None and len(self.mots):
+            seen.append((int(self.mots.frame.max()), str(self.mots.path)))
+        for cam in (2, 3):
+            frames = self.image_frames(cam)
+            if frames:
+                seen.append((frames[-1], str(self.image_dir(cam))))
+                if n is not None and frames[0] == 0 and len(frames) == frames[-1] + 1 and len(frames) != n:
+                    raise ValueError(f"sequence {self.sid}: {self.image_dir(cam)} holds {len(frames)} frames but "
+                                     f"{fixed_by} holds {n}")
+        vf = self.velodyne_frames()
+        if vf:
+            seen.append((vf[-1], str(self.velodyne_dir())))
+        if n is None:
+            return max((f for f, _ in seen), default=-1) + 1
+        for last, src in seen:
+            if last >= n:
+                raise ValueError(f"sequence {self.sid}: {src} references frame {last} but {fixed_by} holds only "
+                                 f"{n} frames")
+        return n
+
+
+class KittiTracking:
+    """A KITTI tracking dataset folder.
+
+    ``root`` is either the ``training`` (or ``testing``) folder itself — one holding ``label_02``, ``calib``,
+    ``image_02``, ... — or a folder containing ``training/``.
+    """
+
+    _PARTS = ("label_02", "calib", "image_02", "image_03", "velodyne", "oxts", "instances_txt", "instances",
+              *_POSE_DIRS)
+
+    def __init__(self, root):
+        root = Path(root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"KITTI tracking root not found: {root}")
+        if not any((root / p).exists() for p in self._PARTS) and (root / "training").is_dir():
+            root = root / "training"
+        if not any((root / p).exists() for p in self._PARTS):
+            raise FileNotFoundError(f"{root}: not a KITTI tracking folder (none of {', '.join(self._PARTS)})")
+        self.root = root
+
+    def __repr__(self) -> str:
+        return f"KittiTracking({str(self.root)!r})"
+
+    def sequence_ids(self) -> list[str]:
+        """Sorted sequence ids ("0000", ...) found in any part of the folder."""
+        ids: set[str] = set()
+        for part in self._PARTS:
+            d = self.root / part
+            if not d.is_dir():
+                continue
+            for e in d.iterdir():
+                stem = e.stem if e.is_file() else e.name
+                if stem.isdigit() and (e.suffix == ".txt" or e.is_dir()):
+                    ids.add(stem)
+        return sorted(ids)
+
+    def sequence(self, sid) -> TrackingSequence:
+        sid = f"{int(sid):04d}" if str(sid).isdigit() else str(sid)
+        if sid not in self.sequence_ids():
+            raise KeyError(f"{self.root}: no sequence {sid!r} (have {', '.join(self.sequence_ids()) or 'none'})")
+        return TrackingSequence(self.root, sid)
+
+    def __iter__(self):
+        return (self.sequence(s) for s in self.sequence_ids())
+
+
+# --------------------------------------------------------------------------------------- re-exports (bottom:
+# the helpers import from this module's siblings only, never from here, so there is no cycle)
+from ._mots import MotsMasks, decode_rle, encode_rle, read_mots_png, read_mots_txt  # noqa: E402
+from ._kitti_raw import KittiRaw, RawCalib, RawDrive, read_raw_calib  # noqa: E402
