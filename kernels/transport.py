@@ -43,8 +43,9 @@ def transport_kernel(
     i = wp.tid()
     k = index[i]
     q = quat_wxyz_to_wp(rot_q[k])
-    c = pivots[k]
-    means_out[i] = c + wp.quat_rotate(q, means[i] - c) + trans[k]
+    y = means[i] - pivots[k]
+    # μ + (R·y − y) + t  ==  c + R·y + t, written so an identity transform returns μ bit-exactly
+    means_out[i] = means[i] + (wp.quat_rotate(q, y) - y) + trans[k]
     rotations_out[i] = quat_wp_to_wxyz(q * quat_wxyz_to_wp(rotations[i]))
 
 
@@ -166,7 +167,7 @@ def transport_splats_reference(means, rotations, index, pivots, rot_q, trans):
     from wamwarp import se3
 
     idx = index.long()
-    c = pivots[idx]
-    means_out = c + _rotate_like_warp(rot_q[idx], means - c) + trans[idx]
+    y = means - pivots[idx]
+    means_out = means + (_rotate_like_warp(rot_q[idx], y) - y) + trans[idx]
     rot_out = se3.quat_multiply(rot_q[idx], rotations)
     return means_out, rot_out

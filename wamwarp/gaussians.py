@@ -300,7 +300,7 @@ def _validate(data: dict[str, np.ndarray]) -> None:
             if np.isnan(arr).any():
                 raise ValueError("lifespan: contains NaN")
         elif name != "object_id" and not np.isfinite(arr).all():
-            bad = int(np.argwhere(~np.isfinite(arr.reshape(n, -1)).any(1))[0, 0]) if n else 0
+            bad = int(np.argwhere((~np.isfinite(arr.reshape(n, -1))).any(1))[0, 0]) if n else 0
             raise ValueError(f"{name}: contains NaN or inf (first at Gaussian {bad})")
     norms = np.linalg.norm(data["rotations"].astype(np.float64), axis=1)
     if n and (norms < 1e-8).any():

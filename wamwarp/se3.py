@@ -60,7 +60,7 @@ def _accept_numpy(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         if any(isinstance(a, np.ndarray) for a in args):
-            targs = [torch.from_numpy(np.asarray(a, dtype=np.float64)) if isinstance(a, np.ndarray) else a for a in args]
+            targs = [torch.from_numpy(np.array(a, dtype=np.float64)) if isinstance(a, np.ndarray) else a for a in args]
             out = fn(*targs, **kwargs)
             if isinstance(out, tuple):
                 return tuple(o.detach().numpy() for o in out)
@@ -343,7 +343,8 @@ def matrix_to_action(M: torch.Tensor) -> torch.Tensor:
 def horizon_map(a: torch.Tensor, h) -> torch.Tensor:
     """Φ_h: per-step action → cumulative action over ``h`` frames (translation × h, R ↦ Exp(h·Log R)).
 
-    ``a [..., 6]``; ``h`` a positive scalar or a tensor broadcastable to ``a[..., 0]``.
+    ``a [..., 6]``; ``h`` a positive scalar or a tensor broadcastable to ``a[..., 0]``. Invertible by
+    :func:`horizon_unmap` while the cumulative angle h·θ stays below π (Log returns angles in [0, π]).
     """
     _check_last(a, (6,), "a")
     ht = _as_horizon(h, a)
