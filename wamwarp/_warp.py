@@ -22,7 +22,9 @@ def init_warp() -> None:
     cache = os.environ.get("WAMWARP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "wamwarp", "warp")
     os.makedirs(cache, exist_ok=True)
     wp.config.kernel_cache_dir = cache
-    wp.config.quiet = True
+    # Warp's start-up banner at INFO level is noise in CLI output; WAMWARP_WARP_LOG=info brings it back.
+    level = os.environ.get("WAMWARP_WARP_LOG", "warning").upper()
+    wp.config.log_level = {"DEBUG": 10, "INFO": 20, "WARNING": 30, "ERROR": 40}.get(level, 30)
     wp.init()
     _initialised = True
 

@@ -1,0 +1,143 @@
+"""Image metrics: PSNR, SSIM (11×11 Gaussian window, σ = 1.5), and LPIPS from a user-supplied weights file.
+
+Images are float ``[H, W, 3]`` in [0, 1] (numpy or torch). LPIPS backbones cannot be downloaded here: pass
+``--lpips-weights FILE`` (see :class:`LPIPS`) or LPIPS is reported as absent, never silently approximated.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["psnr", "ssim", "LPIPS", "image_metrics"]
+
+
+def _as_image(x, name: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).detach().to(torch.float64)
+    if t.dim() != 3 or t.shape[-1] != 3:
+        raise ValueError(f"{name}: expected an image of shape [H, W, 3], got {list(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+    return t
+
+
+def psnr(pred, target, mask=None) -> float:
+    """Peak signal-to-noise ratio in dB for images in [0, 1]; ``mask [H, W]`` restricts the pixels."""
+    p, t = _as_image(pred, "pred"), _as_image(target, "target")
+    if p.shape != t.shape:
+        raise ValueError(f"pred/target: shapes differ {list(p.shape)} vs {list(t.shape)}")
+    err = (p - t) ** 2
+    if mask is not None:
+        m = torch.as_tensor(np.asarray(mask)).bool()
+        if m.shape != p.shape[:2]:
+            raise ValueError(f"mask: expected shape {list(p.shape[:2])}, got {list(m.shape)}")
+        if not m.any():
+            raise ValueError("mask: selects no pixel")
+        err = err[m]
+    mse = float(err.mean())
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return torch.outer(g, g)
+
+
+def ssim(pred, target, *, window: int = 11, sigma: float = 1.5, c1: float = 0.01**2, c2: float = 0.03**2) -> float:
+    """Mean SSIM (Wang et al. 2004) with a Gaussian window, per channel, valid region only (no padding)."""
+    p, t = _as_image(pred, "pred"), _as_image(target, "target")
+    if p.shape != t.shape:
+        raise ValueError(f"pred/target: shapes differ {list(p.shape)} vs {list(t.shape)}")
+    if min(p.shape[:2]) < window:
+        raise ValueError(f"pred: image {list(p.shape[:2])} is smaller than the {window}×{window} SSIM window")
+    w = _gaussian_window(window, sigma)[None, None].repeat(3, 1, 1, 1)
+    x, y = p.permute(2, 0, 1)[None], t.permute(2, 0, 1)[None]
+
+    def blur(z):
+        return F.conv2d(z, w, groups=3)
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return float(s.mean())
+
+
+class LPIPS(torch.nn.Module):
+    """LPIPS (Zhang et al. 2018) with the AlexNet backbone, weights from a local file.
+
+    The file is a safetensors (or ``torch.save`` state dict, loaded with ``weights_only=True``) holding the
+    AlexNet feature convolutions ``features.{0,3,6,8,10}.{weight,bias}`` (torchvision's layout) and the LPIPS
+    linear heads ``lin{0..4}.model.1.weight`` (the reference implementation's layout). Nothing is downloaded;
+    a missing or incomplete file raises with the expected keys.
+    """
+
+    _CONV = [(3, 64, 11, 4, 2), (64, 192, 5, 1, 2), (192, 384, 3, 1, 1), (384, 256, 3, 1, 1), (256, 256, 3, 1, 1)]
+    _FEATURE_IDX = [0, 3, 6, 8, 10]
+
+    def __init__(self, weights_path):
+        super().__init__()
+        path = Path(weights_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: LPIPS weights file not found (AlexNet features + LPIPS linear heads; "
+                                    "see wamwarp.metrics.LPIPS for the expected keys)")
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        else:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+        self.convs = torch.nn.ModuleList([torch.nn.Conv2d(i, o, k, s, p) for i, o, k, s, p in self._CONV])
+        self.lins = torch.nn.ModuleList([torch.nn.Conv2d(c[1], 1, 1, bias=False) for c in self._CONV])
+        missing = []
+        for conv, idx in zip(self.convs, self._FEATURE_IDX):
+            for name in ("weight", "bias"):
+                key = f"features.{idx}.{name}"
+                if key not in sd:
+                    missing.append(key)
+                else:
+                    getattr(conv, name).data.copy_(sd[key].float())
+        for k, lin in enumerate(self.lins):
+            key = f"lin{k}.model.1.weight"
+            if key not in sd:
+                missing.append(key)
+            else:
+                lin.weight.data.copy_(sd[key].float())
+        if missing:
+            raise ValueError(f"{path}: LPIPS weights file lacks {missing}")
+        self.register_buffer("shift", torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1))
+        self.register_buffer("scale", torch.tensor([0.458, 0.448, 0.450]).view(1, 3, 1, 1))
+        self.eval()
+
+    def _features(self, x):
+        feats = []
+        for k, conv in enumerate(self.convs):
+            if k in (1, 2):
+                x = F.max_pool2d(x, 3, 2)
+            x = F.relu(conv(x))
+            feats.append(x)
+        return feats
+
+    @torch.no_grad()
+    def forward(self, pred, target) -> float:
+        p = _as_image(pred, "pred").float().permute(2, 0, 1)[None] * 2 - 1
+        t = _as_image(target, "target").float().permute(2, 0, 1)[None] * 2 - 1
+        fp, ft = self._features((p - self.shift) / self.scale), self._features((t - self.shift) / self.scale)
+        total = 0.0
+        for a, b, lin in zip(fp, ft, self.lins):
+            a = a / (a.norm(dim=1, keepdim=True) + 1e-10)
+            b = b / (b.norm(dim=1, keepdim=True) + 1e-10)
+            total += float(lin((a - b) ** 2).mean())
+        return total
+
+
+def image_metrics(pred, target, lpips: LPIPS | None = None) -> dict[str, float]:
+    """``{"psnr": dB, "ssim": .., "lpips": .. or None}`` for one image pair."""
+    return {"psnr": psnr(pred, target), "ssim": ssim(pred, target),
+            "lpips": None if lpips is None else lpips(pred, target)}
