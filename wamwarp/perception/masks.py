@@ -1,0 +1,259 @@
+"""Mask providers with identities: KITTI-MOTS masks, label boxes refined by depth, and motion segmentation
+(flow that ego motion + depth do not explain, grouped into connected instances and tracked over time)."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from .cues import InstanceMasks
+from .geometry import rigid_flow, unproject_depth
+
+__all__ = ["MotsMaskProvider", "BoxDepthMasks", "MotionSegmentation", "box_hull_mask", "project_box_corners"]
+
+MOTS_CLASSES = {1: "Car", 2: "Pedestrian"}
+
+
+class MotsMaskProvider:
+    """KITTI-MOTS masks of a sequence (``instances_txt`` or ``instances/*.png``); class-10 ignore regions are
+    dropped.  Track ids are the MOTS instance ids (``obj_id % 1000``, the label_02 track ids)."""
+
+    name = "kitti_mots"
+
+    def __init__(self, seq):
+        if seq.mots is None:
+            raise FileNotFoundError(f"{seq}: no KITTI-MOTS masks (instances_txt/ or instances/)")
+        self.seq = seq
+        self.mots = seq.mots
+
+    def masks(self, frame: int) -> InstanceMasks:
+        t0 = time.perf_counter()
+        rows = [r for r in self.mots.rows_at(frame) if not self.mots.is_ignore[r]]
+        if rows:
+            h, w = int(self.mots.height[rows[0]]), int(self.mots.width[rows[0]])
+        else:
+            h, w = (int(self.mots.height[0]), int(self.mots.width[0])) if len(self.mots) else (0, 0)
+        ids = np.full((h, w), -1, dtype=np.int32)
+        tids, cats = [], []
+        for r in rows:
+            m = self.mots.mask(r)
+            if m.shape != (h, w):
+                raise ValueError(f"{self.mots.path}:{int(self.mots.line[r])}: mask size {m.shape} differs from "
+                                 f"the frame's other masks {(h, w)}")
+            tid = int(self.mots.track_id[r])
+            ids[m] = tid
+            tids.append(tid)
+            cats.append(MOTS_CLASSES.get(int(self.mots.class_id[r]), f"class_{int(self.mots.class_id[r])}"))
+        return InstanceMasks(ids=ids, track_ids=np.array(tids, dtype=np.int64), categories=cats,
+                             scores=np.ones(len(tids)), provider=self.name, frame=frame,
+                             seconds=time.perf_counter() - t0)
+
+
+def project_box_corners(corners_rect0: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """3D box corners ``[..., 8, 3]`` (rectified camera-0 frame) through a projection ``P [3, 4]`` →
+    pixels ``[..., 8, 2]`` and depths ``[..., 8]``."""
+    X = np.concatenate([corners_rect0, np.ones(corners_rect0.shape[:-1] + (1,))], -1)
+    x = X @ P.T
+    z = x[..., 2]
+    return x[..., :2] / np.where(np.abs(z) < 1e-9, 1e-9, z)[..., None], z
+
+
+def box_hull_mask(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Filled convex hull of projected points ``[8, 2]`` → bool ``[H, W]``."""
+    hull = cv2.convexHull(np.round(uv).astype(np.int32).reshape(-1, 1, 2))
+    m = np.zeros((height, width), np.uint8)
+    cv2.fillConvexPoly(m, hull, 1)
+    return m.astype(bool)
+
+
+class BoxDepthMasks:
+    """Masks from KITTI labels: the 2D label box ∩ the projected 3D box, refined by depth when a depth provider
+    is given (keep pixels whose lifted point lies inside the 3D box inflated by ``margin`` metres).
+
+    Track ids and categories are the labels'; score = share of the box-hull pixels kept by the depth test
+    (1 without depth).
+    """
+
+    def __init__(self, seq, depth_provider=None, *, margin: float = 0.3, size: tuple | None = None):
+        if seq.labels is None:
+            raise FileNotFoundError(f"{seq}: no label_02 file for box masks")
+        self.seq = seq
+        self.depth_provider = depth_provider
+        self.margin = float(margin)
+        self.size = size
+        self.name = "label_box" + (f"+{depth_provider.name}" if depth_provider is not None else "")
+
+    def _size(self, frame):
+        if self.size is None:
+            img = cv2.imread(str(self.seq.image_path(frame, 2)), cv2.IMREAD_UNCHANGED)
+            self.size = (img.shape[1], img.shape[0])
+        return self.size
+
+    def masks(self, frame: int) -> InstanceMasks:
+        t0 = time.perf_counter()
+        w, h = self._size(frame)
+        calib = self.seq.calib
+        lab = self.seq.labels.at_frame(frame).without_dontcare()
+        ids = np.full((h, w), -1, dtype=np.int32)
+        zbuf = np.full((h, w), np.inf)
+        pts_cam2 = None
+        if self.depth_provider is not None:
+            dm = self.depth_provider.depth(frame)
+            pts_cam2 = unproject_depth(dm.depth, calib.K2)
+            has_depth = dm.valid
+        rect_from_cam2 = np.linalg.inv(calib.cam2_from_rect())
+        corners = lab.corners()
+        scores = []
+        for k in range(len(lab)):
+            uv, z = project_box_corners(corners[k], calib.P2)
+            if (z <= 0.1).any():
+                scores.append(0.0)
+                continue
+            m = box_hull_mask(uv, w, h)
+            l, t, r, b = lab.bbox[k]
+            box2d = np.zeros_like(m)
+            box2d[max(int(np.floor(t)), 0):int(np.ceil(b)) + 1, max(int(np.floor(l)), 0):int(np.ceil(r)) + 1] = True
+            m &= box2d
+            hull_px = int(m.sum())
+            if pts_cam2 is not None:
+                # lifted point in the object's frame: inside the inflated box, or no depth there (keep: unknown)
+                P = pts_cam2[m] @ rect_from_cam2[:3, :3].T + rect_from_cam2[:3, 3] - lab.location[k]
+                c, s = np.cos(lab.rotation_y[k]), np.sin(lab.rotation_y[k])
+                xo = c * P[:, 0] - s * P[:, 2]
+                zo = s * P[:, 0] + c * P[:, 2]
+                hh, ww, ll = lab.dims[k]
+                inside = (np.abs(xo) <= ll / 2 + self.margin) & (np.abs(zo) <= ww / 2 + self.margin) & \
+                         (P[:, 1] <= self.margin) & (P[:, 1] >= -hh - self.margin)
+                keep = inside | ~has_depth[m]
+                mm = np.zeros_like(m)
+                mm[m] = keep
+                m = mm
+            scores.append(float(m.sum()) / max(hull_px, 1))
+            # nearer objects occlude farther ones
+            dist = float(np.linalg.norm(lab.centers()[k]))
+            closer = m & (dist < zbuf)
+            ids[closer] = int(lab.track_id[k])
+            zbuf[closer] = dist
+        return InstanceMasks(ids=ids, track_ids=lab.track_id.copy(), categories=list(lab.cls), scores=np.array(scores),
+                             provider=self.name, frame=frame, seconds=time.perf_counter() - t0)
+
+
+class MotionSegmentation:
+    """Moving-object masks for drives without labels.
+
+    At frame t: residual r = |F_{t→t+1} − F_rigid|, F_rigid the flow ego motion and depth predict for a static
+    scene.  Pixels with consistent flow, depth and r > ``abs_px`` + ``rel`` · |F_rigid| are moving; they are
+    cleaned by morphology, grouped into 8-connected components (≥ ``min_area`` px), and tracked: a component
+    inherits the id of the previous frame's instance that covers most of it after warping the previous id map
+    with the backward flow (share ≥ ``min_overlap``), else it starts a new track.  Category from the lifted 3D
+    extent (``Truck`` when longer than 6 m or taller than 2.6 m, else ``Car``); score = 1 − exp(−(mean normalised
+    residual − 1)); components scoring below ``min_score`` are dropped.
+
+    Call :meth:`run` over consecutive frames (tracking needs the previous frame); ``masks(frame)`` returns
+    what ``run`` computed.
+    """
+
+    name = "motion_seg"
+
+    def __init__(self, seq, depth_provider, flow_provider, ego, *, abs_px: float = 2.5, rel: float = 0.3,
+                 min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.3):
+        self.seq = seq
+        self.depth_provider = depth_provider
+        self.flow_provider = flow_provider
+        self.poses = ego.world_from_cam if hasattr(ego, "world_from_cam") else np.asarray(ego)
+        self.abs_px, self.rel = float(abs_px), float(rel)
+        self.min_area, self.min_overlap, self.min_score = int(min_area), float(min_overlap), float(min_score)
+        self.name = f"motion_seg({depth_provider.name},{flow_provider.name})"
+        self._out: dict[int, InstanceMasks] = {}
+        self.flows: dict[int, object] = {}
+        self.depths: dict[int, object] = {}
+        self._next_id = 0
+
+    def moving_pixels(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bool ``[H, W]`` moving-pixel mask and the normalised residual ``[H, W]`` at ``frame`` (t → t+1)."""
+        K = self.seq.calib.K2
+        dm = self.depths.get(frame) or self.depth_provider.depth(frame)
+        fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + 1)
+        self.depths[frame], self.flows[frame] = dm, fl
+        T = np.linalg.inv(self.poses[frame + 1]) @ self.poses[frame]
+        rf, ok = rigid_flow(dm.depth, K, T)
+        res = np.linalg.norm(fl.flow - rf, axis=-1)
+        thr = self.abs_px + self.rel * np.linalg.norm(rf, axis=-1)
+        norm_res = res / thr
+        moving = ok & fl.valid & (norm_res > 1.0)
+        m = moving.astype(np.uint8)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((11, 11), np.uint8))
+        return m.astype(bool) & ok, norm_res
+
+    def _category(self, pts: np.ndarray) -> str:
+        if len(pts) < 20:
+            return "Car"
+        lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
+        ext = hi - lo
+        return "Truck" if (max(ext[0], ext[2]) > 6.0 or ext[1] > 2.6) else "Car"
+
+    def _segment(self, frame: int, prev: InstanceMasks | None) -> InstanceMasks:
+        t0 = time.perf_counter()
+        moving, norm_res = self.moving_pixels(frame)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(moving.astype(np.uint8), connectivity=8)
+        h, w = moving.shape
+        ids = np.full((h, w), -1, dtype=np.int32)
+        prop = None
+        if prev is not None and (frame - 1) in self.flows and self.flows[frame - 1].backward is not None:
+            back = self.flows[frame - 1].backward  # t → t−1
+            gx, gy = np.meshgrid(np.arange(w), np.arange(h))
+            xs = np.clip(np.rint(gx + back[..., 0]).astype(int), 0, w - 1)
+            ys = np.clip(np.rint(gy + back[..., 1]).astype(int), 0, h - 1)
+            prop = prev.ids[ys, xs]
+        K = self.seq.calib.K2
+        pts_all = unproject_depth(self.depths[frame].depth, K)
+        comps = sorted(range(1, n), key=lambda c: -stats[c, cv2.CC_STAT_AREA])
+        tids, cats, scores, taken = [], [], [], set()
+        for c in comps:
+            area = stats[c, cv2.CC_STAT_AREA]
+            if area < self.min_area:
+                continue
+            cm = lab == c
+            score = float(1 - np.exp(-(np.mean(norm_res[cm]) - 1)))
+            if score < self.min_score:  # weakly moving blobs: flow noise on the road, far parallel traffic
+                continue
+            tid = None
+            if prop is not None:
+                vals = prop[cm]
+                vals = vals[vals >= 0]
+                if vals.size:
+                    u, cnt = np.unique(vals, return_counts=True)
+                    best = int(u[np.argmax(cnt)])
+                    if cnt.max() / area >= self.min_overlap and best not in taken:
+                        tid = best
+            if tid is None:
+                tid = self._next_id
+                self._next_id += 1
+            taken.add(tid)
+            ids[cm] = tid
+            tids.append(tid)
+            cats.append(self._category(pts_all[cm & self.depths[frame].valid]))
+            scores.append(score)
+        return InstanceMasks(ids=ids, track_ids=np.array(tids, dtype=np.int64), categories=cats,
+                             scores=np.clip(np.array(scores), 0, 1), provider=self.name, frame=frame,
+                             seconds=time.perf_counter() - t0)
+
+    def run(self, frames) -> dict[int, InstanceMasks]:
+        """Segment and track over consecutive ``frames`` (each needs frame + 1 for flow and pose)."""
+        prev = None
+        for f in frames:
+            if f + 1 >= len(self.poses):
+                raise ValueError(f"motion segmentation at frame {f} needs frame {f + 1} (poses: {len(self.poses)})")
+            if prev is not None and prev.frame != f - 1:
+                prev = None
+            prev = self._segment(f, prev)
+            self._out[f] = prev
+        return self._out
+
+    def masks(self, frame: int) -> InstanceMasks:
+        if frame not in self._out:
+            self.run([frame])
+        return self._out[frame]
