@@ -44,6 +44,8 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
+                   help="stop (resumably) once this many epochs are done, e.g. to train in chunks with --resume")
 
 
 def make_batch(samples, horizons) -> dict[str, torch.Tensor]:
@@ -201,7 +203,7 @@ def train(args) -> dict:
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             step += 1
             bar.update(step, f"ep {epoch + 1}/{args.epochs} loss {np.mean(losses[-50:]):.4f} lr {lr:.2e}")
         train_seconds += time.time() - t_ep
@@ -209,6 +211,10 @@ def train(args) -> dict:
                               "grad_norm_last": float(gnorm), "seconds": time.time() - t_ep})
         _save_state(out, model, opt, epoch + 1, {**meta, "train_seconds": train_seconds})
         _atomic_write_text(out / "train_log.json", json.dumps(log, indent=2) + "\n")
+        if args.stop_after is not None and epoch + 1 >= args.stop_after and epoch + 1 < args.epochs:
+            bar.close()
+            print(f"train-policy: stopped after epoch {epoch + 1}; continue with --resume", file=sys.stderr)
+            return {**meta, "train_seconds": train_seconds, "stopped_after": epoch + 1}
     bar.close()
     model.eval()
     final = {**meta, "train_seconds": round(train_seconds, 1), "parameters": model.parameter_count(),
