@@ -86,6 +86,7 @@ def lift_object_tracks(masks: dict, depths: dict, K: np.ndarray, world_from_cam:
         K: ``[3, 3]`` camera-2 intrinsics; world_from_cam: ``[N, 4, 4]`` camera-2 poses.
         min_points: frames where fewer mask pixels have depth are skipped.
         min_step: metres per frame below which the tangent heading is left NaN (standing objects).
+    Category = the most frequent per-frame category of the track.
     Confidence per frame = mask score · (share of mask pixels with depth) · (1 − exp(−inliers / min_points)).
     """
     obs: dict[int, list] = {}
@@ -117,12 +118,13 @@ def lift_object_tracks(masks: dict, depths: dict, K: np.ndarray, world_from_cam:
             score = float(m.scores[k]) if k < len(m.scores) else 1.0
             conf = score * (sel_d.sum() / area) * (1 - np.exp(-keep.sum() / min_points))
             obs.setdefault(int(tid), []).append((f, c, conf, int(keep.sum())))
-            cats.setdefault(int(tid), m.categories[k] if k < len(m.categories) else "Unknown")
+            cats.setdefault(int(tid), []).append(m.categories[k] if k < len(m.categories) else "Unknown")
     out = {}
     for tid, rows in obs.items():
         frames = np.array([r[0] for r in rows])
         centers = np.stack([r[1] for r in rows])
-        out[tid] = ObjectTrack(track_id=tid, category=cats[tid], frames=frames, centers=centers,
+        votes = cats[tid]
+        out[tid] = ObjectTrack(track_id=tid, category=max(set(votes), key=votes.count), frames=frames, centers=centers,
                                heading=_tangent_heading(frames, centers, min_step),
                                confidence=np.array([r[2] for r in rows]), n_points=np.array([r[3] for r in rows]),
                                source=source, heading_source="tangent")

@@ -177,6 +177,7 @@ class MotionSegmentation:
         dm = self.depths.get(frame) or self.depth_provider.depth(frame)
         fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + 1)
         self.depths[frame], self.flows[frame] = dm, fl
+        t0 = time.perf_counter()
         T = np.linalg.inv(self.poses[frame + 1]) @ self.poses[frame]
         rf, ok = rigid_flow(dm.depth, K, T)
         res = np.linalg.norm(fl.flow - rf, axis=-1)
@@ -186,6 +187,7 @@ class MotionSegmentation:
         m = moving.astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((11, 11), np.uint8))
+        self._residual_seconds = time.perf_counter() - t0
         return m.astype(bool) & ok, norm_res
 
     def _category(self, pts: np.ndarray) -> str:
@@ -196,8 +198,8 @@ class MotionSegmentation:
         return "Truck" if (max(ext[0], ext[2]) > 6.0 or ext[1] > 2.6) else "Car"
 
     def _segment(self, frame: int, prev: InstanceMasks | None) -> InstanceMasks:
-        t0 = time.perf_counter()
         moving, norm_res = self.moving_pixels(frame)
+        t0 = time.perf_counter()  # the segmentation's own cost; flow and depth report theirs
         n, lab, stats, _ = cv2.connectedComponentsWithStats(moving.astype(np.uint8), connectivity=8)
         h, w = moving.shape
         ids = np.full((h, w), -1, dtype=np.int32)
@@ -239,7 +241,7 @@ class MotionSegmentation:
             scores.append(score)
         return InstanceMasks(ids=ids, track_ids=np.array(tids, dtype=np.int64), categories=cats,
                              scores=np.clip(np.array(scores), 0, 1), provider=self.name, frame=frame,
-                             seconds=time.perf_counter() - t0)
+                             seconds=time.perf_counter() - t0 + self._residual_seconds)
 
     def run(self, frames) -> dict[int, InstanceMasks]:
         """Segment and track over consecutive ``frames`` (each needs frame + 1 for flow and pose)."""
