@@ -57,6 +57,13 @@ def smooth_noise(rng: np.random.Generator, size: int, feature_px: float, channel
     return out
 
 
+def _wrap_blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur of a tileable texture (periodic in both axes), so hard edges stay band-limited."""
+    f = np.fft.fftfreq(img.shape[0])
+    g = np.exp(-0.5 * (np.hypot(*np.meshgrid(f, f)) * 2 * math.pi * sigma_px) ** 2)
+    return np.stack([np.real(np.fft.ifft2(np.fft.fft2(img[..., c]) * g)) for c in range(img.shape[2])], -1)
+
+
 def _u8(img: np.ndarray) -> np.ndarray:
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
@@ -90,7 +97,7 @@ def make_textures(rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float
         glass = np.array([0.12, 0.16, 0.22]) + 0.25 * smooth_noise(rng, S, 12.0) * np.array([0.6, 0.8, 1.0])
         img = np.where(frame[..., None], np.array([0.85, 0.85, 0.82]), wall)
         img = np.where(win[..., None], glass, img)
-        tex[f"facade{k}"] = (_u8(img), 3.0)
+        tex[f"facade{k}"] = (_u8(_wrap_blur(img, 1.5)), 3.0)
     # subtle paint mottling for vehicles (multiplies the shape colour)
     m = 0.78 + 0.22 * smooth_noise(rng, 64, 5.0)
     tex["paint"] = (_u8(np.repeat(m, 3, axis=2)), 1.5)
@@ -257,9 +264,9 @@ def pedestrian_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]
              _box((0, 0, shoulder_z + 0.05), (0.05, 0.05, 0.05), skin)]
     leg = lambda: [_box((0, 0, -hip_z / 2), (0.075, 0.075, hip_z / 2), trousers)]  # noqa: E731
     arm_len = shoulder_z - hip_z + 0.1
-    arm = lambda: [_box((0, 0, -arm_len / 2), (0.05, 0.05, arm_len / 2), shirt)]  # noqa: E731
+    arm = lambda: [_box((0, 0, -arm_len / 2), (0.045, 0.045, arm_len / 2), shirt)]  # noqa: E731
     joints = {"leg_left": (0, 0.1, hip_z), "leg_right": (0, -0.1, hip_z),
-              "arm_left": (0, 0.245, shoulder_z), "arm_right": (0, -0.245, shoulder_z)}
+              "arm_left": (0, 0.235, shoulder_z), "arm_right": (0, -0.235, shoulder_z)}
     names = ["torso", "leg_left", "leg_right", "arm_left", "arm_right"]
     shapes = [torso, leg(), leg(), arm(), arm()]
     return names, shapes, joints
@@ -325,13 +332,13 @@ def _heading_from_path(xy: np.ndarray, fallback: float) -> np.ndarray:
     return yaw
 
 
-def planar_poses(x, y, yaw) -> np.ndarray:
-    """Road-frame poses ``[T, 4, 4]`` on the ground plane from x, y, yaw ``[T]``."""
+def planar_poses(x, y, yaw, z=0.0) -> np.ndarray:
+    """Road-frame poses ``[T, 4, 4]`` from x, y, yaw ``[T]`` at height z (scalar or ``[T]``; 0 = road)."""
     T = len(x)
     P = np.tile(np.eye(4), (T, 1, 1))
     c, s = np.cos(yaw), np.sin(yaw)
     P[:, 0, 0], P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] = c, -s, s, c
-    P[:, 0, 3], P[:, 1, 3] = x, y
+    P[:, 0, 3], P[:, 1, 3], P[:, 2, 3] = x, y, z
     return P
 
 
@@ -444,14 +451,14 @@ def gait_poses(s: np.ndarray, part_names, joints, category: str) -> np.ndarray:
             if category == "Pedestrian":
                 phase = 2 * math.pi * s[f] / 1.5
                 sign = 1.0 if name.endswith("left") else -1.0
-                amp = 0.38 if name.startswith("leg") else -0.30
+                amp = 0.32 if name.startswith("leg") else -0.28
                 ang = sign * amp * math.sin(phase)
             else:  # cyclist
                 if name.startswith("wheel"):
                     ang = s[f] / 0.34
                 else:
                     crank = s[f] / 0.34 / 2.2   # gear ratio: crank turns slower than the wheel
-                    ang = 0.45 + 0.35 * math.sin(crank + (0.0 if name.endswith("left") else math.pi))
+                    ang = -0.45 - 0.35 * math.sin(crank + (0.0 if name.endswith("left") else math.pi))
             out[f, p] = transform(rot_y(ang), j)
     return out
 

@@ -319,13 +319,13 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
 
     def try_place(make, tries=25) -> None:
         for _ in range(tries):
-            cat, dims, x, y, yaw, moving, profile, s_travel = make()
+            cat, dims, x, y, yaw, moving, profile, s_travel, *z = make()
             l_fp = dims[2]
             w_fp = dims[1]
             fp = sc.footprints(x, y, yaw, l_fp, w_fp, margin=0.35 if cat in ("Car", "Van", "Truck") else 0.15)
             if sc.collides(fp, ego_fp) or any(sc.collides(fp, other) for other, _ in placed):
                 continue
-            poses = sc.planar_poses(x, y, yaw)
+            poses = sc.planar_poses(x, y, yaw, z[0] if z else 0.0)
             if cat in ("Car", "Van", "Truck"):
                 names, shapes = ["body"], [sc.vehicle_shapes(cat, dims, rng)]
                 part = np.tile(np.eye(4), (F, 1, 1, 1))
@@ -378,7 +378,8 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
             s = v * t
             y = side * rng.uniform(10.6, 12.4)
             return "Pedestrian", jitter_dims("Pedestrian"), x0 + direction * s, np.full(F, y), \
-                np.full(F, 0.0 if direction > 0 else math.pi), not standing, "standing" if standing else "walk", s
+                np.full(F, 0.0 if direction > 0 else math.pi), not standing, "standing" if standing else "walk", s, \
+                sc.KERB_H
         try_place(make_walker)
     for _ in range(cfg.crossing_pedestrians):
         def make_crosser():
@@ -391,8 +392,10 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
             t_mid = rng.uniform(0.2, 0.8) * t[-1] if F > 1 else 0.0
             y0 = -direction * v * t_mid
             s = v * t
-            return "Pedestrian", jitter_dims("Pedestrian"), np.full(F, x), y0 + direction * s, \
-                np.full(F, direction * math.pi / 2), True, "cross", s
+            y = y0 + direction * s
+            z = np.where(np.abs(y) > sc.ROAD_HALF, sc.KERB_H, 0.0)   # steps up onto the kerb
+            return "Pedestrian", jitter_dims("Pedestrian"), np.full(F, x), y, \
+                np.full(F, direction * math.pi / 2), True, "cross", s, z
         try_place(make_crosser)
     return actors
 
@@ -442,7 +445,7 @@ def _build_model(static: sc.StaticScene, actors: list[sc.Actor], textures, devic
             body_owner.append((ai, pi))
             for spec in shapes:
                 add(body, spec)
-    model = builder.finalize(device=device)
+    model = builder.finalize(device=device, skip_validation_inertia=True)  # kinematic bodies: inertia unused
     return model, body_owner
 
 
@@ -688,7 +691,7 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
             mots_rows.append(f"{f} {cid * 1000 + int(tid)} {cid} {H} {W} {encode_rle(m)}")
         imwrite(stage / "instances" / sid / name, mots)
         if f < F - 1:
-            fl = np.clip(seq.flow[f] * 64.0 + 32768.0, 0, 65535)
+            fl = np.clip(seq.flow[f].astype(np.float64) * 64.0 + 32768.0, 0, 65535)
             v = seq.flow_valid[f]
             kflow = np.stack([v.astype(np.uint16), np.round(fl[..., 1]).astype(np.uint16),
                               np.round(fl[..., 0]).astype(np.uint16)], -1)    # BGR = (valid, v, u)
