@@ -60,7 +60,8 @@ def complete_depth(sparse: np.ndarray, *, max_depth: float = 100.0, fill_top: bo
     inv = np.where(inv > 0.1, blur, inv)
     out = np.where(inv > 0.1, max_depth - inv, 0).astype(np.float32)
     if not fill_top and valid.any():
-        rows = np.where(valid.any(0), valid.argmax(0), d.shape[0])  # first valid row per column
+        rows = np.where(valid.any(0), valid.argmax(0), d.shape[0]).astype(np.float32)  # first return per column
+        rows = cv2.erode(rows[None, :], np.ones((1, 31), np.uint8))[0]  # columns between returns: neighbours' top
         rr = np.arange(d.shape[0])[:, None]
         out[rr < rows[None, :]] = 0
     return out
