@@ -202,9 +202,9 @@ def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) 
     flow = DisFlow(drive)
     ms = MotionSegmentation(drive, dense, flow, ego)
     t0 = time.perf_counter()
-    seg = ms.run(range(0, N - 1))
+    seg = ms.run(range(0, N - ms.baseline))
     seg_s = time.perf_counter() - t0
-    costs["dis_medium (fwd+bwd+consistency)"] = [fl.seconds for fl in ms.flows.values()]
+    costs[f"dis_medium {ms.baseline}-step (fwd+bwd+consistency)"] = [fl.seconds for fl in ms.flows.values()]
     costs["lidar_dense"] = [d.seconds for d in ms.depths.values()]
     costs["motion_seg (excluding flow, depth)"] = [m.seconds for m in seg.values()]
     tracks_seen: dict[int, list] = {}
@@ -212,14 +212,14 @@ def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) 
         for k, tid in enumerate(m.track_ids):
             tracks_seen.setdefault(int(tid), []).append((f, m.categories[k], int((m.ids == tid).sum())))
     long_tracks = {t: v for t, v in tracks_seen.items() if len(v) >= 5}
-    print(f"[raw] motion segmentation: {seg_s / (N - 1):.3f} s/frame incl. flow+depth; {len(tracks_seen)} tracks, "
+    print(f"[raw] motion segmentation (frames 0–{N - 1 - ms.baseline}, flow baseline {ms.baseline}): {seg_s / len(seg):.3f} s/frame incl. flow+depth; {len(tracks_seen)} tracks, "
           f"{len(long_tracks)} seen in ≥ 5 frames:")
     for t, v in sorted(long_tracks.items()):
         cats = max(set(c for _, c, _ in v), key=[c for _, c, _ in v].count)
         print(f"  track {t}: {cats}, frames {v[0][0]}–{v[-1][0]} ({len(v)} frames), median area "
               f"{int(np.median([a for *_, a in v]))} px")
     panels = []
-    for f in (0, 10, 20, 30, 40, 46):
+    for f in (0, 10, 20, 30, 40, N - 1 - ms.baseline):
         m = seg[f]
         vis = _overlay_ids(_bgr(drive.image(f)), m.ids, alpha=0.5)
         for k, tid in enumerate(m.track_ids):
@@ -230,7 +230,7 @@ def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) 
                     cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
         panels.append(vis)
     _write_png(out / "raw_motion_seg.png", np.vstack(panels)[::2, ::2])
-    report["raw_motion_seg"] = {"seconds_per_frame": seg_s / (N - 1),
+    report["raw_motion_seg"] = {"seconds_per_frame": seg_s / len(seg), "baseline": ms.baseline,
                                 "tracks": {str(t): [{"frame": f, "category": c, "area": a} for f, c, a in v]
                                            for t, v in long_tracks.items()}}
 
@@ -255,14 +255,17 @@ def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) 
                              "confidence": tr.confidence.round(3).tolist()}
     costs["lifting: object tracks"] = [lift_s / len(frames)]
     t0 = time.perf_counter()
-    corr = flow_correspondences([ms.flows[f] for f in frames[:-1]], ms.depths[frames[0]], ms.depths[frames[-1]], K, P,
-                                masks=seg[frames[0]])
+    one_step = [flow.flow(f, f + 1) for f in frames[:-1]]
+    costs["dis_medium one-step (fwd+bwd+consistency)"] = [fl.seconds for fl in one_step]
+    t0 = time.perf_counter()
+    corr = flow_correspondences(one_step, ms.depths[frames[0]], ms.depths[frames[-1]], K, P, masks=seg[frames[0]])
     corr_s = time.perf_counter() - t0
     fn = np.linalg.norm(corr.f, axis=1)
     static = corr.track < 0
     print(f"[raw] 3D flow correspondences {corr.t}→{corr.t2}: {len(corr)} of {corr.stats['samples']} samples survive "
           f"(flow/occlusion check {corr.stats['after_flow_check']}, depth check {corr.stats['after_depth_check']}); "
-          f"static |f| median {np.median(fn[static]):.3f} m (ego-motion compensated: ~0 if poses+depth agree), "
+          f"static |f| median {np.median(fn[static]):.3f} m, 25th pct {np.percentile(fn[static], 25):.3f} m (ego moved "
+          f"{np.linalg.norm(P[corr.t2][:3, 3] - P[corr.t][:3, 3]):.2f} m; ~0 where poses+depth+flow agree), "
           f"on moving objects median {np.median(fn[~static]) if (~static).any() else float('nan'):.3f} m; "
           f"{corr_s:.2f} s")
     costs["lifting: flow correspondences (15 chained flows)"] = [corr_s]

@@ -252,11 +252,12 @@ class ConstDepth:
         return cues.DepthMap(depth=d, valid=np.ones((H, W), bool), provider=self.name)
 
 
-def test_motion_segmentation_tracks_a_moving_patch():
-    imgs, truth = _moving_patch_sequence()
+@pytest.mark.parametrize("baseline, step", [(1, 4), (3, 2)])  # DIS on this small image keeps up to ~6 px
+def test_motion_segmentation_tracks_a_moving_patch(baseline, step):
+    imgs, truth = _moving_patch_sequence(n=6, step=step)
     seq = FakeSeq(imgs)
     poses = np.tile(np.eye(4), (len(imgs), 1, 1))
-    ms = MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, min_area=200)
+    ms = MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, min_area=200, baseline=baseline)
     out = ms.run(range(3))
     ids = set()
     for f in range(3):
@@ -267,8 +268,8 @@ def test_motion_segmentation_tracks_a_moving_patch():
         assert iou > 0.6, f"frame {f}: IoU {iou:.2f}"
         ids.add(int(m.track_ids[0]))
     assert len(ids) == 1  # one identity over time
-    with pytest.raises(ValueError, match="needs frame 4"):
-        ms.run([3])
+    with pytest.raises(ValueError, match=f"needs frame {6 - baseline + baseline}"):
+        ms.run([6 - baseline])
 
 
 def test_mots_provider_real():

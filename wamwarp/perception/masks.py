@@ -143,8 +143,9 @@ class BoxDepthMasks:
 class MotionSegmentation:
     """Moving-object masks for drives without labels.
 
-    At frame t: residual r = |F_{t→t+1} − F_rigid|, F_rigid the flow ego motion and depth predict for a static
-    scene.  Pixels with consistent flow, depth and r > ``abs_px`` + ``rel`` · |F_rigid| are moving; they are
+    At frame t: residual r = |F_{t→t+k} − F_rigid|, F_rigid the flow ego motion and depth predict for a static
+    scene, k = ``baseline`` frames (3 by default: objects moving almost with the ego, like the car ahead, leave
+    a residual that grows with k while flow noise does not).  Pixels with consistent flow, depth and r > ``abs_px`` + ``rel`` · |F_rigid| are moving; they are
     cleaned by morphology, grouped into 8-connected components (≥ ``min_area`` px), and tracked: a component
     inherits the id of the previous frame's instance that covers most of it after warping the previous id map
     with the backward flow (share ≥ ``min_overlap``), else it starts a new track.  Category from the lifted 3D
@@ -158,7 +159,7 @@ class MotionSegmentation:
     name = "motion_seg"
 
     def __init__(self, seq, depth_provider, flow_provider, ego, *, abs_px: float = 2.5, rel: float = 0.3,
-                 min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.3):
+                 min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.3, baseline: int = 3):
         self.seq = seq
         self.depth_provider = depth_provider
         self.flow_provider = flow_provider
@@ -170,15 +171,19 @@ class MotionSegmentation:
         self.flows: dict[int, object] = {}
         self.depths: dict[int, object] = {}
         self._next_id = 0
+        self.baseline = int(baseline)
+        if self.baseline < 1:
+            raise ValueError(f"baseline: frames between the flow's ends must be ≥ 1, got {baseline}")
+        self._votes: dict[int, list] = {}
 
     def moving_pixels(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Bool ``[H, W]`` moving-pixel mask and the normalised residual ``[H, W]`` at ``frame`` (t → t+1)."""
         K = self.seq.calib.K2
         dm = self.depths.get(frame) or self.depth_provider.depth(frame)
-        fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + 1)
+        fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + self.baseline)
         self.depths[frame], self.flows[frame] = dm, fl
         t0 = time.perf_counter()
-        T = np.linalg.inv(self.poses[frame + 1]) @ self.poses[frame]
+        T = np.linalg.inv(self.poses[frame + self.baseline]) @ self.poses[frame]
         rf, ok = rigid_flow(dm.depth, K, T)
         res = np.linalg.norm(fl.flow - rf, axis=-1)
         thr = self.abs_px + self.rel * np.linalg.norm(rf, axis=-1)
@@ -204,8 +209,13 @@ class MotionSegmentation:
         h, w = moving.shape
         ids = np.full((h, w), -1, dtype=np.int32)
         prop = None
-        if prev is not None and (frame - 1) in self.flows and self.flows[frame - 1].backward is not None:
-            back = self.flows[frame - 1].backward  # t → t−1
+        if prev is not None:
+            # where each pixel of t was at t−1: the backward one-frame flow, or for a longer baseline the
+            # forward flow t → t+k scaled by −1/k (constant motion over the window)
+            if self.baseline == 1 and self.flows[frame - 1].backward is not None:
+                back = self.flows[frame - 1].backward
+            else:
+                back = -self.flows[frame].flow / self.baseline
             gx, gy = np.meshgrid(np.arange(w), np.arange(h))
             xs = np.clip(np.rint(gx + back[..., 0]).astype(int), 0, w - 1)
             ys = np.clip(np.rint(gy + back[..., 1]).astype(int), 0, h - 1)
@@ -237,18 +247,21 @@ class MotionSegmentation:
             taken.add(tid)
             ids[cm] = tid
             tids.append(tid)
-            cats.append(self._category(pts_all[cm & self.depths[frame].valid]))
+            votes = self._votes.setdefault(tid, [])
+            votes.append(self._category(pts_all[cm & self.depths[frame].valid]))
+            cats.append(max(set(votes), key=votes.count))  # the track's majority so far
             scores.append(score)
         return InstanceMasks(ids=ids, track_ids=np.array(tids, dtype=np.int64), categories=cats,
                              scores=np.clip(np.array(scores), 0, 1), provider=self.name, frame=frame,
                              seconds=time.perf_counter() - t0 + self._residual_seconds)
 
     def run(self, frames) -> dict[int, InstanceMasks]:
-        """Segment and track over consecutive ``frames`` (each needs frame + 1 for flow and pose)."""
+        """Segment and track over consecutive ``frames`` (each needs frame + baseline for flow and pose)."""
         prev = None
         for f in frames:
-            if f + 1 >= len(self.poses):
-                raise ValueError(f"motion segmentation at frame {f} needs frame {f + 1} (poses: {len(self.poses)})")
+            if f + self.baseline >= len(self.poses):
+                raise ValueError(f"motion segmentation at frame {f} needs frame {f + self.baseline} "
+                                 f"(poses: {len(self.poses)})")
             if prev is not None and prev.frame != f - 1:
                 prev = None
             prev = self._segment(f, prev)
