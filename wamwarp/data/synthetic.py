@@ -30,6 +30,7 @@ import os
 import shutil
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,6 +79,8 @@ class SynthConfig:
         ego_speed: range (m/s) the ego's initial speed is drawn from.
         antialias_samples: colour rays per pixel (1 = none; depth/instance always use the one centre ray).
         shadows: cast sun shadows (off by default: moving shadows break brightness constancy on the road).
+        render_threads: 2 renders the right view in a second thread (faster on an idle multi-core CPU; on an
+            oversubscribed one it can be slower), 1 renders everything in the calling thread. Same output.
         device: Warp device for Newton (None = Warp's default; "cpu").
     """
 
@@ -93,11 +96,12 @@ class SynthConfig:
     ego_speed: tuple[float, float] = (5.0, 10.0)
     antialias_samples: int = 5
     shadows: bool = False
+    render_threads: int = 2
     device: str | None = "cpu"
 
     def validate(self) -> None:
         for name in ("frames", "width", "height", "seed", "vehicles", "parked", "cyclists", "pedestrians",
-                     "crossing_pedestrians", "antialias_samples"):
+                     "crossing_pedestrians", "antialias_samples", "render_threads"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
                 raise ValueError(f"SynthConfig.{name}: expected an integer, got {v!r}")
@@ -111,6 +115,8 @@ class SynthConfig:
         for name in ("vehicles", "parked", "cyclists", "pedestrians", "crossing_pedestrians"):
             if not 0 <= getattr(self, name) <= 200:
                 raise ValueError(f"SynthConfig.{name}: need 0…200, got {getattr(self, name)}")
+        if self.render_threads not in (1, 2):
+            raise ValueError(f"SynthConfig.render_threads: 1 or 2, got {self.render_threads}")
         if not 1 <= self.antialias_samples <= 16:
             raise ValueError(f"SynthConfig.antialias_samples: need 1…16, got {self.antialias_samples}")
         lo, hi = self.ego_speed
@@ -183,6 +189,20 @@ class SynthSequence:
     @property
     def frame_count(self) -> int:
         return int(self.rgb.shape[0])
+
+    @property
+    def world_from_cam_right(self) -> np.ndarray:
+        """``[F, 4, 4]`` camera-3 poses (camera 2 shifted by ``baseline_m`` along its +x)."""
+        T = np.eye(4)
+        T[0, 3] = self.baseline_m
+        return self.world_from_cam @ T
+
+    def camera(self, frame: int, *, right: bool = False):
+        """:class:`wamwarp.camera.Camera` of camera 2 (or 3 with ``right=True``) at ``frame``."""
+        from ..camera import Camera
+
+        poses = self.world_from_cam_right if right else self.world_from_cam
+        return Camera(K=self.K, width=self.rgb.shape[2], height=self.rgb.shape[1], world_from_cam=poses[frame])
 
     def object_by_track(self, track_id: int) -> SynthObject:
         for o in self.objects:
@@ -489,8 +509,8 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
         road_from_cam[f, :3, 3] = (ego_xy[f, 0], ego_xy[f, 1], sc.CAM_HEIGHT)
     world_from_road = np.linalg.inv(road_from_cam[0])
     world_from_cam = world_from_road @ road_from_cam
-    cam_right = np.eye(4)
-    cam_right[0, 3] = BASELINE_M
+    right_from_left = np.eye(4)
+    right_from_left[0, 3] = BASELINE_M   # camera-2 frame → camera-3 pose offset
 
     # ---- Newton model and camera
     t0 = time.perf_counter()
@@ -500,12 +520,18 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     body_track = np.array([actors[a].track_id for a, _ in body_owner] + [-1], dtype=np.int32)  # [-1] = static
     t_build = time.perf_counter() - t0
 
-    camera = SensorCamera(model, default_clear_data=SensorCamera.ClearData(
-        clear_color=(255 << 24) | (222 << 16) | (196 << 8) | 160, clear_depth=0.0))
-    sun = np.array([0.45, -0.35, -1.0])
-    camera.create_default_light(enable_shadows=cfg.shadows, direction=wp.vec3f(*(sun / np.linalg.norm(sun))),
-                                color=(0.95, 0.92, 0.85))
-    camera.set_ambient_light((0.42, 0.45, 0.52), (0.18, 0.17, 0.16))
+    def make_camera():
+        cam = SensorCamera(model, default_clear_data=SensorCamera.ClearData(
+            clear_color=(255 << 24) | (222 << 16) | (196 << 8) | 160, clear_depth=0.0))
+        sun = np.array([0.45, -0.35, -1.0])
+        cam.create_default_light(enable_shadows=cfg.shadows, direction=wp.vec3f(*(sun / np.linalg.norm(sun))),
+                                 color=(0.95, 0.92, 0.85))
+        cam.set_ambient_light((0.42, 0.45, 0.52), (0.18, 0.17, 0.16))
+        return cam
+
+    # two sensors on the same model: the right view renders in a second thread (Warp launches release the
+    # GIL), each sensor writing only its own buffers
+    cam_left, cam_right = make_camera(), make_camera()
     dev = model.device
     rays_center = wp.array(_ray_bundle(K, W, H, _sample_offsets(1)), dtype=wp.vec3f, device=dev)
     rays_color = rays_center if cfg.antialias_samples == 1 else wp.array(
@@ -514,10 +540,11 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     col_cfg = SensorCamera.RenderConfig(
         enable_textures=True, enable_shadows=cfg.shadows,
         anti_aliasing=SensorCamera.AntiAliasing.SSAA if cfg.antialias_samples > 1 else SensorCamera.AntiAliasing.NONE)
-    depth_img = camera.allocate_image_depth_forward(1, W, H)
-    shape_img = camera.allocate_image_shape_index(1, W, H)
-    color_img = camera.allocate_image_color(2, W, H)
-    views_lr = wp.array([0, 0], dtype=wp.int32, device=dev)
+    depth_img = cam_left.allocate_image_depth_forward(1, W, H)
+    shape_img = cam_left.allocate_image_shape_index(1, W, H)
+    color_left = cam_left.allocate_image_color(1, W, H)
+    color_right = cam_right.allocate_image_color(1, W, H)
+    pool = ThreadPoolExecutor(max_workers=1) if cfg.render_threads > 1 else None
 
     rgb = np.empty((F, H, W, 3), np.float32)
     rgb_r = np.empty((F, H, W, 3), np.float32)
@@ -535,17 +562,26 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
             state.body_q.assign(_pose_to_transform7(body_poses[f]).astype(np.float32))
         model.bvh_refit_shapes(state)
         gl_left = road_from_cam[f] @ _GL_FROM_CV
-        gl_right = road_from_cam[f] @ cam_right @ _GL_FROM_CV
+        gl_right = road_from_cam[f] @ right_from_left @ _GL_FROM_CV
         tf_left = wp.array([_pose_to_transform7(gl_left).astype(np.float32)], dtype=wp.transformf, device=dev)
-        tf_lr = wp.array(_pose_to_transform7(np.stack([gl_left, gl_right])).astype(np.float32), dtype=wp.transformf,
-                         device=dev)
-        camera.update(state, tf_left, rays_center, forward_depth_image=depth_img, shape_index_image=shape_img,
-                      render_config=geo_cfg)
-        camera.update(state, tf_lr, rays_color, color_image=color_img, world_indices=views_lr, render_config=col_cfg)
+        tf_right = wp.array([_pose_to_transform7(gl_right).astype(np.float32)], dtype=wp.transformf, device=dev)
+
+        def render_right():
+            cam_right.update(state, tf_right, rays_color, color_image=color_right, render_config=col_cfg)
+            wp.synchronize_device(dev)
+
+        # the first frame compiles/loads the render kernels: keep it sequential
+        job = pool.submit(render_right) if (pool is not None and f > 0) else None
+        cam_left.update(state, tf_left, rays_center, forward_depth_image=depth_img, shape_index_image=shape_img,
+                        render_config=geo_cfg)
+        cam_left.update(state, tf_left, rays_color, color_image=color_left, render_config=col_cfg)
         wp.synchronize_device(dev)
-        c = color_img.numpy()
-        rgb[f] = _unpack_rgb(c[0])
-        rgb_r[f] = _unpack_rgb(c[1])
+        if job is None:
+            render_right()
+        else:
+            job.result()
+        rgb[f] = _unpack_rgb(color_left.numpy()[0])
+        rgb_r[f] = _unpack_rgb(color_right.numpy()[0])
         depth[f] = depth_img.numpy()[0]
         s = shape_img.numpy()[0].astype(np.int64)
         shape_idx[f] = np.where(s >= model.shape_count, -1, s)
@@ -554,6 +590,8 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
         if progress is not None:
             progress(f + 1, F)
     t_render = time.perf_counter() - t0
+    if pool is not None:
+        pool.shutdown()
 
     # instance map: shape → body → track (static world body −1 and sky → −1)
     hit = shape_idx >= 0
