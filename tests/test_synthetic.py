@@ -243,3 +243,21 @@ def test_interrupted_write_leaves_no_complete_looking_sequence(seq, tmp_path, mo
     assert not (root / "image_02" / "0003").exists()
     with pytest.raises(FileNotFoundError):
         KittiTracking(root)  # nothing but a hidden staging folder
+
+
+def test_stereo_pair_matches_depth_and_baseline(seq):
+    """The right image is the left one shifted by the disparity fx·0.54/z (camera 3 is 0.54 m to the right)."""
+    j, i = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    d = seq.depth[0]
+    ok = (d > 2.0) & (seq.instance[0] == -1)
+    disp = np.where(d > 0, seq.K[0, 0] * seq.baseline_m / np.maximum(d, 1e-3), 0).astype(np.float32)
+    errs = {}
+    for sign in (1.0, -1.0):
+        warped = cv2.remap(seq.rgb_right[0], j - sign * disp, i, cv2.INTER_LINEAR, borderValue=(-1, -1, -1))
+        e = np.abs(warped - seq.rgb[0]).mean(-1)
+        errs[sign] = float(np.median(e[ok & (warped[..., 0] >= 0)]))
+    assert errs[1.0] < 0.02 and errs[-1.0] > 2 * errs[1.0], errs
+    cam3 = seq.camera(0, right=True)
+    np.testing.assert_allclose(cam3.center, [0.54, 0, 0], atol=1e-9)
+    cam2 = seq.camera(1)
+    np.testing.assert_allclose(cam2.world_from_cam, seq.world_from_cam[1])
