@@ -92,7 +92,7 @@ def evaluate(model: PolicyModel, root, sids, horizons, *, batch: int = 256) -> d
         seq = load_sequence(root, sid)
         N = len(seq.poses)
         samples = build_samples(seq, cfg)
-        heads = {tid: track_headings(tr.frames, tr.centers, cfg.min_heading_speed) for tid, tr in seq.tracks.items()}
+        heads = {tid: track_headings(tr.frames, tr.centers, cfg.heading_baseline, cfg.heading_max_lag) for tid, tr in seq.tracks.items()}
         for h in horizons:
             todo = [s for s in samples if s.t + h <= N - 1]
             for b0 in range(0, len(todo), batch):

@@ -30,11 +30,11 @@ centre at t and turned about the world vertical by the camera's heading (roll/pi
 removed, so "up" stays the world's up). Object centres, velocities, CV priors and residuals live in that frame and
 are conjugated back to world coordinates on output; the ego lives in its camera-t frame, which the canonical
 frame matches up to the camera's small pitch/roll. Positions enter the tokens divided by ``position_scale`` (20 m),
-velocities (per frame) as they are. This makes π invariant to the arbitrary world frame of a sequence.
+velocities (per frame) divided by σ[:3] = (0.9, 0.1, 0.9), the residual's units. This makes π invariant to the arbitrary world frame of a sequence.
 
 Object heading ψ (for the yaw prior and the yaw teacher) is *tangent-derived*: ψ_n = atan2(Δx, Δz) of the
-ground-plane displacement from the previous observation, valid when that displacement is at least
-``min_heading_speed`` metres per frame; a caller may pass measured headings (same convention) instead.
+ground-plane displacement from the latest earlier observation at least ``heading_baseline`` (1 m) away, within
+``heading_max_lag`` (10) frames; invalid otherwise. A caller may pass measured headings (same convention) instead.
 
 Public API::
 
@@ -101,12 +101,15 @@ class PolicyConfig:
     sigma: tuple = SIGMA
     position_scale: float = 20.0  # metres; token centres are divided by this
     horizon_scale: float = 5.0  # frames; the horizon enters the projection as h / horizon_scale
-    min_heading_speed: float = 0.15  # m/frame of ground-plane motion for a tangent heading to count as valid
-    max_yaw_rate: float = 0.3  # rad/frame; clamp of the tangent-derived CV yaw rate (noise guard)
+    velocity_scale: tuple = SIGMA[:3]  # m/frame; token velocities are divided by these (the residual units)
+    heading_baseline: float = 1.0  # metres of ground-plane displacement for a tangent heading
+    heading_max_lag: int = 10  # frames searched back for that displacement
+    max_yaw_rate: float = 0.15  # rad/frame; clamp of the tangent-derived CV yaw rate (noise guard)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["sigma"] = list(self.sigma)
+        d["velocity_scale"] = list(self.velocity_scale)
         return d
 
     @classmethod
@@ -116,10 +119,11 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"{source}: unknown policy config keys {unknown} (this wamwarp knows {sorted(known)})")
         kw = dict(d)
-        if "sigma" in kw:
-            kw["sigma"] = tuple(float(s) for s in kw["sigma"])
-            if len(kw["sigma"]) != 6:
-                raise ValueError(f"{source}: sigma must have 6 entries, got {len(kw['sigma'])}")
+        for key, n in (("sigma", 6), ("velocity_scale", 3)):
+            if key in kw:
+                kw[key] = tuple(float(v) for v in kw[key])
+                if len(kw[key]) != n:
+                    raise ValueError(f"{source}: {key} must have {n} entries, got {len(kw[key])}")
         cfg = cls(**kw)
         if cfg.width % cfg.heads:
             raise ValueError(f"{source}: width {cfg.width} is not divisible by heads {cfg.heads}")
@@ -173,22 +177,27 @@ def _wrap(x):
     return (np.asarray(x) + math.pi) % (2 * math.pi) - math.pi
 
 
-def track_headings(frames: np.ndarray, centers: np.ndarray, min_speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tangent-derived world headings of a trajectory (causal: observation k uses k and the one before it).
+def track_headings(frames: np.ndarray, centers: np.ndarray, min_baseline: float,
+                   max_lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tangent-derived world headings of a trajectory (causal: observation k uses k and earlier ones).
 
     frames [T] int, centers [T, 3] world (y down) → (psi [T] radians with Ry(psi)·ẑ along the motion, valid [T]
-    bool). Valid when the ground-plane (x, z) displacement per frame from the previous observation ≥ ``min_speed``.
+    bool). ψ_k = atan2(Δx, Δz) of the ground-plane (x, z) displacement c_k − c_j from the latest earlier
+    observation j that lies at least ``min_baseline`` metres away, searched within ``max_lag`` frames; invalid when
+    there is none (slow or static actors). The baseline keeps label jitter (a few cm) from dominating the tangent.
     """
     T = len(frames)
     psi = np.zeros(T)
     valid = np.zeros(T, dtype=bool)
-    if T < 2:
-        return psi, valid
-    d = centers[1:] - centers[:-1]
-    gap = np.diff(frames).astype(np.float64)
-    speed = np.hypot(d[:, 0], d[:, 2]) / gap
-    psi[1:] = np.arctan2(d[:, 0], d[:, 2])
-    valid[1:] = speed >= min_speed
+    for k in range(1, T):
+        j = k - 1
+        while j >= 0 and frames[k] - frames[j] <= max_lag:
+            dx, dz = centers[k, 0] - centers[j, 0], centers[k, 2] - centers[j, 2]
+            if dx * dx + dz * dz >= min_baseline * min_baseline:
+                psi[k] = math.atan2(dx, dz)
+                valid[k] = True
+                break
+            j -= 1
     return psi, valid
 
 
@@ -196,7 +205,7 @@ def _heading_at(track: ActorTrack, cfg: PolicyConfig) -> tuple[np.ndarray, np.nd
     if track.headings is not None:
         h = np.asarray(track.headings, dtype=np.float64)
         return np.nan_to_num(h), np.isfinite(h)
-    return track_headings(track.frames, track.centers, cfg.min_heading_speed)
+    return track_headings(track.frames, track.centers, cfg.heading_baseline, cfg.heading_max_lag)
 
 
 def _rot_y(psi: float) -> np.ndarray:
@@ -227,7 +236,7 @@ class SceneSample:
     latest_frame: np.ndarray | None = None
 
 
-def _actor_tokens(frames, centers_can, uncertainty, t, H, scale):
+def _actor_tokens(frames, centers_can, uncertainty, t, H, scale, vscale):
     """Tokens of the latest ≤ H observations with frame ≤ t. Returns (tokens [H, 9], valid [H], n_used, idx_last)."""
     keep = np.nonzero(frames <= t)[0]
     tok = np.zeros((H, 9))
@@ -243,7 +252,7 @@ def _actor_tokens(frames, centers_can, uncertainty, t, H, scale):
         if k > 0:
             vel[j] = (centers_can[k] - centers_can[k - 1]) / float(frames[k] - frames[k - 1])
     tok[H - n:, 0:3] = c / scale
-    tok[H - n:, 3:6] = vel
+    tok[H - n:, 3:6] = vel / vscale
     if uncertainty is not None:
         tok[H - n:, 6:9] = np.nan_to_num(np.asarray(uncertainty, dtype=np.float64)[sel])
     valid[H - n:] = True
@@ -279,7 +288,7 @@ def build_scene_sample(
     fwd = P_t[:3, 2]
     canon_R = _rot_y(math.atan2(fwd[0], fwd[2]))
     origin = P_t[:3, 3].copy()
-    H, scale = cfg.history, cfg.position_scale
+    H, scale, vscale = cfg.history, cfg.position_scale, np.asarray(cfg.velocity_scale)
 
     def to_canon(p):
         return (p - origin) @ canon_R  # R^T (p − o), row vectors
@@ -287,7 +296,7 @@ def build_scene_sample(
     rows_tok, rows_valid, rows_c, rows_prior, rows_hp, rows_ego, ids, latest = [], [], [], [], [], [], [], []
     # --- ego
     e_can = to_canon(ego_poses[:, :3, 3])
-    tok, valid, n, last = _actor_tokens(ego_frames, e_can, None, t, H, scale)
+    tok, valid, n, last = _actor_tokens(ego_frames, e_can, None, t, H, scale, vscale)
     prior = np.zeros(6)
     if last > 0:
         M = se3.invert_transform(ego_poses[last - 1]) @ ego_poses[last]
@@ -297,7 +306,7 @@ def build_scene_sample(
     # --- objects
     for aid, tr in tracks.items():
         c_can = to_canon(tr.centers)
-        tok, valid, n, last = _actor_tokens(tr.frames, c_can, tr.uncertainty, t, H, scale)
+        tok, valid, n, last = _actor_tokens(tr.frames, c_can, tr.uncertainty, t, H, scale, vscale)
         if n == 0:
             continue
         prior = np.zeros(6)
