@@ -135,6 +135,17 @@ def test_labels_rows_parse_and_match_objects(seq):
     for f in range(F):
         for row in seq.labels_for(f):
             parts = row.split()
+            # the projected 3D box encloses the 2D box of the visible segment (objects fully in front)
+            cam = seq.camera(f)
+            o = seq.object_by_track(int(parts[1]))
+            h, w, l = o.dims
+            corners = np.array([[x, y, z] for x in (-l / 2, l / 2) for y in (-h, 0.0) for z in (-w / 2, w / 2)])
+            world = corners @ o.world_from_object[f, :3, :3].T + o.world_from_object[f, :3, 3]
+            uv, z = cam.project(world)
+            if (z > 0.1).all():
+                x1, y1, x2, y2 = (float(v) for v in parts[6:10])
+                assert uv[:, 0].min() <= x1 + 1 and uv[:, 1].min() <= y1 + 1
+                assert uv[:, 0].max() >= x2 - 1 and uv[:, 1].max() >= y2 - 1
             assert len(parts) == 17 and int(parts[0]) == f
             o = seq.object_by_track(int(parts[1]))
             assert parts[2] == o.category
@@ -192,6 +203,10 @@ def test_layout_reads_back_with_the_kitti_readers(seq, written):
     assert np.abs(flow[v] - seq.flow[0][v]).max() <= 0.5 / 64 + 1e-5
     img = cv2.imread(str(root / "image_02" / "0000" / "000002.png"))[..., ::-1]
     np.testing.assert_array_equal(img, np.round(seq.rgb[2] * 255).astype(np.uint8))
+    # the data issue's `wamwarp inspect` reads the folder
+    from wamwarp.cli import main
+
+    assert main(["inspect", str(root)]) == 0
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
@@ -243,6 +258,17 @@ def test_interrupted_write_leaves_no_complete_looking_sequence(seq, tmp_path, mo
     assert not (root / "image_02" / "0003").exists()
     with pytest.raises(FileNotFoundError):
         KittiTracking(root)  # nothing but a hidden staging folder
+
+
+@pytest.mark.parametrize("frames,size", [(1, (16, 16)), (2, (40, 24))])
+def test_tiny_sequences(frames, size, tmp_path):
+    s = generate_sequence(SynthConfig(frames=frames, width=size[0], height=size[1], seed=3))
+    assert s.rgb.shape == (frames, size[1], size[0], 3)
+    assert s.flow.shape == (frames - 1, size[1], size[0], 2)
+    root = write_sequence(s, tmp_path, 12)
+    assert len(list((root / "image_02" / "0012").iterdir())) == frames
+    assert len(list((root / "flow_gt" / "0012").iterdir())) == frames - 1
+    assert (root / "label_02" / "0012.txt").is_file()
 
 
 def test_stereo_pair_matches_depth_and_baseline(seq):

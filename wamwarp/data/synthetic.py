@@ -396,7 +396,7 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
             v = 0.0 if standing else rng.uniform(1.0, 1.6)
             x0 = ego_x0 + rng.uniform(5.0, 30.0 + ego_speed * t[-1] + 20.0)
             s = v * t
-            y = side * rng.uniform(10.6, 12.4)
+            y = side * rng.uniform(10.8, 12.4)   # clear of poles and tree trunks
             return "Pedestrian", jitter_dims("Pedestrian"), x0 + direction * s, np.full(F, y), \
                 np.full(F, 0.0 if direction > 0 else math.pi), not standing, "standing" if standing else "walk", s, \
                 sc.KERB_H
