@@ -146,7 +146,10 @@ class MotionSegmentation:
     At frame t: residual r = |F_{t→t+k} − F_rigid|, F_rigid the flow ego motion and depth predict for a static
     scene, k = ``baseline`` frames (3 by default: objects moving almost with the ego, like the car ahead, leave
     a residual that grows with k while flow noise does not).  Pixels with consistent flow, depth and r > ``abs_px`` + ``rel`` · |F_rigid| are moving; they are
-    cleaned by morphology, grouped into 8-connected components (≥ ``min_area`` px), and tracked: a component
+    cleaned by morphology, grouped into 8-connected components (≥ ``min_area`` px), each split where its world-frame 3D scene
+    flow (depth at t and t+k, flow, poses) on the ground plane holds two motions (2-means, centres more than
+    ``split_m`` metres apart, each ≥ 10 % of the pixels: the car ahead touching a passing truck), and
+    tracked: a component
     inherits the id of the previous frame's instance that covers most of it after warping the previous id map
     with the backward flow (share ≥ ``min_overlap``), else it starts a new track.  Category from the lifted 3D
     extent (``Truck`` when longer than 6 m or taller than 2.6 m, else ``Car``); score = 1 − exp(−(mean normalised
@@ -159,7 +162,8 @@ class MotionSegmentation:
     name = "motion_seg"
 
     def __init__(self, seq, depth_provider, flow_provider, ego, *, abs_px: float = 2.5, rel: float = 0.3,
-                 min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.3, baseline: int = 3):
+                 min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.12, baseline: int = 3,
+                 depth_edge: float | None = None, split_m: float = 0.4):
         self.seq = seq
         self.depth_provider = depth_provider
         self.flow_provider = flow_provider
@@ -172,6 +176,8 @@ class MotionSegmentation:
         self.depths: dict[int, object] = {}
         self._next_id = 0
         self.baseline = int(baseline)
+        self.depth_edge = None if depth_edge is None else float(depth_edge)
+        self.split_m = float(split_m)
         if self.baseline < 1:
             raise ValueError(f"baseline: frames between the flow's ends must be ≥ 1, got {baseline}")
         self._votes: dict[int, list] = {}
@@ -192,8 +198,28 @@ class MotionSegmentation:
         m = moving.astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((11, 11), np.uint8))
+        out = m.astype(bool) & ok
+        if self.depth_edge is not None:  # optional: cut along depth edges (splits objects with see-through gaps)
+            logz = np.log(np.maximum(dm.depth, 0.1)).astype(np.float32)
+            grad = np.maximum(np.abs(cv2.Sobel(logz, cv2.CV_32F, 1, 0, ksize=3)),
+                              np.abs(cv2.Sobel(logz, cv2.CV_32F, 0, 1, ksize=3))) / 4
+            out &= ~(cv2.dilate((grad > self.depth_edge).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+        # 3D scene flow in the world frame, X(t+k) − X(t), from the flow and depth at both ends: constant over a
+        # translating rigid object whatever its depth, so it separates touching objects that move differently
+        Kinv_dep = self.depths.get(frame + self.baseline) or self.depth_provider.depth(frame + self.baseline)
+        self.depths[frame + self.baseline] = Kinv_dep
+        h, w = dm.depth.shape
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        tx = np.clip(np.rint(gx + fl.flow[..., 0]), 0, w - 1).astype(int)
+        ty = np.clip(np.rint(gy + fl.flow[..., 1]), 0, h - 1).astype(int)
+        z2 = Kinv_dep.depth[ty, tx]
+        X1 = unproject_depth(dm.depth, K)
+        X2 = np.stack([(tx + 0.5 - K[0, 2]) / K[0, 0] * z2, (ty + 0.5 - K[1, 2]) / K[1, 1] * z2, z2], -1)
+        P1, P2 = self.poses[frame], self.poses[frame + self.baseline]
+        self._scene_flow = (X2 @ P2[:3, :3].T + P2[:3, 3]) - (X1 @ P1[:3, :3].T + P1[:3, 3])
+        self._scene_flow[z2 <= 0] = np.nan
         self._residual_seconds = time.perf_counter() - t0
-        return m.astype(bool) & ok, norm_res
+        return out, norm_res
 
     def _category(self, pts: np.ndarray) -> str:
         if len(pts) < 20:
@@ -201,6 +227,39 @@ class MotionSegmentation:
         lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
         ext = hi - lo
         return "Truck" if (max(ext[0], ext[2]) > 6.0 or ext[1] > 2.6) else "Car"
+
+    def _split(self, comp: np.ndarray, depth: int) -> list:
+        """Split a component whose residual flow holds two distinct motions (2-means on the residual vectors;
+        split when the centres differ by more than ``split_px``), recursively ``depth`` times; parts smaller than
+        ``min_area`` are dropped."""
+        if depth == 0 or comp.sum() < 2 * self.min_area:
+            return [comp]
+        r = self._scene_flow[comp][:, [0, 2]].astype(np.float32)  # ground-plane motion (x, z)
+        fin = np.isfinite(r).all(1)
+        if fin.sum() < 2 * self.min_area:
+            return [comp]
+        # robust 2-means: depth mismatches at t+k give scene-flow outliers of metres; fit on inliers only
+        med = np.median(r[fin], 0)
+        mad = np.median(np.abs(r[fin] - med), 0) * 1.4826 + 0.05
+        inl = fin & (np.abs(r - med) <= np.maximum(4 * mad, 1.0)).all(1)
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01)
+        cv2.setRNGSeed(0)
+        _, _, centres = cv2.kmeans(np.ascontiguousarray(r[inl]), 2, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+        rr = np.where(fin[:, None], r, med)
+        labels = np.argmin(((rr[:, None, :] - centres[None]) ** 2).sum(-1), 1)
+        share = float((labels == 0).mean())
+        if np.linalg.norm(centres[0] - centres[1]) < self.split_m or min(share, 1 - share) < 0.1:
+            return [comp]
+        out = []
+        for k in (0, 1):
+            sub = np.zeros_like(comp)
+            sub[comp] = labels.ravel() == k
+            sub = cv2.morphologyEx(sub.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+            n, lab, stats, _ = cv2.connectedComponentsWithStats(sub, connectivity=8)
+            for c in range(1, n):
+                if stats[c, cv2.CC_STAT_AREA] >= self.min_area:
+                    out.extend(self._split(lab == c, depth - 1))
+        return out or [comp]
 
     def _segment(self, frame: int, prev: InstanceMasks | None) -> InstanceMasks:
         moving, norm_res = self.moving_pixels(frame)
@@ -222,13 +281,14 @@ class MotionSegmentation:
             prop = prev.ids[ys, xs]
         K = self.seq.calib.K2
         pts_all = unproject_depth(self.depths[frame].depth, K)
-        comps = sorted(range(1, n), key=lambda c: -stats[c, cv2.CC_STAT_AREA])
+        parts = []
+        for c in range(1, n):
+            if stats[c, cv2.CC_STAT_AREA] >= self.min_area:
+                parts.extend(self._split(lab == c, depth=2))
+        parts.sort(key=lambda m: -int(m.sum()))
         tids, cats, scores, taken = [], [], [], set()
-        for c in comps:
-            area = stats[c, cv2.CC_STAT_AREA]
-            if area < self.min_area:
-                continue
-            cm = lab == c
+        for cm in parts:
+            area = int(cm.sum())
             score = float(1 - np.exp(-(np.mean(norm_res[cm]) - 1)))
             if score < self.min_score:  # weakly moving blobs: flow noise on the road, far parallel traffic
                 continue
