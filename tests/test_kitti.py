@@ -366,3 +366,36 @@ def test_bad_inputs_misc(tmp_path):
     with pytest.raises(ValueError, match=r"o\.txt:1: expected 30 oxts fields"):
         kitti.read_oxts(o)
     assert rle_counts("").size == 0
+
+
+def test_exact_depth_and_flow_pngs(tmp_path):
+    """The synthetic generator's depth_gt/ (uint16 m × 256) and flow_gt/ (KITTI flow png) folders."""
+    from wamwarp.perception.depth import ExactDepth
+    from wamwarp.perception.flow import ExactFlow
+
+    tr = _write_sequence(tmp_path, frames=2, size=(40, 24))
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(1, 80, (24, 40)).astype(np.float32)
+    depth[0, 0] = 0
+    (tr / "depth_gt" / "0000").mkdir(parents=True)
+    cv2.imwrite(str(tr / "depth_gt" / "0000" / "000000.png"), np.round(depth * 256).astype(np.uint16))
+    flow = rng.uniform(-30, 30, (24, 40, 2))
+    valid = rng.random((24, 40)) > 0.2
+    enc = np.clip(flow * 64 + 32768, 0, 65535)
+    png = np.stack([valid.astype(np.uint16), np.round(enc[..., 1]).astype(np.uint16),
+                    np.round(enc[..., 0]).astype(np.uint16)], -1)
+    (tr / "flow_gt" / "0000").mkdir(parents=True)
+    cv2.imwrite(str(tr / "flow_gt" / "0000" / "000000.png"), png)
+    seq = kitti.KittiTracking(tmp_path).sequence("0000")
+    dm = ExactDepth(seq).depth(0)
+    np.testing.assert_allclose(dm.depth, depth, atol=1 / 512)
+    assert dm.provider == "depth_gt" and not dm.valid[0, 0] and dm.valid.sum() == 24 * 40 - 1
+    ff = ExactFlow(seq).flow(0, 1)
+    np.testing.assert_allclose(ff.flow, flow, atol=1 / 128)
+    np.testing.assert_array_equal(ff.valid, valid)
+    with pytest.raises(FileNotFoundError, match="no exact depth for frame 1"):
+        ExactDepth(seq).depth(1)
+    with pytest.raises(ValueError, match="consecutive"):
+        ExactFlow(seq).flow(0, 2)
+    with pytest.raises(ValueError, match="uint16 depth png"):
+        kitti.read_depth_png(tr / "image_02" / "0000" / "000000.png")

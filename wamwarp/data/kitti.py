@@ -20,6 +20,7 @@ Public API (one import path per symbol)::
     read_pose_file(path)       -> [N, 4, 4]
     read_oxts(path_or_folder)  -> Oxts          ; oxts_to_poses(oxts, imu_to_cam) -> [N, 4, 4]
     read_velodyne(path)        -> [P, 4] float32 (x, y, z, reflectance)
+    read_depth_png(path), read_flow_png(path)   (KITTI depth/flow pngs: the synthetic depth_gt/, flow_gt/)
     KittiTracking(root)        .sequence_ids() / .sequence(sid) -> TrackingSequence
     read_mots_txt(path), decode_rle(...), read_mots_png(path)   (KITTI-MOTS)
     KittiRaw(root)             .drive_ids() / .drive(did) -> RawDrive; read_raw_calib(date_folder)
@@ -47,6 +48,8 @@ __all__ = [
     "oxts_to_poses",
     "read_velodyne",
     "read_image",
+    "read_depth_png",
+    "read_flow_png",
     "KittiTracking",
     "TrackingSequence",
     "KITTI_CLASSES",
@@ -461,6 +464,30 @@ def read_velodyne(path) -> np.ndarray:
     return pts
 
 
+def read_depth_png(path) -> np.ndarray:
+    """KITTI depth png (uint16, metres × 256, 0 = unknown; e.g. the synthetic ``depth_gt/``) → float32 ``[H, W]``."""
+    import cv2
+
+    p = require_file(path, "depth png")
+    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if d is None or d.dtype != np.uint16 or d.ndim != 2:
+        raise ValueError(f"{p}: expected a single-channel uint16 depth png (metres × 256)")
+    return d.astype(np.float32) / 256.0
+
+
+def read_flow_png(path) -> tuple[np.ndarray, np.ndarray]:
+    """KITTI flow png (uint16 RGB: u, v as value/64 − 512 px, valid in B; e.g. the synthetic ``flow_gt/``) →
+    flow ``[H, W, 2] float32`` (pixels, u right, v down) and valid ``[H, W] bool``."""
+    import cv2
+
+    p = require_file(path, "flow png")
+    f = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if f is None or f.dtype != np.uint16 or f.ndim != 3 or f.shape[2] != 3:
+        raise ValueError(f"{p}: expected a 3-channel uint16 KITTI flow png")
+    flow = (f[..., [2, 1]].astype(np.float32) - 32768.0) / 64.0  # OpenCV gives BGR = (valid, v, u)
+    return flow, f[..., 0] > 0
+
+
 def read_image(path) -> np.ndarray:
     """Image file → float32 ``[H, W, 3]`` RGB in [0, 1] (grey images are expanded to 3 channels)."""
     import cv2
@@ -596,6 +623,20 @@ class TrackingSequence:
 
     def velodyne(self, frame: int) -> np.ndarray:
         return read_velodyne(self.velodyne_path(frame))
+
+    def depth_gt_path(self, frame: int) -> Path:
+        """``depth_gt/SSSS/NNNNNN.png`` (exact depth of synthetic sequences; FileNotFoundError if absent)."""
+        p = self.root / "depth_gt" / self.sid / f"{int(frame):06d}.png"
+        if not p.is_file():
+            raise FileNotFoundError(f"sequence {self.sid}: no exact depth for frame {frame}: {p}")
+        return p
+
+    def flow_gt_path(self, frame: int) -> Path:
+        """``flow_gt/SSSS/NNNNNN.png``: exact flow frame → frame + 1 (synthetic sequences)."""
+        p = self.root / "flow_gt" / self.sid / f"{int(frame):06d}.png"
+        if not p.is_file():
+            raise FileNotFoundError(f"sequence {self.sid}: no exact flow {frame}→{frame + 1}: {p}")
+        return p
 
     @cached_property
     def frame_count(self) -> int:

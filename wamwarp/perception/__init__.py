@@ -5,8 +5,9 @@ MaskProvider → InstanceMasks, EgoPoseProvider → EgoTrajectory; every provide
 carry as ``provider``.
 
 Offline providers (work here, on KITTI):
-    depth:  LidarDepth (sparse; ``dense=True`` for the completion), StereoDepth (SGBM, needs image_03)
-    flow:   DisFlow (OpenCV DIS forward + backward + consistency mask)
+    depth:  LidarDepth (sparse; ``dense=True`` for the completion), StereoDepth (SGBM, needs image_03),
+            ExactDepth (synthetic ``depth_gt/``)
+    flow:   DisFlow (OpenCV DIS forward + backward + consistency mask), ExactFlow (synthetic ``flow_gt/``)
     masks:  MotsMaskProvider (KITTI-MOTS), BoxDepthMasks (label boxes refined by depth),
             MotionSegmentation (flow unexplained by ego motion + depth, tracked instances)
     ego:    SequencePoses (pose files / oxts), LidarICP (point-to-plane ICP, Warp kernels)
@@ -22,8 +23,8 @@ import importlib
 _LAZY = {
     "DepthMap": "cues", "FlowField": "cues", "InstanceMasks": "cues", "EgoTrajectory": "cues",
     "DepthProvider": "cues", "FlowProvider": "cues", "MaskProvider": "cues", "EgoPoseProvider": "cues",
-    "LidarDepth": "depth", "StereoDepth": "depth", "project_lidar": "depth", "complete_depth": "depth",
-    "DisFlow": "flow", "consistency_mask": "flow",
+    "LidarDepth": "depth", "StereoDepth": "depth", "ExactDepth": "depth", "project_lidar": "depth", "complete_depth": "depth",
+    "DisFlow": "flow", "ExactFlow": "flow", "consistency_mask": "flow",
     "MotsMaskProvider": "masks", "BoxDepthMasks": "masks", "MotionSegmentation": "masks",
     "SequencePoses": "ego", "LidarICP": "ego", "icp_point_to_plane": "ego",
     "ModelUnavailable": "adapters", "Sam3Masks": "adapters", "DepthAnything3Depth": "adapters",

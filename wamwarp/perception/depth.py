@@ -10,7 +10,7 @@ import numpy as np
 
 from .cues import DepthMap
 
-__all__ = ["LidarDepth", "StereoDepth", "project_lidar", "complete_depth", "sgbm_disparity"]
+__all__ = ["LidarDepth", "StereoDepth", "ExactDepth", "project_lidar", "complete_depth", "sgbm_disparity"]
 
 
 def project_lidar(points_velo: np.ndarray, velo_to_cam: np.ndarray, K: np.ndarray, width: int, height: int, *,
@@ -144,3 +144,20 @@ class StereoDepth:
         valid = disp > self.min_disparity
         depth = np.where(valid, fx * B / np.maximum(disp, 1e-6), 0).astype(np.float32)
         return DepthMap(depth=depth, valid=valid, provider=self.name, seconds=time.perf_counter() - t0)
+
+
+class ExactDepth:
+    """Exact depth stored with a sequence (``depth_gt/SSSS/NNNNNN.png``, uint16 metres × 256): the synthetic
+    generator's ground truth, replacing the lidar where present."""
+
+    name = "depth_gt"
+
+    def __init__(self, seq):
+        self.seq = seq
+
+    def depth(self, frame: int) -> DepthMap:
+        from ..data.kitti import read_depth_png
+
+        t0 = time.perf_counter()
+        d = read_depth_png(self.seq.depth_gt_path(frame))
+        return DepthMap(depth=d, valid=d > 0, provider=self.name, dense=True, seconds=time.perf_counter() - t0)

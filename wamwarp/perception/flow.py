@@ -9,7 +9,7 @@ import numpy as np
 
 from .cues import FlowField
 
-__all__ = ["DisFlow", "dis_flow", "consistency_mask", "warp_backward", "to_grey_u8"]
+__all__ = ["DisFlow", "ExactFlow", "dis_flow", "consistency_mask", "warp_backward", "to_grey_u8"]
 
 _PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 
@@ -72,4 +72,24 @@ class DisFlow:
         bwd = dis_flow(b, a, preset=self.preset)
         valid = consistency_mask(fwd, bwd)
         return FlowField(flow=fwd, valid=valid, provider=self.name, t=frame, t_next=frame_next, backward=bwd,
+                         seconds=time.perf_counter() - t0)
+
+
+class ExactFlow:
+    """Exact forward flow stored with a sequence (``flow_gt/SSSS/NNNNNN.png`` for n → n+1, KITTI flow png with
+    the occlusion mask as ``valid``): the synthetic generator's ground truth.  Only consecutive frames."""
+
+    name = "flow_gt"
+
+    def __init__(self, seq):
+        self.seq = seq
+
+    def flow(self, frame: int, frame_next: int) -> FlowField:
+        from ..data.kitti import read_flow_png
+
+        if frame_next != frame + 1:
+            raise ValueError(f"exact flow is stored for consecutive frames only, asked {frame}→{frame_next}")
+        t0 = time.perf_counter()
+        f, valid = read_flow_png(self.seq.flow_gt_path(frame))
+        return FlowField(flow=f, valid=valid, provider=self.name, t=frame, t_next=frame_next,
                          seconds=time.perf_counter() - t0)
