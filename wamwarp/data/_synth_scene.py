@@ -221,13 +221,11 @@ def vehicle_shapes(category: str, dims, rng: np.random.Generator) -> list[ShapeS
         out.append(_box((0, 0, (r * 0.8 + low_top) / 2), (l / 2, w / 2 - clear, (low_top - r * 0.8) / 2), paint,
                         texture="paint"))
         if category == "Car":
-            cab_x0, cab_x1 = -0.33 * l, 0.18 * l
-            out.append(_box(((cab_x0 + cab_x1) / 2, 0, (low_top + h) / 2), ((cab_x1 - cab_x0) / 2, 0.42 * w,
-                                                                             (h - low_top) / 2), paint, texture="paint"))
+            cab_x0, cab_x1, cab_hw = -0.33 * l, 0.18 * l, 0.42 * w
         else:
-            cab_x0, cab_x1 = -0.5 * l, 0.30 * l
-            out.append(_box(((cab_x0 + cab_x1) / 2, 0, (low_top + h) / 2), ((cab_x1 - cab_x0) / 2, w / 2 - clear,
-                                                                             (h - low_top) / 2), paint, texture="paint"))
+            cab_x0, cab_x1, cab_hw = -0.5 * l, 0.30 * l, w / 2 - clear
+        out.append(_box(((cab_x0 + cab_x1) / 2, 0, (low_top + h) / 2),
+                        ((cab_x1 - cab_x0) / 2, cab_hw, (h - low_top) / 2), paint, texture="paint"))
         # windows: slightly proud of the cabin so the paint does not z-fight
         wz = (low_top + h) / 2 + 0.02
         whh = (h - low_top) / 2 * 0.62
@@ -526,10 +524,12 @@ def build_static(rng, layout: Layout) -> StaticScene:
             x = a + rng.uniform(2.0, 10.0)
             while x < b - 1.0:
                 if rng.random() < 0.5:
-                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 9.85, 3.2)), (0.09, 3.2), (0.35, 0.36, 0.38)))
+                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 9.85, 3.2)), (0.09, 3.2),
+                                       (0.35, 0.36, 0.38)))
                     S.append(_box((x, side * 9.1, 6.35), (0.25, 0.8, 0.06), (0.35, 0.36, 0.38)))
                 else:
-                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 10.2, 1.4)), (0.14, 1.4), (0.35, 0.24, 0.15)))
+                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 10.2, 1.4)), (0.14, 1.4),
+                                       (0.35, 0.24, 0.15)))
                     rr = rng.uniform(1.3, 2.0)
                     S.append(ShapeSpec("sphere", transform(None, (x, side * 10.2, 2.6 + rr)), (rr,),
                                        (0.35, 0.55, 0.25)))

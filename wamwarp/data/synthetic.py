@@ -430,7 +430,8 @@ def _build_model(static: sc.StaticScene, actors: list[sc.Actor], textures, devic
     import warp as wp
 
     builder = newton.ModelBuilder()
-    cfg = newton.ModelBuilder.ShapeConfig(has_shape_collision=False, has_particle_collision=False, density=100.0)
+    # render-only shapes on kinematic bodies: no collision, no mass properties (density 0 skips inertia sums)
+    cfg = newton.ModelBuilder.ShapeConfig(has_shape_collision=False, has_particle_collision=False, density=0.0)
     mesh_cache: dict = {}
 
     def add(body: int, spec: sc.ShapeSpec):
@@ -461,7 +462,8 @@ def _build_model(static: sc.StaticScene, actors: list[sc.Actor], textures, devic
             T0 = a.poses[0] @ a.object_from_part[0, pi]
             t7 = _pose_to_transform7(T0)
             body = builder.add_body(xform=wp.transform(wp.vec3(*t7[:3]), wp.quat(*t7[3:])), mass=1.0,
-                                    is_kinematic=True, label=f"track{a.track_id}_{a.part_names[pi]}")
+                                    inertia=wp.mat33(np.eye(3) * 0.1), lock_inertia=True, is_kinematic=True,
+                                    label=f"track{a.track_id}_{a.part_names[pi]}")
             body_owner.append((ai, pi))
             for spec in shapes:
                 add(body, spec)
@@ -666,8 +668,8 @@ def _exact_flow(K, road_from_cam, body_poses, depth, body_of_pixel, instance):
         v0 = np.clip(np.floor(np.where(ok, v2 - 0.5, 0)), 0, H - 1).astype(np.int64)
         u1, v1 = np.minimum(u0 + 1, W - 1), np.minimum(v0 + 1, H - 1)
         d1 = depth[n + 1].astype(np.float64)
-        far = np.maximum.reduce([np.where(d1[v0, u0] > 0, d1[v0, u0], np.inf), np.where(d1[v0, u1] > 0, d1[v0, u1], np.inf),
-                                 np.where(d1[v1, u0] > 0, d1[v1, u0], np.inf), np.where(d1[v1, u1] > 0, d1[v1, u1], np.inf)])
+        d1_far = np.where(d1 > 0, d1, np.inf)           # sky never occludes
+        far = np.maximum.reduce([d1_far[v0, u0], d1_far[v0, u1], d1_far[v1, u0], d1_far[v1, u1]])
         not_behind = zn <= far * 1.01 + 0.05
         same = instance[n + 1][vi, ui] == instance[n]
         valid[n] = ok & not_behind & same & (d1[vi, ui] > 0)
@@ -694,9 +696,9 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
     sid = f"{int(sequence_id):04d}"
     root = Path(out_dir) / split
     root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob(f".staging_{sid}_*"):   # left by an interrupted run
+        shutil.rmtree(stale, ignore_errors=True)
     stage = root / f".staging_{sid}_{os.getpid()}"
-    if stage.exists():
-        shutil.rmtree(stage)
     F, H, W = seq.depth.shape
     dirs = ["image_02", "image_03", "instances", "depth_gt", "flow_gt"]
     for d in dirs:
