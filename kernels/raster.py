@@ -88,6 +88,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     mat33 = wp.types.matrix((3, 3), real)
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}")
+    module.options["enable_backward"] = False  # the backward is written by hand; skip Warp's adjoints
 
     c_half = real(0.5)
     c_alpha_min = real(ALPHA_MIN)
@@ -273,12 +274,16 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         r = ext * wp.sqrt(lam)
         if not (wp.isfinite(u) and wp.isfinite(v) and wp.isfinite(r)):
             return
-        # Tiles holding a pixel whose centre is within the box, clamped in float before int conversion.
+        # Tiles holding a pixel centre inside the box and the α ≥ 1/255 ellipse's bounding box (half-sizes
+        # sqrt(τ·Σxx), sqrt(τ·Σyy), slightly widened), clamped in float before int conversion.
+        tau = real(2.0) * wp.log(real(255.0) * o)
+        rx = wp.min(r, wp.sqrt(tau * a) + real(0.01))
+        ry = wp.min(r, wp.sqrt(tau * c) + real(0.01))
         ts = real(TILE_SIZE)
-        x0 = int(wp.clamp(wp.floor((u - r - c_half) / ts), real(0.0), real(tiles_x)))
-        x1 = int(wp.clamp(wp.floor((u + r - c_half) / ts) + real(1.0), real(0.0), real(tiles_x)))
-        y0 = int(wp.clamp(wp.floor((v - r - c_half) / ts), real(0.0), real(tiles_y)))
-        y1 = int(wp.clamp(wp.floor((v + r - c_half) / ts) + real(1.0), real(0.0), real(tiles_y)))
+        x0 = int(wp.clamp(wp.floor((u - rx - c_half) / ts), real(0.0), real(tiles_x)))
+        x1 = int(wp.clamp(wp.floor((u + rx - c_half) / ts) + real(1.0), real(0.0), real(tiles_x)))
+        y0 = int(wp.clamp(wp.floor((v - ry - c_half) / ts), real(0.0), real(tiles_y)))
+        y1 = int(wp.clamp(wp.floor((v + ry - c_half) / ts) + real(1.0), real(0.0), real(tiles_y)))
         if x1 <= x0 or y1 <= y0:
             return
         mean2d[i] = vec2(u, v)
@@ -290,6 +295,52 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         tile_count[i] = (x1 - x0) * (y1 - y0)
         depth_key[i] = wp.float32(z)
         depth_key_q[i] = wp.int64(wp.float64(z) * far_key_scale)
+
+    @wp.struct
+    class Splat:
+        """Everything compositing reads of one projected Gaussian, packed (one cache line in float32) and stored
+        in front-to-back order on the scatter path, so a tile's list walks memory forwards."""
+
+        uv: vec2  # pixel centre
+        conic: vec3  # (a, b, c) of the inverse 2D covariance
+        opacity: real
+        radius: real  # box half-size
+        tau: real  # 2 ln(255 o): q ≤ τ ⇔ α ≥ 1/255
+        step2: real  # exp(−a), the row recurrence's ratio of ratios
+        y_extent: real  # half-height of the α ≥ 1/255 ellipse (rows beyond it are empty)
+        color: vec3
+        depth: real
+        slot: wp.int32  # attribution channel or −1
+        gid: wp.int32  # Gaussian index (gradient destination)
+
+    @wp.kernel(module=module)
+    def pack_splats(
+        order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
+        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
+        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
+        slot: wp.array(dtype=wp.int32),
+        begin: int,
+        splats: wp.array(dtype=Splat),  # [N] out
+    ):
+        j = wp.tid() + begin
+        g = order[j]
+        sp = Splat()
+        sp.gid = g
+        sp.radius = radius[g]
+        if sp.radius > real(0.0):
+            cn = conic[g]
+            o = opacity[g]
+            sp.uv = mean2d[g]
+            sp.conic = cn
+            sp.opacity = o
+            sp.tau = real(2.0) * wp.log(real(255.0) * o)
+            sp.step2 = wp.exp(-cn[0])
+            # the ellipse q ≤ τ has half-height sqrt(τ Σyy), Σyy = a / det(conic)
+            sp.y_extent = wp.sqrt(wp.max(sp.tau, real(0.0)) * cn[0] / (cn[0] * cn[2] - cn[1] * cn[1]))
+            sp.color = color[g]
+            sp.depth = depth[g]
+            sp.slot = slot[g]
+        splats[j] = sp
 
     # ------------------------------------------------------------------ 2. binning
     @wp.kernel(module=module)
@@ -314,7 +365,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         tiles_x: int,
         row_begin: int, row_end: int,  # tile rows owned by this launch
         cursor: wp.array(dtype=wp.int32),  # [T + 1] in: tile starts; advanced
-        lists: wp.array(dtype=wp.int32),  # [M] out: Gaussian ids per tile, front to back
+        lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
     ):
         # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per row band).
         for j in range(count):
@@ -323,7 +374,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
                 for tx in range(rc[0], rc[2]):
                     t = ty * tiles_x + tx
-                    lists[cursor[t]] = g
+                    lists[cursor[t]] = j  # splat slot j holds Gaussian g
                     cursor[t] = cursor[t] + 1
 
     @wp.kernel(module=module)
@@ -348,30 +399,57 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
 
     # ------------------------------------------------------------------ 3. compositing
     @wp.func
-    def row_range(u: real, dy: real, r: real, a: real, b: real, c: real, tau: real, x_begin: int, x_end: int):
-        """Pixel columns [lo, hi] of one row inside the box and (up to a small margin) the α ≥ 1/255 ellipse."""
-        disc = b * b * dy * dy - a * (c * dy * dy - tau)
-        if disc < real(0.0):
-            return wp.vec2i(1, 0)
-        sq = wp.sqrt(disc)
-        left = wp.max(u - c_half + (-b * dy - sq) / a, u - r - c_half) - c_row_margin
-        right = wp.min(u - c_half + (-b * dy + sq) / a, u + r - c_half) + c_row_margin
-        lo = int(wp.ceil(wp.clamp(left, real(x_begin), real(x_end))))
-        hi = int(wp.floor(wp.clamp(right, real(x_begin - 1), real(x_end - 1))))
-        # The margin may admit one column just outside the box at each end: apply the exact box test there.
-        if lo <= hi and wp.abs(real(lo) + c_half - u) > r:
-            lo += 1
-        if lo <= hi and wp.abs(real(hi) + c_half - u) > r:
-            hi -= 1
-        return wp.vec2i(lo, hi)
+    def gauss_power(dx: real, dy: real, a: real, b: real, c: real):
+        """Exponent −½ dᵀ Q d of the Gaussian at offset (dx, dy) from its centre (same association as the twin)."""
+        return -c_half * (a * dx * dx + c * dy * dy) - b * dx * dy
+
+    @wp.func
+    def row_span(u: real, dy: real, r: real, a: real, inv_a: real, b: real, c: real, tau: real, x_begin: int,
+                 x_end: int):
+        """The pixels [lo, hi] of one row (clipped to [x_begin, x_end)) the Gaussian blends into: inside its box
+        and with α = min(0.99, o·exp(power)) ≥ 1/255, i.e. q(dx) = a dx² + 2b dx dy + c dy² ≤ τ = 2 ln(255 o).
+        lo > hi when empty.
+
+        The exact x-range of the ellipse is solved with a small margin; the two end pixels then get the exact
+        box and q ≤ τ tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
+        """
+        lo = int(1)
+        hi = int(0)
+        p_lo = real(0.0)
+        bdy = b * dy
+        disc = bdy * bdy - a * (c * dy * dy - tau)
+        if disc >= real(0.0):
+            sq = wp.sqrt(disc)
+            left = wp.max(u - c_half + (-bdy - sq) * inv_a, u - r - c_half) - c_row_margin
+            right = wp.min(u - c_half + (-bdy + sq) * inv_a, u + r - c_half) + c_row_margin
+            lo = int(wp.ceil(wp.clamp(left, real(x_begin), real(x_end))))
+            hi = int(wp.floor(wp.clamp(right, real(x_begin - 1), real(x_end - 1))))
+            half_tau = -c_half * tau
+            while lo <= hi:
+                dx = real(lo) + c_half - u
+                p_lo = gauss_power(dx, dy, a, b, c)
+                if wp.abs(dx) <= r and p_lo >= half_tau:
+                    break
+                lo += 1
+            while hi > lo:
+                dx = real(hi) + c_half - u
+                if wp.abs(dx) <= r and gauss_power(dx, dy, a, b, c) >= half_tau:
+                    break
+                hi -= 1
+        return lo, hi, p_lo
+
+    @wp.func
+    def row_start(lo: int, p_lo: real, u: real, dy: real, a: real, b: real):
+        """exp(power) at pixel lo of the row and the ratio to the next pixel, exp(power(lo + 1) − power(lo));
+        along the row G(x+1) = G(x)·R(x) and R(x+1) = R(x)·exp(−a)."""
+        dx = real(lo) + c_half - u
+        return wp.exp(p_lo), wp.exp(-a * dx - b * dy - c_half * a)
 
     @wp.kernel(module=module)
     def composite_fwd(
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
         lists: wp.array(dtype=wp.int32),  # [M]
-        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
-        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
-        slot: wp.array(dtype=wp.int32),  # [N] attribution channel or −1
+        splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int,
         tile_offset: int, tile_stride: int,  # this launch's tiles: offset + stride·tid
         background: vec3,
@@ -379,10 +457,10 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         trans: wp.array(dtype=real),  # [H·W] out: final transmittance
         alpha: wp.array(dtype=real),  # [H·W] out: 1 − T
         depth_sum: wp.array(dtype=real),  # [H·W] out
-        last: wp.array(dtype=wp.int32),  # [H·W] out: list index of the last blended Gaussian, −1 none
+        stop: wp.array(dtype=wp.int32),  # [H·W] out: list index where the pixel stopped (2³¹−1: never)
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
-        tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, blends)
+        tile_stats: wp.array(dtype=wp.vec4i),  # [T] out: (α evaluations, list entries walked, rows, rows tried)
     ):
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -398,64 +476,69 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 trans[idx] = real(1.0)  # a negative value marks a pixel that has stopped
                 rgb[idx] = zero3
                 depth_sum[idx] = real(0.0)
-                last[idx] = -1
+                stop[idx] = 2147483647
                 for s in range(attr_count):
                     attribution[s, idx] = real(0.0)
         n_pixels = (x_end - x_begin) * (y_end - y_begin)
         n_done = int(0)
         n_eval = int(0)
-        n_blend = int(0)
-        for k in range(tile_start[tile], tile_start[tile + 1]):
-            if n_done == n_pixels:
-                break
-            g = lists[k]
-            uv = mean2d[g]
-            cn = conic[g]
-            o = opacity[g]
-            r = radius[g]
-            col = color[g]
-            zg = depth[g]
-            sg = slot[g]
-            u = uv[0]
-            v = uv[1]
-            ca = cn[0]
-            cb = cn[1]
-            cc = cn[2]
-            tau = real(2.0) * wp.log(real(255.0) * o)
-            py_lo = int(wp.ceil(wp.clamp(v - r - c_half - c_row_margin, real(y_begin), real(y_end))))
-            py_hi = int(wp.floor(wp.clamp(v + r - c_half + c_row_margin, real(y_begin - 1), real(y_end - 1))))
+        n_rows = int(0)
+        n_rows_tried = int(0)
+        k_begin = tile_start[tile]
+        k_end = tile_start[tile + 1]
+        k = k_begin
+        while k < k_end and n_done < n_pixels:
+            sp = splats[lists[k]]
+            g = sp.gid
+            o = sp.opacity
+            r = sp.radius
+            col = sp.color
+            zg = sp.depth
+            sg = sp.slot
+            u = sp.uv[0]
+            v = sp.uv[1]
+            ca = sp.conic[0]
+            cb = sp.conic[1]
+            cc = sp.conic[2]
+            tau = sp.tau
+            step2 = sp.step2
+            inv_a = real(1.0) / ca
+            ry = wp.min(r, sp.y_extent) + c_row_margin
+            py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
+            py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             for py in range(py_lo, py_hi + 1):
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
-                span = row_range(u, dy, r, ca, cb, cc, tau, x_begin, x_end)
+                n_rows_tried += 1
+                lo, hi, p_lo = row_span(u, dy, r, ca, inv_a, cb, cc, tau, x_begin, x_end)
+                if lo > hi:
+                    continue
+                n_rows += 1
+                # exp(power) along the row by recurrence (two exp per row instead of one per pixel)
+                gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
                 row = py * width
-                for px in range(span[0], span[1] + 1):
+                for px in range(lo, hi + 1):
                     idx = row + px
                     t = trans[idx]
-                    if t <= real(0.0):
-                        continue
-                    dx = real(px) + c_half - u
-                    power = -c_half * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    n_eval += 1
-                    if power > real(0.0):
-                        continue
-                    al = wp.min(c_alpha_max, o * wp.exp(power))
-                    if al < c_alpha_min:
-                        continue
-                    t_next = t * (real(1.0) - al)
-                    if t_next <= c_t_min:
-                        trans[idx] = -t
-                        n_done += 1
-                        continue
-                    w = al * t
-                    rgb[idx] = rgb[idx] + w * col
-                    depth_sum[idx] = depth_sum[idx] + w * zg
-                    last[idx] = k
-                    trans[idx] = t_next
-                    if sg >= 0:
-                        attribution[sg, idx] = attribution[sg, idx] + w
-                    n_blend += 1
+                    if t > real(0.0):
+                        n_eval += 1
+                        al = wp.min(c_alpha_max, o * gauss)
+                        t_next = t * (real(1.0) - al)
+                        if t_next <= c_t_min:
+                            trans[idx] = -t
+                            stop[idx] = k
+                            n_done += 1
+                        else:
+                            w = al * t
+                            rgb[idx] = rgb[idx] + w * col
+                            depth_sum[idx] = depth_sum[idx] + w * zg
+                            trans[idx] = t_next
+                            if sg >= 0:
+                                attribution[sg, idx] = attribution[sg, idx] + w
+                    gauss = gauss * ratio
+                    ratio = ratio * step2
+            k += 1
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
@@ -463,7 +546,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
                 rgb[idx] = rgb[idx] + t * background
-        tile_stats[tile] = wp.vec2i(n_eval, n_blend)
+        tile_stats[tile] = wp.vec4i(n_eval, k - k_begin, n_rows, n_rows_tried)
 
     @wp.kernel(module=module)
     def composite_plain(
@@ -521,13 +604,11 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     @wp.kernel(module=module)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
-        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
-        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
-        slot: wp.array(dtype=wp.int32),
+        splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int, tile_offset: int, tile_stride: int,
         background: vec3,
         trans_final: wp.array(dtype=real),  # [H·W] forward T
-        last: wp.array(dtype=wp.int32),  # [H·W]
+        stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
         v_rgb: wp.array(dtype=vec3),  # [H·W] ∂L/∂rgb
         v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
         v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
@@ -538,6 +619,12 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
         grad2d: wp.array(dtype=vec10),  # [threads·N] out: (u, v, conic a, b, c, opacity, colour rgb, depth)
     ):
+        """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same spans, same α values).
+
+        With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
+        behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
+        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ).
+        """
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
         tx = tile - ty * tiles_x
@@ -545,7 +632,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         y_begin = ty * TILE_SIZE
         x_end = wp.min(x_begin + TILE_SIZE, width)
         y_end = wp.min(y_begin + TILE_SIZE, height)
-        k_end = int(-1)
+        k_begin = tile_start[tile]
+        k_end = k_begin - 1  # last list entry any pixel of the tile blended
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
@@ -553,24 +641,25 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 trans_cur[idx] = tf
                 feat_behind[idx] = real(0.0)
                 bg_term[idx] = tf * (v_alpha[idx] - wp.dot(background, v_rgb[idx]))
-                k_end = wp.max(k_end, last[idx])
-        k_begin = tile_start[tile]
+                k_end = wp.max(k_end, wp.min(stop[idx], tile_start[tile + 1]) - 1)
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
-            g = lists[k]
-            uv = mean2d[g]
-            cn = conic[g]
-            o = opacity[g]
-            r = radius[g]
-            col = color[g]
-            zg = depth[g]
-            sg = slot[g]
-            u = uv[0]
-            v = uv[1]
-            ca = cn[0]
-            cb = cn[1]
-            cc = cn[2]
-            tau = real(2.0) * wp.log(real(255.0) * o)
+            sp = splats[lists[k]]
+            g = sp.gid
+            o = sp.opacity
+            r = sp.radius
+            col = sp.color
+            zg = sp.depth
+            sg = sp.slot
+            u = sp.uv[0]
+            v = sp.uv[1]
+            ca = sp.conic[0]
+            cb = sp.conic[1]
+            cc = sp.conic[2]
+            tau = sp.tau
+            step2 = sp.step2
+            inv_a = real(1.0) / ca
+            ry = wp.min(r, sp.y_extent) + c_row_margin
             g_u = real(0.0)
             g_v = real(0.0)
             g_a = real(0.0)
@@ -580,51 +669,49 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             g_col = vec3(real(0.0), real(0.0), real(0.0))
             g_z = real(0.0)
             touched = int(0)
-            py_lo = int(wp.ceil(wp.clamp(v - r - c_half - c_row_margin, real(y_begin), real(y_end))))
-            py_hi = int(wp.floor(wp.clamp(v + r - c_half + c_row_margin, real(y_begin - 1), real(y_end - 1))))
+            py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
+            py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             for py in range(py_lo, py_hi + 1):
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
-                span = row_range(u, dy, r, ca, cb, cc, tau, x_begin, x_end)
+                lo, hi, p_lo = row_span(u, dy, r, ca, inv_a, cb, cc, tau, x_begin, x_end)
+                if lo > hi:
+                    continue
+                gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
                 row = py * width
-                for px in range(span[0], span[1] + 1):
+                for px in range(lo, hi + 1):
                     idx = row + px
-                    if k > last[idx]:
-                        continue
-                    dx = real(px) + c_half - u
-                    power = -c_half * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power > real(0.0):
-                        continue
-                    gauss = wp.exp(power)
-                    raw = o * gauss
-                    al = wp.min(c_alpha_max, raw)
-                    if al < c_alpha_min:
-                        continue
-                    touched = 1
-                    one_minus = real(1.0) - al
-                    t = trans_cur[idx] / one_minus
-                    trans_cur[idx] = t
-                    w = al * t
-                    vr = v_rgb[idx]
-                    vd = v_depth_sum[idx]
-                    fv = wp.dot(col, vr) + zg * vd
-                    if sg >= 0:
-                        fv = fv + v_attr[sg, idx]
-                    g_col = g_col + w * vr
-                    g_z = g_z + w * vd
-                    behind = feat_behind[idx]
-                    v_al = t * (fv - behind) + bg_term[idx] / one_minus
-                    feat_behind[idx] = al * fv + one_minus * behind
-                    if raw < c_alpha_max:
-                        g_o = g_o + gauss * v_al
-                        v_pow = al * v_al
-                        g_a = g_a - c_half * dx * dx * v_pow
-                        g_b = g_b - dx * dy * v_pow
-                        g_c = g_c - c_half * dy * dy * v_pow
-                        # ∂power/∂u = a·dx + b·dy, ∂power/∂v = b·dx + c·dy (dx = px + ½ − u)
-                        g_u = g_u + (ca * dx + cb * dy) * v_pow
-                        g_v = g_v + (cb * dx + cc * dy) * v_pow
+                    if k < stop[idx]:
+                        raw = o * gauss
+                        al = wp.min(c_alpha_max, raw)
+                        touched = 1
+                        one_minus = real(1.0) - al
+                        t = trans_cur[idx] / one_minus
+                        trans_cur[idx] = t
+                        w = al * t
+                        vr = v_rgb[idx]
+                        vd = v_depth_sum[idx]
+                        fv = wp.dot(col, vr) + zg * vd
+                        if sg >= 0:
+                            fv = fv + v_attr[sg, idx]
+                        g_col = g_col + w * vr
+                        g_z = g_z + w * vd
+                        behind = feat_behind[idx]
+                        v_al = t * (fv - behind) + bg_term[idx] / one_minus
+                        feat_behind[idx] = al * fv + one_minus * behind
+                        if raw < c_alpha_max:
+                            dx = real(px) + c_half - u
+                            g_o = g_o + gauss * v_al
+                            v_pow = al * v_al
+                            g_a = g_a - c_half * dx * dx * v_pow
+                            g_b = g_b - dx * dy * v_pow
+                            g_c = g_c - c_half * dy * dy * v_pow
+                            # ∂power/∂u = a·dx + b·dy, ∂power/∂v = b·dx + c·dy (dx = px + ½ − u)
+                            g_u = g_u + (ca * dx + cb * dy) * v_pow
+                            g_v = g_v + (cb * dx + cc * dy) * v_pow
+                    gauss = gauss * ratio
+                    ratio = ratio * step2
             if touched != 0:
                 wp.atomic_add(grad2d, grad_offset + g,
                               vec10(g_u, g_v, g_a, g_b, g_c, g_o, g_col[0], g_col[1], g_col[2], g_z))
@@ -795,7 +882,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             v_campos[i] = -v_dvec
 
     return SimpleNamespace(real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
-                           project_fwd=project_fwd, bin_count=bin_count, bin_scatter=bin_scatter, emit_keys=emit_keys,
+                           Splat=Splat, pack_splats=pack_splats, project_fwd=project_fwd, bin_count=bin_count,
+                           bin_scatter=bin_scatter, emit_keys=emit_keys,
                            composite_fwd=composite_fwd, composite_plain=composite_plain,
                            composite_bwd=composite_bwd, project_bwd=project_bwd)
 
@@ -883,24 +971,26 @@ def _wp(t: torch.Tensor, dtype=None):
 
 
 class _Timer:
+    """Accumulates per-stage times into ``plan.timings`` (wall clock; process CPU time when the dict holds
+    ``"_clock": "cpu"``, which is what to compare on a loaded machine)."""
+
     def __init__(self, plan: RasterPlan):
         self.out = plan.timings
         self.device = plan.device
-        self.t = _now() if self.out is not None else 0.0
+        self.clock = None
+        if self.out is not None:
+            import time
+
+            self.clock = time.process_time if self.out.get("_clock") == "cpu" else time.perf_counter
+            self.t = self.clock()
 
     def lap(self, name: str) -> None:
         if self.out is not None:
-            if self.device is not None and self.device.is_cuda:
+            if self.device.is_cuda:
                 wp.synchronize_device(self.device)
-            t = _now()
+            t = self.clock()
             self.out[name] = self.out.get(name, 0.0) + (t - self.t)
             self.t = t
-
-
-def _now() -> float:
-    import time
-
-    return time.perf_counter()
 
 
 def _camera_args(K, rot_cw: np.ndarray, trans_cw: np.ndarray):
@@ -1019,31 +1109,42 @@ def rasterize_forward(
     else:
         raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
 
+    # -- pack the projected Gaussians in list order (depth order on the scatter path)
+    w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
+    splats = wp.empty(n_alloc, dtype=K.Splat, device=dev)
+    if n:
+        _run_parallel([
+            (lambda b=b, e=e: wp.launch(K.pack_splats, dim=e - b,
+                                        inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, b, splats],
+                                        device=dev))
+            for b, e in _split(n, nthreads)
+        ])
+    timer.lap("pack")
+
     # -- compositing
     rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
     alpha = torch.empty((H, W), dtype=dtype, device=tdev)
     depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
     trans_t = torch.empty((H, W), dtype=dtype, device=tdev)
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
-    last = wp.empty(P, dtype=wp.int32, device=dev)
-    tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
-    w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
+    stop = wp.empty(P, dtype=wp.int32, device=dev)
+    tile_stats = wp.empty(T, dtype=wp.vec4i, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
-    args_head = [tile_start, lists, mean2d, conic, opacity, color, depth, radius, w_slot, W, H, plan.tiles_x]
+    args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
     jobs = []
     for j in range(min(nthreads, T)):
         count = (T - j + nthreads - 1) // nthreads
         jobs.append(lambda j=j, count=count: wp.launch(
             K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
-            outputs=[w_rgb, w_trans, w_alpha, w_depth, last, w_attr, plan.attr_count, tile_stats], device=dev))
+            outputs=[w_rgb, w_trans, w_alpha, w_depth, stop, w_attr, plan.attr_count, tile_stats], device=dev))
     _run_parallel(jobs)
     timer.lap("composite")
     saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
-                            tile_start=tile_start, lists=lists, last=last, slot=w_slot, n=n, total=total,
-                            tile_stats=tile_stats, bg=bg)
+                            tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
+                            total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, attribution=attribution, trans=trans_t)
     return outputs, saved
 
@@ -1089,14 +1190,13 @@ def rasterize_backward(
     w_vdepth = _wp(v_depth_sum.reshape(P))
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else wp.zeros((1, 1), dtype=real, device=dev)
     w_trans = _wp(trans.reshape(P))
-    head = [saved.tile_start, saved.lists, saved.mean2d, saved.conic, saved.opacity, saved.color, saved.depth,
-            saved.radius, saved.slot, W, H, plan.tiles_x]
+    head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
     jobs = []
     for j in range(min(nthreads, T)):
         count = (T - j + nthreads - 1) // nthreads
         jobs.append(lambda j=j, count=count: wp.launch(
             K.composite_bwd, dim=count,
-            inputs=head + [j, nthreads, saved.bg, w_trans, saved.last, w_vrgb, w_valpha, w_vdepth, w_vattr]
+            inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vattr]
             + scratch + [j * n, grad2d], device=dev))
     _run_parallel(jobs)
     timer.lap("composite_bwd")
@@ -1179,7 +1279,11 @@ def plain_composite_forward(plan: RasterPlan, saved: SimpleNamespace, dtype=torc
     nthreads = plan.launch_threads
     rgb = wp.empty(P, dtype=K.vec3, device=plan.device)
     trans = wp.empty(P, dtype=K.real, device=plan.device)
-    head = [saved.tile_start, saved.lists, saved.mean2d, saved.conic, saved.opacity, saved.color, saved.radius,
+    lists = saved.lists
+    if saved.binning == "scatter" and saved.total:  # lists hold depth ranks there: map back to Gaussian ids
+        ids = wp.to_torch(saved.order)[: saved.n].long()[wp.to_torch(saved.lists)[: saved.total].long()]
+        lists = wp.from_torch(ids.to(torch.int32).contiguous())
+    head = [saved.tile_start, lists, saved.mean2d, saved.conic, saved.opacity, saved.color, saved.radius,
             W, H, plan.tiles_x]
     jobs = []
     for j in range(min(nthreads, T)):

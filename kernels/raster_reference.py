@@ -126,7 +126,7 @@ def composite_reference(
     alpha = torch.clamp(opacity[:, None] * torch.exp(power), max=ALPHA_MAX)
     with torch.no_grad():
         r = radius[:, None]
-        valid = (r > 0) & (dx.abs() <= r) & (dy.abs() <= r) & (power <= 0) & (alpha >= ALPHA_MIN)
+        valid = (r > 0) & (dx.abs() <= r) & (dy.abs() <= r) & (alpha >= ALPHA_MIN)
         a_masked = torch.where(valid, alpha, torch.zeros_like(alpha))
         t_incl = torch.cumprod(1 - a_masked, 0)
         keep = valid & (t_incl > T_MIN)  # monotone: the first failing blend and everything behind are dropped

@@ -77,7 +77,7 @@ def test_forward_matches_twin(n, seed, kind, deg):
     bg = torch.tensor([0.2, 0.5, 0.9])
     out = wamwarp.render(scene, cam, background=bg)
     ref = _reference(scene, cam, background=bg)
-    assert out.stats["blends"] > 1000  # the scene really draws something
+    assert out.stats["alpha_evaluations"] > 1000  # the scene really draws something
     for name in ("rgb", "alpha", "depth_sum"):
         err = (getattr(out, name) - ref[name]).abs().max().item()
         assert err <= 1e-4, f"{name}: max abs error {err:.3g}"
@@ -103,7 +103,7 @@ def test_gaussian_state_input_and_stats():
     b = wamwarp.render(scene, cam)
     assert torch.equal(a.rgb, b.rgb)
     stats = a.stats
-    assert 0 < stats["visible"] < 500 and stats["blends"] <= stats["alpha_evaluations"]
+    assert 0 < stats["visible"] < 500 and stats["entries_walked"] <= stats["intersections"]
     assert stats["intersections"] >= stats["visible"]
 
 

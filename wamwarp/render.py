@@ -35,8 +35,9 @@ class RenderOutput:
         attribution: ``[len(attribution_ids), H, W]`` alpha contributed by each listed object id,
             ``Σ_{i ∈ object} wᵢ`` (alpha units, so each lies in [0, alpha]; divide by ``alpha`` for a fraction),
             or ``None`` when not asked for.
-        stats: dict with ``alpha_evaluations``, ``blends`` (pixel–Gaussian pairs), ``intersections``
-            (tile–Gaussian pairs), ``visible`` (Gaussians not culled).
+        stats: dict with ``alpha_evaluations`` (pixel–Gaussian pairs whose α was evaluated and blended or
+            that stopped the pixel), ``entries_walked`` (tile-list entries visited before the tiles saturated),
+            ``intersections`` (tile–Gaussian pairs), ``visible`` (Gaussians not culled).
     """
 
     rgb: torch.Tensor
@@ -50,9 +51,9 @@ class RenderOutput:
     def stats(self) -> dict:
         s = self._saved
         if s is None or s.n == 0:
-            return dict(alpha_evaluations=0, blends=0, intersections=0, visible=0)
-        counts = s.tile_stats.numpy().reshape(-1, 2).astype(np.int64).sum(0)
-        return dict(alpha_evaluations=int(counts[0]), blends=int(counts[1]), intersections=int(s.total),
+            return dict(alpha_evaluations=0, entries_walked=0, rows=0, intersections=0, visible=0)
+        counts = s.tile_stats.numpy().reshape(-1, 4).astype(np.int64).sum(0)
+        return dict(alpha_evaluations=int(counts[0]), entries_walked=int(counts[1]), rows=int(counts[2]), intersections=int(s.total),
                     visible=int((s.radius.numpy()[: s.n] > 0).sum()))
 
 

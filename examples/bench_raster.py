@@ -1,0 +1,290 @@
+"""Benchmark the Warp tile rasterizer (``wamwarp.render``) on CPU.
+
+Scenes: (a) 100k Gaussians at 621×188 and (b) 300k at 1242×375, built from a real KITTI raw frame: random
+pixels of ``image_02`` get a depth from the frame's Velodyne scan (projected with the raw calibration, holes
+filled with the nearest lidar depth), are unprojected to 3D means, coloured from the image (SH degree 3, DC
+from the pixel colour) and given a ~2-pixel anisotropic footprint. Random scenes of the same statistics are
+used where the data folder is missing.
+
+Measured, per scene: forward ms (all stages, 2 threads, with a per-stage breakdown), backward ms, α evaluations
+and blends per second, 1- vs 2-thread speed-up, scatter vs radix binning, and the compositing stage against a
+plain per-tile Warp kernel (one list walk per tile, box pixels in a double loop) on the same binned lists.
+Also the speed-up over the dense torch twin on the largest scene it renders within a minute.
+
+    python examples/bench_raster.py --json out.json [--repeats 5] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("WAMWARP_CACHE", str(REPO / ".cache" / "warp"))
+
+import wamwarp  # noqa: E402
+from wamwarp import Camera  # noqa: E402
+from wamwarp.gaussians import SH_C0  # noqa: E402
+
+DRIVE = REPO.parent / "shared" / "data" / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_sfnd_sync"
+FULL_W, FULL_H = 1242, 375
+
+
+# ---------------------------------------------------------------------------------------------- scenes
+def _kitti_frame(frame: int):
+    """(image [375, 1242, 3], dense depth [375, 1242] metres, K [3, 3]) of camera 2 from the raw drive."""
+    import cv2
+
+    from wamwarp.data.kitti import read_image, read_raw_calib, read_velodyne
+
+    calib = read_raw_calib(DRIVE.parent)
+    P2 = calib.P_rect[2]
+    K = P2[:, :3]
+    offset = np.linalg.solve(K, P2[:, 3])  # cam2 = rectified cam0 + offset
+    rect = np.eye(4)
+    rect[:3, :3] = calib.R_rect_00
+    velo = read_velodyne(DRIVE / "velodyne_points" / "data" / f"{frame:010d}.bin")[:, :3].astype(np.float64)
+    pts = (rect @ calib.velo_to_cam @ np.c_[velo, np.ones(len(velo))].T).T[:, :3] + offset
+    img = read_image(DRIVE / "image_02" / "data" / f"{frame:010d}.png")
+    h, w = img.shape[:2]
+    pts = pts[pts[:, 2] > 1.0]
+    uv = pts @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    u, v, z = uv[ok, 0].astype(int), uv[ok, 1].astype(int), pts[ok, 2]
+    depth = np.full((h, w), np.inf)
+    np.minimum.at(depth, (v, u), z)
+    has = np.isfinite(depth)
+    # nearest lidar depth for every pixel (labels of the nearest zero pixel of the "no depth" mask)
+    _, labels = cv2.distanceTransformWithLabels((~has).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    flat_idx = np.flatnonzero(has.reshape(-1))
+    label_depth = np.zeros(labels.max() + 1)
+    ys, xs = np.nonzero(has)
+    label_depth[labels[ys, xs]] = depth[ys, xs]
+    dense = label_depth[labels]
+    assert flat_idx.size > 1000, "too few lidar points project into the image"
+    return img, dense, K
+
+
+def build_scene(n: int, width: int, height: int, seed: int = 0, frame: int = 0):
+    """Gaussians (dict of float32 tensors) and a Camera at width×height; 'source' says what was used."""
+    rng = np.random.default_rng(seed)
+    if DRIVE.is_dir():
+        img, dense, K_full = _kitti_frame(frame)
+        source = f"KITTI raw {DRIVE.name} frame {frame} (image_02 + velodyne)"
+    else:
+        img = rng.random((FULL_H, FULL_W, 3)).astype(np.float32)
+        yy = np.arange(FULL_H)[:, None] / FULL_H
+        dense = np.broadcast_to(np.where(yy > 0.45, 4.0 / np.maximum(yy - 0.4, 0.05), 60.0), (FULL_H, FULL_W)).copy()
+        K_full = np.array([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1.0]])
+        source = "random (KITTI folder missing)"
+    u = rng.uniform(0, FULL_W, n)
+    v = rng.uniform(0, FULL_H, n)
+    ui, vi = u.astype(int), v.astype(int)
+    z = dense[vi, ui] * np.exp(rng.normal(0, 0.01, n))
+    colour = img[vi, ui]
+    cam_full = Camera(K=K_full, width=FULL_W, height=FULL_H, far=200.0)
+    means = cam_full.unproject(np.c_[u, v], z)
+    cam = cam_full.resized(width, height)
+    spacing_px = math.sqrt(width * height / n)  # mean distance between Gaussian centres at the render size
+    sigma_px = 2.0 * spacing_px * np.exp(rng.normal(0, 0.35, n))
+    sigma_world = sigma_px * z / cam.fx
+    log_scales = np.log(sigma_world)[:, None] + rng.normal(0, 0.3, (n, 3))
+    sh = np.zeros((n, 16, 3), np.float32)
+    sh[:, 0] = (colour - 0.5) / SH_C0
+    sh[:, 1:] = rng.normal(0, 0.05, (n, 15, 3))
+    g = dict(means=means, rotations=rng.normal(size=(n, 4)), log_scales=log_scales,
+             opacity_logits=rng.normal(0.5, 1.0, n), sh=sh)
+    return {k: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for k, x in g.items()}, cam, source
+
+
+# ---------------------------------------------------------------------------------------------- timing
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up (compile / load, allocator)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _stage_ms(scene, cam, repeats, **kw) -> dict:
+    acc = {}
+    for _ in range(repeats):
+        wamwarp.render(scene, cam, timings=acc, **kw)
+    return {k: round(1e3 * v / repeats, 2) for k, v in acc.items()}
+
+
+def bench_scene(name, scene, cam, repeats: int) -> dict:
+    from kernels.raster import plain_composite_forward
+
+    res = {"name": name, "gaussians": int(scene["means"].shape[0]), "width": cam.width, "height": cam.height}
+    out = wamwarp.render(scene, cam)
+    stats = out.stats
+    res.update({k: int(v) for k, v in stats.items()})
+    fwd2 = _median_ms(lambda: wamwarp.render(scene, cam, threads=2), repeats)
+    fwd1 = _median_ms(lambda: wamwarp.render(scene, cam, threads=1), max(2, repeats // 2))
+    res["forward_ms"] = round(fwd2, 2)
+    res["forward_1thread_ms"] = round(fwd1, 2)
+    res["thread_speedup_forward"] = round(fwd1 / fwd2, 3)
+    res["alpha_evaluations_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
+    res["forward_stages_ms"] = _stage_ms(scene, cam, repeats, threads=2)
+    res["forward_stages_ms_radix"] = _stage_ms(scene, cam, repeats, threads=2, binning="radix")
+    res["forward_radix_ms"] = round(_median_ms(lambda: wamwarp.render(scene, cam, binning="radix"), repeats), 2)
+
+    # backward: render with grad-requiring leaves, time loss.backward() alone
+    leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
+    g = torch.Generator().manual_seed(0)
+    w_rgb = torch.randn(cam.height, cam.width, 3, generator=g)
+    w_alpha = torch.randn(cam.height, cam.width, generator=g)
+
+    def backward_once(threads, timings=None):
+        for v in leaves.values():
+            v.grad = None
+        o = wamwarp.render(leaves, cam, threads=threads, timings=timings)
+        loss = (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
+        t0 = time.perf_counter()
+        loss.backward()
+        return time.perf_counter() - t0
+
+    for threads, key in ((2, "backward_ms"), (1, "backward_1thread_ms")):
+        backward_once(threads)
+        times = [backward_once(threads) for _ in range(max(2, repeats if threads == 2 else repeats // 2))]
+        res[key] = round(1e3 * statistics.median(times), 2)
+    acc = {}
+    for _ in range(repeats):
+        backward_once(2, acc)
+    res["backward_stages_ms"] = {k: round(1e3 * v / repeats, 2) for k, v in acc.items()
+                                 if k in ("composite_bwd", "project_bwd")}
+    res["thread_speedup_backward"] = round(res["backward_1thread_ms"] / res["backward_ms"], 3)
+    res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
+
+    # plain per-tile kernel on the same binned lists (compositing stage against compositing stage)
+    from kernels.raster import RasterPlan, rasterize_forward
+
+    plan = RasterPlan(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                      near=cam.near, far=cam.far, sh_count=16, device=wamwarp._warp.resolve_device("cpu"), threads=2)
+    viewmat = cam.cam_from_world
+    slot = torch.full((res["gaussians"],), -1, dtype=torch.int32)
+    _, saved = rasterize_forward(plan, *(scene[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
+                                 viewmat, torch.zeros(3), slot)
+    plain_ms = _median_ms(lambda: plain_composite_forward(plan, saved), repeats)
+    plan.timings = {}
+    for _ in range(repeats):
+        rasterize_forward(plan, *(scene[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
+                          viewmat, torch.zeros(3), slot)
+    ours_ms = 1e3 * plan.timings["composite"] / repeats
+    res["plain_composite_ms"] = round(plain_ms, 2)
+    res["our_composite_ms"] = round(ours_ms, 2)
+    res["speedup_vs_plain_composite"] = round(plain_ms / ours_ms, 3)
+    other_ms = fwd2 - ours_ms
+    res["speedup_vs_plain_full_forward"] = round((other_ms + plain_ms) / fwd2, 3)
+    return res
+
+
+def bench_twin(scene, cam, budget_elements: float, time_limit_s: float) -> dict:
+    """Largest subsampled, downscaled version of ``scene`` the torch twin renders within the time limit."""
+    from kernels.raster_reference import render_reference
+
+    n_full = scene["means"].shape[0]
+    best = None
+    for s in (0.08, 0.125, 0.18, 0.25, 0.3, 0.35):
+        w, h = max(16, round(cam.width * s)), max(16, round(cam.height * s))
+        n = max(100, round(n_full * s * s))
+        if n * w * h > budget_elements:
+            break
+        idx = torch.randperm(n_full, generator=torch.Generator().manual_seed(1))[:n]
+        sub = {k: v[idx].contiguous() for k, v in scene.items()}
+        c = cam.resized(w, h)
+        vm = torch.as_tensor(c.cam_from_world, dtype=torch.float32)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            ref = render_reference(*(sub[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
+                                   vm, torch.as_tensor(c.K), w, h, near=c.near, far=c.far)
+        twin_s = time.perf_counter() - t0
+        if twin_s > time_limit_s:
+            break
+        kernel_ms = _median_ms(lambda: wamwarp.render(sub, c), 5)
+        err = (wamwarp.render(sub, c).rgb - ref["rgb"]).abs().max().item()
+        best = {"gaussians": n, "width": w, "height": h, "twin_forward_ms": round(1e3 * twin_s, 1),
+                "kernel_forward_ms": round(kernel_ms, 2), "speedup": round(1e3 * twin_s / kernel_ms, 1),
+                "max_abs_rgb_error": err, "memory_cap_elements": budget_elements}
+    return best or {}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="smaller scenes (smoke run)")
+    ap.add_argument("--twin-elements", type=float, default=6e7,
+                    help="cap on N·pixels for the dense twin (memory: ~60 bytes per element)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(2)
+
+    load = os.getloadavg()
+    result = {"machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                          "load_avg_at_start": [round(x, 2) for x in load],
+                          "uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+                          "torch_threads": torch.get_num_threads()},
+              "scenes": {}}
+    specs = [("a", 100_000, 621, 188), ("b", 300_000, 1242, 375)]
+    if args.quick:
+        specs = [("a", 20_000, 310, 94), ("b", 60_000, 621, 188)]
+    scene_a = None
+    for key, n, w, h in specs:
+        scene, cam, source = build_scene(n, w, h)
+        result["source"] = source
+        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(2, args.repeats // 2 + 1))
+        result["scenes"][key] = r
+        print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms "
+              f"(1 thread {r['forward_1thread_ms']:.1f} ms, ×{r['thread_speedup_forward']:.2f}), "
+              f"backward {r['backward_ms']:.1f} ms (fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd), "
+              f"{r['alpha_evaluations_per_s']:.3g} blends/s "
+              f"({r['alpha_evaluations']} α evaluations, {r['intersections']} tile pairs)")
+        print(f"     stages (scatter) {r['forward_stages_ms']}")
+        print(f"     stages (radix)   {r['forward_stages_ms_radix']}  forward {r['forward_radix_ms']} ms")
+        print(f"     backward stages {r['backward_stages_ms']}, backward 1 thread {r['backward_1thread_ms']} ms "
+              f"(×{r['thread_speedup_backward']:.2f})")
+        print(f"     compositing: ours {r['our_composite_ms']} ms vs plain per-tile {r['plain_composite_ms']} ms "
+              f"(×{r['speedup_vs_plain_composite']:.2f}; whole forward ×{r['speedup_vs_plain_full_forward']:.2f})")
+        if key == "a":
+            scene_a = (scene, cam)
+    twin = bench_twin(*scene_a, args.twin_elements, 60.0)
+    result["twin"] = twin
+    if twin:
+        print(f"[twin] largest under a minute: {twin['gaussians']} Gaussians {twin['width']}×{twin['height']}: "
+              f"twin {twin['twin_forward_ms']} ms, kernel {twin['kernel_forward_ms']} ms, ×{twin['speedup']} "
+              f"(max |Δrgb| {twin['max_abs_rgb_error']:.2g})")
+    a = result["scenes"]["a"]
+    result["bars_scene_a"] = {
+        "alpha_evaluations_per_s>=1e8": a["alpha_evaluations_per_s"] >= 1e8,
+        "fwd_plus_bwd<=4x_fwd": a["fwd_plus_bwd_over_fwd"] <= 4.0,
+        "thread_speedup>=1.7": a["thread_speedup_forward"] >= 1.7,
+        "speedup_vs_plain_composite>=1.5": a["speedup_vs_plain_composite"] >= 1.5,
+    }
+    result["machine"]["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    print("bars (scene a):", result["bars_scene_a"])
+    print("load average start/end:", result["machine"]["load_avg_at_start"], result["machine"]["load_avg_at_end"])
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
