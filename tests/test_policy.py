@@ -471,3 +471,19 @@ def test_shipped_policy_loads_and_beats_cv_on_a_training_sequence():
     assert m.parameter_count() < 1_000_000
     res = evaluate(m, DATA, ["0012"], [3])["horizons"]["3"]
     assert res["policy"]["object_ade_m"] < res["cv"]["object_ade_m"]
+
+
+def test_tangent_headings_use_a_metre_baseline():
+    from wamwarp.models.policy import track_headings
+
+    frames = np.arange(12)
+    v = np.array([0.3 * math.sin(0.4), 0.0, 0.3 * math.cos(0.4)])  # 0.3 m/frame at heading 0.4 rad
+    c = np.array([1.0, 1.5, 10.0]) + frames[:, None] * v
+    psi, ok = track_headings(frames, c, 1.0, 10)
+    assert not ok[:4].any() and ok[4:].all()  # 4 frames = 1.2 m is the first baseline ≥ 1 m
+    np.testing.assert_allclose(psi[ok], 0.4, atol=1e-12)
+    jitter = np.random.default_rng(0).normal(size=(12, 3)) * 0.05 + np.array([3.0, 1.5, 20.0])
+    assert not track_headings(frames, jitter, 1.0, 10)[1].any()  # a parked car has no heading
+    gap = np.array([0, 1, 20, 21])  # a baseline never spans more than max_lag frames
+    far = np.array([[0, 0, 0], [0, 0, 0.5], [0, 0, 10.0], [0, 0, 10.5]])
+    assert track_headings(gap, far, 1.0, 10)[1].tolist() == [False, False, False, False]
