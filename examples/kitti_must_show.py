@@ -154,7 +154,9 @@ def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) 
         d_d = dense.depth(f)
         img = _bgr(drive.image(f))
         for dm in (d_s, d_d):
-            col = cv2.applyColorMap(np.clip(255 - dm.depth * 4, 0, 255).astype(np.uint8), cv2.COLORMAP_JET)
+            # log-depth colour map: red = 2 m, blue = 80 m
+            z = np.clip(dm.depth, 2.0, 80.0)
+            col = cv2.applyColorMap((255 * np.log(80.0 / z) / np.log(40.0)).astype(np.uint8), cv2.COLORMAP_JET)
             if not dm.dense:
                 col = cv2.dilate(col * dm.valid[..., None].astype(np.uint8), np.ones((3, 3), np.uint8))
                 vis = np.where(cv2.dilate(dm.valid.astype(np.uint8), np.ones((3, 3), np.uint8))[..., None] > 0, col, img // 2)

@@ -244,7 +244,8 @@ class MotionSegmentation:
         inl = fin & (np.abs(r - med) <= np.maximum(4 * mad, 1.0)).all(1)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01)
         cv2.setRNGSeed(0)
-        _, _, centres = cv2.kmeans(np.ascontiguousarray(r[inl]), 2, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+        fit = r[inl][:: max(1, int(inl.sum()) // 4000)]  # a few thousand points fix two centres
+        _, _, centres = cv2.kmeans(np.ascontiguousarray(fit), 2, None, crit, 2, cv2.KMEANS_PP_CENTERS)
         rr = np.where(fin[:, None], r, med)
         labels = np.argmin(((rr[:, None, :] - centres[None]) ** 2).sum(-1), 1)
         share = float((labels == 0).mean())
