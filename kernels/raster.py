@@ -1000,7 +1000,31 @@ def _camera_args(K, rot_cw: np.ndarray, trans_cw: np.ndarray):
     return rot, trans, K.vec3(*[float(v) for v in campos_np])
 
 
-def rasterize_forward(
+class _TapeSuspended:
+    """Launch internal kernels without recording them on an active ``wp.Tape`` (their adjoints are not used:
+    the backward is recorded as one ``record_func`` entry instead)."""
+
+    def __enter__(self):
+        rt = wp._src.context.runtime
+        self.tape, rt.tape = rt.tape, None
+
+    def __exit__(self, *exc):
+        wp._src.context.runtime.tape = self.tape
+
+
+def rasterize_forward(plan: RasterPlan, *args):
+    """See :func:`_rasterize_forward`; never records on an active Warp tape."""
+    with _TapeSuspended():
+        return _rasterize_forward(plan, *args)
+
+
+def rasterize_backward(plan: RasterPlan, *args):
+    """See :func:`_rasterize_backward`; never records on an active Warp tape."""
+    with _TapeSuspended():
+        return _rasterize_backward(plan, *args)
+
+
+def _rasterize_forward(
     plan: RasterPlan,
     means: torch.Tensor,  # [N, 3]
     quats: torch.Tensor,  # [N, 4] (w, x, y, z)
@@ -1144,12 +1168,12 @@ def rasterize_forward(
     timer.lap("composite")
     saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                             tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
-                            total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning)
+                            total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, attribution=attribution, trans=trans_t)
     return outputs, saved
 
 
-def rasterize_backward(
+def _rasterize_backward(
     plan: RasterPlan,
     saved: SimpleNamespace,
     trans: torch.Tensor,  # [H, W] forward final transmittance
@@ -1235,6 +1259,7 @@ class Rasterize(torch.autograd.Function):
                                            opacity_logits.detach(), sh.detach(), vm, background.detach(), slot)
         ctx.plan, ctx.saved, ctx.vm = plan, saved, vm
         plan.saved = saved  # for RenderOutput.stats
+        saved.plan = plan
         ctx.save_for_backward(means, quats, log_scales, opacity_logits, sh, viewmat, outputs["trans"])
         return outputs["rgb"], outputs["alpha"], outputs["depth_sum"], outputs["attribution"]
 

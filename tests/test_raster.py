@@ -285,3 +285,35 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="size"):
         Camera(K=K_SMALL, width=0, height=H)
 
+
+
+# ---------------------------------------------------------------------------------------------- Warp tape
+import warp as wp  # noqa: E402
+
+
+@wp.kernel
+def _weighted_sum(img: wp.array3d(dtype=float), weight: wp.array3d(dtype=float), out: wp.array(dtype=float)):
+    i, j, c = wp.tid()
+    wp.atomic_add(out, 0, img[i, j, c] * weight[i, j, c])
+
+
+def test_warp_tape_entry_matches_torch_gradients():
+    from wamwarp.render import render_warp
+
+    scene, cam = make_scene(600, 40, sh_degree=1)
+    state = GaussianState.from_numpy(**{k: v.numpy() for k, v in scene.items()})
+    for name in PARAMS:
+        getattr(state, name).requires_grad = True
+    weight = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(0))
+    tape = wp.Tape()
+    with tape:
+        images = render_warp(state, cam)
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        wp.launch(_weighted_sum, dim=(H, W, 3), inputs=[images["rgb"], wp.from_torch(weight)], outputs=[loss])
+    tape.backward(loss)
+    leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+    (wamwarp.render(leaves, cam).rgb * weight).sum().backward()
+    for name in PARAMS:
+        got = wp.to_torch(getattr(state, name).grad).reshape(leaves[name].shape)
+        assert torch.allclose(got, leaves[name].grad, rtol=1e-4, atol=1e-6), name
+    assert abs(loss.numpy()[0] - (wamwarp.render(scene, cam).rgb * weight).sum().item()) < 1e-3

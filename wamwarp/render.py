@@ -17,7 +17,7 @@ import warp as wp
 from . import _warp
 from .camera import Camera
 
-__all__ = ["render", "RenderOutput"]
+__all__ = ["render", "render_warp", "RenderOutput"]
 
 _REQUIRED = ("means", "rotations", "log_scales", "opacity_logits", "sh")
 
@@ -223,6 +223,55 @@ def render(
     return RenderOutput(rgb=rgb, alpha=alpha, depth=depth, depth_sum=depth_sum,
                         attribution=attribution if attribution_ids is not None else None,
                         _saved=plan.saved)
+
+
+def render_warp(
+    gaussians,
+    camera: Camera,
+    *,
+    background=None,
+    sh_degree: int | None = None,
+    threads: int = 2,
+    tape: "wp.Tape | None" = None,
+) -> dict:
+    """Warp-native render for Warp autodiff: ``{"rgb": [H, W, 3], "alpha": [H, W], "depth_sum": [H, W]}`` as
+    float Warp arrays with gradients.
+
+    If a ``wp.Tape`` is recording (or ``tape`` is given), the hand-written backward is recorded on it as one
+    ``Tape.record_func`` entry: ``tape.backward()`` then adds ∂L/∂(means, rotations, log_scales,
+    opacity_logits, sh) into the ``.grad`` arrays of the GaussianState fields that have one
+    (``requires_grad=True``). The forward launches themselves are not recorded.
+    """
+    from kernels.raster import rasterize_backward
+
+    if not hasattr(gaussians, "torch") or not hasattr(gaussians, "means"):
+        raise TypeError(f"gaussians: render_warp needs a GaussianState, got {type(gaussians).__name__}")
+    tape = tape if tape is not None else wp._src.context.runtime.tape
+    names = {"means": "means", "rotations": "quats", "log_scales": "log_scales",
+             "opacity_logits": "opacity_logits", "sh": "sh"}
+    tensors = gaussians.torch()
+    out = render({k: tensors[k] for k in (*names, "object_id")}, camera, background=background,
+                 sh_degree=sh_degree, threads=threads)
+    plan = out._saved.plan
+    images = {"rgb": out.rgb, "alpha": out.alpha, "depth_sum": out.depth_sum}
+    arrays = {k: wp.from_torch(v, requires_grad=True) for k, v in images.items()}
+    if tape is not None:
+        saved = out._saved
+        trans = saved.trans
+        vm = camera.cam_from_world
+
+        def backward():
+            grads = rasterize_backward(
+                plan, saved, trans, *(tensors[k] for k in names), vm,
+                wp.to_torch(arrays["rgb"].grad), wp.to_torch(arrays["alpha"].grad),
+                wp.to_torch(arrays["depth_sum"].grad), None, False)
+            for field, key in names.items():
+                arr = getattr(gaussians, field)
+                if arr.grad is not None:
+                    wp.to_torch(arr.grad).reshape(grads[key].shape).add_(grads[key])
+
+        tape.record_func(backward, list(arrays.values()))
+    return arrays
 
 
 class _CallableModule(__import__("types").ModuleType):
