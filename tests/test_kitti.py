@@ -399,3 +399,57 @@ def test_exact_depth_and_flow_pngs(tmp_path):
         ExactFlow(seq).flow(0, 2)
     with pytest.raises(ValueError, match="uint16 depth png"):
         kitti.read_depth_png(tr / "image_02" / "0000" / "000000.png")
+
+
+def test_mots_png_folder_and_timestamps(tmp_path):
+    from wamwarp.data._kitti_raw import read_timestamps
+
+    tr = _write_sequence(tmp_path, frames=2, mots=False)
+    d = tr / "instances" / "0000"
+    d.mkdir(parents=True)
+    ids = np.zeros((24, 40), np.uint16)
+    ids[2:10, 3:9] = 1005
+    ids[12:20, 20:30] = 2007
+    ids[0:2, 0:40] = 10000
+    for f in range(2):
+        cv2.imwrite(str(d / f"{f:06d}.png"), ids)
+    m = kitti.KittiTracking(tmp_path).sequence("0000").mots
+    assert len(m) == 6 and sorted(m.track_id[m.frame == 1].tolist()) == [0, 5, 7]
+    got = m.masks_at(1)
+    np.testing.assert_array_equal(got[1005], ids == 1005)
+    np.testing.assert_array_equal(got[2007], ids == 2007)
+    assert 10000 in m.masks_at(1, include_ignore=True) and 10000 not in got
+    np.testing.assert_array_equal(kitti.read_mots_png(d / "000000.png"), ids.astype(np.int64))
+    assert inspect_folder(tmp_path)["sequences"]["0000"]["mots_masks"] == 4
+    ts = tmp_path / "timestamps.txt"
+    ts.write_text("2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.068036083\n2011-09-26 13:02:26.171677480\n")
+    np.testing.assert_allclose(read_timestamps(ts), [0, 0.103646638, 0.207288035], atol=1e-6)
+    ts.write_text("2011-09-26 13:02:25.9\nyesterday\n")
+    with pytest.raises(ValueError, match=r"timestamps\.txt:2: 'yesterday'"):
+        read_timestamps(ts)
+
+
+def test_raw_oxts_folder_poses(tmp_path):
+    """A raw drive with oxts/data: poses by the devkit, moved to camera 2 with the date's calibration."""
+    need_data()
+    date = tmp_path / "2011_09_26"
+    drive = date / "2011_09_26_drive_0001_sync"
+    (drive / "oxts" / "data").mkdir(parents=True)
+    for f in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        shutil.copy(RAW / "2011_09_26" / f, date / f)
+    lat0, r = 49.0, 6378137.0
+    scale = np.cos(np.radians(lat0))
+    for f in range(3):  # heading north-east (yaw 45°), 1 m per frame along the heading
+        e, n = f * np.cos(np.pi / 4), f * np.sin(np.pi / 4)
+        lon = 8.0 + np.degrees(e / (scale * r))
+        lat = np.degrees(2 * np.arctan(np.exp((n + scale * r * np.log(np.tan(np.radians(90 + lat0) / 2))) / (scale * r)))) - 90
+        row = [lat, lon, 110.0, 0, 0, np.pi / 4] + [0] * 24
+        (drive / "oxts" / "data" / f"{f:010d}.txt").write_text(" ".join(f"{v:.12f}" for v in row) + "\n")
+    d = kitti.KittiRaw(date).drive("2011_09_26_drive_0001_sync")
+    assert d.frame_count == 3
+    P = d.poses
+    np.testing.assert_allclose(P[0], np.eye(4), atol=1e-9)
+    # the IMU drives along its own x axis: the camera (z forward) moves ≈ 1 m/frame along its +z
+    steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+    np.testing.assert_allclose(steps, 1.0, atol=5e-3)
+    assert P[2, 2, 3] == pytest.approx(2.0, abs=0.03)

@@ -378,3 +378,35 @@ def test_real_icp_and_photometric():
         I0, I1, D = drive.image(n), drive.image(n + 1), sparse.depth(n).depth
         assert photometric_error(I0, I1, D, drive.calib.K2, np.linalg.inv(P[n + 1]) @ P[n]) < \
             photometric_error(I0, I1, D, drive.calib.K2, np.eye(4))
+
+
+def test_real_seq0001_boxes_project_into_label_boxes():
+    """Must-show: cars of sequence 0001 (frames 10/15/20): the projected 3D box matches the 2D label box
+    (IoU ≥ 0.7 when unoccluded) and the KITTI-MOTS mask lies inside the 2D box."""
+    need_data()
+    from wamwarp.perception.masks import project_box_corners
+
+    seq = kitti.KittiTracking(TRACKING).sequence("0001")
+    mp = MotsMaskProvider(seq)
+    n_unocc = 0
+    for frame in (10, 15, 20):
+        lab = seq.labels.at_frame(frame).without_dontcare()
+        m = mp.masks(frame)
+        for k in np.nonzero(lab.cls == "Car")[0]:
+            uv, z = project_box_corners(lab.corners()[k], seq.calib.P2)
+            assert (z > 0).all()
+            proj = np.array([max(uv[:, 0].min(), 0), max(uv[:, 1].min(), 0), min(uv[:, 0].max(), 1241),
+                             min(uv[:, 1].max(), 374)])
+            b = lab.bbox[k]
+            ix = max(0, min(proj[2], b[2]) - max(proj[0], b[0]))
+            iy = max(0, min(proj[3], b[3]) - max(proj[1], b[1]))
+            iou = ix * iy / ((proj[2] - proj[0]) * (proj[3] - proj[1]) + (b[2] - b[0]) * (b[3] - b[1]) - ix * iy)
+            if lab.occluded[k] == 0:
+                n_unocc += 1
+                assert iou >= 0.7, (frame, int(lab.track_id[k]), iou)
+            tid = int(lab.track_id[k])
+            if tid in m.track_ids:
+                ys, xs = np.nonzero(m.mask(tid))
+                inside = ((xs >= b[0] - 1) & (xs <= b[2] + 1) & (ys >= b[1] - 1) & (ys <= b[3] + 1)).mean()
+                assert inside >= 0.95, (frame, tid, inside)
+    assert n_unocc >= 3
