@@ -410,3 +410,10 @@ def test_real_seq0001_boxes_project_into_label_boxes():
                 inside = ((xs >= b[0] - 1) & (xs <= b[2] + 1) & (ys >= b[1] - 1) & (ys <= b[3] + 1)).mean()
                 assert inside >= 0.95, (frame, tid, inside)
     assert n_unocc >= 3
+
+
+def test_icp_rejects_empty_scan(tmp_path):
+    seq = FakeSeq([None, None], scans=[np.zeros((10, 4), np.float32)] * 2)
+    seq.velodyne_path = lambda f: tmp_path / f"{f:06d}.bin"
+    with pytest.raises(ValueError, match=r"000000\.bin: only 0 points"):
+        LidarICP(seq).poses()

@@ -139,7 +139,11 @@ class LidarICP:
     def _scan(self, frame: int) -> np.ndarray:
         pts = self.seq.velodyne(frame)[:, :3].astype(np.float64)
         rng = np.linalg.norm(pts, axis=1)
-        return pts[(rng > self.min_range) & (rng < self.max_range)]
+        pts = pts[(rng > self.min_range) & (rng < self.max_range)]
+        if len(pts) < 500:
+            raise ValueError(f"{self.seq.velodyne_path(frame)}: only {len(pts)} points between {self.min_range} and "
+                             f"{self.max_range} m; too few for ICP")
+        return pts
 
     def poses(self, frames: list | None = None) -> EgoTrajectory:
         from ._icp_kernels import TargetCloud
