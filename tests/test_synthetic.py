@@ -287,3 +287,11 @@ def test_stereo_pair_matches_depth_and_baseline(seq):
     np.testing.assert_allclose(cam3.center, [0.54, 0, 0], atol=1e-9)
     cam2 = seq.camera(1)
     np.testing.assert_allclose(cam2.world_from_cam, seq.world_from_cam[1])
+
+
+def test_threaded_right_view_gives_the_same_images():
+    cfgs = [SynthConfig(frames=3, width=96, height=32, seed=5, render_threads=t) for t in (1, 2)]
+    a, b = (generate_sequence(c) for c in cfgs)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.rgb_right, b.rgb_right)
+    np.testing.assert_array_equal(a.depth, b.depth)

@@ -79,8 +79,9 @@ class SynthConfig:
         ego_speed: range (m/s) the ego's initial speed is drawn from.
         antialias_samples: colour rays per pixel (1 = none; depth/instance always use the one centre ray).
         shadows: cast sun shadows (off by default: moving shadows break brightness constancy on the road).
-        render_threads: 2 renders the right view in a second thread (faster on an idle multi-core CPU; on an
-            oversubscribed one it can be slower), 1 renders everything in the calling thread. Same output.
+        render_threads: 1 renders every view in the calling thread; 2 renders the right view in a second
+            thread (Warp launches release the GIL). Same output. On this project's 2 shared, saturated cores 2
+            was no faster (1.3–1.6 vs 1.5–1.9 s/frame), hence the default; it may pay on an idle multi-core CPU.
         device: Warp device for Newton (None = Warp's default; "cpu").
     """
 
@@ -96,7 +97,7 @@ class SynthConfig:
     ego_speed: tuple[float, float] = (5.0, 10.0)
     antialias_samples: int = 5
     shadows: bool = False
-    render_threads: int = 2
+    render_threads: int = 1
     device: str | None = "cpu"
 
     def validate(self) -> None:
