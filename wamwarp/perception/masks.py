@@ -151,7 +151,8 @@ class MotionSegmentation:
     ``split_m`` metres apart, each ≥ 10 % of the pixels: the car ahead touching a passing truck), and
     tracked: a component
     inherits the id of the previous frame's instance that covers most of it after warping the previous id map
-    with the backward flow (share ≥ ``min_overlap``), else it starts a new track.  Category from the lifted 3D
+    with the backward flow (share ≥ ``min_overlap``) and whose lifted centre is within ``max_jump_m`` of the
+    track's last one, else it starts a new track.  Category from the lifted 3D
     extent (``Truck`` when longer than 6 m or taller than 2.6 m, else ``Car``); score = 1 − exp(−(mean normalised
     residual − 1)); components scoring below ``min_score`` are dropped.
 
@@ -163,7 +164,7 @@ class MotionSegmentation:
 
     def __init__(self, seq, depth_provider, flow_provider, ego, *, abs_px: float = 2.5, rel: float = 0.3,
                  min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.12, baseline: int = 3,
-                 depth_edge: float | None = None, split_m: float = 0.4):
+                 depth_edge: float | None = None, split_m: float = 0.4, max_jump_m: float = 3.0):
         self.seq = seq
         self.depth_provider = depth_provider
         self.flow_provider = flow_provider
@@ -178,9 +179,11 @@ class MotionSegmentation:
         self.baseline = int(baseline)
         self.depth_edge = None if depth_edge is None else float(depth_edge)
         self.split_m = float(split_m)
+        self.max_jump_m = float(max_jump_m)
         if self.baseline < 1:
             raise ValueError(f"baseline: frames between the flow's ends must be ≥ 1, got {baseline}")
         self._votes: dict[int, list] = {}
+        self._last_centre: dict[int, np.ndarray] = {}  # world-frame median of each track's lifted points
 
     def moving_pixels(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Bool ``[H, W]`` moving-pixel mask and the normalised residual ``[H, W]`` at ``frame`` (t → t+1)."""
@@ -293,6 +296,11 @@ class MotionSegmentation:
             score = float(1 - np.exp(-(np.mean(norm_res[cm]) - 1)))
             if score < self.min_score:  # weakly moving blobs: flow noise on the road, far parallel traffic
                 continue
+            valid_pts = pts_all[cm & self.depths[frame].valid]
+            centre = None
+            if len(valid_pts) >= 20:
+                P = self.poses[frame]
+                centre = np.median(valid_pts, 0) @ P[:3, :3].T + P[:3, 3]
             tid = None
             if prop is not None:
                 vals = prop[cm]
@@ -300,16 +308,20 @@ class MotionSegmentation:
                 if vals.size:
                     u, cnt = np.unique(vals, return_counts=True)
                     best = int(u[np.argmax(cnt)])
-                    if cnt.max() / area >= self.min_overlap and best not in taken:
+                    last = self._last_centre.get(best)
+                    near = centre is None or last is None or np.linalg.norm(centre - last) <= self.max_jump_m
+                    if cnt.max() / area >= self.min_overlap and best not in taken and near:
                         tid = best
             if tid is None:
                 tid = self._next_id
                 self._next_id += 1
             taken.add(tid)
+            if centre is not None:
+                self._last_centre[tid] = centre
             ids[cm] = tid
             tids.append(tid)
             votes = self._votes.setdefault(tid, [])
-            votes.append(self._category(pts_all[cm & self.depths[frame].valid]))
+            votes.append(self._category(valid_pts))
             cats.append(max(set(votes), key=votes.count))  # the track's majority so far
             scores.append(score)
         return InstanceMasks(ids=ids, track_ids=np.array(tids, dtype=np.int64), categories=cats,
