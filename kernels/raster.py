@@ -159,6 +159,40 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                     real(-6.0) * c * x * y, o)
 
     @wp.func
+    def sh_coef(sh: wp.array3d(dtype=real), i: int, k: int):
+        return vec3(sh[i, k, 0], sh[i, k, 1], sh[i, k, 2])
+
+    @wp.func
+    def sh_color_raw(sh: wp.array3d(dtype=real), i: int, sh_count: int, d: vec3):
+        """Σ_k sh_k Y_k(d) + 0.5 (unclamped), the basis unrolled by degree (same values as sh_basis)."""
+        x = d[0]
+        y = d[1]
+        z = d[2]
+        col = vec3(c_half, c_half, c_half) + real(0.28209479177387814) * sh_coef(sh, i, 0)
+        if sh_count > 1:
+            c1 = real(0.4886025119029199)
+            col = col - (c1 * y) * sh_coef(sh, i, 1) + (c1 * z) * sh_coef(sh, i, 2) - (c1 * x) * sh_coef(sh, i, 3)
+        if sh_count > 4:
+            xx = x * x
+            yy = y * y
+            zz = z * z
+            col = col + (real(1.0925484305920792) * x * y) * sh_coef(sh, i, 4)
+            col = col + (real(-1.0925484305920792) * y * z) * sh_coef(sh, i, 5)
+            col = col + (real(0.31539156525252005) * (real(2.0) * zz - xx - yy)) * sh_coef(sh, i, 6)
+            col = col + (real(-1.0925484305920792) * x * z) * sh_coef(sh, i, 7)
+            col = col + (real(0.5462742152960396) * (xx - yy)) * sh_coef(sh, i, 8)
+            if sh_count > 9:
+                col = col + (real(-0.5900435899266435) * y * (real(3.0) * xx - yy)) * sh_coef(sh, i, 9)
+                col = col + (real(2.890611442640554) * x * y * z) * sh_coef(sh, i, 10)
+                col = col + (real(-0.4570457994644658) * y * (real(4.0) * zz - xx - yy)) * sh_coef(sh, i, 11)
+                col = col + (real(0.3731763325901154) * z * (real(2.0) * zz - real(3.0) * xx - real(3.0) * yy)) \
+                    * sh_coef(sh, i, 12)
+                col = col + (real(-0.4570457994644658) * x * (real(4.0) * zz - xx - yy)) * sh_coef(sh, i, 13)
+                col = col + (real(1.445305721320277) * z * (xx - yy)) * sh_coef(sh, i, 14)
+                col = col + (real(-0.5900435899266435) * x * (xx - real(3.0) * yy)) * sh_coef(sh, i, 15)
+        return col
+
+    @wp.func
     def quat_to_rotation(q: vec4):
         """Unit (w, x, y, z) quaternion → rotation matrix."""
         w = q[0]
@@ -228,10 +262,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             bad[1] = i + 1
             return
         d = view_dir(m, campos)
-        col = vec3(c_half, c_half, c_half)
-        for k in range(sh_count):
-            y = sh_basis(k, d[0], d[1], d[2])[0]
-            col = col + y * vec3(sh[i, k, 0], sh[i, k, 1], sh[i, k, 2])
+        col = sh_color_raw(sh, i, sh_count, d)
         if not wp.isfinite(col):
             bad[0] = i + 1
             return
@@ -431,7 +462,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 if wp.abs(dx) <= r and p_lo >= half_tau:
                     break
                 lo += 1
-            while hi > lo:
+            # an end clipped by the tile edge with room to spare is interior: no test needed
+            while hi > lo and right < real(x_end - 1) + real(2.0) * c_row_margin:
                 dx = real(hi) + c_half - u
                 if wp.abs(dx) <= r and gauss_power(dx, dy, a, b, c) >= half_tau:
                     break
@@ -460,7 +492,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         stop: wp.array(dtype=wp.int32),  # [H·W] out: list index where the pixel stopped (2³¹−1: never)
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
-        tile_stats: wp.array(dtype=wp.vec4i),  # [T] out: (α evaluations, list entries walked, rows, rows tried)
+        tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
     ):
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -482,8 +514,6 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         n_pixels = (x_end - x_begin) * (y_end - y_begin)
         n_done = int(0)
         n_eval = int(0)
-        n_rows = int(0)
-        n_rows_tried = int(0)
         k_begin = tile_start[tile]
         k_end = tile_start[tile + 1]
         k = k_begin
@@ -510,11 +540,9 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
-                n_rows_tried += 1
                 lo, hi, p_lo = row_span(u, dy, r, ca, inv_a, cb, cc, tau, x_begin, x_end)
                 if lo > hi:
                     continue
-                n_rows += 1
                 # exp(power) along the row by recurrence (two exp per row instead of one per pixel)
                 gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
                 row = py * width
@@ -546,7 +574,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
                 rgb[idx] = rgb[idx] + t * background
-        tile_stats[tile] = wp.vec4i(n_eval, k - k_begin, n_rows, n_rows_tried)
+        tile_stats[tile] = wp.vec2i(n_eval, k - k_begin)
 
     @wp.kernel(module=module)
     def composite_plain(
@@ -760,10 +788,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         dvec = m - campos
         dn = wp.max(wp.length(dvec), real(1.0e-12))
         d = dvec / dn
-        raw = vec3(c_half, c_half, c_half)
-        for k in range(sh_count):
-            y = sh_basis(k, d[0], d[1], d[2])[0]
-            raw = raw + y * vec3(sh[i, k, 0], sh[i, k, 1], sh[i, k, 2])
+        raw = sh_color_raw(sh, i, sh_count, d)
         v_raw = vec3(real(0.0), real(0.0), real(0.0))
         for ch in range(3):
             if raw[ch] > real(0.0):
@@ -1152,7 +1177,7 @@ def _rasterize_forward(
     trans_t = torch.empty((H, W), dtype=dtype, device=tdev)
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
     stop = wp.empty(P, dtype=wp.int32, device=dev)
-    tile_stats = wp.empty(T, dtype=wp.vec4i, device=dev)
+    tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \

@@ -51,9 +51,9 @@ class RenderOutput:
     def stats(self) -> dict:
         s = self._saved
         if s is None or s.n == 0:
-            return dict(alpha_evaluations=0, entries_walked=0, rows=0, intersections=0, visible=0)
-        counts = s.tile_stats.numpy().reshape(-1, 4).astype(np.int64).sum(0)
-        return dict(alpha_evaluations=int(counts[0]), entries_walked=int(counts[1]), rows=int(counts[2]), intersections=int(s.total),
+            return dict(alpha_evaluations=0, entries_walked=0, intersections=0, visible=0)
+        counts = s.tile_stats.numpy().reshape(-1, 2).astype(np.int64).sum(0)
+        return dict(alpha_evaluations=int(counts[0]), entries_walked=int(counts[1]), intersections=int(s.total),
                     visible=int((s.radius.numpy()[: s.n] > 0).sum()))
 
 
