@@ -108,7 +108,7 @@ def test_depth_agrees_with_3d_boxes(seq):
             obj_from_cam = np.linalg.inv(o.world_from_object[f]) @ seq.world_from_cam[f]
             P = X[m] @ obj_from_cam[:3, :3].T + obj_from_cam[:3, 3]
             h, w, l = o.dims
-            tol = 0.03
+            tol = 0.01   # metres; depth is float32 ray-traced, so this is geometry, not noise
             inside = (np.abs(P[:, 0]) <= l / 2 + tol) & (P[:, 1] <= tol) & (P[:, 1] >= -h - tol) & \
                      (np.abs(P[:, 2]) <= w / 2 + tol)
             assert inside.mean() == 1.0, (f, o.track_id, o.category, P[~inside][:3])

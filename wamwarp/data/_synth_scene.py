@@ -230,7 +230,7 @@ def vehicle_shapes(category: str, dims, rng: np.random.Generator) -> list[ShapeS
         wz = (low_top + h) / 2 + 0.02
         whh = (h - low_top) / 2 * 0.62
         out.append(_box((cab_x1 + 0.01, 0, wz), (0.02, 0.36 * w, whh), glass))                      # windscreen
-        out.append(_box((cab_x0 - 0.01 if category == "Car" else cab_x0 + 0.005, 0, wz), (0.02, 0.34 * w, whh), glass))
+        out.append(_box((cab_x0 - 0.01 if category == "Car" else cab_x0 + 0.02, 0, wz), (0.02, 0.34 * w, whh), glass))
         side_y = (0.42 * w if category == "Car" else w / 2 - clear) + 0.01
         for sy in (-1, 1):
             out.append(_box(((cab_x0 + cab_x1) / 2, sy * side_y, wz), ((cab_x1 - cab_x0) / 2 * 0.8, 0.012, whh), glass))
@@ -238,8 +238,8 @@ def vehicle_shapes(category: str, dims, rng: np.random.Generator) -> list[ShapeS
     # lights and bumpers
     lz = 0.5 * r + 0.45 if category != "Truck" else r + 0.45
     for sy in (-1, 1):
-        out.append(_box((l / 2 - 0.01, sy * (w / 2 - 0.25), lz), (0.02, 0.14, 0.06), (0.95, 0.92, 0.75)))
-        out.append(_box((-l / 2 + 0.01, sy * (w / 2 - 0.22), lz), (0.02, 0.12, 0.07), (0.75, 0.05, 0.05)))
+        out.append(_box((l / 2 - 0.02, sy * (w / 2 - 0.25), lz), (0.02, 0.14, 0.06), (0.95, 0.92, 0.75)))
+        out.append(_box((-l / 2 + 0.02, sy * (w / 2 - 0.22), lz), (0.02, 0.12, 0.07), (0.75, 0.05, 0.05)))
     out.append(_box((l / 2 - 0.06, 0, r * 0.8 + 0.05), (0.06, w / 2 - clear - 0.01, 0.07), grey))
     out.append(_box((-l / 2 + 0.06, 0, r * 0.8 + 0.05), (0.06, w / 2 - clear - 0.01, 0.07), grey))
     for ax in axles:
@@ -262,9 +262,9 @@ def pedestrian_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]
              _box((0, 0, shoulder_z + 0.05), (0.05, 0.05, 0.05), skin)]
     leg = lambda: [_box((0, 0, -hip_z / 2), (0.075, 0.075, hip_z / 2), trousers)]  # noqa: E731
     arm_len = shoulder_z - hip_z + 0.1
-    arm = lambda: [_box((0, 0, -arm_len / 2), (0.045, 0.045, arm_len / 2), shirt)]  # noqa: E731
+    arm = lambda: [_box((0, 0, -arm_len / 2), (0.04, 0.04, arm_len / 2), shirt)]  # noqa: E731
     joints = {"leg_left": (0, 0.1, hip_z), "leg_right": (0, -0.1, hip_z),
-              "arm_left": (0, 0.235, shoulder_z), "arm_right": (0, -0.235, shoulder_z)}
+              "arm_left": (0, 0.23, shoulder_z), "arm_right": (0, -0.23, shoulder_z)}
     names = ["torso", "leg_left", "leg_right", "arm_left", "arm_right"]
     shapes = [torso, leg(), leg(), arm(), arm()]
     return names, shapes, joints
