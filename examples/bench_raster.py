@@ -113,36 +113,47 @@ def build_scene(n: int, width: int, height: int, seed: int = 0, frame: int = 0):
 
 # ---------------------------------------------------------------------------------------------- timing
 def _median_ms(fn, repeats: int) -> float:
+    return _median_wall_cpu_ms(fn, repeats)[0]
+
+
+def _median_wall_cpu_ms(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and process-CPU milliseconds of ``fn()`` after one warm-up call."""
     fn()  # warm-up (compile / load, allocator)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
-def _stage_ms(scene, cam, repeats, **kw) -> dict:
-    acc = {}
+def _stage_ms(scene, cam, repeats, clock="wall", **kw) -> dict:
+    acc = {"_clock": clock}
     for _ in range(repeats):
         wamwarp.render(scene, cam, timings=acc, **kw)
-    return {k: round(1e3 * v / repeats, 2) for k, v in acc.items()}
+    return {k: round(1e3 * v / repeats, 2) for k, v in acc.items() if k != "_clock"}
 
 
 def bench_scene(name, scene, cam, repeats: int) -> dict:
-    from kernels.raster import plain_composite_forward
+    from kernels.raster import RasterPlan, plain_composite_forward, rasterize_forward
 
     res = {"name": name, "gaussians": int(scene["means"].shape[0]), "width": cam.width, "height": cam.height}
     out = wamwarp.render(scene, cam)
     stats = out.stats
     res.update({k: int(v) for k, v in stats.items()})
-    fwd2 = _median_ms(lambda: wamwarp.render(scene, cam, threads=2), repeats)
-    fwd1 = _median_ms(lambda: wamwarp.render(scene, cam, threads=1), max(2, repeats // 2))
+    fwd2, fwd2_cpu = _median_wall_cpu_ms(lambda: wamwarp.render(scene, cam, threads=2), repeats)
+    fwd1, fwd1_cpu = _median_wall_cpu_ms(lambda: wamwarp.render(scene, cam, threads=1), repeats)
     res["forward_ms"] = round(fwd2, 2)
+    res["forward_cpu_ms"] = round(fwd2_cpu, 2)
+    res["forward_cores_used"] = round(fwd2_cpu / fwd2, 2)  # < 2 when the machine's other load takes a core
     res["forward_1thread_ms"] = round(fwd1, 2)
+    res["forward_1thread_cpu_ms"] = round(fwd1_cpu, 2)
     res["thread_speedup_forward"] = round(fwd1 / fwd2, 3)
-    res["alpha_evaluations_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
+    res["blends_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
+    res["blends_per_cpu_s"] = stats["alpha_evaluations"] / (fwd1_cpu * 1e-3)
     res["forward_stages_ms"] = _stage_ms(scene, cam, repeats, threads=2)
+    res["forward_stages_cpu_ms_1thread"] = _stage_ms(scene, cam, repeats, clock="cpu", threads=1)
     res["forward_stages_ms_radix"] = _stage_ms(scene, cam, repeats, threads=2, binning="radix")
     res["forward_radix_ms"] = round(_median_ms(lambda: wamwarp.render(scene, cam, binning="radix"), repeats), 2)
 
@@ -157,14 +168,15 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
             v.grad = None
         o = wamwarp.render(leaves, cam, threads=threads, timings=timings)
         loss = (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loss.backward()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    for threads, key in ((2, "backward_ms"), (1, "backward_1thread_ms")):
+    for threads, key in ((2, "backward"), (1, "backward_1thread")):
         backward_once(threads)
-        times = [backward_once(threads) for _ in range(max(2, repeats if threads == 2 else repeats // 2))]
-        res[key] = round(1e3 * statistics.median(times), 2)
+        times = [backward_once(threads) for _ in range(repeats)]
+        res[key + "_ms"] = round(1e3 * statistics.median(t[0] for t in times), 2)
+        res[key + "_cpu_ms"] = round(1e3 * statistics.median(t[1] for t in times), 2)
     acc = {}
     for _ in range(repeats):
         backward_once(2, acc)
@@ -172,40 +184,52 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
                                  if k in ("composite_bwd", "project_bwd")}
     res["thread_speedup_backward"] = round(res["backward_1thread_ms"] / res["backward_ms"], 3)
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
+    res["fwd_plus_bwd_over_fwd_cpu"] = round((fwd1_cpu + res["backward_1thread_cpu_ms"]) / fwd1_cpu, 3)
 
-    # plain per-tile kernel on the same binned lists (compositing stage against compositing stage)
-    from kernels.raster import RasterPlan, rasterize_forward
-
-    plan = RasterPlan(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
-                      near=cam.near, far=cam.far, sh_count=16, device=wamwarp._warp.resolve_device("cpu"), threads=2)
-    viewmat = cam.cam_from_world
+    # plain per-tile kernel on the same binned lists (compositing stage against compositing stage),
+    # measured alternately with ours so that load drift hits both alike
+    fields = [scene[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")]
     slot = torch.full((res["gaussians"],), -1, dtype=torch.int32)
-    _, saved = rasterize_forward(plan, *(scene[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
-                                 viewmat, torch.zeros(3), slot)
-    plain_ms = _median_ms(lambda: plain_composite_forward(plan, saved), repeats)
-    plan.timings = {}
-    for _ in range(repeats):
-        rasterize_forward(plan, *(scene[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
-                          viewmat, torch.zeros(3), slot)
-    ours_ms = 1e3 * plan.timings["composite"] / repeats
-    res["plain_composite_ms"] = round(plain_ms, 2)
-    res["our_composite_ms"] = round(ours_ms, 2)
-    res["speedup_vs_plain_composite"] = round(plain_ms / ours_ms, 3)
-    other_ms = fwd2 - ours_ms
-    res["speedup_vs_plain_full_forward"] = round((other_ms + plain_ms) / fwd2, 3)
+    cmp = {}
+    for threads in (2, 1):
+        plan = RasterPlan(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                          near=cam.near, far=cam.far, sh_count=16, device=wamwarp._warp.resolve_device("cpu"),
+                          threads=threads)
+        _, saved = rasterize_forward(plan, *fields, cam.cam_from_world, torch.zeros(3), slot)
+        plain_composite_forward(plan, saved)
+        ours, plain = [], []
+        for _ in range(repeats):
+            plan.timings = {"_clock": "wall" if threads == 2 else "cpu"}
+            rasterize_forward(plan, *fields, cam.cam_from_world, torch.zeros(3), slot)
+            ours.append(plan.timings["composite"])
+            clock = time.perf_counter if threads == 2 else time.process_time
+            t0 = clock()
+            plain_composite_forward(plan, saved)
+            plain.append(clock() - t0)
+        cmp[threads] = (1e3 * statistics.median(ours), 1e3 * statistics.median(plain))
+    res["our_composite_ms"] = round(cmp[2][0], 2)
+    res["plain_composite_ms"] = round(cmp[2][1], 2)
+    res["speedup_vs_plain_composite"] = round(cmp[2][1] / cmp[2][0], 3)
+    res["our_composite_cpu_ms_1thread"] = round(cmp[1][0], 2)
+    res["plain_composite_cpu_ms_1thread"] = round(cmp[1][1], 2)
+    res["speedup_vs_plain_composite_cpu"] = round(cmp[1][1] / cmp[1][0], 3)
+    res["speedup_vs_plain_full_forward"] = round((fwd2 - cmp[2][0] + cmp[2][1]) / fwd2, 3)
     return res
 
 
-def bench_twin(scene, cam, budget_elements: float, time_limit_s: float) -> dict:
-    """Largest subsampled, downscaled version of ``scene`` the torch twin renders within the time limit."""
+def bench_twin(scene, cam, chunk_elements: float, time_limit_s: float) -> dict:
+    """Largest subsampled, downscaled version of ``scene`` the torch twin renders within the time limit
+    (pixels in chunks of ``chunk_elements / N`` to bound memory); the ladder stops at the first that takes longer
+    or when the projected time (∝ N·pixels) of the next step exceeds the limit."""
     from kernels.raster_reference import render_reference
 
     n_full = scene["means"].shape[0]
     best = None
-    for s in (0.08, 0.125, 0.18, 0.25, 0.3, 0.35):
+    rate = None  # twin seconds per N·pixel element, from the last step
+    for s in (0.08, 0.125, 0.18, 0.25, 0.35, 0.5, 0.7, 1.0):
         w, h = max(16, round(cam.width * s)), max(16, round(cam.height * s))
         n = max(100, round(n_full * s * s))
-        if n * w * h > budget_elements:
+        if rate is not None and rate * n * w * h > time_limit_s:
             break
         idx = torch.randperm(n_full, generator=torch.Generator().manual_seed(1))[:n]
         sub = {k: v[idx].contiguous() for k, v in scene.items()}
@@ -214,15 +238,17 @@ def bench_twin(scene, cam, budget_elements: float, time_limit_s: float) -> dict:
         t0 = time.perf_counter()
         with torch.no_grad():
             ref = render_reference(*(sub[k] for k in ("means", "rotations", "log_scales", "opacity_logits", "sh")),
-                                   vm, torch.as_tensor(c.K), w, h, near=c.near, far=c.far)
+                                   vm, torch.as_tensor(c.K), w, h, near=c.near, far=c.far,
+                                   pixel_chunk=max(1, int(chunk_elements // n)))
         twin_s = time.perf_counter() - t0
+        rate = twin_s / (n * w * h)
         if twin_s > time_limit_s:
             break
         kernel_ms = _median_ms(lambda: wamwarp.render(sub, c), 5)
         err = (wamwarp.render(sub, c).rgb - ref["rgb"]).abs().max().item()
         best = {"gaussians": n, "width": w, "height": h, "twin_forward_ms": round(1e3 * twin_s, 1),
                 "kernel_forward_ms": round(kernel_ms, 2), "speedup": round(1e3 * twin_s / kernel_ms, 1),
-                "max_abs_rgb_error": err, "memory_cap_elements": budget_elements}
+                "max_abs_rgb_error": err}
     return best or {}
 
 
@@ -231,8 +257,8 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="smaller scenes (smoke run)")
-    ap.add_argument("--twin-elements", type=float, default=6e7,
-                    help="cap on N·pixels for the dense twin (memory: ~60 bytes per element)")
+    ap.add_argument("--twin-chunk", type=float, default=2e7,
+                    help="N·pixels the dense twin evaluates at once (memory: ~60 bytes per element)")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
 
@@ -249,22 +275,28 @@ def main(argv=None):
     for key, n, w, h in specs:
         scene, cam, source = build_scene(n, w, h)
         result["source"] = source
-        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(2, args.repeats // 2 + 1))
+        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(2, args.repeats // 2))
         result["scenes"][key] = r
-        print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms "
-              f"(1 thread {r['forward_1thread_ms']:.1f} ms, ×{r['thread_speedup_forward']:.2f}), "
-              f"backward {r['backward_ms']:.1f} ms (fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd), "
-              f"{r['alpha_evaluations_per_s']:.3g} blends/s "
-              f"({r['alpha_evaluations']} α evaluations, {r['intersections']} tile pairs)")
-        print(f"     stages (scatter) {r['forward_stages_ms']}")
-        print(f"     stages (radix)   {r['forward_stages_ms_radix']}  forward {r['forward_radix_ms']} ms")
-        print(f"     backward stages {r['backward_stages_ms']}, backward 1 thread {r['backward_1thread_ms']} ms "
-              f"(×{r['thread_speedup_backward']:.2f})")
-        print(f"     compositing: ours {r['our_composite_ms']} ms vs plain per-tile {r['plain_composite_ms']} ms "
-              f"(×{r['speedup_vs_plain_composite']:.2f}; whole forward ×{r['speedup_vs_plain_full_forward']:.2f})")
+        print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms wall / {r['forward_cpu_ms']:.1f} ms CPU "
+              f"({r['forward_cores_used']:.2f} cores used); 1 thread {r['forward_1thread_ms']:.1f} ms "
+              f"(2-thread speed-up ×{r['thread_speedup_forward']:.2f})")
+        print(f"     {r['alpha_evaluations']} α evaluations, {r['intersections']} tile pairs, {r['visible']} visible: "
+              f"{r['blends_per_s']:.3g} blends/s wall (2 threads), {r['blends_per_cpu_s']:.3g} per CPU-second (1 thread)")
+        print(f"     backward {r['backward_ms']:.1f} ms wall (1 thread {r['backward_1thread_ms']:.1f} ms, "
+              f"×{r['thread_speedup_backward']:.2f}); fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd "
+              f"({r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in CPU time)")
+        print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
+        print(f"     forward stages, CPU, 1 thread:           {r['forward_stages_cpu_ms_1thread']}")
+        print(f"     forward stages, wall, 2 threads, radix:   {r['forward_stages_ms_radix']} "
+              f"(forward {r['forward_radix_ms']} ms)")
+        print(f"     backward stages, wall: {r['backward_stages_ms']}")
+        print(f"     compositing vs plain per-tile kernel: {r['our_composite_ms']} vs {r['plain_composite_ms']} ms wall "
+              f"(×{r['speedup_vs_plain_composite']:.2f}); 1-thread CPU {r['our_composite_cpu_ms_1thread']} vs "
+              f"{r['plain_composite_cpu_ms_1thread']} ms (×{r['speedup_vs_plain_composite_cpu']:.2f}); "
+              f"whole forward ×{r['speedup_vs_plain_full_forward']:.2f}")
         if key == "a":
             scene_a = (scene, cam)
-    twin = bench_twin(*scene_a, args.twin_elements, 60.0)
+    twin = bench_twin(*scene_a, args.twin_chunk, 60.0)
     result["twin"] = twin
     if twin:
         print(f"[twin] largest under a minute: {twin['gaussians']} Gaussians {twin['width']}×{twin['height']}: "
@@ -272,7 +304,7 @@ def main(argv=None):
               f"(max |Δrgb| {twin['max_abs_rgb_error']:.2g})")
     a = result["scenes"]["a"]
     result["bars_scene_a"] = {
-        "alpha_evaluations_per_s>=1e8": a["alpha_evaluations_per_s"] >= 1e8,
+        "blends_per_s>=1e8": a["blends_per_s"] >= 1e8,
         "fwd_plus_bwd<=4x_fwd": a["fwd_plus_bwd_over_fwd"] <= 4.0,
         "thread_speedup>=1.7": a["thread_speedup_forward"] >= 1.7,
         "speedup_vs_plain_composite>=1.5": a["speedup_vs_plain_composite"] >= 1.5,

@@ -113,12 +113,25 @@ def composite_reference(
     width: int, height: int,
     background: torch.Tensor,  # [3]
     attr_count: int = 0,
+    pixel_chunk: int | None = None,  # evaluate this many pixels at a time (bounds memory at N·chunk)
 ):
     """Dense front-to-back compositing. Returns rgb [H, W, 3], alpha [H, W], depth_sum [H, W],
     attribution [A, H, W], trans [H, W]."""
     dev, dt = mean2d.device, mean2d.dtype
     py, px = torch.meshgrid(torch.arange(height, device=dev, dtype=dt), torch.arange(width, device=dev, dtype=dt),
                             indexing="ij")
+    px, py = px.reshape(-1), py.reshape(-1)
+    n_pix = height * width
+    chunk = n_pix if pixel_chunk is None else max(1, int(pixel_chunk))
+    parts = [_composite_pixels(mean2d, conic, opacity, colors, depth, radius, slot, px[s:s + chunk],
+                               py[s:s + chunk], background, attr_count) for s in range(0, n_pix, chunk)]
+    rgb, t_final, depth_sum, attribution = (torch.cat(x, -1 if i == 3 else 0) for i, x in enumerate(zip(*parts)))
+    return (rgb.reshape(height, width, 3), (1 - t_final).reshape(height, width), depth_sum.reshape(height, width),
+            attribution.reshape(attr_count, height, width), t_final.reshape(height, width))
+
+
+def _composite_pixels(mean2d, conic, opacity, colors, depth, radius, slot, px, py, background, attr_count):
+    dev, dt = mean2d.device, mean2d.dtype
     dx = px.reshape(1, -1) + 0.5 - mean2d[:, :1]  # [N, P]
     dy = py.reshape(1, -1) + 0.5 - mean2d[:, 1:2]
     a, b, c = conic[:, :1], conic[:, 1:2], conic[:, 2:3]
@@ -130,18 +143,18 @@ def composite_reference(
         a_masked = torch.where(valid, alpha, torch.zeros_like(alpha))
         t_incl = torch.cumprod(1 - a_masked, 0)
         keep = valid & (t_incl > T_MIN)  # monotone: the first failing blend and everything behind are dropped
+        del a_masked, t_incl, valid
     alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
     one_minus = 1 - alpha
     trans_incl = torch.cumprod(one_minus, 0)
     trans_before = torch.cat([torch.ones_like(trans_incl[:1]), trans_incl[:-1]], 0)
     w = alpha * trans_before  # [N, P]
-    t_final = trans_incl[-1] if len(trans_incl) else torch.ones(height * width, device=dev, dtype=dt)
+    t_final = trans_incl[-1] if len(trans_incl) else torch.ones(px.shape[0], device=dev, dtype=dt)
     rgb = w.T @ colors + t_final[:, None] * background[None, :]
     depth_sum = w.T @ depth
     attribution = torch.stack([(w * (slot == k)[:, None].to(dt)).sum(0) for k in range(attr_count)], 0) \
-        if attr_count else torch.zeros((0, height * width), device=dev, dtype=dt)
-    return (rgb.reshape(height, width, 3), (1 - t_final).reshape(height, width), depth_sum.reshape(height, width),
-            attribution.reshape(attr_count, height, width), t_final.reshape(height, width))
+        if attr_count else torch.zeros((0, px.shape[0]), device=dev, dtype=dt)
+    return rgb, t_final, depth_sum, attribution
 
 
 def render_reference(
@@ -159,6 +172,7 @@ def render_reference(
     sh_count: int | None = None,
     slot: torch.Tensor | None = None,  # [N] attribution channel or −1
     attr_count: int = 0,
+    pixel_chunk: int | None = None,
 ):
     """The twin of ``wamwarp.render``: returns dict rgb [H, W, 3], alpha, depth_sum, depth (= depth_sum / alpha),
     attribution [A, H, W]."""
@@ -178,6 +192,6 @@ def render_reference(
     order = idx[torch.argsort(proj["depth"][idx].detach().to(torch.float32), stable=True)]
     rgb, alpha, depth_sum, attribution, _ = composite_reference(
         proj["mean2d"][order], proj["conic"][order], proj["opacity"][order], colors[order], proj["depth"][order],
-        proj["radius"][order], slot[order], width, height, bg, attr_count)
+        proj["radius"][order], slot[order], width, height, bg, attr_count, pixel_chunk)
     return dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_sum / torch.clamp_min(alpha, 1e-10),
                 attribution=attribution)

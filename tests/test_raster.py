@@ -89,6 +89,8 @@ def test_partial_tiles_threads_and_binning_agree():
     """An image size that is not a multiple of 16; 1 vs 2 threads and both binning routes give the same image."""
     scene, cam = make_scene(1000, 5, kind="mixed", width=61, height=45)
     ref = _reference(scene, cam)
+    chunked = _reference(scene, cam, pixel_chunk=700)  # the twin's memory bound changes nothing
+    assert torch.allclose(chunked["rgb"], ref["rgb"], atol=1e-6)
     outs = [wamwarp.render(scene, cam, threads=t, binning=b) for t, b in ((1, "scatter"), (2, "scatter"), (2, "radix"))]
     for out in outs:
         assert (out.rgb - ref["rgb"]).abs().max().item() <= 1e-4
