@@ -190,22 +190,27 @@ def track_headings(frames: np.ndarray, centers: np.ndarray, min_baseline: float,
     psi = np.zeros(T)
     valid = np.zeros(T, dtype=bool)
     for k in range(1, T):
-        j = k - 1
-        while j >= 0 and frames[k] - frames[j] <= max_lag:
-            dx, dz = centers[k, 0] - centers[j, 0], centers[k, 2] - centers[j, 2]
-            if dx * dx + dz * dz >= min_baseline * min_baseline:
-                psi[k] = math.atan2(dx, dz)
-                valid[k] = True
-                break
-            j -= 1
+        psi[k], valid[k] = _tangent_heading(frames, centers, k, min_baseline, max_lag)
     return psi, valid
 
 
-def _heading_at(track: ActorTrack, cfg: PolicyConfig) -> tuple[np.ndarray, np.ndarray]:
+def _tangent_heading(frames, centers, k: int, min_baseline: float, max_lag: int) -> tuple[float, bool]:
+    """Heading of observation k (see :func:`track_headings`): (psi, valid)."""
+    j = k - 1
+    while j >= 0 and frames[k] - frames[j] <= max_lag:
+        dx, dz = centers[k, 0] - centers[j, 0], centers[k, 2] - centers[j, 2]
+        if dx * dx + dz * dz >= min_baseline * min_baseline:
+            return math.atan2(dx, dz), True
+        j -= 1
+    return 0.0, False
+
+
+def _heading_at(track: ActorTrack, k: int, cfg: PolicyConfig) -> tuple[float, bool]:
+    """World heading of observation k of a track: the caller's measured heading when given, else tangent-derived."""
     if track.headings is not None:
-        h = np.asarray(track.headings, dtype=np.float64)
-        return np.nan_to_num(h), np.isfinite(h)
-    return track_headings(track.frames, track.centers, cfg.heading_baseline, cfg.heading_max_lag)
+        v = float(np.asarray(track.headings, dtype=np.float64)[k])
+        return (v, True) if math.isfinite(v) else (0.0, False)
+    return _tangent_heading(track.frames, track.centers, k, cfg.heading_baseline, cfg.heading_max_lag)
 
 
 def _rot_y(psi: float) -> np.ndarray:
@@ -313,9 +318,9 @@ def build_scene_sample(
         if last > 0:
             gap = float(tr.frames[last] - tr.frames[last - 1])
             prior[:3] = (c_can[last] - c_can[last - 1]) / gap
-            psi, pv = _heading_at(tr, cfg)
-            if pv[last] and pv[last - 1]:
-                rate = float(_wrap(psi[last] - psi[last - 1])) / gap
+            (p1, ok1), (p0, ok0) = _heading_at(tr, last, cfg), _heading_at(tr, last - 1, cfg)
+            if ok1 and ok0:
+                rate = float(_wrap(p1 - p0)) / gap
                 prior[5] = float(np.clip(rate, -cfg.max_yaw_rate, cfg.max_yaw_rate))
         rows_tok.append(tok), rows_valid.append(valid), rows_c.append(c_can[last]), rows_prior.append(prior)
         rows_hp.append(last > 0), rows_ego.append(False), ids.append(aid), latest.append(int(tr.frames[last]))
@@ -374,9 +379,9 @@ def teacher_targets(
             a, b = at[0], ah[0]
             action[k, i, :3] = (tr.centers[b] - tr.centers[a]) @ sample.canon_R
             mask[k, i, :5] = 1.0
-            psi, pv = _heading_at(tr, cfg)
-            if pv[a] and pv[b]:
-                action[k, i, 5] = float(_wrap(psi[b] - psi[a]))
+            (pa, oka), (pb, okb) = _heading_at(tr, a, cfg), _heading_at(tr, b, cfg)
+            if oka and okb:
+                action[k, i, 5] = float(_wrap(pb - pa))
                 mask[k, i, 5] = 1.0
             sup[k, i] = True
     per_step = se3.horizon_unmap(action, hs)
