@@ -82,8 +82,8 @@ def test_objects_and_parts(seq):
         # objects stand on the road (1.65 m below camera 0) or on the 0.15 m sidewalk
         height = 1.65 - o.world_from_object[:, 1, 3]
         assert np.all((np.abs(height) < 1e-6) | (np.abs(height - 0.15) < 1e-6))
-        moved = np.linalg.norm(o.world_from_object[-1, :3, 3] - o.world_from_object[0, :3, 3])
-        assert (moved > 0.05) if o.moving else (moved < 1e-9), (o.category, o.profile, moved)
+        moved = np.ptp(o.world_from_object[:, :3, 3], axis=0).max()
+        assert (moved > 1e-6) if o.moving else (moved < 1e-9), (o.category, o.profile, moved)
     walkers = [o for o in seq.objects if o.category == "Pedestrian" and o.moving]
     assert walkers, "the scene should hold a walking pedestrian"
     for o in walkers:

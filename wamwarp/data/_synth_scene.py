@@ -5,8 +5,8 @@ towards +x), y to the left, z up, ground at z = 0, metres. Object-local frames o
 frames") are x forward, y left, z up with the origin at the bottom centre of the object's box; the public
 module :mod:`wamwarp.data.synthetic` converts them to the KITTI box convention and the sequence world frame.
 
-Layout (y bands, mirrored on both sides): lanes 3.5 m wide at |y| < 7 (ego direction on y < 0), a parking strip
-7–9.2 m, a 0.15 m kerb 9.2–9.5 m, sidewalk 9.5–13 m, buildings from 13.5 m. One cross street (12 m wide) cuts
+Layout (y bands, mirrored on both sides): lanes 3.5 m wide at |y| < 7 (ego direction on y < 0), a bike lane
+7–8.5 m, a parking strip 8.5–10.7 m, a 0.15 m kerb 10.7–11 m, sidewalk 11–14.5 m, buildings from 15 m. One cross street (12 m wide) cuts
 the blocks at ``x = layout.x_intersection``.
 """
 
@@ -18,10 +18,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 LANE_W = 3.5
-ROAD_HALF = 9.2          # lanes + parking strip
-KERB_OUT = 9.5
-WALK_OUT = 13.0
-BUILD_IN = 13.5
+BIKE_OUT = 8.5           # bike lane 7–8.5 m (cyclists ride at |y| = BIKE_Y)
+BIKE_Y = 7.75
+ROAD_HALF = 10.7         # lanes + bike lane + parking strip
+KERB_OUT = 11.0
+WALK_OUT = 14.5
+BUILD_IN = 15.0
+POLE_Y = KERB_OUT + 0.35     # street lights and signs
+TREE_Y = KERB_OUT + 0.7
+WALK_Y = (KERB_OUT + 1.3, WALK_OUT - 0.6)   # pedestrians, clear of poles and trunks
 KERB_H = 0.15
 CROSS_HALF = 6.0         # half width of the cross street
 CAM_HEIGHT = 1.65        # KITTI camera height above the road (m)
@@ -492,12 +497,13 @@ def build_static(rng, layout: Layout) -> StaticScene:
         a, b = seg
         if b - a < 0.5:
             continue
-        for y_line, col in ((0.12, yellow), (-0.12, yellow), (2 * LANE_W, white), (-2 * LANE_W, white)):
+        for y_line, col in ((0.12, yellow), (-0.12, yellow), (2 * LANE_W, white), (-2 * LANE_W, white),
+                            (BIKE_OUT, white), (-BIKE_OUT, white)):
             S.append(_box(((a + b) / 2, y_line, mz), ((b - a) / 2, 0.07, mh), col))
-        # zebra crossing before the intersection
+    # zebra crossings on both sides of the intersection
     for k in range(9):
         for side in (-1, 1):
-            S.append(_box((xi + side * (CROSS_HALF + 2.2), -ROAD_HALF + 1.0 + 2.0 * k, mz), (1.5, 0.25, mh), white))
+            S.append(_box((xi + side * (CROSS_HALF + 2.2), -8.0 + 2.0 * k, mz), (1.5, 0.25, mh), white))
     # kerbs, sidewalks, buildings, poles per side and block
     for side in (-1.0, 1.0):
         for a, b in ((x0, xi - CROSS_HALF), (xi + CROSS_HALF, x1)):
@@ -524,22 +530,22 @@ def build_static(rng, layout: Layout) -> StaticScene:
             x = a + rng.uniform(2.0, 10.0)
             while x < b - 1.0:
                 if rng.random() < 0.5:
-                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 9.85, 3.2)), (0.09, 3.2),
+                    S.append(ShapeSpec("cylinder", transform(None, (x, side * POLE_Y, 3.2)), (0.09, 3.2),
                                        (0.35, 0.36, 0.38)))
-                    S.append(_box((x, side * 9.1, 6.35), (0.25, 0.8, 0.06), (0.35, 0.36, 0.38)))
+                    S.append(_box((x, side * (POLE_Y - 0.75), 6.35), (0.25, 0.8, 0.06), (0.35, 0.36, 0.38)))
                 else:
-                    S.append(ShapeSpec("cylinder", transform(None, (x, side * 10.2, 1.4)), (0.14, 1.4),
+                    S.append(ShapeSpec("cylinder", transform(None, (x, side * TREE_Y, 1.4)), (0.14, 1.4),
                                        (0.35, 0.24, 0.15)))
                     rr = rng.uniform(1.3, 2.0)
-                    S.append(ShapeSpec("sphere", transform(None, (x, side * 10.2, 2.6 + rr)), (rr,),
+                    S.append(ShapeSpec("sphere", transform(None, (x, side * TREE_Y, 2.6 + rr)), (rr,),
                                        (0.35, 0.55, 0.25)))
                 x += rng.uniform(9.0, 18.0)
     # a traffic sign and a bollard pair near the intersection
     for side in (-1.0, 1.0):
-        S.append(ShapeSpec("cylinder", transform(None, (xi - side * (CROSS_HALF + 1.0), side * 9.8, 1.2)), (0.04, 1.2),
+        S.append(ShapeSpec("cylinder", transform(None, (xi - side * (CROSS_HALF + 1.0), side * POLE_Y, 1.2)), (0.04, 1.2),
                            (0.6, 0.6, 0.6)))
-        S.append(_box((xi - side * (CROSS_HALF + 1.0), side * 9.8, 2.6), (0.02, 0.35, 0.35), (0.85, 0.1, 0.1)))
-        S.append(_box((xi - side * (CROSS_HALF + 1.0) - side * 0.025, side * 9.8, 2.6), (0.005, 0.25, 0.25),
+        S.append(_box((xi - side * (CROSS_HALF + 1.0), side * POLE_Y, 2.6), (0.02, 0.35, 0.35), (0.85, 0.1, 0.1)))
+        S.append(_box((xi - side * (CROSS_HALF + 1.0) - side * 0.025, side * POLE_Y, 2.6), (0.005, 0.25, 0.25),
                       (0.95, 0.95, 0.95)))
     return StaticScene(S)
 

@@ -358,7 +358,51 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
             placed.append((fp, a))
             return
 
-    # moving vehicles first (they need the most room), then parked cars, cyclists, pedestrians
+    # articulated actors first (rarer, and crossing the ego's path they are the hardest to fit), then moving
+    # vehicles, then parked cars; each later actor must avoid the earlier ones
+    for _ in range(cfg.cyclists):
+        def make_cyclist():
+            direction = 1.0 if rng.random() < 0.7 else -1.0
+            v = rng.uniform(3.0, 6.0)
+            x0 = ego_x0 + (rng.uniform(8.0, 40.0) if direction > 0 else rng.uniform(30.0, 70.0) + v * t[-1])
+            s = v * t
+            x = x0 + direction * s
+            y = np.full(F, -direction * sc.BIKE_Y)   # bike lane on the right of its direction
+            return "Cyclist", jitter_dims("Cyclist"), x, y, np.full(F, 0.0 if direction > 0 else math.pi), True, \
+                "ride", s
+        try_place(make_cyclist)
+    for _ in range(cfg.crossing_pedestrians):
+        def make_crosser():
+            direction = 1.0 if rng.random() < 0.5 else -1.0
+            v = rng.uniform(1.1, 1.7)
+            at_zebra = rng.random() < 0.6
+            x = layout.x_intersection - (sc.CROSS_HALF + 2.2) if at_zebra else \
+                ego_x0 + rng.uniform(15.0, 30.0) + ego_speed * t[-1] * 0.5
+            # start so that it is mid-road around a random time of the sequence
+            t_mid = rng.uniform(0.2, 0.8) * t[-1] if F > 1 else 0.0
+            y0 = -direction * v * t_mid
+            # waits on the sidewalk before crossing and stands still after it (off the buildings)
+            y = np.clip(y0 + direction * v * t, -sc.WALK_Y[1], sc.WALK_Y[1])
+            s = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(y)))])
+            z = np.where(np.abs(y) > sc.ROAD_HALF, sc.KERB_H, 0.0)   # steps up onto the kerb
+            return "Pedestrian", jitter_dims("Pedestrian"), np.full(F, x), y, \
+                np.full(F, direction * math.pi / 2), bool(np.ptp(y) > 1e-9), "cross", s, z
+        try_place(make_crosser)
+    for _ in range(cfg.pedestrians):
+        def make_walker():
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            direction = 1.0 if rng.random() < 0.5 else -1.0
+            standing = rng.random() < 0.2
+            v = 0.0 if standing else rng.uniform(1.0, 1.6)
+            x0 = ego_x0 + rng.uniform(5.0, 30.0 + ego_speed * t[-1] + 20.0)
+            s = v * t
+            x = x0 + direction * s
+            y = side * rng.uniform(*sc.WALK_Y)
+            # on the sidewalk (kerb height), at road level where it crosses the cross street
+            z = np.where(np.abs(x - layout.x_intersection) < sc.CROSS_HALF, 0.0, sc.KERB_H)
+            return "Pedestrian", jitter_dims("Pedestrian"), x, np.full(F, y), \
+                np.full(F, 0.0 if direction > 0 else math.pi), not standing, "standing" if standing else "walk", s, z
+        try_place(make_walker)
     for _ in range(cfg.vehicles):
         def make_vehicle():
             cat = str(rng.choice(["Car", "Van", "Truck"], p=[0.65, 0.22, 0.13]))
@@ -378,46 +422,6 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
             y = side * (sc.ROAD_HALF - dims[1] / 2 - 0.25)
             return cat, dims, np.full(F, x), np.full(F, y), np.full(F, yaw), False, "parked", None
         try_place(make_parked)
-    for _ in range(cfg.cyclists):
-        def make_cyclist():
-            direction = 1.0 if rng.random() < 0.7 else -1.0
-            v = rng.uniform(3.0, 6.0)
-            x0 = ego_x0 + (rng.uniform(8.0, 40.0) if direction > 0 else rng.uniform(30.0, 70.0) + v * t[-1])
-            s = v * t
-            x = x0 + direction * s
-            y = np.full(F, -direction * (2 * sc.LANE_W - 0.7))
-            return "Cyclist", jitter_dims("Cyclist"), x, y, np.full(F, 0.0 if direction > 0 else math.pi), True, \
-                "ride", s
-        try_place(make_cyclist)
-    for _ in range(cfg.pedestrians):
-        def make_walker():
-            side = 1.0 if rng.random() < 0.5 else -1.0
-            direction = 1.0 if rng.random() < 0.5 else -1.0
-            standing = rng.random() < 0.2
-            v = 0.0 if standing else rng.uniform(1.0, 1.6)
-            x0 = ego_x0 + rng.uniform(5.0, 30.0 + ego_speed * t[-1] + 20.0)
-            s = v * t
-            y = side * rng.uniform(10.8, 12.4)   # clear of poles and tree trunks
-            return "Pedestrian", jitter_dims("Pedestrian"), x0 + direction * s, np.full(F, y), \
-                np.full(F, 0.0 if direction > 0 else math.pi), not standing, "standing" if standing else "walk", s, \
-                sc.KERB_H
-        try_place(make_walker)
-    for _ in range(cfg.crossing_pedestrians):
-        def make_crosser():
-            direction = 1.0 if rng.random() < 0.5 else -1.0
-            v = rng.uniform(1.1, 1.7)
-            at_zebra = rng.random() < 0.6
-            x = layout.x_intersection - (sc.CROSS_HALF + 2.2) if at_zebra else \
-                ego_x0 + rng.uniform(15.0, 30.0) + ego_speed * t[-1] * 0.5
-            # start so that it is mid-road around a random time of the sequence
-            t_mid = rng.uniform(0.2, 0.8) * t[-1] if F > 1 else 0.0
-            y0 = -direction * v * t_mid
-            s = v * t
-            y = y0 + direction * s
-            z = np.where(np.abs(y) > sc.ROAD_HALF, sc.KERB_H, 0.0)   # steps up onto the kerb
-            return "Pedestrian", jitter_dims("Pedestrian"), np.full(F, x), y, \
-                np.full(F, direction * math.pi / 2), True, "cross", s, z
-        try_place(make_crosser)
     return actors
 
 
