@@ -7,14 +7,21 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    culling, 3D covariance ``Σ = R(q) S Sᵀ R(q)ᵀ``, EWA Jacobian with gsplat's 1.3×FOV clamp, 2D covariance
    ``J W Σ Wᵀ Jᵀ + 0.3·I``, conic, opacity ``σ(logit)``, colour ``Σ_k sh_k Y_k(d) + 0.5`` clamped at 0 with
    ``d`` the unit direction from the camera centre, the pixel box radius and its 16×16-tile rectangle.
-2. **binning**: per-tile counts (``bin_count``) and an exclusive scan give each tile its range; the per-tile
-   Gaussian lists, front to back, come either from one depth sort of the N Gaussians followed by a stable
-   scatter into the tiles (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix
-   sort of int64 ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
+2. **binning**: per-tile counts (``bin_count``) over each Gaussian's tile rectangle (the α ≥ 1/255 ellipse's
+   bounding box ∩ its pixel box) and an exclusive scan give each tile its range; the per-tile lists, front to
+   back, come either from one depth sort of the N Gaussians followed by a stable scatter into the tiles
+   (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix sort of int64
+   ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
+   ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
+   the scatter path (the lists hold depth ranks, so a tile's walk moves forwards through memory).
 3. **compositing** (``composite_fwd``, one thread per tile): one walk of the tile's list; for each Gaussian only
-   the rows of its pixel box inside the tile, and in each row only the exact x-range of the α ≥ 1/255 ellipse.
-4. **backward** (``composite_bwd`` back to front per tile, then ``project_bwd`` per Gaussian), written by hand:
-   Warp's generated adjoint is not trustworthy through the dynamic, early-terminating compositing loop.
+   the rows of its box inside the tile, and in each row only the exact x-range of the α ≥ 1/255 ellipse
+   (solved with a small margin; the two end pixels get the exact test). Along a row ``exp(power)`` comes from
+   the recurrence ``G(x+1) = G(x)·R(x), R(x+1) = R(x)·exp(−a)`` (two ``exp`` per row instead of one per pixel;
+   relative error ≲ 1e-5 in float32; the blend decisions use exact arithmetic only).
+4. **backward** (``composite_bwd`` back to front per tile over the same spans and α values, then
+   ``project_bwd`` per Gaussian), written by hand: Warp's generated adjoint is not trustworthy through the
+   dynamic, early-terminating compositing loop (and Warp's adjoints are disabled for these modules).
 
 Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
 
@@ -36,7 +43,6 @@ accumulates per-Gaussian 2D gradients into one buffer per thread (no races), sum
 
 
 
-import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -86,6 +92,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     vec4 = wp.types.vector(4, real)
     vec10 = wp.types.vector(10, real)
     mat33 = wp.types.matrix((3, 3), real)
+    vec16i = wp.types.vector(TILE_SIZE, wp.int32)
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}")
     module.options["enable_backward"] = False  # the backward is written by hand; skip Warp's adjoints
@@ -513,6 +520,10 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                     attribution[s, idx] = real(0.0)
         n_pixels = (x_end - x_begin) * (y_end - y_begin)
         n_done = int(0)
+        # pixels still running in each row of the tile: a row whose pixels have all stopped is skipped whole
+        row_left = vec16i()
+        for ry_i in range(y_end - y_begin):
+            row_left[ry_i] = x_end - x_begin
         n_eval = int(0)
         k_begin = tile_start[tile]
         k_end = tile_start[tile + 1]
@@ -537,6 +548,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             for py in range(py_lo, py_hi + 1):
+                if row_left[py - y_begin] == 0:
+                    continue
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
@@ -557,6 +570,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                             trans[idx] = -t
                             stop[idx] = k
                             n_done += 1
+                            row_left[py - y_begin] = row_left[py - y_begin] - 1
                         else:
                             w = al * t
                             rgb[idx] = rgb[idx] + w * col
