@@ -224,6 +224,11 @@ def test_cli_same_seed_gives_byte_identical_files(tmp_path, capsys):
     assert da == db and len(da) > 20
     assert "training/label_02/0001.txt" in da and "training/calib/0000.txt" in da
     assert not any(".staging" in k for k in da)
+    # a sequence depends on (seed, id), not on how the run was split
+    assert main(args[:-2] + ["--sequences", "1", "--first-id", "1", "--out", str(tmp_path / "d")]) == 0
+    dd = _tree_digest(tmp_path / "d")
+    assert dd["training/image_02/0001/000002.png"] == da["training/image_02/0001/000002.png"]
+    assert dd["training/label_02/0001.txt"] == da["training/label_02/0001.txt"]
     # a different seed gives a different scene
     assert main(["synth", "--frames", "3", "--size", "160x48", "--seed", "8", "--out", str(tmp_path / "c")]) == 0
     assert _tree_digest(tmp_path / "c")["training/image_02/0000/000000.png"] != da["training/image_02/0000/000000.png"]

@@ -819,7 +819,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
     parser.add_argument("--frames", type=int, default=20, help="frames per sequence (default 20, 10 Hz)")
     parser.add_argument("--size", default="621x188", help="image size WxH (default 621x188, half KITTI)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed (sequence i uses a seed derived from it)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (each sequence uses a seed derived from it and its id)")
     parser.add_argument("--first-id", type=int, default=0, help="id of the first sequence written (default 0)")
     parser.add_argument("--overwrite", action="store_true", help="allow writing into a non-empty folder")
 
@@ -834,9 +834,10 @@ def _parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def sequence_seed(base_seed: int, index: int) -> int:
-    """Seed of the index-th sequence of a run (independent streams, no overlap between base seeds)."""
-    return int(np.random.SeedSequence([int(base_seed), int(index)]).generate_state(1)[0])
+def sequence_seed(base_seed: int, sequence_id: int) -> int:
+    """Seed of sequence ``sequence_id`` of a run with ``--seed base_seed`` (independent streams; depends on the id,
+    not on the order, so ``--first-id 0 --sequences 20`` equals two runs of 10 with ids from 0 and 10)."""
+    return int(np.random.SeedSequence([int(base_seed), int(sequence_id)]).generate_state(1)[0])
 
 
 def run(args) -> int:
@@ -857,22 +858,28 @@ def run(args) -> int:
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UsageError(f"--out: {out} is not empty (pass --overwrite to write into it)")
     total = args.sequences * args.frames
+    interactive = sys.stderr.isatty()
     t0 = time.perf_counter()
     for k in range(args.sequences):
-        cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, k))
+        cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, args.first_id + k))
         done_before = k * args.frames
 
         def bar(done, n, _k=k):
             frac = (done_before + done) / total
             el = time.perf_counter() - t0
             eta = el / max(frac, 1e-9) * (1 - frac)
-            sys.stderr.write(f"\rsynth [{'#' * int(30 * frac):<30}] seq {_k + 1}/{args.sequences} "
-                             f"frame {done}/{n}  {el:6.1f}s elapsed, ~{eta:5.0f}s left")
+            line = (f"synth [{'#' * int(30 * frac):<30}] seq {_k + 1}/{args.sequences} frame {done}/{n}  "
+                    f"{el:6.1f}s elapsed, ~{eta:5.0f}s left")
+            if interactive:
+                sys.stderr.write("\r" + line)
+            elif done == n:            # logs (CI, files): one line per sequence
+                sys.stderr.write(line + "\n")
             sys.stderr.flush()
 
         seq = generate_sequence(cfg, progress=bar)
         write_sequence(seq, out, args.first_id + k)
-    sys.stderr.write("\n")
+    if interactive:
+        sys.stderr.write("\n")
     el = time.perf_counter() - t0
     print(f"wrote {args.sequences} sequence(s) × {args.frames} frames at {w}x{h} to {out / 'training'} "
           f"in {el:.1f} s ({total / el:.2f} frames/s overall)")
