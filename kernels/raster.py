@@ -93,6 +93,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     vec10 = wp.types.vector(10, real)
     mat33 = wp.types.matrix((3, 3), real)
     vec16i = wp.types.vector(TILE_SIZE, wp.int32)
+    vec5 = wp.types.vector(5, real)
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}")
     module.options["enable_backward"] = False  # the backward is written by hand; skip Warp's adjoints
@@ -500,6 +501,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
         tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
+        state: wp.array(dtype=vec5),  # [H·W] scratch: running (r, g, b, depth_sum, T) of each pixel
     ):
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -508,13 +510,11 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         y_begin = ty * TILE_SIZE
         x_end = wp.min(x_begin + TILE_SIZE, width)
         y_end = wp.min(y_begin + TILE_SIZE, height)
-        zero3 = vec3(real(0.0), real(0.0), real(0.0))
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                trans[idx] = real(1.0)  # a negative value marks a pixel that has stopped
-                rgb[idx] = zero3
-                depth_sum[idx] = real(0.0)
+                # T = 1; a negative T marks a pixel that has stopped
+                state[idx] = vec5(real(0.0), real(0.0), real(0.0), real(0.0), real(1.0))
                 stop[idx] = 2147483647
                 for s in range(attr_count):
                     attribution[s, idx] = real(0.0)
@@ -561,21 +561,21 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 row = py * width
                 for px in range(lo, hi + 1):
                     idx = row + px
-                    t = trans[idx]
+                    st = state[idx]
+                    t = st[4]
                     if t > real(0.0):
                         n_eval += 1
                         al = wp.min(c_alpha_max, o * gauss)
                         t_next = t * (real(1.0) - al)
                         if t_next <= c_t_min:
-                            trans[idx] = -t
+                            state[idx] = vec5(st[0], st[1], st[2], st[3], -t)
                             stop[idx] = k
                             n_done += 1
                             row_left[py - y_begin] = row_left[py - y_begin] - 1
                         else:
                             w = al * t
-                            rgb[idx] = rgb[idx] + w * col
-                            depth_sum[idx] = depth_sum[idx] + w * zg
-                            trans[idx] = t_next
+                            state[idx] = vec5(st[0] + w * col[0], st[1] + w * col[1], st[2] + w * col[2],
+                                              st[3] + w * zg, t_next)
                             if sg >= 0:
                                 attribution[sg, idx] = attribution[sg, idx] + w
                     gauss = gauss * ratio
@@ -584,10 +584,12 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                t = wp.abs(trans[idx])
+                st = state[idx]
+                t = wp.abs(st[4])
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
-                rgb[idx] = rgb[idx] + t * background
+                depth_sum[idx] = st[3]
+                rgb[idx] = vec3(st[0], st[1], st[2]) + t * background
         tile_stats[tile] = wp.vec2i(n_eval, k - k_begin)
 
     @wp.kernel(module=module)
@@ -920,7 +922,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             v_trans_cw[i] = v_pc
             v_campos[i] = -v_dvec
 
-    return SimpleNamespace(real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
+    return SimpleNamespace(real=real, vec5=vec5, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
                            Splat=Splat, pack_splats=pack_splats, project_fwd=project_fwd, bin_count=bin_count,
                            bin_scatter=bin_scatter, emit_keys=emit_keys,
                            composite_fwd=composite_fwd, composite_plain=composite_plain,
@@ -1192,6 +1194,7 @@ def _rasterize_forward(
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
     stop = wp.empty(P, dtype=wp.int32, device=dev)
     tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
+    pixel_state = wp.empty(P, dtype=K.vec5, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
@@ -1202,7 +1205,8 @@ def _rasterize_forward(
         count = (T - j + nthreads - 1) // nthreads
         jobs.append(lambda j=j, count=count: wp.launch(
             K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
-            outputs=[w_rgb, w_trans, w_alpha, w_depth, stop, w_attr, plan.attr_count, tile_stats], device=dev))
+            outputs=[w_rgb, w_trans, w_alpha, w_depth, stop, w_attr, plan.attr_count, tile_stats, pixel_state],
+            device=dev))
     _run_parallel(jobs)
     timer.lap("composite")
     saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
