@@ -6,7 +6,7 @@ In-memory API (the demo's embedded default scene)::
     seq = generate_sequence(SynthConfig(frames=10, width=621, height=188, seed=0))
     write_sequence(seq, "out/synth_kitti", sequence_id=0)     # KITTI tracking layout under out/.../training/
 
-Command line: ``wamwarp synth --out DIR --sequences N --frames F --size WxH --seed S [--overwrite]``.
+Command line: ``wamwarp synth --out DIR --sequences N --frames F --size WxH --seed S [--first-id K] [--overwrite]``.
 
 Conventions (DESIGN.md; full description in ``docs/synthetic.md``):
 
@@ -45,6 +45,7 @@ __all__ = [
     "generate_sequence",
     "write_sequence",
     "kitti_intrinsics",
+    "sequence_seed",
     "MOTS_CLASS_IDS",
     "add_arguments",
     "run",
