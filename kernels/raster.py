@@ -94,6 +94,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     mat33 = wp.types.matrix((3, 3), real)
     vec16i = wp.types.vector(TILE_SIZE, wp.int32)
     vec5 = wp.types.vector(5, real)
+    vec8 = wp.types.vector(8, real)
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}")
     module.options["enable_backward"] = False  # the backward is written by hand; skip Warp's adjoints
@@ -657,9 +658,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
         v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
         v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
-        trans_cur: wp.array(dtype=real),  # [H·W] scratch: T in front of the current Gaussian
-        feat_behind: wp.array(dtype=real),  # [H·W] scratch: Σ_{j behind} (f_j·v) w_j / T_behind
-        bg_term: wp.array(dtype=real),  # [H·W] scratch: T_final (∂L/∂alpha − background·∂L/∂rgb)
+        state: wp.array(dtype=vec8),  # [H·W] scratch per pixel: (∂L/∂rgb (3), ∂L/∂depth_sum, T in front of the
+        #   current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − background·∂L/∂rgb), 0)
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
         grad2d: wp.array(dtype=vec10),  # [threads·N] out: (u, v, conic a, b, c, opacity, colour rgb, depth)
     ):
@@ -678,13 +678,16 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         y_end = wp.min(y_begin + TILE_SIZE, height)
         k_begin = tile_start[tile]
         k_end = k_begin - 1  # last list entry any pixel of the tile blended
+        row_stop = vec16i()  # per tile row: entries at or beyond this index blend into none of its pixels
         for py in range(y_begin, y_end):
+            row_stop[py - y_begin] = k_begin
             for px in range(x_begin, x_end):
                 idx = py * width + px
+                row_stop[py - y_begin] = wp.max(row_stop[py - y_begin], wp.min(stop[idx], tile_start[tile + 1]))
                 tf = trans_final[idx]
-                trans_cur[idx] = tf
-                feat_behind[idx] = real(0.0)
-                bg_term[idx] = tf * (v_alpha[idx] - wp.dot(background, v_rgb[idx]))
+                vr = v_rgb[idx]
+                state[idx] = vec8(vr[0], vr[1], vr[2], v_depth_sum[idx], tf, real(0.0),
+                                  tf * (v_alpha[idx] - wp.dot(background, vr)), real(0.0))
                 k_end = wp.max(k_end, wp.min(stop[idx], tile_start[tile + 1]) - 1)
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
@@ -716,6 +719,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             for py in range(py_lo, py_hi + 1):
+                if k >= row_stop[py - y_begin]:
+                    continue
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
@@ -731,19 +736,20 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                         al = wp.min(c_alpha_max, raw)
                         touched = 1
                         one_minus = real(1.0) - al
-                        t = trans_cur[idx] / one_minus
-                        trans_cur[idx] = t
+                        st = state[idx]
+                        t = st[4] / one_minus
                         w = al * t
-                        vr = v_rgb[idx]
-                        vd = v_depth_sum[idx]
+                        vr = vec3(st[0], st[1], st[2])
+                        vd = st[3]
                         fv = wp.dot(col, vr) + zg * vd
                         if sg >= 0:
                             fv = fv + v_attr[sg, idx]
                         g_col = g_col + w * vr
                         g_z = g_z + w * vd
-                        behind = feat_behind[idx]
-                        v_al = t * (fv - behind) + bg_term[idx] / one_minus
-                        feat_behind[idx] = al * fv + one_minus * behind
+                        behind = st[5]
+                        v_al = t * (fv - behind) + st[6] / one_minus
+                        state[idx] = vec8(st[0], st[1], st[2], st[3], t, al * fv + one_minus * behind, st[6],
+                                          real(0.0))
                         if raw < c_alpha_max:
                             dx = real(px) + c_half - u
                             g_o = g_o + gauss * v_al
@@ -922,7 +928,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             v_trans_cw[i] = v_pc
             v_campos[i] = -v_dvec
 
-    return SimpleNamespace(real=real, vec5=vec5, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
+    return SimpleNamespace(real=real, vec5=vec5, vec8=vec8, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
                            Splat=Splat, pack_splats=pack_splats, project_fwd=project_fwd, bin_count=bin_count,
                            bin_scatter=bin_scatter, emit_keys=emit_keys,
                            composite_fwd=composite_fwd, composite_plain=composite_plain,
@@ -1251,7 +1257,7 @@ def _rasterize_backward(
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     slices = nthreads
     grad2d = wp.zeros(slices * n, dtype=K.vec10, device=dev)
-    scratch = [wp.empty(P, dtype=real, device=dev) for _ in range(3)]
+    scratch = [wp.empty(P, dtype=K.vec8, device=dev)]
     w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3)
     w_valpha = _wp(v_alpha.reshape(P))
     w_vdepth = _wp(v_depth_sum.reshape(P))
