@@ -497,7 +497,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         rgb: wp.array(dtype=vec3),  # [H·W] out
         trans: wp.array(dtype=real),  # [H·W] out: final transmittance
         alpha: wp.array(dtype=real),  # [H·W] out: 1 − T
-        depth_sum: wp.array(dtype=real),  # [H·W] out
+        depth_sum: wp.array(dtype=real),  # [H·W] out: Σ wᵢ zᵢ
+        depth: wp.array(dtype=real),  # [H·W] out: depth_sum / max(alpha, 1e-10)
         stop: wp.array(dtype=wp.int32),  # [H·W] out: list index where the pixel stopped (2³¹−1: never)
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
@@ -590,6 +591,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
                 depth_sum[idx] = st[3]
+                depth[idx] = st[3] / wp.max(real(1.0) - t, real(1.0e-10))
                 rgb[idx] = vec3(st[0], st[1], st[2]) + t * background
         tile_stats[tile] = wp.vec2i(n_eval, k - k_begin)
 
@@ -1203,22 +1205,24 @@ def _rasterize_forward(
     pixel_state = wp.empty(P, dtype=K.vec5, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
+    depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
+    w_depth_n = _wp(depth_n.view(P))
     args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
     jobs = []
     for j in range(min(nthreads, T)):
         count = (T - j + nthreads - 1) // nthreads
         jobs.append(lambda j=j, count=count: wp.launch(
             K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
-            outputs=[w_rgb, w_trans, w_alpha, w_depth, stop, w_attr, plan.attr_count, tile_stats, pixel_state],
+            outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats, pixel_state],
             device=dev))
     _run_parallel(jobs)
     timer.lap("composite")
     saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                             tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                             total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
-    outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, attribution=attribution, trans=trans_t)
+    outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
 
 
@@ -1296,10 +1300,11 @@ def _rasterize_backward(
 
 
 class Rasterize(torch.autograd.Function):
-    """``(means, quats, log_scales, opacity_logits, sh, viewmat, background, slot) → (rgb, alpha, depth_sum,
+    """``(means, quats, log_scales, opacity_logits, sh, viewmat, background, slot) → (rgb, alpha, depth_sum, depth,
     attribution)`` through the Warp kernels, with the hand-written backward. ``viewmat`` is the [4, 4]
     camera_from_world tensor; its gradient (when it requires grad) includes the SH view-direction term through
-    the camera centre −Rᵀt."""
+    the camera centre −Rᵀt. ``depth = depth_sum / max(alpha, 1e-10)`` is computed in the compositing kernel
+    (no extra torch pass on the hot path) and differentiated here."""
 
     @staticmethod
     def forward(ctx, plan, means, quats, log_scales, opacity_logits, sh, viewmat, background, slot):
@@ -1309,12 +1314,13 @@ class Rasterize(torch.autograd.Function):
         ctx.plan, ctx.saved, ctx.vm = plan, saved, vm
         plan.saved = saved  # for RenderOutput.stats
         saved.plan = plan
-        ctx.save_for_backward(means, quats, log_scales, opacity_logits, sh, viewmat, outputs["trans"])
-        return outputs["rgb"], outputs["alpha"], outputs["depth_sum"], outputs["attribution"]
+        ctx.save_for_backward(means, quats, log_scales, opacity_logits, sh, viewmat, outputs["trans"],
+                              outputs["depth_sum"])
+        return outputs["rgb"], outputs["alpha"], outputs["depth_sum"], outputs["depth"], outputs["attribution"]
 
     @staticmethod
-    def backward(ctx, v_rgb, v_alpha, v_depth_sum, v_attr):
-        means, quats, log_scales, opacity_logits, sh, viewmat, trans = ctx.saved_tensors
+    def backward(ctx, v_rgb, v_alpha, v_depth_sum, v_depth, v_attr):
+        means, quats, log_scales, opacity_logits, sh, viewmat, trans, depth_sum = ctx.saved_tensors
         plan = ctx.plan
         H, W = plan.height, plan.width
 
@@ -1324,6 +1330,12 @@ class Rasterize(torch.autograd.Function):
         v_rgb = dense(v_rgb, (H, W, 3))
         v_alpha = dense(v_alpha, (H, W))
         v_depth_sum = dense(v_depth_sum, (H, W))
+        if v_depth is not None:  # depth = depth_sum / max(alpha, 1e-10)
+            alpha = 1 - trans
+            denom = alpha.clamp_min(1e-10)
+            v_depth_sum = v_depth_sum + v_depth / denom
+            v_alpha = v_alpha - torch.where(alpha >= 1e-10, v_depth * depth_sum / (denom * denom),
+                                            torch.zeros_like(alpha))
         v_attr = dense(v_attr, (plan.attr_count, H, W)) if plan.attr_count else None
         pose_grad = bool(ctx.needs_input_grad[6])
         g = rasterize_backward(plan, ctx.saved, trans, means.detach(), quats.detach(), log_scales.detach(),

@@ -98,6 +98,16 @@ def test_partial_tiles_threads_and_binning_agree():
     assert (outs[1].rgb - outs[2].rgb).abs().max().item() <= 1e-5
 
 
+def test_lower_sh_degree_uses_leading_coefficients():
+    scene, cam = make_scene(400, 8, sh_degree=3)
+    leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+    out = wamwarp.render(leaves, cam, sh_degree=1)
+    ref = _reference(scene, cam, sh_count=4)
+    assert (out.rgb - ref["rgb"]).abs().max().item() <= 1e-4
+    out.rgb.sum().backward()
+    assert leaves["sh"].grad[:, 4:].abs().max() == 0 and leaves["sh"].grad[:, :4].abs().max() > 0
+
+
 def test_gaussian_state_input_and_stats():
     scene, cam = make_scene(500, 6)
     state = GaussianState.from_numpy(**{k: v.numpy() for k, v in scene.items()})
@@ -129,13 +139,16 @@ def _grad_metrics(a: torch.Tensor, b: torch.Tensor):
     return cos, rel
 
 
-def _weighted_loss(rgb, alpha, depth_sum, attribution, seed):
+def _weighted_loss(rgb, alpha, depth_sum, attribution, seed, depth=None):
     g = torch.Generator().manual_seed(seed)
     loss = (rgb * torch.randn(rgb.shape, generator=g, dtype=rgb.dtype)).sum()
     loss = loss + (alpha * torch.randn(alpha.shape, generator=g, dtype=rgb.dtype)).sum()
     loss = loss + 0.1 * (depth_sum * torch.randn(depth_sum.shape, generator=g, dtype=rgb.dtype)).sum()
     if attribution is not None:
         loss = loss + (attribution * torch.randn(attribution.shape, generator=g, dtype=rgb.dtype)).sum()
+    if depth is not None:  # normalised depth where it is well defined
+        covered = (alpha.detach() > 0.2).to(rgb.dtype)
+        loss = loss + 0.1 * (depth * covered * torch.randn(depth.shape, generator=g, dtype=rgb.dtype)).sum()
     return loss
 
 
@@ -146,7 +159,7 @@ def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None):
     if use_kernel:
         g = dict(leaves, object_id=scene.get("object_id"))
         out = wamwarp.render(g, cam, world_from_cam=pose, background=bg, attribution_ids=attribution_ids)
-        images = (out.rgb, out.alpha, out.depth_sum, out.attribution)
+        images = (out.rgb, out.alpha, out.depth_sum, out.attribution, seed, out.depth)
     else:
         R, t = pose[:3, :3], pose[:3, 3]
         vm = torch.cat([torch.cat([R.T, (-R.T @ t)[:, None]], 1), pose.new_tensor([[0, 0, 0, 1]])], 0)
@@ -156,8 +169,9 @@ def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None):
             kw = dict(slot=slot, attr_count=len(attribution_ids))
         ref = render_reference(*(leaves[k] for k in PARAMS), vm, torch.as_tensor(cam.K), cam.width, cam.height,
                                near=cam.near, far=cam.far, background=bg, **kw)
-        images = (ref["rgb"], ref["alpha"], ref["depth_sum"], ref["attribution"] if attribution_ids else None)
-    _weighted_loss(*images, seed).backward()
+        images = (ref["rgb"], ref["alpha"], ref["depth_sum"], ref["attribution"] if attribution_ids else None, seed,
+                  ref["depth"])
+    _weighted_loss(*images).backward()
     return {**{k: v.grad for k, v in leaves.items()}, "pose": pose.grad, "background": bg.grad}
 
 
@@ -186,7 +200,7 @@ def test_finite_differences_fp64():
         g["object_id"] = scene["object_id"]
         out = wamwarp.render(g, cam, world_from_cam=values["pose"], background=values["background"],
                              attribution_ids=[0])
-        return _weighted_loss(out.rgb, out.alpha, out.depth_sum, out.attribution, 3)
+        return _weighted_loss(out.rgb, out.alpha, out.depth_sum, out.attribution, 3, out.depth)
 
     leaves = {k: v.clone().requires_grad_(True) for k, v in base.items()}
     loss(leaves).backward()

@@ -92,6 +92,19 @@ def _camera_fields(camera):
     return camera
 
 
+_NO_SLOTS: dict = {}
+
+
+def _no_slots(n: int, device) -> torch.Tensor:
+    """A cached read-only [n] int32 tensor of −1 (no attribution), so the common call allocates nothing for it."""
+    key = (str(device),)
+    cached = _NO_SLOTS.get(key)
+    if cached is None or cached.shape[0] < n:
+        cached = torch.full((max(n, 1024),), -1, dtype=torch.int32, device=device)
+        _NO_SLOTS[key] = cached
+    return cached[:n]
+
+
 def render(
     gaussians,
     camera: Camera,
@@ -208,7 +221,7 @@ def render(
         match = oid[:, None] == ids.to(tdev)[None, :]
         slot = torch.where(match.any(1), match.to(torch.int8).argmax(1), torch.full_like(oid, -1)).to(torch.int32)
     else:
-        slot = torch.full((n,), -1, dtype=torch.int32, device=tdev)
+        slot = _no_slots(n, tdev)
 
     if binning is None:
         binning = "radix" if wdev.is_cuda else "scatter"
@@ -217,9 +230,8 @@ def render(
     plan = RasterPlan(width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx,
                       cy=camera.cy, near=float(camera.near), far=float(camera.far), sh_count=sh_count, device=wdev,
                       threads=int(threads), binning=binning, attr_count=attr_count, timings=timings)
-    rgb, alpha, depth_sum, attribution = Rasterize.apply(plan, means, quats, log_scales, opacity_logits, sh, viewmat,
-                                                         bg, slot)
-    depth = depth_sum / torch.clamp_min(alpha, 1e-10)
+    rgb, alpha, depth_sum, depth, attribution = Rasterize.apply(plan, means, quats, log_scales, opacity_logits, sh,
+                                                                viewmat, bg, slot)
     return RenderOutput(rgb=rgb, alpha=alpha, depth=depth, depth_sum=depth_sum,
                         attribution=attribution if attribution_ids is not None else None,
                         _saved=plan.saved)
