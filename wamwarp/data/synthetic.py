@@ -63,6 +63,8 @@ _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 _VELO_IN_CAM = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27], [0, 0, 0, 1]])
 _IMU_IN_VELO = np.array([[1.0, 0, 0, -0.81], [0, 1.0, 0, 0.32], [0, 0, 1.0, -0.80], [0, 0, 0, 1]])
 _MIN_LABEL_PIXELS = 4
+# flow occlusion test: a moved point is hidden when it lies this far behind the surface seen at n+1
+_OCC_REL, _OCC_ABS = 0.003, 0.03
 
 
 # ================================================================================================ public types
@@ -443,16 +445,17 @@ def _build_model(static: sc.StaticScene, actors: list[sc.Actor], textures, devic
     def add(body: int, spec: sc.ShapeSpec):
         p = spec.pose
         xf = wp.transform(wp.vec3(*p[:3, 3]), wp.quat(*_pose_to_transform7(p)[3:]))
-        if spec.kind == "box" and spec.texture is not None:
-            img, tile = textures[spec.texture]
+        if spec.kind == "box":
+            # Boxes are triangle meshes, textured or not: Newton 1.8's analytic ray-box test picks the face normal
+            # with an absolute 1e-6 m tolerance on the float32 hit distance, so beyond ~10 m it often finds no
+            # face and returns a zero normal (the pixel loses its sun light: flickering shading).
+            img, tile = textures[spec.texture] if spec.texture is not None else (None, 1.0)
             key = (spec.size, spec.texture)
             if key not in mesh_cache:
                 v, i, uv = sc.box_mesh_arrays(np.asarray(spec.size), tile)
-                mesh_cache[key] = newton.Mesh(v, i, uvs=uv, texture=img, compute_inertia=False)
+                mesh_cache[key] = newton.Mesh(v, i, uvs=uv if img is not None else None, texture=img,
+                                              compute_inertia=False)
             return builder.add_shape_mesh(body, xform=xf, mesh=mesh_cache[key], cfg=cfg, color=spec.color)
-        if spec.kind == "box":
-            return builder.add_shape_box(body, xform=xf, hx=spec.size[0], hy=spec.size[1], hz=spec.size[2], cfg=cfg,
-                                         color=spec.color)
         if spec.kind == "cylinder":
             return builder.add_shape_cylinder(body, xform=xf, radius=spec.size[0], half_height=spec.size[1], cfg=cfg,
                                               color=spec.color)
@@ -633,7 +636,7 @@ def _exact_flow(K, road_from_cam, body_poses, depth, body_of_pixel, instance):
     ``T_b(n+1)·T_b(n)⁻¹`` (identity for static scenery), and projected with camera n+1. It is valid when it
     lands inside the image in front of the camera, the object seen there at n+1 is the same track (or static
     for static points), and it is not behind the surface seen there (its depth is at most the farthest of the
-    4 depths around the landing point, +1 % + 5 cm).
+    4 depths around the landing point, +0.3 % + 3 cm).
     """
     F, H, W = depth.shape
     if F < 2:
@@ -676,7 +679,7 @@ def _exact_flow(K, road_from_cam, body_poses, depth, body_of_pixel, instance):
         d1 = depth[n + 1].astype(np.float64)
         d1_far = np.where(d1 > 0, d1, np.inf)           # sky never occludes
         far = np.maximum.reduce([d1_far[v0, u0], d1_far[v0, u1], d1_far[v1, u0], d1_far[v1, u1]])
-        not_behind = zn <= far * 1.01 + 0.05
+        not_behind = zn <= far * (1.0 + _OCC_REL) + _OCC_ABS
         same = instance[n + 1][vi, ui] == instance[n]
         valid[n] = ok & not_behind & same & (d1[vi, ui] > 0)
     return flow, valid
