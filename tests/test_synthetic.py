@@ -201,6 +201,13 @@ def test_layout_reads_back_with_the_kitti_readers(seq, written):
     v = fl[..., 2] > 0
     np.testing.assert_array_equal(v, seq.flow_valid[0])
     assert np.abs(flow[v] - seq.flow[0][v]).max() <= 0.5 / 64 + 1e-5
+    # ... and through the data layer's readers of the extra folders
+    from wamwarp.data.kitti import read_depth_png, read_flow_png
+
+    np.testing.assert_array_equal(read_depth_png(ts.depth_gt_path(1)), d16.astype(np.float32) / 256.0)
+    rf, rv = read_flow_png(ts.flow_gt_path(0))
+    np.testing.assert_array_equal(rv, seq.flow_valid[0])
+    assert np.abs(rf[rv] - seq.flow[0][rv]).max() <= 0.5 / 64 + 1e-5
     img = cv2.imread(str(root / "image_02" / "0000" / "000002.png"))[..., ::-1]
     np.testing.assert_array_equal(img, np.round(seq.rgb[2] * 255).astype(np.uint8))
     # the data issue's `wamwarp inspect` reads the folder
