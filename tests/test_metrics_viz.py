@@ -4,7 +4,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,28 +14,33 @@ from wamwarp.viz.rerun_log import RolloutRecorder, recording_entities
 from helpers_scene import random_scene
 
 
-def _ssim_opencv(a, b):
-    """SSIM with cv2.GaussianBlur (11×11, σ = 1.5), valid region — an independent implementation."""
+def _ssim_brute_force(a, b):
+    """SSIM by explicit 11×11 Gaussian windows at every valid position (slow, obviously right)."""
     c1, c2 = 0.01**2, 0.03**2
+    x = np.arange(11) - 5.0
+    g = np.exp(-(x**2) / (2 * 1.5**2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
     vals = []
     for ch in range(3):
-        x, y = a[..., ch].astype(np.float64), b[..., ch].astype(np.float64)
-        blur = lambda z: cv2.GaussianBlur(z, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT)[5:-5, 5:-5]  # noqa: E731
-        mx, my = blur(x), blur(y)
-        sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
-        vals.append(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2)))
+        for i in range(a.shape[0] - 10):
+            for j in range(a.shape[1] - 10):
+                pa, pb = a[i:i + 11, j:j + 11, ch], b[i:i + 11, j:j + 11, ch]
+                mx, my = (w * pa).sum(), (w * pb).sum()
+                sxx, syy = (w * pa * pa).sum() - mx**2, (w * pb * pb).sum() - my**2
+                sxy = (w * pa * pb).sum() - mx * my
+                vals.append(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2)))
     return float(np.mean(vals))
 
 
 def test_psnr_and_ssim_against_references():
     rng = np.random.default_rng(0)
-    a = rng.uniform(size=(48, 64, 3))
+    a = rng.uniform(size=(24, 30, 3))
     b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1)
     mse = np.mean((a - b) ** 2)
     assert psnr(a, b) == pytest.approx(10 * np.log10(1 / mse))
     assert psnr(a, a) == float("inf")
     assert ssim(a, a) == pytest.approx(1.0)
-    assert ssim(a, b) == pytest.approx(_ssim_opencv(a, b), abs=1e-6)
+    assert ssim(a, b) == pytest.approx(_ssim_brute_force(a, b), abs=1e-9)
     with pytest.raises(ValueError, match="shapes differ"):
         psnr(a, b[:10])
     with pytest.raises(ValueError, match="NaN"):

@@ -41,30 +41,35 @@ def psnr(pred, target, mask=None) -> float:
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
 
 
-def _gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
-    g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return torch.outer(g, g)
+def _gaussian_taps(size: int = 11, sigma: float = 1.5) -> np.ndarray:
+    x = np.arange(size, dtype=np.float64) - (size - 1) / 2
+    g = np.exp(-(x**2) / (2 * sigma**2))
+    return g / g.sum()
 
 
 def ssim(pred, target, *, window: int = 11, sigma: float = 1.5, c1: float = 0.01**2, c2: float = 0.03**2) -> float:
-    """Mean SSIM (Wang et al. 2004) with a Gaussian window, per channel, valid region only (no padding)."""
-    p, t = _as_image(pred, "pred"), _as_image(target, "target")
+    """Mean SSIM (Wang et al. 2004) with a Gaussian window, per channel, over the valid region (no padding).
+
+    The window is separable, so the local moments are two 1-D passes (OpenCV ``sepFilter2D``, float64); the
+    border rows/columns a full window does not fit are cropped, as in the reference implementation.
+    """
+    import cv2
+
+    p, t = _as_image(pred, "pred").numpy(), _as_image(target, "target").numpy()
     if p.shape != t.shape:
         raise ValueError(f"pred/target: shapes differ {list(p.shape)} vs {list(t.shape)}")
     if min(p.shape[:2]) < window:
         raise ValueError(f"pred: image {list(p.shape[:2])} is smaller than the {window}×{window} SSIM window")
-    w = _gaussian_window(window, sigma)[None, None].repeat(3, 1, 1, 1)
-    x, y = p.permute(2, 0, 1)[None], t.permute(2, 0, 1)[None]
+    g = _gaussian_taps(window, sigma)
+    r = window // 2
 
     def blur(z):
-        return F.conv2d(z, w, groups=3)
+        return cv2.sepFilter2D(z, cv2.CV_64F, g, g, borderType=cv2.BORDER_REFLECT)[r:-r, r:-r]
 
-    mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
+    mx, my = blur(p), blur(t)
+    sxx = blur(p * p) - mx * mx
+    syy = blur(t * t) - my * my
+    sxy = blur(p * t) - mx * my
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
     return float(s.mean())
 
