@@ -281,7 +281,8 @@ def main(argv=None):
               f"({r['forward_cores_used']:.2f} cores used); 1 thread {r['forward_1thread_ms']:.1f} ms "
               f"(2-thread speed-up ×{r['thread_speedup_forward']:.2f})")
         print(f"     {r['alpha_evaluations']} α evaluations, {r['intersections']} tile pairs, {r['visible']} visible: "
-              f"{r['blends_per_s']:.3g} blends/s wall (2 threads), {r['blends_per_cpu_s']:.3g} per CPU-second (1 thread)")
+              f"{r['blends_per_s']:.3g} blends/s wall (2 threads), "
+              f"{r['blends_per_cpu_s']:.3g} per CPU-second (1 thread)")
         print(f"     backward {r['backward_ms']:.1f} ms wall (1 thread {r['backward_1thread_ms']:.1f} ms, "
               f"×{r['thread_speedup_backward']:.2f}); fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd "
               f"({r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in CPU time)")
@@ -290,8 +291,8 @@ def main(argv=None):
         print(f"     forward stages, wall, 2 threads, radix:   {r['forward_stages_ms_radix']} "
               f"(forward {r['forward_radix_ms']} ms)")
         print(f"     backward stages, wall: {r['backward_stages_ms']}")
-        print(f"     compositing vs plain per-tile kernel: {r['our_composite_ms']} vs {r['plain_composite_ms']} ms wall "
-              f"(×{r['speedup_vs_plain_composite']:.2f}); 1-thread CPU {r['our_composite_cpu_ms_1thread']} vs "
+        print(f"     compositing vs plain per-tile kernel: {r['our_composite_ms']} vs {r['plain_composite_ms']} ms "
+              f"wall (×{r['speedup_vs_plain_composite']:.2f}); 1-thread CPU {r['our_composite_cpu_ms_1thread']} vs "
               f"{r['plain_composite_cpu_ms_1thread']} ms (×{r['speedup_vs_plain_composite_cpu']:.2f}); "
               f"whole forward ×{r['speedup_vs_plain_full_forward']:.2f}")
         if key == "a":

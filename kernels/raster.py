@@ -930,7 +930,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             v_trans_cw[i] = v_pc
             v_campos[i] = -v_dvec
 
-    return SimpleNamespace(real=real, vec5=vec5, vec8=vec8, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33, module=module,
+    return SimpleNamespace(real=real, vec5=vec5, vec8=vec8, vec2=vec2, vec3=vec3, vec4=vec4, vec10=vec10, mat33=mat33,
+                           module=module,
                            Splat=Splat, pack_splats=pack_splats, project_fwd=project_fwd, bin_count=bin_count,
                            bin_scatter=bin_scatter, emit_keys=emit_keys,
                            composite_fwd=composite_fwd, composite_plain=composite_plain,
@@ -1085,8 +1086,8 @@ def _rasterize_forward(
     slot: torch.Tensor,  # [N] int32 attribution channel, −1 = none
 ):
     """Project, bin and composite. Returns ``(outputs, saved)``: ``outputs`` = torch tensors ``rgb [H, W, 3]``,
-    ``alpha [H, W]``, ``depth_sum [H, W]``, ``attribution [A, H, W]``, ``trans [H, W]``; ``saved`` holds what the
-    backward needs (Warp arrays of the projection, the tile lists, per-pixel last index) and ``stats``.
+    ``alpha [H, W]``, ``depth_sum [H, W]``, ``depth [H, W]``, ``attribution [A, H, W]``, ``trans [H, W]``;
+    ``saved`` holds what the backward needs (Warp arrays of the projection, packed splats, tile lists, per-pixel stop index, stats).
     Raises ``ValueError`` naming the field of the first non-finite input / zero quaternion."""
     K = _kernels_for(means.dtype)
     dev = plan.device
@@ -1215,7 +1216,8 @@ def _rasterize_forward(
         count = (T - j + nthreads - 1) // nthreads
         jobs.append(lambda j=j, count=count: wp.launch(
             K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
-            outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats, pixel_state],
+            outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
+                     pixel_state],
             device=dev))
     _run_parallel(jobs)
     timer.lap("composite")

@@ -67,7 +67,8 @@ def _gaussian_tensors(gaussians) -> dict[str, torch.Tensor]:
         if missing:
             raise ValueError(f"gaussians: missing fields {missing} (need {list(_REQUIRED)}, optional object_id)")
         return dict(gaussians)
-    raise TypeError(f"gaussians: expected a GaussianState or a mapping of torch tensors, got {type(gaussians).__name__}")
+    raise TypeError(f"gaussians: expected a GaussianState or a mapping of torch tensors, "
+                    f"got {type(gaussians).__name__}")
 
 
 def _check_tensor(name: str, x, shape_tail: tuple, n: int | None, dtype=None) -> torch.Tensor:
