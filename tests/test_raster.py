@@ -294,6 +294,9 @@ def test_bad_inputs_raise_clear_errors():
         wamwarp.render(scene, cam, sh_degree=3)
     with pytest.raises(ValueError, match="object_id"):
         wamwarp.render(scene, cam, attribution_ids=[1])
+    with pytest.raises(ValueError, match="device"):
+        wamwarp.render(scene, cam, device="cuda:7")
+    assert torch.equal(wamwarp.render(scene, cam, device="cpu").rgb, wamwarp.render(scene, cam).rgb)
     with pytest.raises(TypeError, match="camera"):
         wamwarp.render(scene, "not a camera")
     with pytest.raises(ValueError, match="focal"):

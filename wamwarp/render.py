@@ -135,7 +135,8 @@ def render(
             grad, the camera pose gets a gradient (pose refinement: e.g. ``world_from_cam = pose @ se3_exp(δ)``
             with a 6-vector δ built by :func:`wamwarp.se3.se3_exp`).
         threads: CPU launch threads (tiles are split between them; ignored on CUDA).
-        device: Warp device for the kernels (default: that of the tensors: CPU tensors → ``"cpu"``).
+        device: Warp device for the kernels (default: that of the tensors); tensors elsewhere are moved there
+            (differentiably) and the outputs live there.
         binning: ``"scatter"`` (depth sort + stable scatter, CPU default) or ``"radix"`` (tile|depth radix sort,
             CUDA default).
         timings: if a dict, per-stage wall times in seconds are accumulated into it.
@@ -181,9 +182,14 @@ def render(
         if x.device != tdev:
             raise ValueError(f"{name}: on {x.device}, means on {tdev}")
 
-    wdev = _warp.resolve_device(device if device is not None else wp.device_from_torch(tdev))
-    if wp.device_from_torch(tdev) != wdev:
-        raise ValueError(f"device: {wdev} differs from the Gaussians' torch device {tdev}")
+    try:
+        wdev = _warp.resolve_device(device if device is not None else wp.device_from_torch(tdev))
+    except Exception as exc:
+        raise ValueError(f"device: cannot use {device!r} ({exc})") from None
+    if wp.device_from_torch(tdev) != wdev:  # render elsewhere: move the tensors (differentiably)
+        tdev = wp.device_to_torch(wdev)
+        means, quats, log_scales, opacity_logits, sh = (x.to(tdev) for x in
+                                                        (means, quats, log_scales, opacity_logits, sh))
 
     # -- pose
     if world_from_cam is None:
