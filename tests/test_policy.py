@@ -487,3 +487,31 @@ def test_tangent_headings_use_a_metre_baseline():
     gap = np.array([0, 1, 20, 21])  # a baseline never spans more than max_lag frames
     far = np.array([[0, 0, 0], [0, 0, 0.5], [0, 0, 10.0], [0, 0, 10.5]])
     assert track_headings(gap, far, 1.0, 10)[1].tolist() == [False, False, False, False]
+
+
+def test_mirror_augmentation_maps_teacher_consistently():
+    """A scene reflected x ↦ −x by hand gives the same batch as the mirror flag (tokens, prior, teacher residual)."""
+    from training.policy_data import PolicySample
+    from training.train_policy import make_batch
+
+    rng = np.random.default_rng(11)
+    poses = _ego_poses(14, speed=1.0, yaw_rate=0.0, heading=0.0)  # camera along world z: canonical = world
+    trajs = _random_scene(rng, n_actors=4, T=14, noise=0.0, accel=0.05)
+    cfg = PolicyConfig()
+    S = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+    def sample(tr_dict, P):
+        tracks = {k: ActorTrack(frames=f, centers=c) for k, (f, c, _, _) in tr_dict.items()}
+        tt = {k: v for k, v in tracks.items() if 8 in v.frames}
+        sc = build_scene_sample(tt, P, 8, cfg)
+        tg = teacher_targets(sc, tt, P, 8, [1, 2, 3, 4, 5], cfg)
+        return PolicySample("x", 8, sc, tg["per_step"].astype(np.float32), tg["action"],
+                            tg["dim_mask"].astype(np.float32), tg["supervised"], np.ones(len(sc.actor_ids), np.float32), 5)
+
+    a = sample(trajs, poses)
+    mirrored = {k: (f, c * np.array([-1.0, 1, 1]), y, q) for k, (f, c, y, q) in trajs.items()}
+    b = sample(mirrored, S @ poses @ S)
+    ba = make_batch([a], [3], np.array([True]))
+    bb = make_batch([b], [3])
+    for k in ("tokens", "centers", "prior", "u_target"):
+        torch.testing.assert_close(ba[k], bb[k], atol=1e-5, rtol=1e-5)

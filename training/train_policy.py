@@ -44,13 +44,22 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-mirror", dest="mirror", action="store_false",
+                   help="disable the left-right mirror augmentation (each sample mirrored with probability 1/2)")
     p.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                    help="stop (resumably) once this many epochs are done, e.g. to train in chunks with --resume")
 
 
-def make_batch(samples, horizons) -> dict[str, torch.Tensor]:
+_MIRROR_TOKEN_DIMS = [0, 3]  # x of the centre and of the velocity (ν is a magnitude: unchanged)
+_MIRROR_ACTION_DIMS = [0, 3, 5]  # S·M·S with S = diag(−1, 1, 1): dx, roll and yaw change sign
+
+
+def make_batch(samples, horizons, mirror=None) -> dict[str, torch.Tensor]:
     """Collate samples with one horizon each and attach the teacher: ``u_target``, ``dim_mask``, ``confidence``,
-    ``supervised`` ([B, A, ...], the residual of Φ_h⁻¹(teacher) against the CV prior, paper Eq. normalized-action)."""
+    ``supervised`` ([B, A, ...], the residual of Φ_h⁻¹(teacher) against the CV prior, paper Eq. normalized-action).
+
+    ``mirror`` [B] bool (optional): reflect those samples left↔right (x ↦ −x in the canonical / camera frame),
+    which maps a scene and its teacher to another physically valid scene and teacher (the augmentation)."""
     batch = collate_samples([s.scene for s in samples], horizons)
     B, A = batch["actor_valid"].shape
     per_step = torch.zeros(B, A, 6)
@@ -64,6 +73,18 @@ def make_batch(samples, horizons) -> dict[str, torch.Tensor]:
         sup[b, :n] = torch.from_numpy(s.supervised[h - 1])
         conf[b, :n] = torch.from_numpy(s.confidence)
     sup &= batch["has_prior"]  # single-observation actors take the CV fallback: nothing to learn
+    if mirror is not None and bool(np.any(mirror)):
+        sgn = torch.where(torch.as_tensor(np.asarray(mirror, dtype=bool)), -1.0, 1.0)
+        tok = torch.ones(9)
+        tok[_MIRROR_TOKEN_DIMS] = -1
+        act = torch.ones(6)
+        act[_MIRROR_ACTION_DIMS] = -1
+        flip_t = torch.where(sgn[:, None] < 0, tok, torch.ones(9))  # [B, 9]
+        flip_a = torch.where(sgn[:, None] < 0, act, torch.ones(6))  # [B, 6]
+        batch["tokens"] = batch["tokens"] * flip_t[:, None, None]
+        batch["centers"] = batch["centers"] * flip_t[:, None, :3]
+        batch["prior"] = batch["prior"] * flip_a[:, None]
+        per_step = per_step * flip_a[:, None]
     batch["u_target"] = residual_targets(per_step, batch["prior"], PolicyConfig().sigma)
     batch["dim_mask"] = dim_mask
     batch["supervised"] = sup
@@ -71,11 +92,13 @@ def make_batch(samples, horizons) -> dict[str, torch.Tensor]:
     return batch
 
 
-def _epoch_plan(samples, seed: int, epoch: int, batch_size: int):
+def _epoch_plan(samples, seed: int, epoch: int, batch_size: int, mirror: bool):
     rng = np.random.default_rng([seed, epoch])
     order = rng.permutation(len(samples))
     hs = np.array([rng.integers(1, samples[i].max_h + 1) for i in order])
-    return [(order[i:i + batch_size], hs[i:i + batch_size]) for i in range(0, len(order), batch_size)]
+    flips = rng.random(len(order)) < 0.5 if mirror else np.zeros(len(order), dtype=bool)
+    return [(order[i:i + batch_size], hs[i:i + batch_size], flips[i:i + batch_size])
+            for i in range(0, len(order), batch_size)]
 
 
 def _optimizer_tensors(opt) -> dict[str, torch.Tensor]:
@@ -160,7 +183,7 @@ def train(args) -> dict:
     meta = {"sequences": sids, "data": str(args.data), "epochs": args.epochs, "batch_size": args.batch_size,
             "lr": args.lr, "weight_decay": args.weight_decay, "warmup_epochs": args.warmup_epochs,
             "min_lr_ratio": args.min_lr_ratio, "clip": args.clip, "seed": args.seed, "samples": len(samples),
-            "steps_per_epoch": steps_per_epoch}
+            "steps_per_epoch": steps_per_epoch, "mirror": bool(args.mirror)}
     log = {"epochs": []}
     start_epoch, train_seconds = 0, 0.0
     if args.resume:
@@ -170,7 +193,7 @@ def train(args) -> dict:
         if not sp.is_file():
             raise FileNotFoundError(f"--resume: no training state in {out} (state.safetensors)")
         st = json.loads((out / "state.json").read_text())
-        for k in ("sequences", "epochs", "batch_size", "lr", "seed", "samples"):
+        for k in ("sequences", "epochs", "batch_size", "lr", "seed", "samples", "mirror"):
             if st.get(k) != meta[k]:
                 raise ValueError(f"--resume: {out}/state.json was trained with {k}={st.get(k)!r}, now {meta[k]!r}")
         tensors = load_file(str(sp))
@@ -190,12 +213,12 @@ def train(args) -> dict:
     for epoch in range(start_epoch, args.epochs):
         t_ep = time.time()
         losses = []
-        for idx, hs in _epoch_plan(samples, args.seed, epoch, args.batch_size):
+        for idx, hs, flips in _epoch_plan(samples, args.seed, epoch, args.batch_size, args.mirror):
             lr = warmup_cosine(step, total_steps=total, warmup_steps=warmup, peak=args.lr,
                                floor_ratio=args.min_lr_ratio)
             for g in opt.param_groups:
                 g["lr"] = lr
-            batch = make_batch([samples[i] for i in idx], [int(h) for h in hs])
+            batch = make_batch([samples[i] for i in idx], [int(h) for h in hs], flips)
             out_m = model(batch)
             loss = policy_loss(out_m["u_hat"], batch["u_target"], batch["dim_mask"], batch["confidence"],
                                batch["supervised"])

@@ -692,6 +692,7 @@ class PolicyModel(nn.Module):
         os.close(fd)
         try:
             save_file(tensors, tmp, metadata={"format": FORMAT_NAME})
+            os.chmod(tmp, 0o644)
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -755,6 +756,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
