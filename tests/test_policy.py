@@ -460,7 +460,7 @@ def test_kitti_world_centres_project_into_their_boxes():
     assert n > 10 and inside / n > 0.95
 
 
-def test_shipped_policy_loads_and_beats_cv_on_a_training_sequence():
+def test_shipped_policy_loads_and_beats_cv_on_a_held_out_sequence():
     _need_data()
     from wamwarp.models.policy import DEFAULT_POLICY_PATH, load_default_policy
     from training.eval_policy import evaluate
@@ -469,8 +469,9 @@ def test_shipped_policy_loads_and_beats_cv_on_a_training_sequence():
         pytest.skip("no shipped checkpoint in wamwarp/assets/policy")
     m = load_default_policy()
     assert m.parameter_count() < 1_000_000
-    res = evaluate(m, DATA, ["0012"], [3])["horizons"]["3"]
-    assert res["policy"]["object_ade_m"] < res["cv"]["object_ade_m"]
+    assert m.meta["training"]["sequences"] == [f"{i:04d}" for i in range(13)]
+    res = evaluate(m, DATA, ["0014"], [3])["horizons"]["3"]  # held out (trained on 0000-0012)
+    assert res["policy"]["object_ade_m"] < 0.97 * res["cv"]["object_ade_m"]
 
 
 def test_tangent_headings_use_a_metre_baseline():
