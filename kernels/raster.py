@@ -453,26 +453,30 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         The exact x-range of the ellipse is solved with a small margin; the two end pixels then get the exact
         box and q ≤ τ tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
         """
-        lo = int(1)
-        hi = int(0)
-        p_lo = real(0.0)
         bdy = b * dy
         disc = bdy * bdy - a * (c * dy * dy - tau)
-        if disc >= real(0.0):
-            sq = wp.sqrt(disc)
-            left = wp.max(u - c_half + (-bdy - sq) * inv_a, u - r - c_half) - c_row_margin
-            right = wp.min(u - c_half + (-bdy + sq) * inv_a, u + r - c_half) + c_row_margin
-            lo = int(wp.ceil(wp.clamp(left, real(x_begin), real(x_end))))
-            hi = int(wp.floor(wp.clamp(right, real(x_begin - 1), real(x_end - 1))))
-            half_tau = -c_half * tau
+        sq = wp.sqrt(wp.max(disc, real(0.0)))
+        left = wp.max(u - c_half + (-bdy - sq) * inv_a, u - r - c_half) - c_row_margin
+        right = wp.min(u - c_half + (-bdy + sq) * inv_a, u + r - c_half) + c_row_margin
+        lo = int(wp.ceil(wp.clamp(left, real(x_begin), real(x_end))))
+        hi = int(wp.floor(wp.clamp(right, real(x_begin - 1), real(x_end - 1))))
+        hi = wp.where(disc < real(0.0), lo - 1, hi)
+        # exact tests of both end pixels, branch-free in the common case where both pass
+        half_tau = -c_half * tau
+        dx_lo = real(lo) + c_half - u
+        dx_hi = real(hi) + c_half - u
+        p_lo = gauss_power(dx_lo, dy, a, b, c)
+        p_hi = gauss_power(dx_hi, dy, a, b, c)
+        ok_lo = (wp.abs(dx_lo) <= r) and (p_lo >= half_tau)
+        ok_hi = (wp.abs(dx_hi) <= r) and (p_hi >= half_tau)
+        if lo <= hi and not (ok_lo and ok_hi):  # rare: the margin admitted an outside pixel at an end
             while lo <= hi:
                 dx = real(lo) + c_half - u
                 p_lo = gauss_power(dx, dy, a, b, c)
                 if wp.abs(dx) <= r and p_lo >= half_tau:
                     break
                 lo += 1
-            # an end clipped by the tile edge with room to spare is interior: no test needed
-            while hi > lo and right < real(x_end - 1) + real(2.0) * c_row_margin:
+            while hi > lo:
                 dx = real(hi) + c_half - u
                 if wp.abs(dx) <= r and gauss_power(dx, dy, a, b, c) >= half_tau:
                     break
