@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, help="a KITTI-layout folder written by `wamwarp synth` (needs depth_gt/ "
                                               "and instances/) instead of generating one")
     p.add_argument("--sequence", default="0000", help="sequence id in --data (default 0000)")
-    p.add_argument("--stride", type=int, default=2, help="pixel block per lifted Gaussian (default 2)")
+    p.add_argument("--stride", type=int, default=1, help="pixel block per lifted Gaussian (default 1)")
     p.add_argument("--lpips-weights", type=Path, help="LPIPS AlexNet weights file (see wamwarp.metrics.LPIPS)")
     p.add_argument("--policy", type=Path, help="policy checkpoint (default: the shipped one)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
