@@ -317,7 +317,7 @@ def _weighted_sum(img: wp.array3d(dtype=float), weight: wp.array3d(dtype=float),
 
 
 def test_warp_tape_entry_matches_torch_gradients():
-    from wamwarp.render import render_warp
+    from wamwarp.rendering import render_warp
 
     scene, cam = make_scene(600, 40, sh_degree=1)
     state = GaussianState.from_numpy(**{k: v.numpy() for k, v in scene.items()})

@@ -29,8 +29,8 @@ _LAZY = {
     "Trajectory": "wamwarp.scene",
     "EGO": "wamwarp.scene",
     "Engine": "wamwarp.engine",
-    "render": "wamwarp.render",
-    "RenderOutput": "wamwarp.render",
+    "render": "wamwarp.rendering",
+    "RenderOutput": "wamwarp.rendering",
 }
 
 __all__ = ["se3", "Camera", *_LAZY]

@@ -237,7 +237,7 @@ def run(args) -> int:
     from .lift import lift_ground_truth_state
     from .metrics import LPIPS, psnr, ssim
     from .models.policy import PolicyConfig, PolicyModel, load_default_policy
-    from .render import render
+    from .rendering import render
     from .scene import EGO
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))

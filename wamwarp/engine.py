@@ -156,7 +156,7 @@ class Engine:
     # ------------------------------------------------------------------ conveniences
     def render(self, state: SceneState, camera: Camera | None = None, **kwargs):
         """Render the state at ``camera`` (default: the state's current ego camera). See :func:`wamwarp.render`."""
-        from .render import render
+        from .rendering import render
 
         return render(state.gaussians(), camera or state.camera_at(), **kwargs)
 

@@ -1,4 +1,4 @@
-"""``wamwarp.render``: the differentiable tile rasterizer (Warp kernels in :mod:`kernels.raster`).
+"""``wamwarp.render`` (defined here, in ``wamwarp.rendering``): the differentiable tile rasterizer (Warp kernels in :mod:`kernels.raster`).
 
 Conventions are those of 3DGS / gsplat (see :mod:`kernels.raster` for the exact rules): pixel ``(px, py)`` is
 evaluated at its centre ``(px + 0.5, py + 0.5)``, 16×16 tiles, 2D covariance + 0.3, 3σ box,
@@ -291,14 +291,3 @@ def render_warp(
 
         tape.record_func(backward, list(arrays.values()))
     return arrays
-
-
-class _CallableModule(__import__("types").ModuleType):
-    """``wamwarp.render`` is both this module (``import wamwarp.render`` binds the package attribute to it) and
-    the function: calling the module calls :func:`render`."""
-
-    def __call__(self, *args, **kwargs):
-        return render(*args, **kwargs)
-
-
-__import__("sys").modules[__name__].__class__ = _CallableModule
