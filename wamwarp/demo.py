@@ -176,7 +176,9 @@ def state_policy(model):
     def policy(state, h):
         from .scene import EGO
 
-        trajs = {oid: (tr.frames, tr.centers, tr.headings, float(np.mean(tr.confidence)))
+        # yaw None: the policy derives headings from the trajectory tangent, as it was trained (its ψ is
+        # measured from +z; Trajectory.headings use KITTI's rotation_y, ψ = θ + π/2)
+        trajs = {oid: (tr.frames, tr.centers, None, float(np.mean(tr.confidence)))
                  for oid, tr in state.trajectories.items()}
         acts = model.predict_actions(trajs, state.ego.world_from_cam, int(round(h)), ego_frames=state.ego.frames)
         return {(EGO if k == "ego" else k): v for k, v in acts.items()}

@@ -43,7 +43,9 @@ class Trajectory:
     Args:
         frames: ``[T]`` int frame indices, strictly increasing.
         centers: ``[T, 3]`` object centres (metres, world frame).
-        headings: ``[T]`` yaw about the vertical axis (rad, rotation about world y) or ``None`` if unknown.
+        headings: ``[T]`` orientation about the vertical (rad) in KITTI's ``rotation_y`` convention: the object's
+            forward axis is ``Ry(θ)·x̂ = (cos θ, 0, −sin θ)`` in the world (y down); ``None`` if unknown. An
+            action's yaw adds to it (``Ry(yaw)·Ry(θ) = Ry(θ + yaw)``).
         confidence: ``[T]`` per-observation confidence in [0, 1] (defaults to ones).
     """
 
