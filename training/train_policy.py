@@ -44,8 +44,9 @@ def add_arguments(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--no-mirror", dest="mirror", action="store_false",
-                   help="disable the left-right mirror augmentation (each sample mirrored with probability 1/2)")
+    p.add_argument("--mirror", action="store_true",
+                   help="left-right mirror augmentation (each sample reflected x ↦ −x with probability 1/2); off by "
+                        "default: on 0013-0015 it left objects unchanged and made the ego worse")
     p.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                    help="stop (resumably) once this many epochs are done, e.g. to train in chunks with --resume")
 
