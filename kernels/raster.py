@@ -444,23 +444,36 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         return -c_half * (a * dx * dx + c * dy * dy) - b * dx * dy
 
     @wp.func
-    def row_span(u: real, dy: real, r: real, a: real, inv_a: real, b: real, c: real, tau: real, x_begin: int,
-                 x_end: int):
+    def span_coefs(u: real, r: real, a: real, b: real, c: real, tau: real, x_begin: int, x_end: int):
+        """Per (Gaussian, tile) constants of :func:`row_span`: the ellipse q ≤ τ meets row offset dy in
+        x − ½ ∈ [cen − hw, cen + hw], cen = u − ½ − (b/a)·dy, hw² = τ/a − (det/a²)·dy² (+ a few ulps of τ/a as
+        slack near the tips); the box ∩ tile bounds on x − ½ (widened by the margin) are folded in once."""
+        inv_a = real(1.0) / a
+        slope = -b * inv_a
+        h0 = wp.max(tau, real(0.0)) * inv_a
+        h2 = (a * c - b * b) * inv_a * inv_a
+        slack = h0 * real(4.0e-7)
+        box_l = wp.max(u - r - c_half - c_row_margin, real(x_begin))
+        box_r = wp.min(u + r - c_half + c_row_margin, real(x_end - 1))
+        return slope, h0 + slack, h2, box_l, box_r
+
+    @wp.func
+    def row_span(u: real, dy: real, r: real, a: real, b: real, c: real, tau: real, slope: real, h0: real,
+                 h2: real, box_l: real, box_r: real, x_begin: int, x_end: int):
         """The pixels [lo, hi] of one row (clipped to [x_begin, x_end)) the Gaussian blends into: inside its box
         and with α = min(0.99, o·exp(power)) ≥ 1/255, i.e. q(dx) = a dx² + 2b dx dy + c dy² ≤ τ = 2 ln(255 o).
         lo > hi when empty.
 
-        The exact x-range of the ellipse is solved with a small margin; the two end pixels then get the exact
-        box and q ≤ τ tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
+        The exact x-range of the ellipse (from the per-tile constants of :func:`span_coefs`: one multiply-add
+        and one sqrt per row) is widened by a small margin; the two end pixels then get the exact box and q ≤ τ
+        tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
         """
-        bdy = b * dy
-        disc = bdy * bdy - a * (c * dy * dy - tau)
-        sq = wp.sqrt(wp.max(disc, real(0.0)))
-        left = wp.max(u - c_half + (-bdy - sq) * inv_a, u - r - c_half) - c_row_margin
-        right = wp.min(u - c_half + (-bdy + sq) * inv_a, u + r - c_half) + c_row_margin
-        lo = int(wp.ceil(wp.clamp(left, real(x_begin), real(x_end))))
-        hi = int(wp.floor(wp.clamp(right, real(x_begin - 1), real(x_end - 1))))
-        hi = wp.where(disc < real(0.0), lo - 1, hi)
+        hw = wp.sqrt(wp.max(h0 - h2 * dy * dy, real(0.0)))
+        cen = u - c_half + slope * dy
+        left = wp.min(wp.max(cen - hw - c_row_margin, box_l), real(x_end))
+        right = wp.max(wp.min(cen + hw + c_row_margin, box_r), real(x_begin - 1))
+        lo = int(wp.ceil(left))
+        hi = int(wp.floor(right))
         # exact tests of both end pixels, branch-free in the common case where both pass
         half_tau = -c_half * tau
         dx_lo = real(lo) + c_half - u
@@ -549,7 +562,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             cc = sp.conic[2]
             tau = sp.tau
             step2 = sp.step2
-            inv_a = real(1.0) / ca
+            slope, h0, h2, box_l, box_r = span_coefs(u, r, ca, cb, cc, tau, x_begin, x_end)
             ry = wp.min(r, sp.y_extent) + c_row_margin
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
@@ -559,7 +572,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
-                lo, hi, p_lo = row_span(u, dy, r, ca, inv_a, cb, cc, tau, x_begin, x_end)
+                lo, hi, p_lo = row_span(u, dy, r, ca, cb, cc, tau, slope, h0, h2, box_l, box_r, x_begin, x_end)
                 if lo > hi:
                     continue
                 # exp(power) along the row by recurrence (two exp per row instead of one per pixel)
@@ -711,7 +724,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
             cc = sp.conic[2]
             tau = sp.tau
             step2 = sp.step2
-            inv_a = real(1.0) / ca
+            slope, h0, h2, box_l, box_r = span_coefs(u, r, ca, cb, cc, tau, x_begin, x_end)
             ry = wp.min(r, sp.y_extent) + c_row_margin
             g_u = real(0.0)
             g_v = real(0.0)
@@ -730,7 +743,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 dy = real(py) + c_half - v
                 if wp.abs(dy) > r:
                     continue
-                lo, hi, p_lo = row_span(u, dy, r, ca, inv_a, cb, cc, tau, x_begin, x_end)
+                lo, hi, p_lo = row_span(u, dy, r, ca, cb, cc, tau, slope, h0, h2, box_l, box_r, x_begin, x_end)
                 if lo > hi:
                     continue
                 gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
