@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from wamwarp.data._text import atomic_write_text
+from wamwarp._io import atomic_write_text
 from wamwarp.data.kitti import KittiRaw, KittiTracking
 from wamwarp.perception.depth import LidarDepth
 from wamwarp.perception.ego import LidarICP, relative_motion

@@ -66,12 +66,3 @@ def numbered_files(folder: Path, suffix: str) -> dict[int, Path]:
             if name.endswith(suffix) and name[: -len(suffix)].isdigit():
                 out[int(name[: -len(suffix)])] = Path(entry.path)
     return dict(sorted(out.items()))
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temp file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._text import atomic_write_text
+from .._io import atomic_write_text
 from .kitti import KittiRaw, KittiTracking
 
 __all__ = ["inspect_folder", "add_arguments", "run"]
