@@ -577,14 +577,16 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                     continue
                 # exp(power) along the row by recurrence (two exp per row instead of one per pixel)
                 gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
-                row = py * width
-                for px in range(lo, hi + 1):
-                    idx = row + px
+                # plain while loops: Warp's range() iterator costs several instructions per pixel
+                idx = py * width + lo
+                idx_end = py * width + hi
+                while idx <= idx_end:
                     st = state[idx]
                     t = st[4]
                     if t > real(0.0):
                         n_eval += 1
-                        al = wp.min(c_alpha_max, o * gauss)
+                        og = o * gauss
+                        al = wp.where(og < c_alpha_max, og, c_alpha_max)  # = min(0.99, o·G) without NaN logic
                         t_next = t * (real(1.0) - al)
                         if t_next <= c_t_min:
                             state[idx] = vec5(st[0], st[1], st[2], st[3], -t)
@@ -599,6 +601,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                                 attribution[sg, idx] = attribution[sg, idx] + w
                     gauss = gauss * ratio
                     ratio = ratio * step2
+                    idx += 1
             k += 1
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
