@@ -750,12 +750,12 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 if lo > hi:
                     continue
                 gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
-                row = py * width
-                for px in range(lo, hi + 1):
-                    idx = row + px
+                idx = py * width + lo
+                px = lo
+                while px <= hi:  # plain loop (Warp's range() iterator costs instructions per pixel)
                     if k < stop[idx]:
                         raw = o * gauss
-                        al = wp.min(c_alpha_max, raw)
+                        al = wp.where(raw < c_alpha_max, raw, c_alpha_max)
                         touched = 1
                         one_minus = real(1.0) - al
                         st = state[idx]
@@ -784,6 +784,8 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                             g_v = g_v + (cb * dx + cc * dy) * v_pow
                     gauss = gauss * ratio
                     ratio = ratio * step2
+                    idx += 1
+                    px += 1
             if touched != 0:
                 wp.atomic_add(grad2d, grad_offset + g,
                               vec10(g_u, g_v, g_a, g_b, g_c, g_o, g_col[0], g_col[1], g_col[2], g_z))
