@@ -1163,7 +1163,16 @@ def _rasterize_forward(
     tile_counts = wp.zeros(T + 1, dtype=wp.int32, device=dev)
     tile_start = wp.empty(T + 1, dtype=wp.int32, device=dev)
     row_bands = _split(plan.tiles_y, nthreads)
-    if n:
+    # On the CPU scatter path the depth sort does not depend on the counts: it runs on one thread while the
+    # other counts every tile row (one count launch reads all N rectangles either way).
+    sort_with_count = bool(n) and plan.binning == "scatter" and nthreads > 1
+    if sort_with_count:
+        _run_parallel([
+            lambda: wp.launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, 0, plan.tiles_y, 0, tile_counts],
+                              device=dev),
+            lambda: wp.utils.radix_sort_pairs(depth_key, order, n),
+        ])
+    elif n:
         _run_parallel([
             (lambda rb=rb, re=re: wp.launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, rb, re, 0, tile_counts],
                                             device=dev))
@@ -1176,7 +1185,8 @@ def _rasterize_forward(
     if plan.binning == "scatter":
         lists = wp.empty(lists_len, dtype=wp.int32, device=dev)
         if total:
-            wp.utils.radix_sort_pairs(depth_key, order, n)
+            if not sort_with_count:
+                wp.utils.radix_sort_pairs(depth_key, order, n)
             timer.lap("depth_sort")
             cursor = wp.clone(tile_start)
             _run_parallel([
