@@ -135,6 +135,46 @@ def _stage_ms(scene, cam, repeats, clock="wall", **kw) -> dict:
     return {k: round(1e3 * v / repeats, 2) for k, v in acc.items() if k != "_clock"}
 
 
+def _critical_path_ms(scene, cam, repeats: int) -> dict:
+    """The 2-thread forward's critical path in per-thread CPU time: the main thread's own work outside the
+    parallel sections plus, for each parallel section, its slowest job (``time.thread_time``). On two free cores
+    this is what the wall time would be; unlike the wall time it does not grow when another job holds a core."""
+    import kernels.raster as kr
+
+    orig = kr._run_parallel
+    sections: list[list[float]] = []
+
+    def timed(jobs):
+        times = [0.0] * len(jobs)
+
+        def wrap(i, job):
+            def run():
+                t = time.thread_time()
+                job()
+                times[i] = time.thread_time() - t
+            return run
+
+        orig([wrap(i, j) for i, j in enumerate(jobs)])
+        sections.append(times)
+
+    wamwarp.render(scene, cam, threads=2)  # warm-up
+    paths, serial = [], []
+    kr._run_parallel = timed
+    try:
+        for _ in range(repeats):
+            sections.clear()
+            t0 = time.thread_time()
+            wamwarp.render(scene, cam, threads=2)
+            main = time.thread_time() - t0
+            own = sum(t[0] for t in sections)  # the first job of each section runs on this thread
+            serial.append(main - own)
+            paths.append(main - own + sum(max(t) for t in sections))
+    finally:
+        kr._run_parallel = orig
+    return {"forward_critical_path_ms": round(1e3 * statistics.median(paths), 2),
+            "forward_serial_main_thread_ms": round(1e3 * statistics.median(serial), 2)}
+
+
 def bench_scene(name, scene, cam, repeats: int) -> dict:
     from kernels.raster import RasterPlan, plain_composite_forward, rasterize_forward
 
@@ -152,6 +192,8 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["thread_speedup_forward"] = round(fwd1 / fwd2, 3)
     res["blends_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
     res["blends_per_cpu_s"] = stats["alpha_evaluations"] / (fwd1_cpu * 1e-3)
+    res.update(_critical_path_ms(scene, cam, repeats))
+    res["blends_per_s_critical_path"] = stats["alpha_evaluations"] / (res["forward_critical_path_ms"] * 1e-3)
     res["forward_stages_ms"] = _stage_ms(scene, cam, repeats, threads=2)
     res["forward_stages_cpu_ms_1thread"] = _stage_ms(scene, cam, repeats, clock="cpu", threads=1)
     res["forward_stages_ms_radix"] = _stage_ms(scene, cam, repeats, threads=2, binning="radix")
@@ -283,6 +325,9 @@ def main(argv=None):
         print(f"     {r['alpha_evaluations']} α evaluations, {r['intersections']} tile pairs, {r['visible']} visible: "
               f"{r['blends_per_s']:.3g} blends/s wall (2 threads), "
               f"{r['blends_per_cpu_s']:.3g} per CPU-second (1 thread)")
+        print(f"     2-thread critical path (per-thread CPU: serial main-thread work + slowest job of each parallel "
+              f"section) {r['forward_critical_path_ms']:.1f} ms (serial {r['forward_serial_main_thread_ms']:.1f} ms): "
+              f"{r['blends_per_s_critical_path']:.3g} blends/s on two free cores")
         print(f"     backward {r['backward_ms']:.1f} ms wall (1 thread {r['backward_1thread_ms']:.1f} ms, "
               f"×{r['thread_speedup_backward']:.2f}); fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd "
               f"({r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in CPU time)")
