@@ -358,12 +358,14 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
         mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
         color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
-        slot: wp.array(dtype=wp.int32),
+        slot: wp.array(dtype=wp.int32), rect: wp.array(dtype=wp.vec4i),
         begin: int,
         splats: wp.array(dtype=Splat),  # [N] out
+        rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
     ):
         j = wp.tid() + begin
         g = order[j]
+        rect_sorted[j] = rect[g]
         sp = Splat()
         sp.gid = g
         sp.radius = radius[g]
@@ -399,8 +401,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
 
     @wp.kernel(module=module)
     def bin_scatter(
-        order: wp.array(dtype=wp.int32),  # [≥N] Gaussians front to back
-        rect: wp.array(dtype=wp.vec4i),  # [N]
+        rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles of the splat slots (depth order)
         count: int,
         tiles_x: int,
         row_begin: int, row_end: int,  # tile rows owned by this launch
@@ -409,8 +410,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
     ):
         # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per row band).
         for j in range(count):
-            g = order[j]
-            rc = rect[g]
+            rc = rect[j]
             for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
                 for tx in range(rc[0], rc[2]):
                     t = ty * tiles_x + tx
@@ -1181,6 +1181,23 @@ def _rasterize_forward(
     wp.utils.array_scan(tile_counts, tile_start, inclusive=False)
     total = int(tile_start[T:].numpy()[0])
     timer.lap("bin_count")
+    # -- pack the projected Gaussians in list order (depth order on the scatter path, where the sort is done by
+    # now: the scatter then reads the rectangles in that order)
+    w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
+    splats = wp.empty(n_alloc, dtype=K.Splat, device=dev)
+    rect_sorted = wp.empty(n_alloc, dtype=wp.vec4i, device=dev)
+
+    def pack():
+        if n:
+            _run_parallel([
+                (lambda b=b, e=e: wp.launch(K.pack_splats, dim=e - b,
+                                            inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
+                                                    b, splats, rect_sorted],
+                                            device=dev))
+                for b, e in _split(n, nthreads)
+            ])
+        timer.lap("pack")
+
     lists_len = max(total, 1)
     if plan.binning == "scatter":
         lists = wp.empty(lists_len, dtype=wp.int32, device=dev)
@@ -1188,10 +1205,12 @@ def _rasterize_forward(
             if not sort_with_count:
                 wp.utils.radix_sort_pairs(depth_key, order, n)
             timer.lap("depth_sort")
+        pack()
+        if total:
             cursor = wp.clone(tile_start)
             _run_parallel([
                 (lambda rb=rb, re=re: wp.launch(K.bin_scatter, dim=1,
-                                                inputs=[order, rect, n, plan.tiles_x, rb, re, cursor, lists],
+                                                inputs=[rect_sorted, n, plan.tiles_x, rb, re, cursor, lists],
                                                 device=dev))
                 for rb, re in row_bands
             ])
@@ -1212,20 +1231,10 @@ def _rasterize_forward(
             wp.utils.radix_sort_pairs(keys, values, total)
         lists = values
         timer.lap("radix_sort")
+        pack()
     else:
         raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
 
-    # -- pack the projected Gaussians in list order (depth order on the scatter path)
-    w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
-    splats = wp.empty(n_alloc, dtype=K.Splat, device=dev)
-    if n:
-        _run_parallel([
-            (lambda b=b, e=e: wp.launch(K.pack_splats, dim=e - b,
-                                        inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, b, splats],
-                                        device=dev))
-            for b, e in _split(n, nthreads)
-        ])
-    timer.lap("pack")
 
     # -- compositing
     rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
