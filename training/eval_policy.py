@@ -183,10 +183,10 @@ def run(args) -> int:
     result = evaluate(model, root, sids, horizons, batch=args.batch)
     text = json.dumps(result, indent=2) + "\n"
     if args.json:
-        from wamwarp.models.policy import _atomic_write_text
+        from wamwarp._io import atomic_write_text
 
         jp = Path(args.json)
         jp.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(jp, text)
+        atomic_write_text(jp, text)
     sys.stdout.write(text)
     return 0

@@ -128,14 +128,14 @@ def _load_optimizer(opt, tensors, path):
 def _save_state(out: Path, model, opt, epoch: int, meta: dict) -> None:
     from safetensors.torch import save_file
 
-    from wamwarp.models.policy import _atomic_write_text
+    from wamwarp._io import atomic_write_text
 
     tensors = {f"model/{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     tensors.update({f"opt/{k}": v.contiguous() for k, v in _optimizer_tensors(opt).items()})
     tmp = out / "state.safetensors.tmp"
     save_file(tensors, str(tmp))
     tmp.replace(out / "state.safetensors")
-    _atomic_write_text(out / "state.json", json.dumps({**meta, "epochs_done": epoch}, indent=2) + "\n")
+    atomic_write_text(out / "state.json", json.dumps({**meta, "epochs_done": epoch}, indent=2) + "\n")
 
 
 class _Progress:
@@ -206,7 +206,7 @@ def train(args) -> dict:
             log = json.loads((out / "train_log.json").read_text())
             log["epochs"] = log["epochs"][:start_epoch]
         print(f"train-policy: resumed after epoch {start_epoch}", file=sys.stderr)
-    from wamwarp.models.policy import _atomic_write_text
+    from wamwarp._io import atomic_write_text
 
     bar = _Progress(total, args.quiet)
     step = start_epoch * steps_per_epoch
@@ -234,7 +234,7 @@ def train(args) -> dict:
         log["epochs"].append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "lr_end": lr,
                               "grad_norm_last": float(gnorm), "seconds": time.time() - t_ep})
         _save_state(out, model, opt, epoch + 1, {**meta, "train_seconds": train_seconds})
-        _atomic_write_text(out / "train_log.json", json.dumps(log, indent=2) + "\n")
+        atomic_write_text(out / "train_log.json", json.dumps(log, indent=2) + "\n")
         if args.stop_after is not None and epoch + 1 >= args.stop_after and epoch + 1 < args.epochs:
             bar.close()
             print(f"train-policy: stopped after epoch {epoch + 1}; continue with --resume", file=sys.stderr)

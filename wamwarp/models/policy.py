@@ -49,8 +49,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -61,6 +59,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wamwarp import se3
+from wamwarp._io import atomic_write_bytes, atomic_write_text
 
 __all__ = [
     "EGO_ID",
@@ -681,24 +680,15 @@ class PolicyModel(nn.Module):
     # ------------------------------------------------------------------ checkpoints
     def save(self, path, *, extra: Mapping | None = None) -> tuple[Path, Path]:
         """Write ``path`` (.safetensors) and its JSON sibling atomically. Returns both paths."""
-        from safetensors.torch import save_file
+        from safetensors.torch import save as safetensors_bytes
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
         meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "config": self.config.to_dict(),
                 **(dict(extra) if extra else {})}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata={"format": FORMAT_NAME})
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write_bytes(path, safetensors_bytes(tensors, metadata={"format": FORMAT_NAME}))
         jpath = path.with_suffix(".json")
-        _atomic_write_text(jpath, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        atomic_write_text(jpath, json.dumps(meta, indent=2, sort_keys=True) + "\n")
         return path, jpath
 
     @classmethod
@@ -751,16 +741,6 @@ class PolicyModel(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def load_default_policy() -> PolicyModel:
