@@ -520,7 +520,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
         tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
-        state: wp.array(dtype=vec5),  # [H·W] scratch: running (r, g, b, depth_sum, T) of each pixel
+        state: wp.array(dtype=vec5),  # [T·256] scratch: running (r, g, b, depth_sum, T) of each pixel, tile-major
     ):
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -529,11 +529,15 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         y_begin = ty * TILE_SIZE
         x_end = wp.min(x_begin + TILE_SIZE, width)
         y_end = wp.min(y_begin + TILE_SIZE, height)
+        # the running state is stored tile by tile (one contiguous, cache-line aligned block per tile), so the
+        # two threads, which composite neighbouring tiles at the same time, never share a cache line of it
+        state_base = tile * (TILE_SIZE * TILE_SIZE)
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
                 # T = 1; a negative T marks a pixel that has stopped
-                state[idx] = vec5(real(0.0), real(0.0), real(0.0), real(0.0), real(1.0))
+                state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin] = vec5(
+                    real(0.0), real(0.0), real(0.0), real(0.0), real(1.0))
                 stop[idx] = 2147483647
                 for s in range(attr_count):
                     attribution[s, idx] = real(0.0)
@@ -580,8 +584,9 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 # plain while loops: Warp's range() iterator costs several instructions per pixel
                 idx = py * width + lo
                 idx_end = py * width + hi
+                si = state_base + (py - y_begin) * TILE_SIZE + lo - x_begin
                 while idx <= idx_end:
-                    st = state[idx]
+                    st = state[si]
                     t = st[4]
                     if t > real(0.0):
                         n_eval += 1
@@ -589,24 +594,25 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                         al = wp.where(og < c_alpha_max, og, c_alpha_max)  # = min(0.99, o·G) without NaN logic
                         t_next = t * (real(1.0) - al)
                         if t_next <= c_t_min:
-                            state[idx] = vec5(st[0], st[1], st[2], st[3], -t)
+                            state[si] = vec5(st[0], st[1], st[2], st[3], -t)
                             stop[idx] = k
                             n_done += 1
                             row_left[py - y_begin] = row_left[py - y_begin] - 1
                         else:
                             w = al * t
-                            state[idx] = vec5(st[0] + w * col[0], st[1] + w * col[1], st[2] + w * col[2],
+                            state[si] = vec5(st[0] + w * col[0], st[1] + w * col[1], st[2] + w * col[2],
                                               st[3] + w * zg, t_next)
                             if sg >= 0:
                                 attribution[sg, idx] = attribution[sg, idx] + w
                     gauss = gauss * ratio
                     ratio = ratio * step2
                     idx += 1
+                    si += 1
             k += 1
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                st = state[idx]
+                st = state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin]
                 t = wp.abs(st[4])
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
@@ -1244,7 +1250,7 @@ def _rasterize_forward(
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
     stop = wp.empty(P, dtype=wp.int32, device=dev)
     tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
-    pixel_state = wp.empty(P, dtype=K.vec5, device=dev)
+    pixel_state = wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=K.vec5, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
     depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
