@@ -686,7 +686,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
         v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
         v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
-        state: wp.array(dtype=vec8),  # [H·W] scratch per pixel: (∂L/∂rgb (3), ∂L/∂depth_sum, T in front of the
+        state: wp.array(dtype=vec8),  # [T·256] scratch per pixel, tile-major: (∂L/∂rgb (3), ∂L/∂depth_sum, T in front of the
         #   current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − background·∂L/∂rgb), 0)
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
         grad2d: wp.array(dtype=vec10),  # [threads·N] out: (u, v, conic a, b, c, opacity, colour rgb, depth)
@@ -707,6 +707,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         k_begin = tile_start[tile]
         k_end = k_begin - 1  # last list entry any pixel of the tile blended
         row_stop = vec16i()  # per tile row: entries at or beyond this index blend into none of its pixels
+        state_base = tile * (TILE_SIZE * TILE_SIZE)  # tile-major scratch (no cache line shared between threads)
         for py in range(y_begin, y_end):
             row_stop[py - y_begin] = k_begin
             for px in range(x_begin, x_end):
@@ -714,8 +715,9 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                 row_stop[py - y_begin] = wp.max(row_stop[py - y_begin], wp.min(stop[idx], tile_start[tile + 1]))
                 tf = trans_final[idx]
                 vr = v_rgb[idx]
-                state[idx] = vec8(vr[0], vr[1], vr[2], v_depth_sum[idx], tf, real(0.0),
-                                  tf * (v_alpha[idx] - wp.dot(background, vr)), real(0.0))
+                state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin] = vec8(
+                    vr[0], vr[1], vr[2], v_depth_sum[idx], tf, real(0.0),
+                    tf * (v_alpha[idx] - wp.dot(background, vr)), real(0.0))
                 k_end = wp.max(k_end, wp.min(stop[idx], tile_start[tile + 1]) - 1)
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
@@ -757,6 +759,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                     continue
                 gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
                 idx = py * width + lo
+                si = state_base + (py - y_begin) * TILE_SIZE + lo - x_begin
                 px = lo
                 while px <= hi:  # plain loop (Warp's range() iterator costs instructions per pixel)
                     if k < stop[idx]:
@@ -764,7 +767,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                         al = wp.where(raw < c_alpha_max, raw, c_alpha_max)
                         touched = 1
                         one_minus = real(1.0) - al
-                        st = state[idx]
+                        st = state[si]
                         t = st[4] / one_minus
                         w = al * t
                         vr = vec3(st[0], st[1], st[2])
@@ -776,7 +779,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                         g_z = g_z + w * vd
                         behind = st[5]
                         v_al = t * (fv - behind) + st[6] / one_minus
-                        state[idx] = vec8(st[0], st[1], st[2], st[3], t, al * fv + one_minus * behind, st[6],
+                        state[si] = vec8(st[0], st[1], st[2], st[3], t, al * fv + one_minus * behind, st[6],
                                           real(0.0))
                         if raw < c_alpha_max:
                             dx = real(px) + c_half - u
@@ -791,6 +794,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
                     gauss = gauss * ratio
                     ratio = ratio * step2
                     idx += 1
+                    si += 1
                     px += 1
             if touched != 0:
                 wp.atomic_add(grad2d, grad_offset + g,
@@ -1310,7 +1314,7 @@ def _rasterize_backward(
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     slices = nthreads
     grad2d = wp.zeros(slices * n, dtype=K.vec10, device=dev)
-    scratch = [wp.empty(P, dtype=K.vec8, device=dev)]
+    scratch = [wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=K.vec8, device=dev)]  # tile-major
     w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3)
     w_valpha = _wp(v_alpha.reshape(P))
     w_vdepth = _wp(v_depth_sum.reshape(P))
