@@ -47,6 +47,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import torch
@@ -172,7 +173,11 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         return vec3(sh[i, k, 0], sh[i, k, 1], sh[i, k, 2])
 
     @wp.func
-    def sh_color_raw(sh: wp.array3d(dtype=real), i: int, sh_count: int, d: vec3):
+    def sh_coef(sh: wp.array2d(dtype=vec3), i: int, k: int):  # noqa: F811 - overload: one load per coefficient
+        return sh[i, k]
+
+    @wp.func
+    def sh_color_raw(sh: Any, i: int, sh_count: int, d: vec3):
         """Σ_k sh_k Y_k(d) + 0.5 (unclamped), the basis unrolled by degree (same values as sh_basis)."""
         x = d[0]
         y = d[1]
@@ -230,7 +235,7 @@ def _build_kernels(real):  # noqa: C901 - one namespace of kernels per float typ
         quats: wp.array(dtype=vec4),  # [N] (w, x, y, z), any non-zero norm
         log_scales: wp.array(dtype=vec3),  # [N]
         opacity_logits: wp.array(dtype=real),  # [N]
-        sh: wp.array3d(dtype=real),  # [N, K, 3]
+        sh: wp.array2d(dtype=vec3),  # [N, K] (one vec3 load per coefficient)
         sh_count: int,  # coefficients used, (degree + 1)²
         rot_cw: mat33,  # camera_from_world rotation
         trans_cw: vec3,  # camera_from_world translation
@@ -1151,7 +1156,7 @@ def _rasterize_forward(
 
     if n:
         w_means, w_quats, w_scales = _wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3)
-        w_logits, w_sh = _wp(opacity_logits), _wp(sh)
+        w_logits, w_sh = _wp(opacity_logits), _wp(sh, K.vec3)
         common = [w_means, w_quats, w_scales, w_logits, w_sh, plan.sh_count, rot, trans, campos,
                   real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy), W, H, real(plan.near), real(plan.far),
                   plan.tiles_x, plan.tiles_y, float(4.0e9 / plan.far)]
