@@ -32,7 +32,6 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-os.environ.setdefault("WAMWARP_CACHE", str(REPO / ".cache" / "warp"))
 
 import wamwarp  # noqa: E402
 from wamwarp import Camera  # noqa: E402

@@ -1,8 +1,8 @@
 """One place that imports and initialises Warp for the whole project.
 
-The kernel cache lives in ``$WAMWARP_CACHE`` (default ``~/.cache/wamwarp/warp``; ``./dev`` sets it to
-``<repo>/.cache/warp``) so the CLI, the tests and CI reuse compiled modules instead of paying the
-4–7 s first compile of every module again.
+The kernel cache lives in ``$WAMWARP_CACHE`` (default ``~/.cache/wamwarp/warp``), one place per machine, so
+every clone, the CLI, the tests and CI reuse compiled modules instead of paying the 4–7 s first compile of
+every module again.
 """
 
 from __future__ import annotations
