@@ -157,3 +157,37 @@ def test_transport_bad_arguments():
         transport_splats(means, rot, index, pivots, rot_q[:2], trans)
     with pytest.raises(TypeError, match="dtype"):
         transport_splats(means, rot, index, pivots.float(), rot_q, trans)
+
+
+class _RigidAsWorldModel:
+    """A world model whose per-splat transforms are the objects' rigid actions blended with zero part residuals
+    (kernels.blend), plus an appearance change: the engine must give the rigid result and apply the change."""
+
+    def splat_transforms(self, state, actions, h):
+        from kernels.blend import MAX_PARTS, blend_part_twists
+
+        n = state.dynamic.count
+        obj = torch.from_numpy(state.splat_object_index())
+        mats = np.stack([se3.action_to_matrix(actions.get(o.id, np.zeros(6))) for o in state.objects])
+        q = torch.from_numpy(se3.matrix_to_quat(mats[:, :3, :3]))
+        t = torch.from_numpy(mats[:, :3, 3])
+        w = torch.zeros(n, MAX_PARTS, dtype=torch.float64)
+        w[:, 0] = 1
+        rot, trans = blend_part_twists(w, obj, torch.ones(n, dtype=torch.int32), obj,
+                                       torch.zeros(len(state.objects), 6, dtype=torch.float64), q, t)
+        pivots = np.stack([state.object_center(o.id) for o in state.objects])[obj.numpy()]
+        return rot, trans, pivots
+
+    def appearance(self, state, actions, h):
+        return {"opacity_logits": np.full(state.dynamic.count, -1.0, np.float32)}
+
+
+def test_world_model_hook_reproduces_rigid_transport_and_applies_appearance():
+    s = random_scene()
+    a = {10: np.array([0.5, 0, 1.0, 0, 0, 0.2]), 12: np.array([0, 0.1, -0.5, 0.02, 0, -0.1])}
+    rigid = Engine().step(s, a, 2)
+    wm = Engine(world_model=_RigidAsWorldModel()).step(s, a, 2)
+    assert np.allclose(wm.dynamic.means.numpy(), rigid.dynamic.means.numpy(), atol=1e-5)
+    assert np.allclose(wm.dynamic.rotations.numpy(), rigid.dynamic.rotations.numpy(), atol=1e-6)
+    assert np.all(wm.dynamic.opacity_logits.numpy() == -1.0)
+    assert not np.all(s.dynamic.opacity_logits.numpy() == -1.0)
