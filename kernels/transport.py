@@ -149,6 +149,8 @@ def transport_splats(
         raise ValueError(f"index: expected an integer tensor of shape [{n}], got {getattr(index, 'shape', index)}")
     if n and (int(index.min()) < 0 or int(index.max()) >= m):
         raise ValueError(f"index: values must lie in [0, {m}), got [{int(index.min())}, {int(index.max())}]")
+    if m and float((torch.linalg.vector_norm(rot_q.detach(), dim=-1) - 1).abs().max()) > 1e-3:
+        raise ValueError("rot_q: transform quaternions must be unit length (the kernel's rotation formula assumes it)")
     dtype = means.dtype
     for name, x in (("rotations", rotations), ("pivots", pivots), ("rot_q", rot_q), ("trans", trans)):
         if x.dtype != dtype:

@@ -157,6 +157,8 @@ def test_transport_bad_arguments():
         transport_splats(means, rot, index, pivots, rot_q[:2], trans)
     with pytest.raises(TypeError, match="dtype"):
         transport_splats(means, rot, index, pivots.float(), rot_q, trans)
+    with pytest.raises(ValueError, match="unit length"):
+        transport_splats(means, rot, index, pivots, rot_q * 2, trans)
 
 
 class _RigidAsWorldModel:
