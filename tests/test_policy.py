@@ -412,6 +412,17 @@ def test_training_is_deterministic_and_resumable(tmp_path):
         train(_train_args(tmp_path / "kitti", tmp_path / "c", sequences="0007"))
 
 
+def test_extra_data_adds_its_sequences_to_the_training_samples(tmp_path):
+    from training.train_policy import train
+
+    _fake_kitti(tmp_path / "kitti")
+    _fake_kitti(tmp_path / "extra")
+    base = train(_train_args(tmp_path / "kitti", tmp_path / "a", epochs=1))
+    both = train(_train_args(tmp_path / "kitti", tmp_path / "b", epochs=1, **{"extra-data": str(tmp_path / "extra")}))
+    assert both["samples"] == 2 * base["samples"] and both["extra_sequences"] == ["0000"]
+    assert base["extra_data"] is None
+
+
 def test_eval_json_layout(tmp_path):
     from training.eval_policy import evaluate
 

@@ -47,6 +47,11 @@ def add_arguments(p) -> None:
     p.add_argument("--mirror", action="store_true",
                    help="left-right mirror augmentation (each sample reflected x ↦ −x with probability 1/2); off by "
                         "default: on 0013-0015 it left objects unchanged and made the ego worse")
+    p.add_argument("--extra-data", default=None, metavar="ROOT",
+                   help="an optional second KITTI-layout 'training' folder, e.g. written by `wamwarp synth` "
+                        "(labels, calib, poses/), whose sequences are added to the training samples")
+    p.add_argument("--extra-sequences", default=None, metavar="SPEC",
+                   help="sequences of --extra-data (default: all it holds)")
     p.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                    help="stop (resumably) once this many epochs are done, e.g. to train in chunks with --resume")
 
@@ -173,6 +178,16 @@ def train(args) -> dict:
     cfg = PolicyConfig()
     t_load = time.time()
     samples, _ = load_samples(args.data, sids, cfg)
+    extra_sids = []
+    if getattr(args, "extra_data", None):
+        from wamwarp.data.kitti import KittiTracking
+
+        extra_sids = (parse_sequences(args.extra_sequences) if args.extra_sequences
+                      else KittiTracking(args.extra_data).sequence_ids())
+        extra, _ = load_samples(args.extra_data, extra_sids, cfg)
+        print(f"train-policy: + {len(extra)} samples from {len(extra_sids)} sequences of {args.extra_data}",
+              file=sys.stderr)
+        samples = samples + extra
     n_actor = sum(int(s.supervised.any(0).sum()) for s in samples)
     print(f"train-policy: {len(samples)} samples from {len(sids)} sequences ({n_actor} supervised actor rows), "
           f"built in {time.time() - t_load:.1f}s", file=sys.stderr)
@@ -184,7 +199,9 @@ def train(args) -> dict:
     meta = {"sequences": sids, "data": str(args.data), "epochs": args.epochs, "batch_size": args.batch_size,
             "lr": args.lr, "weight_decay": args.weight_decay, "warmup_epochs": args.warmup_epochs,
             "min_lr_ratio": args.min_lr_ratio, "clip": args.clip, "seed": args.seed, "samples": len(samples),
-            "steps_per_epoch": steps_per_epoch, "mirror": bool(args.mirror)}
+            "steps_per_epoch": steps_per_epoch, "mirror": bool(args.mirror),
+            "extra_data": str(args.extra_data) if getattr(args, "extra_data", None) else None,
+            "extra_sequences": extra_sids}
     log = {"epochs": []}
     start_epoch, train_seconds = 0, 0.0
     if args.resume:
@@ -194,7 +211,7 @@ def train(args) -> dict:
         if not sp.is_file():
             raise FileNotFoundError(f"--resume: no training state in {out} (state.safetensors)")
         st = json.loads((out / "state.json").read_text())
-        for k in ("sequences", "epochs", "batch_size", "lr", "seed", "samples", "mirror"):
+        for k in ("sequences", "epochs", "batch_size", "lr", "seed", "samples", "mirror", "extra_sequences"):
             if st.get(k) != meta[k]:
                 raise ValueError(f"--resume: {out}/state.json was trained with {k}={st.get(k)!r}, now {meta[k]!r}")
         tensors = load_file(str(sp))
