@@ -1,7 +1,7 @@
 """Past perception: cue interfaces, offline providers, model adapters, and lifting to 3D.
 
 Cues (``wamwarp.perception.cues``): DepthProvider → DepthMap, FlowProvider → FlowField,
-MaskProvider → InstanceMasks, EgoPoseProvider → EgoTrajectory; every provider has a ``name`` that its outputs
+MaskProvider → InstanceMasks, EgoPoseProvider → EgoPoses; every provider has a ``name`` that its outputs
 carry as ``provider``.
 
 Offline providers (work here, on KITTI):
@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 
 _LAZY = {
-    "DepthMap": "cues", "FlowField": "cues", "InstanceMasks": "cues", "EgoTrajectory": "cues",
+    "DepthMap": "cues", "FlowField": "cues", "InstanceMasks": "cues", "EgoPoses": "cues",
     "DepthProvider": "cues", "FlowProvider": "cues", "MaskProvider": "cues", "EgoPoseProvider": "cues",
     "LidarDepth": "depth", "StereoDepth": "depth", "ExactDepth": "depth", "project_lidar": "depth", "complete_depth": "depth",
     "DisFlow": "flow", "ExactFlow": "flow", "consistency_mask": "flow",

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cues import DepthMap, EgoTrajectory, FlowField, InstanceMasks
+from .cues import DepthMap, EgoPoses, FlowField, InstanceMasks
 
 __all__ = ["ModelUnavailable", "Sam3Masks", "DepthAnything3Depth", "VggtGeometry", "WaftFlow", "models_dir"]
 
@@ -175,11 +175,11 @@ class VggtGeometry:
         cam_from_world[:, :3, :] = extr[0].cpu().numpy()
         return pred["depth"][0, ..., 0].cpu().numpy(), np.linalg.inv(cam_from_world)
 
-    def poses(self, frames=None) -> EgoTrajectory:
+    def poses(self, frames=None) -> EgoPoses:
         frames = list(range(self.seq.frame_count)) if frames is None else list(frames)
         t0 = time.perf_counter()
         _, P = self.run(frames)
-        return EgoTrajectory(world_from_cam=P, provider=self.name, fitness=np.full(len(frames) - 1, np.nan),
+        return EgoPoses(world_from_cam=P, provider=self.name, fitness=np.full(len(frames) - 1, np.nan),
                              seconds_per_frame=(time.perf_counter() - t0) / len(frames))
 
 

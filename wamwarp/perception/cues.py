@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 __all__ = [
-    "DepthMap", "FlowField", "InstanceMasks", "EgoTrajectory",
+    "DepthMap", "FlowField", "InstanceMasks", "EgoPoses",
     "DepthProvider", "FlowProvider", "MaskProvider", "EgoPoseProvider",
 ]
 
@@ -73,7 +73,7 @@ class InstanceMasks:
 
 
 @dataclass
-class EgoTrajectory:
+class EgoPoses:
     """Camera-2 poses of a sequence: world_from_cam ``[N, 4, 4]`` (pose 0 = identity); provider; per-step
     quality ``fitness [N−1]`` (ICP: inlier fraction; NaN where not measured); seconds per frame."""
 
@@ -108,4 +108,4 @@ class MaskProvider(Protocol):
 class EgoPoseProvider(Protocol):
     name: str
 
-    def poses(self) -> EgoTrajectory: ...
+    def poses(self) -> EgoPoses: ...

@@ -1,6 +1,6 @@
 """Ego-pose providers: pose files, oxts (via the readers), and lidar scan-to-scan point-to-plane ICP (Warp).
 
-All return an :class:`~wamwarp.perception.cues.EgoTrajectory` of camera-2 ``world_from_cam`` poses with
+All return an :class:`~wamwarp.perception.cues.EgoPoses` of camera-2 ``world_from_cam`` poses with
 pose 0 = identity (world = camera frame of the first frame).
 """
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cues import EgoTrajectory
+from .cues import EgoPoses
 
 __all__ = ["SequencePoses", "LidarICP", "icp_point_to_plane", "IcpResult", "voxel_downsample", "relative_motion"]
 
@@ -27,13 +27,13 @@ class SequencePoses:
         src = getattr(seq, "pose_source", None)
         self.name = "oxts" if (src is None or src.parent.name == "oxts") else "pose_file"
 
-    def poses(self) -> EgoTrajectory:
+    def poses(self) -> EgoPoses:
         t0 = time.perf_counter()
         P = self.seq.poses
         if P is None:
             raise ValueError(f"{self.seq}: no poses (no pose file, no oxts); use LidarICP")
         n = len(P)
-        return EgoTrajectory(world_from_cam=P, provider=self.name, fitness=np.full(max(n - 1, 0), np.nan),
+        return EgoPoses(world_from_cam=P, provider=self.name, fitness=np.full(max(n - 1, 0), np.nan),
                              seconds_per_frame=(time.perf_counter() - t0) / max(n, 1))
 
 
@@ -145,7 +145,7 @@ class LidarICP:
                              f"{self.max_range} m; too few for ICP")
         return pts
 
-    def poses(self, frames: list | None = None) -> EgoTrajectory:
+    def poses(self, frames: list | None = None) -> EgoPoses:
         from ._icp_kernels import TargetCloud
 
         frames = list(range(self.seq.frame_count)) if frames is None else list(frames)
@@ -171,5 +171,5 @@ class LidarICP:
                 print(f"  icp {frames[k - 1]}→{f}: |t| {tr:.3f} m, rot {rot:.3f}°, fitness {res.fitness:.2f}, "
                       f"rmse {res.rmse:.3f} m, {res.iterations} it", flush=True)
         dt = time.perf_counter() - t0
-        return EgoTrajectory(world_from_cam=np.stack(poses), provider=self.name, fitness=np.array(fitness),
+        return EgoPoses(world_from_cam=np.stack(poses), provider=self.name, fitness=np.array(fitness),
                              seconds_per_frame=dt / max(len(frames) - 1, 1))
