@@ -93,6 +93,8 @@ def test_state_consistency_checks():
         s.evolve(objects=s.objects[:2])
     with pytest.raises(ValueError, match="duplicate object ids"):
         s.evolve(objects=(s.objects[0], s.objects[0], s.objects[2]))
+    with pytest.raises(ValueError, match="static bank must have object_id == -1"):
+        s.evolve(static=s.static.replace(object_id=np.full(s.static.count, 3, np.int32)))
     bad = ObjectInfo(10, "Car", 1.0, 40, 40)
     with pytest.raises(ValueError, match="other object ids"):
         s.evolve(objects=(bad, s.objects[1], s.objects[2]))

@@ -118,16 +118,13 @@ class _FolderSequence:
 
 def load_ground_truth_folder(root: Path, sid: str, frames_needed: int) -> _FolderSequence:
     """Read images, exact depth (``depth_gt``, uint16 m×256), MOTS instance PNGs, labels, calib and poses."""
-    import cv2
-
-    from .data.kitti import KittiTracking
+    from .data.kitti import KittiTracking, read_depth_png, read_mots_png
 
     try:
         seq = KittiTracking(root).sequence(sid)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         raise UsageError(f"--data: {exc}") from None
-    base = seq.root if hasattr(seq, "root") else Path(root) / "training"
-    depth_dir, inst_dir = base / "depth_gt" / sid, base / "instances" / sid
+    depth_dir, inst_dir = seq.root / "depth_gt" / sid, seq.root / "instances" / sid
     for d, what in ((depth_dir, "exact depth (depth_gt/)"), (inst_dir, "instance masks (instances/)")):
         if not d.is_dir():
             raise UsageError(f"--data: {d} is missing: the demo's ground-truth lift needs {what}, as written by "
@@ -143,12 +140,12 @@ def load_ground_truth_folder(root: Path, sid: str, frames_needed: int) -> _Folde
         rgb /= 255.0
     depth, inst = [], []
     for f in range(n):
-        d = cv2.imread(str(depth_dir / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
-        m = cv2.imread(str(inst_dir / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
-        if d is None or m is None:
-            raise UsageError(f"--data: cannot read frame {f:06d} in {depth_dir} / {inst_dir}")
-        depth.append(d.astype(np.float32) / 256.0)
-        inst.append(np.where(m > 0, m.astype(np.int64) % 1000, -1).astype(np.int32))
+        try:
+            depth.append(read_depth_png(depth_dir / f"{f:06d}.png"))
+            ids = read_mots_png(inst_dir / f"{f:06d}.png")
+        except (FileNotFoundError, ValueError) as exc:
+            raise UsageError(f"--data: {exc}") from None
+        inst.append(np.where(ids > 0, ids % 1000, -1).astype(np.int32))  # class·1000 + track id → track id
     from . import se3
 
     objects = []
@@ -170,22 +167,6 @@ def load_ground_truth_folder(root: Path, sid: str, frames_needed: int) -> _Folde
 
 
 # ---------------------------------------------------------------------------------------------- the job
-def state_policy(model):
-    """Adapt a :class:`~wamwarp.models.policy.PolicyModel` to ``policy(state, h) -> actions`` for the engine."""
-
-    def policy(state, h):
-        from .scene import EGO
-
-        # yaw None: the policy derives headings from the trajectory tangent, as it was trained (its ψ is
-        # measured from +z; Trajectory.headings use KITTI's rotation_y, ψ = θ + π/2)
-        trajs = {oid: (tr.frames, tr.centers, None, float(np.mean(tr.confidence)))
-                 for oid, tr in state.trajectories.items()}
-        acts = model.predict_actions(trajs, state.ego.world_from_cam, int(round(h)), ego_frames=state.ego.frames)
-        return {(EGO if k == "ego" else k): v for k, v in acts.items()}
-
-    return policy
-
-
 def _grid(rows: list[list[tuple[str, np.ndarray]]]) -> np.ndarray:
     import cv2
 
@@ -236,9 +217,9 @@ def run(args) -> int:
     import torch
 
     from . import Engine
-    from .lift import lift_ground_truth_state
+    from .lift import box_center, lift_ground_truth_state
     from .metrics import LPIPS, psnr, ssim
-    from .models.policy import PolicyConfig, PolicyModel, load_default_policy
+    from .models.policy import PolicyModel, load_default_policy, state_policy
     from .rendering import render
     from .scene import EGO
 
@@ -246,8 +227,7 @@ def run(args) -> int:
     lpips = LPIPS(args.lpips_weights) if args.lpips_weights else None
     policy_model = PolicyModel.load(args.policy) if args.policy else load_default_policy()
     policy_model.eval()
-    cv_model = PolicyModel(PolicyConfig(**{**policy_model.config.to_dict()}) if hasattr(policy_model, "config")
-                           else PolicyConfig()).eval()  # zero-initialised residual head = exactly the CV prior
+    cv_model = PolicyModel(policy_model.config).eval()  # zero-initialised residual head = exactly the CV prior
 
     if args.data is None:
         prog.stage(f"generating a synthetic sequence ({frames_needed} frames at {width}x{height}, seed {args.seed})")
@@ -296,7 +276,6 @@ def run(args) -> int:
         recorder.log_trajectory(f"world/trajectories/{EGO}/past", state.ego.centers, (200, 200, 200))
 
     table = []
-    static_only = state.gaussians().subset(state.gaussians().object_id.numpy() < 0) if state.static.count else None
     for h in horizons:
         prog.stage(f"h={h}: policy, engine.step, render")
         tp = t + h
@@ -314,7 +293,7 @@ def run(args) -> int:
         render_ms = (time.perf_counter() - t_r) * 1e3
         pred_cam = draw(nxt.gaussians(), nxt.world_from_cam)
         cv_given = draw(cv_state.gaussians(), given_pose)
-        static_img = draw(static_only, given_pose) if static_only is not None else np.zeros_like(gt)
+        static_img = draw(state.static, given_pose)
         copy_last = seq.rgb[t]
         methods = {"wamwarp": pred_given, "wamwarp_predicted_camera": pred_cam, "constant_velocity": cv_given,
                    "copy_last_frame": copy_last, "static_only": static_img}
@@ -330,7 +309,7 @@ def run(args) -> int:
         for o in state.objects:
             obj = next((x for x in seq.objects if x.track_id == o.id), None)
             if obj is not None and np.isfinite(obj.world_from_object[tp]).all():
-                true_centres[o.id] = (obj.world_from_object[tp] @ np.array([0, -obj.dims[0] / 2, 0, 1.0]))[:3]
+                true_centres[o.id] = box_center(obj.world_from_object[tp], obj.dims[0])
         obj_err = [float(np.linalg.norm(nxt.trajectories[i].centers[-1] - c)) for i, c in true_centres.items()]
         ego_err = float(np.linalg.norm(nxt.world_from_cam[:3, 3] - given_pose[:3, 3]))
         results["horizons"][str(h)] = {

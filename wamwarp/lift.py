@@ -31,7 +31,7 @@ from .camera import Camera
 from .gaussians import GaussianState, rgb_to_sh_dc
 from .scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory
 
-__all__ = ["lift_ground_truth_state", "ARTICULATED_CATEGORIES"]
+__all__ = ["lift_ground_truth_state", "box_center", "ARTICULATED_CATEGORIES"]
 
 ARTICULATED_CATEGORIES = ("Pedestrian", "Cyclist", "Person_sitting")
 _MIN_OBJECT_PIXELS = 4
@@ -86,7 +86,9 @@ def _seen_at(cam: Camera, depth: np.ndarray, points: np.ndarray, rel_tol: float 
     return seen
 
 
-def _box_center(world_from_object: np.ndarray, h: float) -> np.ndarray:
+def box_center(world_from_object: np.ndarray, h: float) -> np.ndarray:
+    """World centre ``[3]`` of a 3D box of height ``h`` whose frame (KITTI convention) has its origin at the
+    bottom centre, y down."""
     return (world_from_object @ np.array([0.0, -h / 2, 0.0, 1.0]))[:3]
 
 
@@ -179,7 +181,7 @@ def lift_ground_truth_state(
         if t not in seen:
             seen.append(t)
         trajectories[oid] = Trajectory(
-            np.array(seen), np.stack([_box_center(o.world_from_object[n], o.dims[0]) for n in seen]),
+            np.array(seen), np.stack([box_center(o.world_from_object[n], o.dims[0]) for n in seen]),
             headings=np.array([_yaw_about_vertical(o.world_from_object[n][:3, :3]) for n in seen]))
     dynamic = GaussianState.concat(blocks) if blocks else GaussianState.empty(device=device)
     ego_frames = np.arange(max(0, t - history + 1), t + 1)

@@ -152,6 +152,8 @@ class SceneState:
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
         """Raise ``ValueError`` if objects, splat blocks and trajectories disagree."""
+        if self.static.count and (self.static.object_id.numpy() != STATIC_ID).any():
+            raise ValueError("static: the static bank must have object_id == -1 everywhere")
         ids = [o.id for o in self.objects]
         if len(set(ids)) != len(ids):
             raise ValueError(f"objects: duplicate object ids {sorted(i for i in ids if ids.count(i) > 1)}")
@@ -229,9 +231,3 @@ class SceneState:
     def __repr__(self) -> str:
         return (f"SceneState(frame={self.frame}, static={self.static.count}, dynamic={self.dynamic.count}, "
                 f"objects={[o.id for o in self.objects]})")
-
-
-def check_static_bank(static: GaussianState) -> None:
-    """Raise if a static bank carries object ids."""
-    if static.count and (static.object_id.numpy() != STATIC_ID).any():
-        raise ValueError("static: the static bank must have object_id == -1 everywhere")

@@ -59,9 +59,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from wamwarp import se3
+from wamwarp.scene import EGO
 from wamwarp._io import atomic_write_bytes, atomic_write_text
 
 __all__ = [
+    "state_policy",
     "EGO_ID",
     "SIGMA",
     "PolicyConfig",
@@ -78,7 +80,7 @@ __all__ = [
     "DEFAULT_POLICY_PATH",
 ]
 
-EGO_ID = "ego"
+EGO_ID = EGO  # the one ego actor id, wamwarp.scene.EGO
 SIGMA = (0.90, 0.10, 0.90, 0.10, 0.10, 0.25)  # residual scales: metres ×3, radians ×3 (paper Eq. action-scales)
 FORMAT_NAME = "wamwarp-policy"
 FORMAT_VERSION = 1
@@ -741,6 +743,21 @@ class PolicyModel(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
+
+
+def state_policy(model: PolicyModel):
+    """Adapt a :class:`PolicyModel` to the engine's ``policy(state, h) -> {actor: action}`` (``Engine.predict``).
+
+    Headings are left to the policy (``yaw=None``): it derives them from the trajectory tangent, as it was
+    trained; ``Trajectory.headings`` use KITTI's ``rotation_y`` while the policy's ψ is measured from +z.
+    """
+
+    def policy(state, h):
+        trajs = {oid: (tr.frames, tr.centers, None, float(np.mean(tr.confidence)))
+                 for oid, tr in state.trajectories.items()}
+        return model.predict_actions(trajs, state.ego.world_from_cam, int(round(h)), ego_frames=state.ego.frames)
+
+    return policy
 
 
 def load_default_policy() -> PolicyModel:
