@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from .errors import UsageError  # re-exported: `from wamwarp.cli import UsageError` keeps working
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("wamwarp.demo", "the main job: lift a scene, predict with the policy, step, render, log to rerun"),
@@ -18,10 +20,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-policy": ("training.train_policy", "train the actor policy on KITTI tracking trajectories"),
     "eval-policy": ("training.eval_policy", "evaluate the policy against zero / CV / CA baselines"),
 }
-
-
-class UsageError(Exception):
-    """Bad user input detected before any long work starts; printed without a traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:

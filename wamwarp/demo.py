@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import atomic_write_bytes, atomic_write_json
-from .cli import UsageError
+from .errors import UsageError
 
 DEFAULT_OUT = Path("out/demo")
 

@@ -845,7 +845,7 @@ def sequence_seed(base_seed: int, sequence_id: int) -> int:
 
 
 def run(args) -> int:
-    from ..cli import UsageError
+    from ..errors import UsageError
 
     w, h = _parse_size(args.size)
     if args.frames < 1:
