@@ -8,6 +8,7 @@ Public entry points (imported lazily so ``import wamwarp`` stays cheap)::
     wamwarp.SceneState                the paper's s_t: static bank, object splats, trajectories, frame, camera
     wamwarp.Engine                    step(state, actions, h) -> next SceneState; render
     wamwarp.render                    differentiable tile rasterizer
+    wamwarp.load_scene                a reconstructed scene folder -> SceneState (wamwarp.reconstruction)
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ _LAZY = {
     "Engine": "wamwarp.engine",
     "render": "wamwarp.rendering",
     "RenderOutput": "wamwarp.rendering",
+    "load_scene": "wamwarp.reconstruction.scene_io",
 }
 
 __all__ = ["se3", "Camera", *_LAZY]

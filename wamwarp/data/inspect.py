@@ -1,8 +1,8 @@
-"""``wamwarp inspect ROOT [--json FILE]``: what a KITTI folder (tracking or raw) holds.
+"""``wamwarp inspect ROOT [--json FILE]``: what a KITTI folder (tracking, raw or odometry) holds.
 
 JSON written (and printed as a table)::
 
-    {"kind": "kitti_tracking" | "kitti_raw",
+    {"kind": "kitti_tracking" | "kitti_raw" | "kitti_odometry",
      "sequences": {ID: {"frames": int, "images": int, "labels": int, "tracks": {CLASS: int},
                         "mots_masks": int, "poses": int, "velodyne": int, "calib": bool}}}
 
@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
+from ._kitti_odometry import KittiOdometry
 from .kitti import KittiRaw, KittiTracking
 
 __all__ = ["inspect_folder", "add_arguments", "run"]
@@ -51,6 +52,9 @@ def inspect_folder(root) -> dict:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"inspect: folder not found: {root}")
+    if (root / "sequences").is_dir() or root.name == "sequences":  # odometry (its poses/ looks like tracking's)
+        odo = KittiOdometry(root)
+        return {"kind": "kitti_odometry", "sequences": {s.sid: _summary(s) for s in odo}}
     try:
         ds = KittiTracking(root)
     except FileNotFoundError:
@@ -61,7 +65,8 @@ def inspect_folder(root) -> dict:
         raw = KittiRaw(root)
     except FileNotFoundError:
         raise FileNotFoundError(f"inspect: {root} is neither a KITTI tracking folder (label_02/, calib/, image_02/, "
-                                f"... or training/) nor a KITTI raw date/drive folder") from None
+                                f"... or training/), a KITTI raw date/drive folder nor a KITTI odometry folder "
+                                f"(sequences/)") from None
     return {"kind": "kitti_raw", "sequences": {d.did: _summary(d) for d in raw}}
 
 
