@@ -64,7 +64,7 @@ class ReconstructionConfig:
         min_object_pixels: smaller masks are ignored (static).
         newest_share: share of iterations on the newest frame in streaming refinement.
         seed: frame sampling and split sampling.
-        threads: rasterizer CPU threads.
+        threads: rasterizer CPU threads; torch_threads: torch's intra-op threads during refine (the loss).
     """
 
     stride: int = 2
@@ -95,6 +95,7 @@ class ReconstructionConfig:
     newest_share: float = 0.5
     seed: int = 0
     threads: int = 2
+    torch_threads: int = 1
 
     def validate(self) -> "ReconstructionConfig":
         checks = [("stride", self.stride >= 1), ("scale_factor", self.scale_factor > 0),
@@ -102,7 +103,7 @@ class ReconstructionConfig:
                   ("sh_degree", self.sh_degree in (0, 1, 2, 3)), ("sh_ramp", self.sh_ramp >= 1),
                   ("ssim_lambda", 0 <= self.ssim_lambda <= 1), ("depth_weight", self.depth_weight >= 0),
                   ("max_gaussians", self.max_gaussians >= 1), ("newest_share", 0 <= self.newest_share <= 1),
-                  ("threads", self.threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1)]
+                  ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1)]
         for name, ok in checks:
             if not ok:
                 raise UsageError(f"ReconstructionConfig.{name}: out of range ({getattr(self, name)!r})")
@@ -230,6 +231,7 @@ class Reconstructor:
                                      start=self.config.densify_start, max_count=self.config.max_gaussians)
         self.adam = _RowAdam(self.p, self._lrs())
         self.pose_adam: torch.optim.Optimizer | None = None
+        self._pose_scale = torch.tensor([self.config.lr_pose_t] * 3 + [self.config.lr_pose_r] * 3)
         self.flow_correspondences: list = []
         self.timings: dict[str, float] = {"init": 0.0, "fit": 0.0, "cues": 0.0}
         self.history: list[dict] = []
@@ -280,11 +282,10 @@ class Reconstructor:
     def _pose_tensor(self, obj: _Object, t: int) -> torch.Tensor:
         """world_from_object at ``t`` as a torch [4, 4] with the refinement delta applied (differentiable)."""
         base = torch.as_tensor(obj.base_pose(t), dtype=torch.float32)
-        key = (obj.track_id, t)
-        delta = self.pose_delta.get(key)
+        delta = self.pose_delta.get((obj.track_id, t))
         if delta is None:
             return base
-        return base @ se3.se3_exp(delta)
+        return base @ se3.se3_exp(delta * self._pose_scale)
 
     def _ensure_delta(self, obj: _Object, t: int) -> None:
         key = (obj.track_id, t)
@@ -293,17 +294,17 @@ class Reconstructor:
             self._rebuild_pose_adam()
 
     def _rebuild_pose_adam(self) -> None:
-        c = self.config
         old = self.pose_adam.state if self.pose_adam is not None else {}
         groups = []
         for delta in self.pose_delta.values():
             groups.append({"params": [delta], "lr": 1.0})
+        # Adam's step is ~lr whatever the gradient's scale, so the per-component rates enter as a scaling of the
+        # parameter: delta · (lr_t, lr_t, lr_t, lr_r, lr_r, lr_r) is the se(3) correction, stepped at lr 1
         self.pose_adam = torch.optim.Adam(groups, lr=1.0, eps=1e-15)
         for g in self.pose_adam.param_groups:
             p = g["params"][0]
             if p in old:
                 self.pose_adam.state[p] = old[p]
-        self._pose_scale = torch.tensor([c.lr_pose_t] * 3 + [c.lr_pose_r] * 3)
 
     # ---------------------------------------------------------------- rendering the model at a frame
     def _assemble(self, t: int, *, objects: bool = True):
@@ -478,9 +479,8 @@ class Reconstructor:
 
         prev = max(k for k in obj.poses if k < t)
         base = obj.base_pose(prev)
-        delta = self.pose_delta.get((obj.track_id, prev))
-        if delta is not None:
-            base = base @ se3.se3_exp(delta.detach().double()).numpy()
+        if (obj.track_id, prev) in self.pose_delta:
+            base = self.object_pose(obj, prev)
         shift = None
         if prev == t - 1:
             seq = self.seq
@@ -546,13 +546,18 @@ class Reconstructor:
         self._schedule = (self.iteration, max(int(iterations), 1))
         loss_v = float("nan")
         done = 0
-        for _ in range(int(iterations)):
-            if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
-                break
-            loss_v = self._iterate(self._sample_frame(streaming))
-            done += 1
-            if progress is not None:
-                progress(self.iteration, loss_v)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(c.torch_threads)  # image-sized torch ops: extra threads mostly spin on a busy machine
+        try:
+            for _ in range(int(iterations)):
+                if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+                    break
+                loss_v = self._iterate(self._sample_frame(streaming))
+                done += 1
+                if progress is not None:
+                    progress(self.iteration, loss_v)
+        finally:
+            torch.set_num_threads(threads)
         self.timings["fit"] += time.perf_counter() - t_start
         return {"iterations": done, "loss": loss_v}
 
@@ -592,9 +597,6 @@ class Reconstructor:
                 self.background -= c.lr_background * torch.sign(self.background.grad)
                 self.background.clamp_(0, 1)
             if self.pose_adam is not None:
-                for delta in self.pose_delta.values():
-                    if delta.grad is not None:
-                        delta.grad *= self._pose_scale
                 self.pose_adam.step()
         # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f
         if c.densify and g["means"].grad is not None:

@@ -1,0 +1,264 @@
+"""Reconstruction: pixel convention, odometry reader, tiny-scene fit, lifespans, save/load, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from helpers_recon import OBJECT_FRAMES, TRACK, write_scene
+
+from wamwarp import Camera, render
+from wamwarp.errors import UsageError
+from wamwarp.metrics import psnr
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+RAW = DATA / "kitti_raw" / "2011_09_26"
+DRIVE = "2011_09_26_drive_sfnd_sync"
+ODO = DATA / "kitti_odometry"
+needs_raw = pytest.mark.skipif(not (RAW / DRIVE).is_dir(), reason="KITTI raw sample drive not in ../shared/data")
+needs_odo = pytest.mark.skipif(not (ODO / "sequences" / "91").is_dir(), reason="KITTI odometry 91 not in ../shared/data")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return write_scene(tmp_path_factory.mktemp("tiny"))
+
+
+@pytest.fixture(scope="module")
+def fitted(tiny):
+    """The tiny scene reconstructed frame by frame (streaming) and refined: (rec, init PSNRs, fit PSNRs)."""
+    from wamwarp.reconstruction import ReconstructionConfig, Reconstructor, open_sequence
+
+    seq = open_sequence(tiny / "training", sequence="0000", frames=(0, 3))
+    rec = Reconstructor(seq, ReconstructionConfig(stride=1, min_object_pixels=20, sh_degree=1, sh_ramp=40,
+                                                  densify_start=30, densify_every=30, threads=1))
+    for t in seq.frames:
+        rec.add_frame(t)
+
+    def scores():
+        return [psnr(rec.render_frame(t)[0].rgb.detach().clamp(0, 1).numpy(), seq.image(t)) for t in seq.frames]
+
+    init = scores()
+    rec.refine(120)
+    return rec, init, scores()
+
+
+# ------------------------------------------------------------------------------------ pixel convention
+@needs_raw
+def test_velodyne_point_lands_in_the_pixel_kitti_projects_it_to():
+    """KITTI's P2 puts pixel centres at integers (pixel index = round(u)); after the one conversion every path
+    (camera projection, lidar depth image, lifting, rendering) agrees with that pixel, at full and half size."""
+    from wamwarp.data.kitti import KittiRaw
+    from wamwarp.perception.depth import LidarDepth
+    from wamwarp.reconstruction.sequence import EvalView
+
+    drive = KittiRaw(RAW).drive(DRIVE)
+    calib = drive.calib
+    pts = drive.velodyne(0)[:, :3].astype(np.float64)
+    cam_pts = pts @ calib.velo_to_cam2[:3, :3].T + calib.velo_to_cam2[:3, 3]
+    rect = pts @ calib.velo_to_rect[:3, :3].T + calib.velo_to_rect[:3, 3]
+    x = np.concatenate([rect, np.ones((len(rect), 1))], 1) @ calib.P2.T  # KITTI's own projection
+    uk, vk, zk = x[:, 0] / x[:, 2], x[:, 1] / x[:, 2], x[:, 2]
+    for size, (sx, sy) in (((1242, 375), (1.0, 1.0)), ((621, 188), (0.5, 188 / 375))):
+        # expected pixel: KITTI centre at integer i covers [i − ½, i + ½) → edge coordinate u + ½, scaled
+        ei, ej = np.floor((uk + 0.5) * sx).astype(int), np.floor((vk + 0.5) * sy).astype(int)
+        keep = (zk > 3) & (ei >= 0) & (ei < size[0]) & (ej >= 0) & (ej < size[1])
+        view = EvalView(drive, size, shift=True)
+        cam = Camera(K=view.calib.K2, width=size[0], height=size[1])
+        uv, _ = cam.project(cam_pts[keep])
+        assert (np.floor(uv[:, 0]).astype(int) == ei[keep]).mean() > 0.999
+        assert (np.floor(uv[:, 1]).astype(int) == ej[keep]).mean() > 0.999
+        # the unconverted intrinsics would miss for many points: the test can fail
+        unshifted = EvalView(drive, size, shift=False)
+        uv0, _ = Camera(K=unshifted.calib.K2, width=size[0], height=size[1]).project(cam_pts[keep])
+        assert (np.floor(uv0[:, 0]).astype(int) != ei[keep]).mean() > 0.2
+        # lidar depth image: the nearest return of each pixel sits in that pixel
+        depth = LidarDepth(view, size=size).depth(0).depth
+        assert (depth[ej[keep], ei[keep]] > 0).mean() > 0.99
+        # lifting a depth pixel (its centre) reprojects with KITTI's P2 within half a (scaled) pixel
+        i = np.argsort(zk[keep])[len(zk[keep]) // 2]
+        pj, pi = ej[keep][i], ei[keep][i]
+        lifted = cam.unproject(np.array([[pi + 0.5, pj + 0.5]]), np.array([depth[pj, pi]]))[0]
+        rect_l = np.linalg.inv(calib.cam2_from_rect()) @ np.append(lifted, 1.0)
+        xl = calib.P2 @ rect_l
+        assert abs((xl[0] / xl[2] + 0.5) * sx - (pi + 0.5)) <= 0.5 + 1e-6
+        # rendering: a small Gaussian at a point lights up the pixel KITTI projects it to
+        p = cam_pts[keep][i]
+        g = {"means": torch.tensor(p[None], dtype=torch.float32), "rotations": torch.tensor([[1.0, 0, 0, 0]]),
+             "log_scales": torch.full((1, 3), float(np.log(0.05 * p[2] / cam.fx))),
+             "opacity_logits": torch.tensor([5.0]), "sh": torch.full((1, 1, 3), 2.0)}
+        img = render(g, cam, threads=1).alpha.numpy()
+        assert np.unravel_index(img.argmax(), img.shape) == (ej[keep][i], ei[keep][i])
+
+
+# ------------------------------------------------------------------------------------ odometry reader
+@needs_odo
+def test_odometry_reader_gives_the_tracking_interface():
+    from wamwarp.data._kitti_odometry import KittiOdometry
+    from wamwarp.data.inspect import inspect_folder
+
+    seq = KittiOdometry(ODO).sequence("91")
+    assert seq.frame_count == 51 and len(seq.poses) == 51
+    assert np.allclose(seq.poses[0], np.eye(4))
+    assert abs(seq.calib.baseline_23 - 0.537) < 1e-3  # P1[0, 3] / −fx
+    img = seq.image(0, 2)
+    assert img.shape == (370, 1226, 3) and np.array_equal(img[..., 0], img[..., 2])  # grey as 3 equal channels
+    assert seq.image(0, 3).shape == img.shape
+    rep = inspect_folder(ODO)
+    assert rep["kind"] == "kitti_odometry" and rep["sequences"]["91"]["frames"] == 51
+
+
+# ------------------------------------------------------------------------------------ the fit
+def test_tiny_scene_fit_improves_on_the_initialisation(fitted):
+    rec, init, fit = fitted
+    assert rec.seq.providers["depth"] == "depth_gt" and rec.seq.providers["masks"] == "kitti_mots"
+    assert np.mean(fit) > np.mean(init) + 1.0, (init, fit)
+    assert min(fit) > 22.0, fit
+    assert rec.iteration == 120
+
+
+def test_far_field_renders_the_sky(fitted):
+    """Pixels without depth (sky above the wall) are covered by far-field Gaussians, not left to the background."""
+    from wamwarp.reconstruction.reconstructor import FAR
+
+    rec, _, _ = fitted
+    assert int((rec.owner == FAR).sum()) > 0
+    out, _, _ = rec.render_frame(0)
+    sky = rec.seq.depth(0).depth == 0
+    assert out.alpha.detach().numpy()[sky].mean() > 0.9
+
+
+def test_lifespans_match_visibility(fitted):
+    rec, _, _ = fitted
+    visible = [t for t in rec.seq.frames if (rec.seq.masks(t).ids == TRACK).any()]
+    assert tuple(visible) == OBJECT_FRAMES
+    st = {t: rec.state(t) for t in rec.seq.frames}
+    assert st[3].meta["lifespans"][str(TRACK)] == [1, 2]
+    for t in rec.seq.frames:
+        ids = [o.id for o in st[t].objects]
+        assert (TRACK in ids) == (t in OBJECT_FRAMES), (t, ids)
+    life = st[2].dynamic.lifespan.numpy()
+    assert np.all(life == np.array([1, 2], np.float32))
+    traj = st[2].trajectories[TRACK]
+    assert list(traj.frames) == [1, 2]
+    # the box moves +2 m in x between frames 1 and 2 (its pose follows, refined by the photometric loss)
+    assert abs((traj.centers[1] - traj.centers[0])[0] - 2.0) < 0.3, traj.centers
+
+
+def test_static_ablation_puts_everything_in_the_bank(tiny):
+    from wamwarp.reconstruction import ReconstructionConfig, Reconstructor, open_sequence
+
+    seq = open_sequence(tiny / "training", sequence="0000", frames=(0, 2))
+    rec = Reconstructor(seq, ReconstructionConfig(objects=False, threads=1))
+    for t in seq.frames:
+        rec.add_frame(t)
+    st = rec.state()
+    assert st.dynamic.count == 0 and not st.objects and st.static.count == rec.count
+
+
+def test_save_load_is_exact(fitted, tmp_path):
+    import wamwarp
+    from wamwarp.reconstruction import save_scene
+
+    rec, _, _ = fitted
+    st = rec.state(2)
+    save_scene(st, tmp_path / "scene")
+    back = wamwarp.load_scene(tmp_path / "scene")
+    for a, b in ((st.static, back.static), (st.dynamic, back.dynamic)):
+        da, db = a.numpy(), b.numpy()
+        assert da.keys() == db.keys()
+        for k in da:
+            assert np.array_equal(da[k], db[k]), k
+    assert back.objects == st.objects and back.frame == st.frame
+    assert np.array_equal(back.camera.K, st.camera.K) and np.array_equal(back.ego.world_from_cam, st.ego.world_from_cam)
+    for oid, tr in st.trajectories.items():
+        assert np.array_equal(back.trajectories[oid].centers, tr.centers)
+        assert np.array_equal(back.trajectories[oid].frames, tr.frames)
+    assert back.meta["providers"] == st.meta["providers"] and back.meta["lifespans"] == st.meta["lifespans"]
+    assert len(back.meta["flow_correspondences"]) == len(st.meta["flow_correspondences"])
+
+
+def test_load_scene_names_the_missing_or_corrupt_file(fitted, tmp_path):
+    from wamwarp.reconstruction import load_scene, save_scene
+
+    rec, _, _ = fitted
+    d = save_scene(rec, tmp_path / "s")
+    (d / "static.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    with pytest.raises(UsageError, match="static.ply"):
+        load_scene(d)
+    (d / "scene.json").unlink()
+    with pytest.raises(UsageError, match="scene.json"):
+        load_scene(d)
+
+
+# ------------------------------------------------------------------------------------ losses, strategy, dedup
+def test_ssim_torch_identity_and_gradient():
+    from wamwarp.reconstruction.losses import photometric_loss, ssim_torch
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(16, 20, 3, generator=g, dtype=torch.float64)
+    b = (a + 0.3 * torch.rand(16, 20, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    assert float(ssim_torch(a, a)) == pytest.approx(1.0, abs=1e-12)
+    assert float(ssim_torch(a, b)) < 0.99
+    x = a[:8, :8].clone().requires_grad_(True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny convolutions: one thread is faster than two (and far faster on a busy machine)
+    try:
+        assert torch.autograd.gradcheck(lambda z: ssim_torch(z, b[:8, :8], window=5), (x,), eps=1e-6, atol=1e-5)
+    finally:
+        torch.set_num_threads(threads)
+    l1 = (a - b).abs().mean()
+    assert float(photometric_loss(a, b)) == pytest.approx(float(0.8 * l1 + 0.2 * (1 - ssim_torch(a, b))))
+
+
+def test_densify_prune_decisions():
+    from wamwarp.reconstruction.strategy import DensifyPrune
+
+    s = DensifyPrune(grad_threshold=1.0, dense_fraction=0.1, min_opacity=0.1, max_size_fraction=0.5)
+    scales = torch.tensor([[0.01] * 3, [0.5] * 3, [0.01] * 3, [0.01] * 3, [0.9] * 3])
+    opacity = torch.tensor([0.9, 0.9, 0.9, 0.05, 0.9])
+    s.accumulate(torch.tensor([2.0, 2.0, 0.5, 0.5, 0.5]), torch.ones(5, dtype=torch.bool))
+    d = s.step(scales=scales, opacity=opacity, extent=1.0)
+    assert d.clone.tolist() == [0] and d.split.tolist() == [1]
+    assert d.keep.tolist() == [True, False, True, False, False]  # split parent, transparent, too large
+    s.accumulate(torch.zeros(5), torch.ones(5, dtype=torch.bool))
+    assert s.step(scales=scales, opacity=opacity, extent=1.0, protect=torch.tensor([0, 0, 0, 0, 1]).bool()).keep[4]
+
+
+def test_hashgrid_dedup_matches_brute_force():
+    from wamwarp.reconstruction._dedup import has_neighbour
+
+    rng = np.random.default_rng(1)
+    e = rng.uniform(-5, 5, (500, 3))
+    q = rng.uniform(-5, 5, (300, 3))
+    r = np.exp(rng.uniform(np.log(0.05), np.log(2.0), 300))
+    d = np.linalg.norm(q[:, None] - e[None], axis=2).min(1)
+    assert np.array_equal(has_neighbour(e, q, r), d < r)
+
+
+# ------------------------------------------------------------------------------------ bad input
+def test_bad_input_is_refused_before_work(tiny, tmp_path):
+    from wamwarp.reconstruction import ReconstructionConfig, Reconstructor, open_sequence
+
+    root = tiny / "training"
+    with pytest.raises(UsageError, match="frames"):
+        open_sequence(root, sequence="0000", frames=(2, 9))
+    with pytest.raises(UsageError, match="size"):
+        open_sequence(root, sequence="0000", frames=(0, 1), size=(0, 10))
+    with pytest.raises(UsageError, match="0042"):
+        open_sequence(root, sequence="42", frames=(0, 1))
+    with pytest.raises(UsageError, match="not found"):
+        open_sequence(tmp_path / "nope", sequence="0000")
+    with pytest.raises(UsageError, match="exactly one"):
+        open_sequence(root, frames=(0, 1))
+    with pytest.raises(UsageError, match="stride"):
+        ReconstructionConfig(stride=0).validate()
+    seq = open_sequence(root, sequence="0000", frames=(0, 1))
+    rec = Reconstructor(seq)
+    with pytest.raises(UsageError, match="add a frame"):
+        rec.refine(3)
+    with pytest.raises(UsageError, match="frame 3"):
+        rec.add_frame(3)
