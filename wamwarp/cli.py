@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("wamwarp.data.synthetic", "generate synthetic KITTI-layout driving sequences with Newton"),
     "train-policy": ("training.train_policy", "train the actor policy on KITTI tracking trajectories"),
     "eval-policy": ("training.eval_policy", "evaluate the policy against zero / CV / CA baselines"),
+    "reconstruct": ("wamwarp.reconstruction.command", "past 4DGS reconstruction of observed frames (KITTI raw / "
+                                                      "tracking / odometry / synth), batch or streaming"),
 }
 
 

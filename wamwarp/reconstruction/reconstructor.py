@@ -749,3 +749,72 @@ class Reconstructor:
         else:
             fwd = np.zeros((n, 6))
         return fwd, bwd
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def checkpoint_data(rec: Reconstructor) -> tuple[dict, dict]:
+    """Everything needed to continue a fit: ``(tensors, doc)`` for safetensors + JSON (no pickling).
+
+    Holds the Gaussian parameters and their owners, Adam's moments, the objects with their base poses and
+    refinement deltas (the pose optimiser's moments are not kept: it restarts, a small perturbation), the
+    background, the iteration, the frames added, the flow correspondences and the frame sampler's state."""
+    tensors = {f"p_{k}": v.detach().contiguous() for k, v in rec.p.items()}
+    tensors.update({f"m_{k}": v.contiguous() for k, v in rec.adam.m.items()})
+    tensors.update({f"v_{k}": v.contiguous() for k, v in rec.adam.v.items()})
+    tensors["owner"] = rec.owner.contiguous()
+    tensors["background"] = rec.background.detach().contiguous()
+    deltas = []
+    for k, (key, d) in enumerate(rec.pose_delta.items()):
+        tensors[f"delta_{k}"] = d.detach().contiguous()
+        deltas.append([int(key[0]), int(key[1])])
+    for k, fc in enumerate(rec.flow_correspondences):
+        for name in ("x", "f", "track", "confidence"):
+            tensors[f"flow{k}_{name}"] = torch.as_tensor(fc[name]).contiguous()
+    objects = [{"track_id": o.track_id, "category": o.category, "index": o.index,
+                "observed": {str(f): n for f, n in o.observed.items()},
+                "poses": {str(f): p.tolist() for f, p in o.poses.items()}, "scores": o.scores}
+               for o in rec.objects.values()]
+    doc = {"frames": rec.frames, "iteration": rec.iteration, "adam_t": rec.adam.t, "objects": objects,
+           "deltas": deltas, "background_set": rec._background_set, "timings": rec.timings,
+           "flows": [{"t": fc["t"], "t2": fc["t2"], "provider": fc["provider"]} for fc in rec.flow_correspondences],
+           "rng": rec.rng.bit_generator.state, "torch_rng": rec.torch_gen.get_state().tolist(),
+           "history": rec.history}
+    return tensors, doc
+
+
+def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstructor:
+    """Load :func:`checkpoint_data` output into a fresh Reconstructor of the same sequence and config."""
+    try:
+        rec.p = {k: tensors[f"p_{k}"].clone().requires_grad_(True) for k in _PARAMS}
+        rec.adam = _RowAdam(rec.p, rec._lrs())
+        rec.adam.m = {k: tensors[f"m_{k}"].clone() for k in _PARAMS}
+        rec.adam.v = {k: tensors[f"v_{k}"].clone() for k in _PARAMS}
+        rec.adam.t = int(doc["adam_t"])
+        rec.owner = tensors["owner"].clone()
+        with torch.no_grad():
+            rec.background.copy_(tensors["background"])
+        rec._background_set = bool(doc["background_set"])
+        rec.frames = [int(f) for f in doc["frames"]]
+        rec.iteration = int(doc["iteration"])
+        rec.objects = {}
+        for o in doc["objects"]:
+            rec.objects[int(o["track_id"])] = _Object(
+                track_id=int(o["track_id"]), category=o["category"], index=int(o["index"]),
+                observed={int(f): int(n) for f, n in o["observed"].items()},
+                poses={int(f): np.array(p) for f, p in o["poses"].items()}, scores=list(o["scores"]))
+        rec.pose_delta = {}
+        for k, (tid, f) in enumerate(doc["deltas"]):
+            rec.pose_delta[(int(tid), int(f))] = tensors[f"delta_{k}"].clone().requires_grad_(True)
+        rec.pose_adam = None
+        if rec.pose_delta:
+            rec._rebuild_pose_adam()
+        rec.flow_correspondences = [{**fc, **{n: tensors[f"flow{k}_{n}"].numpy() for n in
+                                              ("x", "f", "track", "confidence")}} for k, fc in enumerate(doc["flows"])]
+        rec.timings = {k: float(v) for k, v in doc["timings"].items()}
+        rec.rng.bit_generator.state = doc["rng"]
+        rec.torch_gen.set_state(torch.tensor(doc["torch_rng"], dtype=torch.uint8))
+        rec.history = list(doc.get("history", []))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise UsageError(f"checkpoint: incomplete or corrupt ({exc})") from None
+    rec.strategy.reset(rec.count)
+    return rec
