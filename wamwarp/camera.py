@@ -28,9 +28,12 @@ class Camera:
         world_from_cam: ``[4, 4]`` rigid pose mapping camera coordinates to world coordinates (metres).
         near, far: depth clipping planes in metres used by the rasterizer.
 
-    Pixel centres are at integer + 0.5 coordinates in the OpenCV convention: pixel (u, v) with integer
-    indices covers [u, u+1) × [v, v+1), and the projection of a point is ``u = fx·x/z + cx`` on that
-    continuous axis (the 3DGS/gsplat convention).
+    Pixel centres are at integer + 0.5 coordinates (the 3DGS/gsplat convention, **not** OpenCV's or KITTI's):
+    pixel (u, v) with integer indices covers [u, u+1) × [v, v+1), its centre is (u + 0.5, v + 0.5), and the
+    projection of a point is ``u = fx·x/z + cx`` on that continuous axis. OpenCV and the KITTI calibrations put
+    pixel centres at integers instead; their intrinsics enter the project with ``cx + 0.5, cy + 0.5`` (see
+    :func:`wamwarp.reconstruction.sequence.pixel_centre_calib`). In this convention :meth:`resized` (an
+    ``INTER_AREA`` resize of the image) scales ``K`` exactly.
     """
 
     K: np.ndarray

@@ -12,8 +12,8 @@ Representation during the fit:
   lifespan (first to last frame its mask is observed): initialised from the median 3D flow of its pixels
   (flow + depth at both ends) and refined by the photometric loss (a per-frame se(3) correction).
 
-``add_frame(t)`` renders the current model at frame ``t``; pixel blocks the model already explains (alpha ≥ 0.6
-and depth within 10 %) spawn nothing; the others are lifted, deduplicated in space against existing Gaussians
+``add_frame(t)`` renders the current model at frame ``t``; pixel blocks the model already explains (alpha ≥ 0.6,
+depth within 10 %, colour error ≤ ``covered_colour_error``) spawn nothing; the others are lifted, deduplicated in space against existing Gaussians
 (Warp HashGrid, radius half the block's footprint) and appended. ``refine(n)`` runs ``n`` Adam iterations on
 ``(1 − 0.2)·L1 + 0.2·(1 − SSIM)`` (+ an optional depth term), sampling the frames added so far (in streaming
 half of the samples go to the newest frame), with the SH degree ramp and the densify/prune strategy.
@@ -56,12 +56,16 @@ class ReconstructionConfig:
         far_depth: depth (m) at which pixels without depth are lifted (far field).
         sh_degree: final SH degree; the degree grows by one every ``sh_ramp`` iterations.
         lr_means: position learning rate ×  scene extent (3DGS 1.6e-4), decayed to ``lr_means_final``.
-        lr_sh0, lr_shN, lr_opacity, lr_scales, lr_quats: 3DGS per-parameter rates.
+        lr_sh0, lr_shN, lr_opacity, lr_scales, lr_quats: per-parameter rates (3DGS: 2.5e-3, 2.5e-3/20, 0.025,
+            5e-3, 1e-3; SH DC, opacity and scales here ×4, ×2, ×2 for fits of a few hundred iterations per frame).
         lr_pose_t, lr_pose_r: object pose refinement (m, rad per step); lr_background.
         ssim_lambda: D-SSIM weight (0.2); depth_weight: weight of the relative depth L1 (0 = off).
-        densify: run the densify/prune strategy; densify_every, densify_grad (pixels⁻¹), max_gaussians.
+        densify: run the densify/prune strategy; densify_every, densify_grad (per NDC unit, 3DGS 2e-4),
+            max_gaussians.
         objects: False = the static-3DGS ablation (no object decomposition, everything in the static bank).
         min_object_pixels: smaller masks are ignored (static).
+        covered_colour_error: a new frame's pixel counts as explained by the model (spawns no Gaussian) when
+            the render's alpha ≥ 0.6, its depth is within 10 % and its mean colour error ≤ this.
         newest_share: share of iterations on the newest frame in streaming refinement.
         seed: frame sampling and split sampling.
         threads: rasterizer CPU threads; torch_threads: torch's intra-op threads during refine (the loss).
@@ -75,10 +79,10 @@ class ReconstructionConfig:
     sh_ramp: int = 250
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
-    lr_sh0: float = 2.5e-3
+    lr_sh0: float = 1e-2
     lr_shN: float = 2.5e-3 / 20
-    lr_opacity: float = 0.025
-    lr_scales: float = 5e-3
+    lr_opacity: float = 0.05
+    lr_scales: float = 1e-2
     lr_quats: float = 1e-3
     lr_pose_t: float = 2e-3
     lr_pose_r: float = 5e-4
@@ -88,10 +92,11 @@ class ReconstructionConfig:
     densify: bool = True
     densify_every: int = 100
     densify_start: int = 100
-    densify_grad: float = 4e-4
-    max_gaussians: int = 250_000
+    densify_grad: float = 2e-4
+    max_gaussians: int = 200_000
     objects: bool = True
     min_object_pixels: int = 150
+    covered_colour_error: float = 0.1
     newest_share: float = 0.5
     seed: int = 0
     threads: int = 2
@@ -382,7 +387,8 @@ class Reconstructor:
                 d = out.depth.detach().numpy()
                 zt = dm.depth
                 ok_depth = np.where(zt > 0, np.abs(d - zt) <= 0.1 * np.maximum(zt, 1e-3), d > 0.5 * c.far_depth)
-                covered = (a >= 0.6) & ok_depth
+                ok_colour = np.abs(out.rgb.detach().numpy() - img).mean(-1) <= c.covered_colour_error
+                covered = (a >= 0.6) & ok_depth & ok_colour
         s = c.stride
         hb, wb = H // s, W // s
         blk = lambda x: x[:hb * s, :wb * s].reshape(hb, s, wb, s, *x.shape[2:])  # noqa: E731
@@ -598,14 +604,15 @@ class Reconstructor:
                 self.background.clamp_(0, 1)
             if self.pose_adam is not None:
                 self.pose_adam.step()
-        # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f
+        # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f (per pixel), × W/2 to
+        # express it per NDC unit as 3DGS's threshold is
         if c.densify and g["means"].grad is not None:
             with torch.no_grad():
                 gw = g["means"].grad
                 Rcw = torch.as_tensor(cam.cam_from_world[:3, :3], dtype=torch.float32)
                 tcw = torch.as_tensor(cam.cam_from_world[:3, 3], dtype=torch.float32)
                 z = (g["means"].detach() @ Rcw[2] + tcw[2]).clamp_min(1e-3)
-                screen = gw.norm(dim=1) * z / (0.5 * (cam.fx + cam.fy))
+                screen = gw.norm(dim=1) * z / (0.5 * (cam.fx + cam.fy)) * (0.5 * cam.width)
                 full = torch.zeros(self.count)
                 vis = torch.zeros(self.count, dtype=torch.bool)
                 full[index] = screen

@@ -1,7 +1,8 @@
 """Densify / prune strategy of the fit (3DGS adaptive density control), as an object the loop calls.
 
 The loop reports, after every backward pass, each Gaussian's screen-space positional gradient (approximated
-from the world-space one: ``|∂L/∂μ| · z / f`` pixels⁻¹, exact for motion parallel to the image plane) through
+from the world-space one: ``|∂L/∂μ| · z / f`` per pixel, exact for motion parallel to the image plane, × W/2 per
+NDC unit as 3DGS measures it) through
 :meth:`DensifyPrune.accumulate`; every ``every`` iterations inside ``[start, stop)`` :meth:`DensifyPrune.step`
 returns what to do:
 
@@ -35,7 +36,7 @@ class DensifyDecision:
 
 class DensifyPrune:
     """Gradient-driven clone/split and opacity/size pruning (module docstring; 3DGS defaults where they apply:
-    threshold 2e-4 in NDC units ≈ ``grad_threshold`` pixels here, dense fraction 0.01, min opacity 0.005)."""
+    threshold 2e-4 per NDC unit, dense fraction 0.01, min opacity 0.005)."""
 
     def __init__(self, *, grad_threshold: float = 2e-4, dense_fraction: float = 0.01, min_opacity: float = 0.005,
                  max_size_fraction: float = 0.1, every: int = 100, start: int = 100, stop: int = 10 ** 9,
