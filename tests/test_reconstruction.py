@@ -262,3 +262,37 @@ def test_bad_input_is_refused_before_work(tiny, tmp_path):
         rec.refine(3)
     with pytest.raises(UsageError, match="frame 3"):
         rec.add_frame(3)
+
+
+# ------------------------------------------------------------------------------------ the command
+def test_reconstruct_command_outputs_resume_and_refusals(tiny, tmp_path, capsys):
+    import json
+
+    from wamwarp.cli import main
+
+    out = tmp_path / "out"
+    base = ["reconstruct", "--data", str(tiny / "training"), "--sequence", "0000", "--frames", "0-3",
+            "--out", str(out), "--iterations", "12", "--stride", "1"]
+    assert main(base) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["providers"]["depth"] == "depth_gt" and m["iterations"] == 12
+    assert [r["frame"] for r in m["frames"]] == [0, 1, 2, 3]
+    assert m["summary"]["lpips"] == "unavailable" and m["summary"]["psnr"]["n"] == 4
+    assert m["frames"][1]["dyn_psnr"] is not None and m["frames"][0]["dyn_psnr"] is None  # the box: frames 1–2
+    assert m["objects"][str(TRACK)]["lifespan"] == [1, 2]
+    for f in ("grid.png", "reconstruction.rrd", "scene/scene.json", "renders/frame_000003.png"):
+        assert (out / f).is_file(), f
+    # a second run into the same folder must not silently restart; --resume with other settings is refused
+    assert main(base) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(base[:-4] + ["--iterations", "20", "--stride", "1", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "different job" in err and "iterations" in err
+    # the same job resumes (nothing left to do: the outputs are rewritten from the checkpoint)
+    assert main(base + ["--resume"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == 12
+    # bad input: one line, exit 2, before any work
+    assert main(base[:5] + ["--frames", "0-9", "--out", str(tmp_path / "o2")]) == 2
+    assert "frames" in capsys.readouterr().err
+    assert main(base[:5] + ["--frames", "0-1", "--size", "0x10", "--out", str(tmp_path / "o3")]) == 2
+    assert "--size" in capsys.readouterr().err
