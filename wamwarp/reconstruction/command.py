@@ -52,7 +52,9 @@ def add_arguments(p) -> None:
     p.add_argument("--size", help="evaluation size WxH (default: the images' own)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--iterations", type=int, help="fitting iterations in total (default 150 per frame)")
-    p.add_argument("--time-budget", type=float, metavar="MIN", help="stop fitting after MIN minutes of fitting")
+    p.add_argument("--time-budget", type=float, metavar="MIN",
+                   help="stop fitting after MIN minutes of fitting (batch: initialisation not counted; streaming: "
+                        "adding frames counted)")
     p.add_argument("--resume", action="store_true", help="continue from --out/checkpoint (same job only)")
     p.add_argument("--static", action="store_true", help="static-3DGS ablation: no object decomposition")
     p.add_argument("--streaming", action="store_true", help="add frames one at a time, refining after each")
@@ -295,6 +297,7 @@ def run(args) -> int:
                 progress["frames_added"] += 1
             timings["init"] = rec.timings["init"]
             _save_checkpoint(rec, ck, job, progress)
+            fit_start = time.perf_counter()  # the budget is for fitting; initialisation is not counted
             while progress["iterations"] < total:
                 n = min(_CHECKPOINT_EVERY, total - progress["iterations"])
                 if fit(n, False) < n:

@@ -72,7 +72,7 @@ class ReconstructionConfig:
     """
 
     stride: int = 2
-    scale_factor: float = 0.6
+    scale_factor: float = 0.45
     init_opacity: float = 0.8
     far_depth: float = 300.0
     sh_degree: int = 2
