@@ -378,6 +378,9 @@ class Reconstructor:
         # objects observed at t (ids of the mask provider → objects)
         if c.objects:
             self._observe_objects(t, ids)
+            # masks too small to become objects are static scenery here (else their pixels would spawn nothing)
+            tracked = [o.track_id for o in self.objects.values() if t in o.observed]
+            ids = np.where(np.isin(ids, tracked), ids, -1)
         # what the current model already explains
         covered = np.zeros((H, W), bool)
         if self.count:
