@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._text import numbered_files, parse_floats, read_lines, require_file
+from ._readers import TrackingCalib, oxts_to_poses, read_image, read_oxts, read_velodyne
+from ._text import numbered_files, read_lines, require_file
 
 
 def _read_key_values(path, what: str) -> dict[str, tuple[np.ndarray | str, int]]:
@@ -67,9 +68,7 @@ class RawCalib:
     imu_to_velo: np.ndarray | None
     folder: Path
 
-    def to_tracking_calib(self):
-        from .kitti import TrackingCalib
-
+    def to_tracking_calib(self) -> TrackingCalib:
         return TrackingCalib(
             P0=self.P_rect.get(0), P1=self.P_rect.get(1), P2=self.P_rect[2], P3=self.P_rect.get(3),
             R_rect=self.R_rect_00, Tr_velo_cam=self.velo_to_cam[:3], path=self.folder / "calib_cam_to_cam.txt",
@@ -171,8 +170,6 @@ class RawDrive:
         return p
 
     def image(self, frame: int, cam: int = 2) -> np.ndarray:
-        from .kitti import read_image
-
         return read_image(self.image_path(frame, cam))
 
     def velodyne_dir(self) -> Path:
@@ -188,8 +185,6 @@ class RawDrive:
         return p
 
     def velodyne(self, frame: int) -> np.ndarray:
-        from .kitti import read_velodyne
-
         return read_velodyne(self.velodyne_path(frame))
 
     def timestamps(self, sensor: str = "image_02") -> np.ndarray | None:
@@ -198,15 +193,11 @@ class RawDrive:
 
     @cached_property
     def oxts(self):
-        from .kitti import read_oxts
-
         d = self.path / "oxts" / "data"
         return read_oxts(d) if d.is_dir() and numbered_files(d, ".txt") else None
 
     @cached_property
     def poses(self) -> np.ndarray | None:
-        from .kitti import oxts_to_poses
-
         if self.oxts is None:
             return None
         return oxts_to_poses(self.oxts, self.calib.imu_to_cam2)
