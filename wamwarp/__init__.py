@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import importlib
 
-from . import _warp  # noqa: F401  (sets Warp's kernel cache before anything compiles)
-from . import se3
-from .camera import Camera
-
 __version__ = "0.1.0"
 
+# Nothing heavy at import (no torch, no Warp runtime): each name loads its module on first access.  Modules
+# that launch Warp kernels import wamwarp._warp themselves, which sets the kernel cache before anything compiles.
+_LAZY_MODULES = {"se3": "wamwarp.se3"}
 _LAZY = {
+    "Camera": "wamwarp.camera",
     "GaussianState": "wamwarp.gaussians",
     "read_ply": "wamwarp.gaussians",
     "write_ply": "wamwarp.gaussians",
@@ -33,10 +33,12 @@ _LAZY = {
     "RenderOutput": "wamwarp.rendering",
 }
 
-__all__ = ["se3", "Camera", *_LAZY]
+__all__ = [*_LAZY_MODULES, *_LAZY]
 
 
 def __getattr__(name):
+    if name in _LAZY_MODULES:
+        return importlib.import_module(_LAZY_MODULES[name])
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'wamwarp' has no attribute {name!r}")

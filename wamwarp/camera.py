@@ -6,16 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import check_intrinsics, check_rigid
+
 __all__ = ["Camera"]
-
-
-def _as_matrix(x, shape, name) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name}: contains NaN or inf")
-    return arr
 
 
 @dataclass(frozen=True)
@@ -23,9 +16,11 @@ class Camera:
     """A pinhole camera.
 
     Args:
-        K: ``[3, 3]`` intrinsics in pixels (fx, fy > 0; principal point cx, cy; zero skew expected).
+        K: ``[3, 3]`` intrinsics in pixels (fx, fy ≥ 1; principal point cx, cy; zero skew; bottom row
+            [0 0 1]; checked by :func:`wamwarp._checks.check_intrinsics`).
         width, height: image size in pixels (> 0).
-        world_from_cam: ``[4, 4]`` rigid pose mapping camera coordinates to world coordinates (metres).
+        world_from_cam: ``[4, 4]`` rigid pose mapping camera coordinates to world coordinates (metres;
+            rotation block orthonormal with det +1, bottom row [0 0 0 1]).
         near, far: depth clipping planes in metres used by the rasterizer.
 
     Pixel centres are at integer + 0.5 coordinates in the OpenCV convention: pixel (u, v) with integer
@@ -41,13 +36,10 @@ class Camera:
     far: float = 1e4
 
     def __post_init__(self):
-        K = _as_matrix(self.K, (3, 3), "K")
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"K: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-        pose = _as_matrix(self.world_from_cam, (4, 4), "world_from_cam")
-        R = pose[:3, :3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(R) - 1) > 1e-4:
-            raise ValueError("world_from_cam: the rotation block is not a proper rotation matrix")
+        K = check_intrinsics(self.K, "K")
+        pose = check_rigid(self.world_from_cam, "world_from_cam", tol=1e-4)
+        if pose.shape != np.shape(self.world_from_cam):
+            raise ValueError(f"world_from_cam: expected shape (4, 4), got {np.shape(self.world_from_cam)}")
         if int(self.width) != self.width or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
             raise ValueError(f"width/height: image size must be positive integers, got {self.width}×{self.height}")
         if not (0 < self.near < self.far):

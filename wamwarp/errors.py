@@ -6,8 +6,12 @@
 
 from __future__ import annotations
 
-__all__ = ["UsageError"]
+__all__ = ["UsageError", "Interrupted"]
 
 
 class UsageError(Exception):
     """Bad user input detected before any long work starts; printed without a traceback."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, re-raised by long jobs with one line saying what they kept (the CLI prints it, exit 130)."""

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_intrinsics, check_projection, check_rotation
 from ._readers import TrackingCalib, oxts_to_poses, read_image, read_oxts, read_velodyne
 from ._text import numbered_files, read_lines, require_file
 
@@ -33,6 +34,11 @@ def _read_key_values(path, what: str) -> dict[str, tuple[np.ndarray | str, int]]
         except ValueError:
             out[key.strip()] = (rest.strip(), no)  # e.g. calib_time
     return out
+
+
+def _where(kv, key, path) -> str:
+    """``file:line: key`` of a key read by :func:`_read_key_values` (for error messages)."""
+    return f"{path}:{kv[key][1]}: {key}"
 
 
 def _get(kv, key, size, path) -> np.ndarray:
@@ -77,7 +83,7 @@ class RawCalib:
 
 
 def _rt(kv, path) -> np.ndarray:
-    R = _get(kv, "R", 9, path).reshape(3, 3)
+    R = check_rotation(_get(kv, "R", 9, path).reshape(3, 3), _where(kv, "R", path))
     T = _get(kv, "T", 3, path)
     out = np.eye(4)
     out[:3, :3] = R
@@ -93,16 +99,16 @@ def read_raw_calib(date_folder) -> RawCalib:
     P, S, K, D = {}, {}, {}, {}
     for i in range(4):
         if f"P_rect_0{i}" in kv:
-            P[i] = _get(kv, f"P_rect_0{i}", 12, c2c).reshape(3, 4)
+            P[i] = check_projection(_get(kv, f"P_rect_0{i}", 12, c2c).reshape(3, 4), _where(kv, f"P_rect_0{i}", c2c))
         if f"S_rect_0{i}" in kv:
             S[i] = tuple(int(x) for x in _get(kv, f"S_rect_0{i}", 2, c2c))
         if f"K_0{i}" in kv:
-            K[i] = _get(kv, f"K_0{i}", 9, c2c).reshape(3, 3)
+            K[i] = check_intrinsics(_get(kv, f"K_0{i}", 9, c2c).reshape(3, 3), _where(kv, f"K_0{i}", c2c))
         if f"D_0{i}" in kv:
             D[i] = _get(kv, f"D_0{i}", 5, c2c)
     if 2 not in P:
         raise ValueError(f"{c2c}: no P_rect_02 line (the left colour camera)")
-    R0 = _get(kv, "R_rect_00", 9, c2c).reshape(3, 3)
+    R0 = check_rotation(_get(kv, "R_rect_00", 9, c2c).reshape(3, 3), _where(kv, "R_rect_00", c2c))
     v2c_path = require_file(folder / "calib_velo_to_cam.txt", "KITTI raw calib")
     v2c = _rt(_read_key_values(v2c_path, "calib_velo_to_cam"), v2c_path)
     i2v_path = folder / "calib_imu_to_velo.txt"

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._checks import check_projection, check_rigid, check_rigid_batch, check_rotation
 from ._text import numbered_files, parse_floats, read_lines, require_file
 
 __all__ = [
@@ -138,6 +139,7 @@ def read_tracking_calib(path) -> TrackingCalib:
     """
     lines = read_lines(path, "tracking calib")
     found: dict[str, np.ndarray] = {}
+    where: dict[str, str] = {}
     for no, line in enumerate(lines, 1):
         tok = line.split()
         if not tok:
@@ -152,25 +154,27 @@ def read_tracking_calib(path) -> TrackingCalib:
         if not np.isfinite(vals).all():
             raise ValueError(f"{path}:{no}: {key}: contains NaN/inf")
         found[name] = vals.reshape(3, 3) if name == "R_rect" else vals.reshape(3, 4)
+        where[name] = f"{path}:{no}: {key}"
     if "P2" not in found:
         raise ValueError(f"{path}: calibration has no P2 line (the left colour camera); keys found: "
                          f"{sorted(found) or 'none'}")
-    if found["P2"][0, 0] <= 0 or found["P2"][1, 1] <= 0:
-        raise ValueError(f"{path}: P2 has non-positive focal length")
+    _check_calib(found, where)
     return TrackingCalib(**found, path=Path(path))
 
 
+def _check_calib(found: dict[str, np.ndarray], where: dict[str, str]) -> None:
+    """Projections are ``K·[I | t]`` with valid intrinsics, R_rect a rotation, extrinsics rigid (ValueError
+    naming ``file:line: key``)."""
+    for name, M in found.items():
+        if name.startswith("P"):
+            check_projection(M, where[name])
+        elif name == "R_rect":
+            check_rotation(M, where[name])
+        else:
+            check_rigid(M, where[name])
+
+
 # ============================================================================================ poses
-def _check_rotations(poses: np.ndarray, path, tol: float = 1e-3) -> None:
-    R = poses[:, :3, :3]
-    err = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(R)
-    bad = np.nonzero((err > tol) | (det < 0))[0]
-    if bad.size:
-        raise ValueError(f"{path}:{bad[0] + 1}: pose rotation is not a rotation matrix "
-                         f"(|RRᵀ−I| = {err[bad[0]]:.2e}, det = {det[bad[0]]:.3f})")
-
-
 def read_pose_file(path, *, normalize: bool = True) -> np.ndarray:
     """Odometry-style pose file → ``[N, 4, 4]`` float64 ``world_from_cam``.
 
@@ -179,7 +183,7 @@ def read_pose_file(path, *, normalize: bool = True) -> np.ndarray:
     files that already start at the identity are unchanged.
     """
     lines = read_lines(path, "pose file")
-    rows = []
+    rows, line_nos = [], []
     for no, line in enumerate(lines, 1):
         tok = line.split()
         if not tok:
@@ -190,11 +194,12 @@ def read_pose_file(path, *, normalize: bool = True) -> np.ndarray:
         if not np.isfinite(v).all():
             raise ValueError(f"{path}:{no}: pose holds NaN/inf")
         rows.append(v)
+        line_nos.append(no)
     if not rows:
         raise ValueError(f"{path}: pose file is empty")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = np.stack(rows).reshape(-1, 3, 4)
-    _check_rotations(poses, path)
+    check_rigid_batch(poses, f"{path}", lines=line_nos)
     if normalize:
         poses = _normalize_first(poses)
     return poses
@@ -298,9 +303,10 @@ def oxts_to_poses(oxts: Oxts, imu_to_cam: np.ndarray) -> np.ndarray:
 def read_velodyne(path) -> np.ndarray:
     """Velodyne scan ``.bin`` → ``[P, 4]`` float32 (x, y, z metres in the velodyne frame, reflectance)."""
     p = require_file(path, "velodyne scan")
+    size = p.stat().st_size
+    if size % 16:   # checked on the byte size: np.fromfile silently drops a partial float32
+        raise ValueError(f"{p}: size {size} bytes is not a multiple of 16 (x, y, z, r float32 per point)")
     raw = np.fromfile(p, dtype=np.float32)
-    if raw.size % 4:
-        raise ValueError(f"{p}: size {raw.size * 4} bytes is not a multiple of 16 (x, y, z, r float32)")
     pts = raw.reshape(-1, 4)
     if not np.isfinite(pts).all():
         warnings.warn(f"{p}: dropped {int((~np.isfinite(pts).all(1)).sum())} non-finite points", stacklevel=2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -35,16 +36,24 @@ def parse_floats(tokens, path, line_no: int, what: str = "value") -> np.ndarray:
 
 
 def parse_int(token: str, path, line_no: int, what: str) -> int:
+    """An integer field (``"12"``, or a float spelling of an integer such as ``"12.0"``) → int; ValueError naming
+    ``path:line`` for anything else (``nan``, ``inf``, ``1.5``, or a magnitude beyond int64 such as ``1e20``)."""
     try:
-        return int(token)
+        value = int(token)
     except ValueError:
         try:
             f = float(token)
         except ValueError:
             raise ValueError(f"{path}:{line_no}: {what}: {token!r} is not an integer") from None
-        if f != int(f):
+        if not math.isfinite(f) or f != math.floor(f):
             raise ValueError(f"{path}:{line_no}: {what}: {token!r} is not an integer") from None
-        return int(f)
+        value = int(f)
+    if not _INT64_MIN <= value <= _INT64_MAX:
+        raise ValueError(f"{path}:{line_no}: {what}: {token!r} is out of range (beyond 64-bit integers)")
+    return value
+
+
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
 def _is_float(t: str) -> bool:

@@ -173,6 +173,8 @@ def read_tracking_labels(path) -> TrackingLabels:
         score.append(float(parse_floats(tok[17:18], path, no, "score")[0]) if len(tok) == 18 else np.nan)
         if frame[-1] < 0:
             raise ValueError(f"{path}:{no}: negative frame index {frame[-1]}")
+        if tid[-1] < -1:
+            raise ValueError(f"{path}:{no}: track id {tid[-1]} (ids are ≥ 0, or −1 for DontCare)")
     n = np.array(nums, dtype=np.float64).reshape(-1, 14)
     if n.size and not np.isfinite(n).all():
         bad = int(np.nonzero(~np.isfinite(n).all(1))[0][0])
