@@ -178,7 +178,9 @@ def test_real_inspect(tmp_path):
     rep = json.loads(js.read_text())
     assert rep["kind"] == "kitti_tracking" and len(rep["sequences"]) == 16
     s = rep["sequences"]["0001"]
-    assert set(s) == {"frames", "images", "labels", "tracks", "mots_masks", "poses", "velodyne", "calib"}
+    assert set(s) == {"frames", "images", "labels", "tracks", "mots_masks", "poses", "velodyne", "calib",
+                      "complete", "problems"}
+    assert s["complete"] is True and s["problems"] == []
     assert s["frames"] == 447 and s["poses"] == 447 and s["images"] == 3 and s["calib"] is True
     lab = kitti.read_tracking_labels(TRACKING / "label_02" / "0001.txt")
     assert s["labels"] == int((~lab.is_dontcare).sum())
@@ -188,7 +190,7 @@ def test_real_inspect(tmp_path):
     raw = inspect_folder(RAW)
     assert raw == {"kind": "kitti_raw", "sequences": {"2011_09_26_drive_sfnd_sync": {
         "frames": 48, "images": 48, "labels": 0, "tracks": {}, "mots_masks": 0, "poses": 0, "velodyne": 48,
-        "calib": True}}}
+        "calib": True, "complete": True, "problems": []}}}
 
 
 # ============================================================================ synthetic folders

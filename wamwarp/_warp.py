@@ -10,18 +10,28 @@ every module again.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import tempfile
+import threading
+from pathlib import Path
 
 import warp as wp
 
 _initialised = False
 
 
+def cache_dir() -> Path:
+    """The project's Warp kernel cache folder (``$WAMWARP_CACHE``, default ``~/.cache/wamwarp/warp``)."""
+    return Path(os.environ.get("WAMWARP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "wamwarp", "warp"))
+
+
 def _configure() -> None:
     """Point Warp's kernel cache at the project's cache directory and set its log level (no runtime start)."""
-    cache = os.environ.get("WAMWARP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "wamwarp", "warp")
-    os.makedirs(cache, exist_ok=True)
-    wp.config.kernel_cache_dir = cache
+    cache = cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    wp.config.kernel_cache_dir = str(cache)
     # Warp's start-up banner at INFO level is noise in CLI output; WAMWARP_WARP_LOG=info brings it back.
     level = os.environ.get("WAMWARP_WARP_LOG", "warning").upper()
     wp.config.log_level = {"DEBUG": 10, "INFO": 20, "WARNING": 30, "ERROR": 40}.get(level, 30)
@@ -41,6 +51,55 @@ def resolve_device(device=None) -> "wp.context.Device":
     """``None`` → Warp's default device (CPU here, CUDA where present); strings like ``"cpu"``/``"cuda:0"`` accepted."""
     init_warp()
     return wp.get_device(device)
+
+
+@contextlib.contextmanager
+def compiler_output_captured(message: str, *, announce_after_s: float = 3.0, log_name: str = "compile.log"):
+    """Run a block that may compile kernels (a first use of Newton's renderer) with the process's stdout and
+    stderr (file descriptors 1 and 2, where Warp's native compiler prints its warnings) sent to a temporary file.
+
+    If the block takes longer than ``announce_after_s`` — a compile, once per machine — ``message`` is shown as
+    one line.  Afterwards the captured text goes to ``<cache dir>/<log_name>``; if the block raised, it is
+    replayed on stderr so nothing that explains the failure is lost.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved_out, saved_err = os.dup(1), os.dup(2)
+    announced = threading.Event()
+
+    def announce():
+        announced.set()
+        os.write(saved_err, (message + "\n").encode())
+
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 1)
+        os.dup2(captured.fileno(), 2)
+        timer = threading.Timer(announce_after_s, announce)
+        timer.daemon = True
+        timer.start()
+        ok = False
+        try:
+            yield
+            ok = True
+        finally:
+            timer.cancel()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved_out, 1)
+            os.dup2(saved_err, 2)
+            os.close(saved_out)
+            os.close(saved_err)
+            captured.seek(0)
+            text = captured.read()
+            if text and not ok:
+                os.write(2, text)
+            elif text:
+                log = cache_dir() / log_name
+                with contextlib.suppress(OSError):
+                    log.parent.mkdir(parents=True, exist_ok=True)
+                    log.write_bytes(text)
+                if announced.is_set():
+                    print(f"  done; compiler messages kept in {log}", file=sys.stderr)
 
 
 # Configuration only: cheap, and in place before any kernel of the project can launch.

@@ -60,6 +60,7 @@ __all__ = [
     "KittiTracking",
     "TrackingSequence",
     "KITTI_CLASSES",
+    "incomplete_marker",
     # re-exported from the MOTS / raw helpers (defined in private modules, one public path: here)
     "MotsMasks",
     "read_mots_txt",
@@ -197,6 +198,12 @@ def read_tracking_labels(path) -> TrackingLabels:
 
 # ============================================================================================ dataset
 _POSE_DIRS = ("poses_orbslam3", "poses")
+
+
+def incomplete_marker(split_root, sid: str) -> Path:
+    """``<split>/.incomplete_SSSS``: a writer (``wamwarp synth``) holds it while it replaces sequence ``SSSS``;
+    left behind, it marks a sequence whose write was interrupted (readers refuse it, ``inspect`` reports it)."""
+    return Path(split_root) / f".incomplete_{sid}"
 
 
 class TrackingSequence:
@@ -399,10 +406,16 @@ class KittiTracking:
                     ids.add(stem)
         return sorted(ids)
 
-    def sequence(self, sid) -> TrackingSequence:
+    def sequence(self, sid, *, allow_incomplete: bool = False) -> TrackingSequence:
+        """Sequence ``sid``; ValueError when an interrupted write left it incomplete (see
+        :func:`incomplete_marker`) unless ``allow_incomplete`` (``inspect`` reports such sequences)."""
         sid = f"{int(sid):04d}" if str(sid).isdigit() else str(sid)
         if sid not in self.sequence_ids():
             raise KeyError(f"{self.root}: no sequence {sid!r} (have {', '.join(self.sequence_ids()) or 'none'})")
+        marker = incomplete_marker(self.root, sid)
+        if marker.exists() and not allow_incomplete:
+            raise ValueError(f"{self.root}: sequence {sid} is incomplete (an interrupted write left {marker.name}); "
+                             "write it again (wamwarp synth --overwrite)")
         return TrackingSequence(self.root, sid)
 
     def __iter__(self):

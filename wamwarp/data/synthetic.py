@@ -24,6 +24,7 @@ Conventions (DESIGN.md; full description in ``docs/synthetic.md``):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -36,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
 from . import _synth_scene as sc
+from ._mots import encode_rle
+from .kitti import incomplete_marker
 
 __all__ = [
     "SynthConfig",
@@ -494,7 +498,7 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     cfg = config or SynthConfig()
     cfg.validate()
     t_start = time.perf_counter()
-    from .._warp import init_warp
+    from .._warp import compiler_output_captured, init_warp
 
     init_warp()
     import warp as wp
@@ -523,84 +527,88 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     right_from_left = np.eye(4)
     right_from_left[0, 3] = BASELINE_M   # camera-2 frame → camera-3 pose offset
 
-    # ---- Newton model and camera
-    t0 = time.perf_counter()
-    model, body_owner = _build_model(static, actors, textures, cfg.device)
-    state = model.state()
-    shape_body = model.shape_body.numpy().astype(np.int64)
-    body_track = np.array([actors[a].track_id for a, _ in body_owner] + [-1], dtype=np.int32)  # [-1] = static
-    t_build = time.perf_counter() - t0
+    # ---- Newton model and camera.  Their first use on a machine compiles Newton's kernels: the compiler's
+    # pages of warnings go to a log file, the user sees one line (closed after frame 0 has rendered).
+    with contextlib.ExitStack() as first_use:   # closed after frame 0; also on an error before it
+        first_use.enter_context(compiler_output_captured("compiling renderer kernels, once per machine …"))
+        t0 = time.perf_counter()
+        model, body_owner = _build_model(static, actors, textures, cfg.device)
+        state = model.state()
+        shape_body = model.shape_body.numpy().astype(np.int64)
+        body_track = np.array([actors[a].track_id for a, _ in body_owner] + [-1], dtype=np.int32)  # [-1] = static
+        t_build = time.perf_counter() - t0
 
-    def make_camera():
-        cam = SensorCamera(model, default_clear_data=SensorCamera.ClearData(
-            clear_color=(255 << 24) | (222 << 16) | (196 << 8) | 160, clear_depth=0.0))
-        sun = np.array([0.45, -0.35, -1.0])
-        cam.create_default_light(enable_shadows=cfg.shadows, direction=wp.vec3f(*(sun / np.linalg.norm(sun))),
-                                 color=(0.95, 0.92, 0.85))
-        cam.set_ambient_light((0.42, 0.45, 0.52), (0.18, 0.17, 0.16))
-        return cam
+        def make_camera():
+            cam = SensorCamera(model, default_clear_data=SensorCamera.ClearData(
+                clear_color=(255 << 24) | (222 << 16) | (196 << 8) | 160, clear_depth=0.0))
+            sun = np.array([0.45, -0.35, -1.0])
+            cam.create_default_light(enable_shadows=cfg.shadows, direction=wp.vec3f(*(sun / np.linalg.norm(sun))),
+                                     color=(0.95, 0.92, 0.85))
+            cam.set_ambient_light((0.42, 0.45, 0.52), (0.18, 0.17, 0.16))
+            return cam
 
-    # two sensors on the same model: the right view renders in a second thread (Warp launches release the
-    # GIL), each sensor writing only its own buffers
-    cam_left, cam_right = make_camera(), make_camera()
-    dev = model.device
-    rays_center = wp.array(_ray_bundle(K, W, H, _sample_offsets(1)), dtype=wp.vec3f, device=dev)
-    rays_color = rays_center if cfg.antialias_samples == 1 else wp.array(
-        _ray_bundle(K, W, H, _sample_offsets(cfg.antialias_samples)), dtype=wp.vec3f, device=dev)
-    geo_cfg = SensorCamera.RenderConfig(enable_textures=False, enable_shadows=False)
-    col_cfg = SensorCamera.RenderConfig(
-        enable_textures=True, enable_shadows=cfg.shadows,
-        anti_aliasing=SensorCamera.AntiAliasing.SSAA if cfg.antialias_samples > 1 else SensorCamera.AntiAliasing.NONE)
-    depth_img = cam_left.allocate_image_depth_forward(1, W, H)
-    shape_img = cam_left.allocate_image_shape_index(1, W, H)
-    color_left = cam_left.allocate_image_color(1, W, H)
-    color_right = cam_right.allocate_image_color(1, W, H)
-    pool = ThreadPoolExecutor(max_workers=1) if cfg.render_threads > 1 else None
+        # two sensors on the same model: the right view renders in a second thread (Warp launches release the
+        # GIL), each sensor writing only its own buffers
+        cam_left, cam_right = make_camera(), make_camera()
+        dev = model.device
+        rays_center = wp.array(_ray_bundle(K, W, H, _sample_offsets(1)), dtype=wp.vec3f, device=dev)
+        rays_color = rays_center if cfg.antialias_samples == 1 else wp.array(
+            _ray_bundle(K, W, H, _sample_offsets(cfg.antialias_samples)), dtype=wp.vec3f, device=dev)
+        geo_cfg = SensorCamera.RenderConfig(enable_textures=False, enable_shadows=False)
+        col_cfg = SensorCamera.RenderConfig(
+            enable_textures=True, enable_shadows=cfg.shadows,
+            anti_aliasing=SensorCamera.AntiAliasing.SSAA if cfg.antialias_samples > 1 else SensorCamera.AntiAliasing.NONE)
+        depth_img = cam_left.allocate_image_depth_forward(1, W, H)
+        shape_img = cam_left.allocate_image_shape_index(1, W, H)
+        color_left = cam_left.allocate_image_color(1, W, H)
+        color_right = cam_right.allocate_image_color(1, W, H)
+        pool = ThreadPoolExecutor(max_workers=1) if cfg.render_threads > 1 else None
 
-    rgb = np.empty((F, H, W, 3), np.float32)
-    rgb_r = np.empty((F, H, W, 3), np.float32)
-    depth = np.empty((F, H, W), np.float32)
-    shape_idx = np.empty((F, H, W), np.int64)
-    body_poses = np.empty((F, len(body_owner), 4, 4))
-    for b, (ai, pi) in enumerate(body_owner):
-        body_poses[:, b] = actors[ai].poses @ actors[ai].object_from_part[:, pi]
+        rgb = np.empty((F, H, W, 3), np.float32)
+        rgb_r = np.empty((F, H, W, 3), np.float32)
+        depth = np.empty((F, H, W), np.float32)
+        shape_idx = np.empty((F, H, W), np.int64)
+        body_poses = np.empty((F, len(body_owner), 4, 4))
+        for b, (ai, pi) in enumerate(body_owner):
+            body_poses[:, b] = actors[ai].poses @ actors[ai].object_from_part[:, pi]
 
-    t_first = None
-    t0 = time.perf_counter()
-    for f in range(F):
-        tf = time.perf_counter()
-        if len(body_owner):
-            state.body_q.assign(_pose_to_transform7(body_poses[f]).astype(np.float32))
-        model.bvh_refit_shapes(state)
-        gl_left = road_from_cam[f] @ _GL_FROM_CV
-        gl_right = road_from_cam[f] @ right_from_left @ _GL_FROM_CV
-        tf_left = wp.array([_pose_to_transform7(gl_left).astype(np.float32)], dtype=wp.transformf, device=dev)
-        tf_right = wp.array([_pose_to_transform7(gl_right).astype(np.float32)], dtype=wp.transformf, device=dev)
+        t_first = None
+        t0 = time.perf_counter()
+        for f in range(F):
+            tf = time.perf_counter()
+            if len(body_owner):
+                state.body_q.assign(_pose_to_transform7(body_poses[f]).astype(np.float32))
+            model.bvh_refit_shapes(state)
+            gl_left = road_from_cam[f] @ _GL_FROM_CV
+            gl_right = road_from_cam[f] @ right_from_left @ _GL_FROM_CV
+            tf_left = wp.array([_pose_to_transform7(gl_left).astype(np.float32)], dtype=wp.transformf, device=dev)
+            tf_right = wp.array([_pose_to_transform7(gl_right).astype(np.float32)], dtype=wp.transformf, device=dev)
 
-        def render_right():
-            cam_right.update(state, tf_right, rays_color, color_image=color_right, render_config=col_cfg)
+            def render_right():
+                cam_right.update(state, tf_right, rays_color, color_image=color_right, render_config=col_cfg)
+                wp.synchronize_device(dev)
+
+            # the first frame compiles/loads the render kernels: keep it sequential
+            job = pool.submit(render_right) if (pool is not None and f > 0) else None
+            cam_left.update(state, tf_left, rays_center, forward_depth_image=depth_img, shape_index_image=shape_img,
+                            render_config=geo_cfg)
+            cam_left.update(state, tf_left, rays_color, color_image=color_left, render_config=col_cfg)
             wp.synchronize_device(dev)
-
-        # the first frame compiles/loads the render kernels: keep it sequential
-        job = pool.submit(render_right) if (pool is not None and f > 0) else None
-        cam_left.update(state, tf_left, rays_center, forward_depth_image=depth_img, shape_index_image=shape_img,
-                        render_config=geo_cfg)
-        cam_left.update(state, tf_left, rays_color, color_image=color_left, render_config=col_cfg)
-        wp.synchronize_device(dev)
-        if job is None:
-            render_right()
-        else:
-            job.result()
-        rgb[f] = _unpack_rgb(color_left.numpy()[0])
-        rgb_r[f] = _unpack_rgb(color_right.numpy()[0])
-        depth[f] = depth_img.numpy()[0]
-        s = shape_img.numpy()[0].astype(np.int64)
-        shape_idx[f] = np.where(s >= model.shape_count, -1, s)
-        if t_first is None:
-            t_first = time.perf_counter() - tf
-        if progress is not None:
-            progress(f + 1, F)
-    t_render = time.perf_counter() - t0
+            if job is None:
+                render_right()
+            else:
+                job.result()
+            rgb[f] = _unpack_rgb(color_left.numpy()[0])
+            rgb_r[f] = _unpack_rgb(color_right.numpy()[0])
+            depth[f] = depth_img.numpy()[0]
+            s = shape_img.numpy()[0].astype(np.int64)
+            shape_idx[f] = np.where(s >= model.shape_count, -1, s)
+            if t_first is None:
+                t_first = time.perf_counter() - tf
+                first_use.close()
+            if progress is not None:
+                progress(f + 1, F)
+        t_render = time.perf_counter() - t0
     if pool is not None:
         pool.shutdown()
 
@@ -694,9 +702,16 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
     ``depth_gt/SSSS/NNNNNN.png`` (uint16, metres × 256, 0 = no surface or > 255.99 m), ``flow_gt/SSSS/NNNNNN.png``
     (KITTI flow png for n→n+1, F−1 files), ``synth_meta/SSSS.json`` + ``synth_meta/SSSS_poses.npz``.
 
-    Atomic per sequence: everything is written under ``<split>/.staging_SSSS_<pid>/`` and then moved into
-    place, label_02 last, so an interrupted run never leaves a sequence with labels but missing files.
-    Existing files of the same sequence are replaced. Returns the split folder.
+    MOTS masks (``instances/``, ``instances_txt/``) hold exactly the objects that have a label row in that frame:
+    an object seen on fewer than ``_MIN_LABEL_PIXELS`` pixels gets no label row, and its pixels are left as
+    background (0), so every mask has a 3D box (a reader never meets a mask without a pose).
+
+    All or nothing per sequence: everything is written under ``<split>/.staging_SSSS_<pid>/`` first, with a
+    manifest of every file (size, SHA-256) in ``synth_meta/SSSS.json``.  The commit then writes the marker
+    ``<split>/.incomplete_SSSS``, removes the sequence's old files (labels first), moves the new ones in (labels
+    last) and removes the marker; a run stopped at any point leaves either the old sequence, or the new one, or a
+    marked sequence that :class:`~wamwarp.data.kitti.KittiTracking` refuses and ``wamwarp inspect`` reports —
+    never an unmarked mix of two runs.  Returns the split folder.
     """
     import cv2
 
@@ -709,7 +724,7 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
         shutil.rmtree(stale, ignore_errors=True)
     stage = root / f".staging_{sid}_{os.getpid()}"
     F, H, W = seq.depth.shape
-    dirs = ["image_02", "image_03", "instances", "depth_gt", "flow_gt"]
+    dirs = SEQUENCE_DIRS
     for d in dirs:
         (stage / d / sid).mkdir(parents=True)
     for d in ("label_02", "calib", "poses", "instances_txt", "synth_meta"):
@@ -722,7 +737,8 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
 
     cats = {o.track_id: o.category for o in seq.objects}
     mots_rows = []
-    from .kitti import encode_rle
+    label_rows = [seq.labels_for(f) for f in range(F)]
+    labelled = [{int(row.split()[1]) for row in rows} for rows in label_rows]
 
     for f in range(F):
         name = f"{f:06d}.png"
@@ -734,6 +750,8 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
         inst = seq.instance[f]
         mots = np.zeros((H, W), np.uint16)
         for tid in np.unique(inst[inst >= 0]):
+            if int(tid) not in labelled[f]:      # too small for a label row: background (see the docstring)
+                continue
             m = inst == tid
             cid = MOTS_CLASS_IDS[cats[int(tid)]]
             mots[m] = cid * 1000 + int(tid)
@@ -749,8 +767,12 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
     _write_text(stage / "poses" / f"{sid}.txt",
                 [" ".join(f"{x:.9e}" for x in T[:3].reshape(-1)) for T in seq.world_from_cam])
     _write_text(stage / "calib" / f"{sid}.txt", _calib_lines(seq.K, seq.baseline_m))
-    labels = [row for f in range(F) for row in seq.labels_for(f)]
-    _write_text(stage / "label_02" / f"{sid}.txt", labels)
+    _write_text(stage / "label_02" / f"{sid}.txt", [row for rows in label_rows for row in rows])
+    arrays = {"world_from_cam": seq.world_from_cam}
+    for o in seq.objects:
+        arrays[f"world_from_object_{o.track_id}"] = o.world_from_object
+        arrays[f"world_from_part_{o.track_id}"] = o.world_from_part
+    _savez_deterministic(stage / "synth_meta" / f"{sid}_poses.npz", arrays)
     meta = {
         "generator": "wamwarp.data.synthetic",
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in seq.config.__dict__.items()},
@@ -759,22 +781,52 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
         "mots_class_ids": MOTS_CLASS_IDS,
         "objects": [{"track_id": o.track_id, "category": o.category, "dims_hwl": list(o.dims), "moving": o.moving,
                      "profile": o.profile, "part_names": list(o.part_names)} for o in seq.objects],
+        "manifest": _manifest(stage),
     }
     (stage / "synth_meta" / f"{sid}.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    arrays = {"world_from_cam": seq.world_from_cam}
-    for o in seq.objects:
-        arrays[f"world_from_object_{o.track_id}"] = o.world_from_object
-        arrays[f"world_from_part_{o.track_id}"] = o.world_from_part
-    _savez_deterministic(stage / "synth_meta" / f"{sid}_poses.npz", arrays)
-
-    # commit: data folders and side files first, labels last
-    for d in dirs:
-        _replace(stage / d / sid, root / d / sid)
-    for d, fname in (("instances_txt", f"{sid}.txt"), ("poses", f"{sid}.txt"), ("synth_meta", f"{sid}.json"),
-                     ("synth_meta", f"{sid}_poses.npz"), ("calib", f"{sid}.txt"), ("label_02", f"{sid}.txt")):
-        _replace(stage / d / fname, root / d / fname)
-    shutil.rmtree(stage)
+    _commit_sequence(stage, root, sid)
     return root
+
+
+# Where a sequence's files live in the split folder: per-frame folders, then single files (labels last: a
+# sequence with labels reads as complete).
+SEQUENCE_DIRS = ("image_02", "image_03", "instances", "depth_gt", "flow_gt")
+SEQUENCE_FILES = (("instances_txt", "{sid}.txt"), ("poses", "{sid}.txt"), ("synth_meta", "{sid}_poses.npz"),
+                  ("synth_meta", "{sid}.json"), ("calib", "{sid}.txt"), ("label_02", "{sid}.txt"))
+
+
+def _sequence_paths(root: Path, sid: str) -> list[Path]:
+    """The sequence's folders and files under ``root``, in commit order (labels last)."""
+    return [root / d / sid for d in SEQUENCE_DIRS] + [root / d / f.format(sid=sid) for d, f in SEQUENCE_FILES]
+
+
+def _commit_sequence(stage: Path, root: Path, sid: str) -> None:
+    """Move a staged sequence into ``root``: marker, old files out (labels first), new in (labels last), unmark."""
+    marker = incomplete_marker(root, sid)
+    atomic_write_text(marker, f"sequence {sid} is being written by process {os.getpid()}; if no `wamwarp synth` "
+                              "is running, that run was interrupted: write the sequence again\n")
+    for path in reversed(_sequence_paths(root, sid)):
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    for path in _sequence_paths(root, sid):
+        src = stage / path.relative_to(root)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src, path)
+    marker.unlink()
+    shutil.rmtree(stage)
+
+
+def _manifest(stage: Path) -> dict[str, list]:
+    """``{relative path: [bytes, sha256 hex]}`` of every staged file (the meta JSON itself excluded)."""
+    import hashlib
+
+    out = {}
+    for f in sorted(stage.rglob("*")):
+        if f.is_file() and not (f.parent.name == "synth_meta" and f.suffix == ".json"):
+            out[f.relative_to(stage).as_posix()] = [f.stat().st_size, hashlib.sha256(f.read_bytes()).hexdigest()]
+    return out
 
 
 def _to_u8(img: np.ndarray) -> np.ndarray:
@@ -797,13 +849,6 @@ def _savez_deterministic(path: Path, arrays: dict) -> None:
             info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             z.writestr(info, buf.getvalue())
-
-
-def _replace(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.is_dir():
-        shutil.rmtree(dst)
-    os.replace(src, dst)
 
 
 def _calib_lines(K: np.ndarray, baseline: float) -> list[str]:
@@ -844,8 +889,22 @@ def sequence_seed(base_seed: int, sequence_id: int) -> int:
     return int(np.random.SeedSequence([int(base_seed), int(sequence_id)]).generate_state(1)[0])
 
 
-def run(args) -> int:
+def _check_writable(out: Path) -> None:
+    """Create ``out`` and write/remove a probe file in it now, so a bad ``--out`` fails before any rendering."""
     from ..errors import UsageError
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = atomic_write_text(out / f".wamwarp_write_probe_{os.getpid()}", "")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"--out: cannot write to {out}: {exc.strerror or exc}") from None
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from ..errors import Interrupted, UsageError
 
     w, h = _parse_size(args.size)
     if args.frames < 1:
@@ -855,36 +914,42 @@ def run(args) -> int:
     if args.seed < 0:
         raise UsageError(f"--seed: must be ≥ 0, got {args.seed}")
     if args.first_id < 0 or args.first_id + args.sequences > 10000:
-        raise UsageError(f"--first-id/--sequences: sequence ids must stay within 0…9999")
+        raise UsageError("--first-id/--sequences: sequence ids must stay within 0…9999")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UsageError(f"--out: {out} is not empty (pass --overwrite to write into it)")
+    _check_writable(out)
     total = args.sequences * args.frames
-    interactive = sys.stderr.isatty()
     t0 = time.perf_counter()
-    for k in range(args.sequences):
-        cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, args.first_id + k))
-        done_before = k * args.frames
-
-        def bar(done, n, _k=k):
-            frac = (done_before + done) / total
-            el = time.perf_counter() - t0
-            eta = el / max(frac, 1e-9) * (1 - frac)
-            line = (f"synth [{'#' * int(30 * frac):<30}] seq {_k + 1}/{args.sequences} frame {done}/{n}  "
-                    f"{el:6.1f}s elapsed, ~{eta:5.0f}s left")
-            if interactive:
-                sys.stderr.write("\r" + line)
-            elif done == n:            # logs (CI, files): one line per sequence
-                sys.stderr.write(line + "\n")
-            sys.stderr.flush()
-
-        seq = generate_sequence(cfg, progress=bar)
-        write_sequence(seq, out, args.first_id + k)
-    if interactive:
-        sys.stderr.write("\n")
+    written: list[str] = []
+    # tqdm draws a bar on a terminal; in logs (disable=None off a TTY) one line per sequence is printed instead
+    bar = tqdm(total=total, desc="synth", unit="frame", disable=None, dynamic_ncols=True)
+    try:
+        for k in range(args.sequences):
+            sid = args.first_id + k
+            cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, sid))
+            bar.set_postfix_str(f"sequence {sid:04d} ({k + 1}/{args.sequences})")
+            seq = generate_sequence(cfg, progress=lambda done, n: bar.update(1))
+            write_sequence(seq, out, sid)
+            written.append(f"{sid:04d}")
+            if bar.disable:
+                print(f"synth: sequence {sid:04d} written ({k + 1}/{args.sequences}, "
+                      f"{time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    except KeyboardInterrupt:
+        raise Interrupted(_interrupt_note(out / "training", written)) from None
+    finally:
+        bar.close()
     el = time.perf_counter() - t0
     print(f"wrote {args.sequences} sequence(s) × {args.frames} frames at {w}x{h} to {out / 'training'} "
           f"in {el:.1f} s ({total / el:.2f} frames/s overall)")
     return 0
+
+
+def _interrupt_note(root: Path, written: list[str]) -> str:
+    """One line for Ctrl-C: the sequences kept complete, and one left marked incomplete if the commit was cut."""
+    kept = f"kept {len(written)} complete sequence(s) in {root}" + (f" ({', '.join(written)})" if written else "")
+    cut = sorted(p.name.removeprefix(".incomplete_") for p in root.glob(".incomplete_*")) if root.is_dir() else []
+    return kept + (f"; sequence(s) {', '.join(cut)} left marked incomplete (write again with --overwrite)"
+                   if cut else "; the sequence in progress was not written")
