@@ -207,7 +207,7 @@ def test_synthetic_layout_and_inspect(tmp_path):
     rep = inspect_folder(tmp_path)
     assert rep == {"kind": "kitti_tracking", "sequences": {"0000": {
         "frames": 4, "images": 4, "labels": 8, "tracks": {"Car": 1, "Pedestrian": 1}, "mots_masks": 4,
-        "poses": 4, "velodyne": 0, "calib": True}}}
+        "poses": 4, "velodyne": 0, "calib": True, "complete": True, "problems": []}}}
     # centres and corners: the bottom centre raised by h/2, 8 corners around it
     lab = s.labels.at_frame(0).without_dontcare()
     np.testing.assert_allclose(lab.centers()[0], [1.0, 1.6 - 0.75, 10])
