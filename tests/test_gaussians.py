@@ -167,3 +167,19 @@ def test_subset_concat_and_replace():
     assert np.all(r.opacity_logits.numpy() == 0) and not np.all(g.opacity_logits.numpy() == 0)
     with pytest.raises(ValueError, match="opacity_logits: expected shape"):
         g.replace(opacity_logits=np.zeros(3, np.float32))
+
+
+def test_snapshot_composes_motion_after_the_source_rotation():
+    """rotation(t) = Exp(ω·dt) ⊗ r: with a non-identity source rotation r about another axis, the order matters
+    (r ⊗ Exp(ω·dt) would pass a test that starts from the identity)."""
+    Rx = se3.rot_x(torch.tensor(0.9, dtype=torch.float64)).numpy()
+    r = se3.matrix_to_quat(Rx)
+    omega = np.array([0.0, 0.0, 0.35])
+    g = GaussianState.from_numpy(means=np.zeros((1, 3), np.float32), rotations=r[None].astype(np.float32),
+                                 twist_fwd=np.concatenate([[0.0, 0.0, 0.0], omega])[None].astype(np.float32))
+    got = g.snapshot(2.0).rotations.numpy()[0].astype(np.float64)
+    R_motion = se3.so3_exp(2.0 * omega)
+    want = se3.matrix_to_quat(R_motion @ Rx)
+    wrong = se3.matrix_to_quat(Rx @ R_motion)
+    assert min(np.abs(got - want).max(), np.abs(got + want).max()) < 1e-5
+    assert min(np.abs(got - wrong).max(), np.abs(got + wrong).max()) > 1e-2

@@ -177,7 +177,8 @@ def test_sequence_poses_provider(tmp_path):
     out = SequencePoses(seq).poses()
     assert isinstance(SequencePoses(seq), cues.EgoPoseProvider) and out.provider == "pose_file"
     tr, rot = relative_motion(out.world_from_cam)
-    np.testing.assert_allclose(tr, [1, 1]) and np.testing.assert_allclose(rot, 0, atol=1e-6)
+    np.testing.assert_allclose(tr, [1, 1])
+    np.testing.assert_allclose(rot, 0, atol=1e-6)
     seq.poses = None
     with pytest.raises(ValueError, match="no poses"):
         SequencePoses(seq).poses()
@@ -189,7 +190,9 @@ def test_rigid_flow_and_photometric_error():
     T = np.eye(4)
     T[0, 3] = -0.25  # camera moves +0.25 m right → static points move −0.25 m in camera x: flow −5 px
     flow, ok = rigid_flow(depth, K, T)
-    np.testing.assert_allclose(flow[ok][:, 0], -5.0, atol=1e-9) and np.testing.assert_allclose(flow[ok][:, 1], 0)
+    assert ok.sum() > 0.5 * ok.size   # most pixels stay in view: the checks below see data
+    np.testing.assert_allclose(flow[ok][:, 0], -5.0, atol=1e-9)
+    np.testing.assert_allclose(flow[ok][:, 1], 0, atol=1e-9)
     nxt = np.zeros_like(img)
     nxt[:, : W - 5] = img[:, 5:]
     assert photometric_error(img, nxt, depth, K, T) < 1e-4 < photometric_error(img, nxt, depth, K, np.eye(4))

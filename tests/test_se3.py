@@ -165,3 +165,67 @@ def test_warp_twins_equal_torch():
     assert torch.allclose(w_log, se3.so3_log(se3.so3_exp(omega)), atol=1e-8)
     assert torch.allclose(t_exp, T[:, :3, 3], atol=1e-12)
     assert torch.allclose(R_act, se3.action_to_matrix(acts)[:, :3, :3], atol=1e-12)
+
+
+# ------------------------------------------------------------------------- fp64 gradchecks (issue 15)
+def _away_from_pi(n, seed):
+    """Rotation vectors with angles in [0.2, 2.5] rad: away from 0's series switch and from the π branch cut."""
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.nn.functional.normalize(torch.randn(n, 3, dtype=torch.float64, generator=g), dim=-1)
+    return axis * (0.2 + 2.3 * torch.rand(n, 1, dtype=torch.float64, generator=g))
+
+
+def _twists(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.randn(n, 3, dtype=torch.float64, generator=g), _away_from_pi(n, seed + 1)], -1)
+
+
+def _actions(n, seed):
+    """Per-step actions with |pitch| < 1.2 (off gimbal lock) and small angles (h·θ < π for h ≤ 3)."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.randn(n, 3, dtype=torch.float64, generator=g),
+                      0.8 * (torch.rand(n, 3, dtype=torch.float64, generator=g) - 0.5)], -1)
+
+
+def _quats(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, 4, dtype=torch.float64, generator=g)
+    q[:, 0] = q[:, 0].abs() + 0.5
+    return q
+
+
+@pytest.mark.parametrize("name,fn,make", [
+    ("so3_exp", se3.so3_exp, lambda: _away_from_pi(4, 1)),
+    ("so3_exp near 0", se3.so3_exp, lambda: 1e-4 * _away_from_pi(3, 2)),
+    ("so3_log", lambda R: se3.so3_log(R), lambda: se3.so3_exp(_away_from_pi(4, 3))),
+    ("se3_exp", se3.se3_exp, lambda: _twists(4, 4)),
+    ("se3_log", se3.se3_log, lambda: se3.se3_exp(_twists(4, 5))),
+    ("horizon_map h=3", lambda a: se3.horizon_map(a, 3.0), lambda: _actions(4, 6)),
+    ("horizon_unmap h=2.5", lambda a: se3.horizon_unmap(a, 2.5), lambda: _actions(4, 7)),
+    ("matrix_to_action", se3.matrix_to_action, lambda: se3.action_to_matrix(_actions(4, 8))),
+    ("action_to_matrix", se3.action_to_matrix, lambda: _actions(4, 9)),
+    ("quat_normalize", se3.quat_normalize, lambda: _quats(4, 10)),
+    ("quat_to_matrix", se3.quat_to_matrix, lambda: _quats(4, 11)),
+    ("matrix_to_quat", se3.matrix_to_quat, lambda: se3.so3_exp(_away_from_pi(4, 12))),
+])
+def test_fp64_gradcheck(name, fn, make):
+    x = make().detach().requires_grad_(True)
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6, rtol=1e-4), name
+
+
+def test_fp64_gradcheck_quaternion_products():
+    q1 = se3.quat_normalize(_quats(4, 13)).detach().requires_grad_(True)
+    q2 = se3.quat_normalize(_quats(4, 14)).detach().requires_grad_(True)
+    v = torch.randn(4, 3, dtype=torch.float64).requires_grad_(True)
+    assert torch.autograd.gradcheck(se3.quat_multiply, (q1, q2), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(se3.quat_rotate, (q1, v), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(se3.quat_conjugate, (q1,), eps=1e-6, atol=1e-6)
+
+
+def test_horizon_map_composes_the_step_h_times():
+    """Φ_h(a) for integer h is the step applied h times (a value check beside the gradchecks)."""
+    a = _actions(5, 15)
+    M = se3.action_to_matrix(a)
+    M3 = M @ M @ M
+    R3 = se3.action_to_matrix(se3.horizon_map(a, 3))[..., :3, :3]
+    assert torch.allclose(R3, M3[..., :3, :3], atol=1e-10)

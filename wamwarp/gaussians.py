@@ -352,8 +352,11 @@ def write_ply(gaussians: GaussianState, path, *, include_4d: bool = False) -> Pa
 def read_ply(path, *, device=None) -> GaussianState:
     """Read a 3DGS binary little-endian PLY (as written by 3DGS, gsplat, :func:`write_ply`).
 
-    Missing 4D properties get the static defaults. Raises ``ValueError`` naming the file for a malformed
-    header, missing properties or a truncated body.
+    A file without any 4D property gets the static defaults; one with only some of them is refused (it would
+    silently lose its 4D data).  Raises ``ValueError`` naming the file for a malformed header, missing
+    properties, a body whose length is not exactly the header's (vertex count × record size: a property
+    missing from the header or a wrong count would misalign or truncate the data), or an ``object_id`` that is
+    not an exact integer in −1…2²⁴ (float32 stores integers exactly up to 2²⁴).
     """
     path = Path(path)
     if not path.is_file():
@@ -377,6 +380,8 @@ def read_ply(path, *, device=None) -> GaussianState:
                     count = int(tok[2])
                 except ValueError:
                     raise ValueError(f"{path}:{lineno}: bad vertex count {tok[2]!r}") from None
+                if count < 0:
+                    raise ValueError(f"{path}:{lineno}: negative vertex count {count}")
             elif count is not None:
                 raise ValueError(f"{path}:{lineno}: elements after 'vertex' are not supported ({line!r})")
         elif tok[0] == "property" and in_vertex:
@@ -387,11 +392,15 @@ def read_ply(path, *, device=None) -> GaussianState:
         raise ValueError(f"{path}: only 'format binary_little_endian 1.0' is supported, got {fmt!r}")
     if count is None:
         raise ValueError(f"{path}: no 'element vertex' in the header")
-    dtype = np.dtype(props)
+    try:
+        dtype = np.dtype(props)
+    except ValueError as exc:   # e.g. a property named twice
+        raise ValueError(f"{path}: bad vertex properties: {exc}") from None
     body = raw[end + len(b"end_header\n"):]
-    if len(body) < count * dtype.itemsize:
-        raise ValueError(f"{path}: truncated: header declares {count} vertices ({count * dtype.itemsize} bytes), "
-                         f"body has {len(body)} bytes")
+    if len(body) != count * dtype.itemsize:
+        what = "truncated" if len(body) < count * dtype.itemsize else "body longer than the header says"
+        raise ValueError(f"{path}: {what}: header declares {count} vertices × {dtype.itemsize} bytes "
+                         f"({len(props)} properties) = {count * dtype.itemsize} bytes, body has {len(body)} bytes")
     rec = np.frombuffer(body, dtype=dtype, count=count)
     names = set(dtype.names)
     required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
@@ -414,14 +423,30 @@ def read_ply(path, *, device=None) -> GaussianState:
     fields = dict(means=cols(["x", "y", "z"]), rotations=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
                   log_scales=cols(["scale_0", "scale_1", "scale_2"]), opacity_logits=rec["opacity"].astype(np.float32),
                   sh=sh)
-    if set(_PLY_4D) <= names:
+    present_4d = [p for p in _PLY_4D if p in names]
+    if present_4d and len(present_4d) != len(_PLY_4D):
+        raise ValueError(f"{path}: has 4D properties {present_4d[:3]}… but lacks "
+                         f"{[p for p in _PLY_4D if p not in names]}; write all of them (write_ply include_4d=True)")
+    if present_4d:
         fields.update(t_ref=rec["t_ref"].astype(np.float32), lifespan=cols(["life_start", "life_end"]),
                       twist_fwd=cols([f"twist_fwd_{i}" for i in range(6)]),
                       twist_bwd=cols([f"twist_bwd_{i}" for i in range(6)]),
-                      object_id=rec["object_id"].astype(np.int32))
+                      object_id=_exact_object_ids(rec["object_id"], path))
     try:
         return GaussianState.from_numpy(**fields, device=device)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
 
 
+_MAX_PLY_OBJECT_ID = 2**24   # float32 holds every integer up to here exactly
+
+
+def _exact_object_ids(col: np.ndarray, path) -> np.ndarray:
+    """The PLY ``object_id`` column (float or int) → int32, refusing NaN, fractions and ids beyond 2²⁴."""
+    v = col.astype(np.float64)
+    bad = ~np.isfinite(v) | (v != np.round(v)) | (v < STATIC_ID) | (v > _MAX_PLY_OBJECT_ID)
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise ValueError(f"{path}: object_id of vertex {i} is {col[i]!r}: need an exact integer in "
+                         f"{STATIC_ID}…{_MAX_PLY_OBJECT_ID} ({int(bad.sum())} bad vertices)")
+    return v.astype(np.int32)
