@@ -24,6 +24,7 @@ from the block's mean RGB (SH DC only), opacity ``opacity``.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
@@ -127,6 +128,10 @@ def lift_ground_truth_state(
     f = 0.5 * (K[0, 0] + K[1, 1])
     H, W = seq.depth.shape[1:]
     frames = list(range(t, max(-1, t - past - 1), -1))  # newest first: it wins deduplication
+    depth_seen = np.asarray(seq.depth[frames])
+    if not (np.isfinite(depth_seen) & (depth_seen > 0)).any():
+        raise ValueError(f"depth: no pixel has a positive depth in frames {frames[-1]}…{t}: nothing to lift "
+                         "(an all-zero depth map is 'no surface', e.g. a depth file of the wrong scale or sky only)")
     logit = math.log(opacity / (1 - opacity))
 
     static_pts, static_rgb, static_fp = [], [], []
@@ -183,6 +188,9 @@ def lift_ground_truth_state(
         trajectories[oid] = Trajectory(
             np.array(seen), np.stack([box_center(o.world_from_object[n], o.dims[0]) for n in seen]),
             headings=np.array([_yaw_about_vertical(o.world_from_object[n][:3, :3]) for n in seen]))
+    if not objects:
+        warnings.warn(f"lift: no object is visible at frame {t} (instance masks with ≥ {_MIN_OBJECT_PIXELS} pixels "
+                      "and a known track): the state holds only the static bank", stacklevel=2)
     dynamic = GaussianState.concat(blocks) if blocks else GaussianState.empty(device=device)
     ego_frames = np.arange(max(0, t - history + 1), t + 1)
     ego = EgoTrajectory(ego_frames, seq.world_from_cam[ego_frames])

@@ -15,12 +15,28 @@ import torch.nn.functional as F
 __all__ = ["psnr", "ssim", "LPIPS", "image_metrics"]
 
 
+# Renders are float32 and may overshoot [0, 1] by rounding; anything beyond this is a caller's mistake.
+_RANGE_TOL = 1e-4
+
+
 def _as_image(x, name: str) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x).detach().to(torch.float64)
+    """A float image ``[H, W, 3]`` with values in [0, 1] → float64 tensor; ValueError naming ``name`` otherwise
+    (integer images such as uint8, 0–255 floats, empty images, NaN)."""
+    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+    if not t.dtype.is_floating_point:
+        raise ValueError(f"{name}: expected a float image in [0, 1], got dtype {str(t.dtype).removeprefix('torch.')}"
+                         " (divide 8-bit images by 255)")
+    t = t.detach().to(torch.float64)
     if t.dim() != 3 or t.shape[-1] != 3:
         raise ValueError(f"{name}: expected an image of shape [H, W, 3], got {list(t.shape)}")
+    if t.numel() == 0:
+        raise ValueError(f"{name}: empty image {list(t.shape)}")
     if not torch.isfinite(t).all():
         raise ValueError(f"{name}: contains NaN or inf")
+    lo, hi = float(t.min()), float(t.max())
+    if lo < -_RANGE_TOL or hi > 1 + _RANGE_TOL:
+        hint = " (looks like 0–255: divide by 255)" if hi > 2 else " (clamp renders to [0, 1] before scoring)"
+        raise ValueError(f"{name}: values must lie in [0, 1], got {lo:.4g}…{hi:.4g}{hint}")
     return t
 
 

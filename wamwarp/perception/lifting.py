@@ -14,6 +14,7 @@ forward vector d.  A camera looking along +z has θ = −π/2.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,6 +120,11 @@ def lift_object_tracks(masks: dict, depths: dict, K: np.ndarray, world_from_cam:
             conf = score * (sel_d.sum() / area) * (1 - np.exp(-keep.sum() / min_points))
             obs.setdefault(int(tid), []).append((f, c, conf, int(keep.sum())))
             cats.setdefault(int(tid), []).append(m.categories[k] if k < len(m.categories) else "Unknown")
+    if masks and not obs:
+        n_inst = sum(len(m.track_ids) for m in masks.values())
+        why = ("the masks hold no instance" if n_inst == 0 else
+               f"none of {n_inst} instance masks has ≥ {min_points} pixels with valid depth")
+        warnings.warn(f"lift_object_tracks: no object track from {len(masks)} frame(s): {why}", stacklevel=2)
     out = {}
     for tid, rows in obs.items():
         frames = np.array([r[0] for r in rows])
