@@ -54,35 +54,44 @@ def resolve_device(device=None) -> "wp.context.Device":
 
 
 @contextlib.contextmanager
-def compiler_output_captured(message: str, *, announce_after_s: float = 3.0, log_name: str = "compile.log"):
+def compiler_output_captured(message: str, *, announce_poll_s: float = 0.25, log_name: str = "compile.log"):
     """Run a block that may compile kernels (a first use of Newton's renderer) with the process's stdout and
     stderr (file descriptors 1 and 2, where Warp's native compiler prints its warnings) sent to a temporary file.
 
-    If the block takes longer than ``announce_after_s`` — a compile, once per machine — ``message`` is shown as
-    one line.  Afterwards the captured text goes to ``<cache dir>/<log_name>``; if the block raised, it is
-    replayed on stderr so nothing that explains the failure is lost.
+    ``message`` is shown as one line as soon as Warp's kernel cache gains an entry (a compile: once per machine;
+    a warm cache shows nothing).  Afterwards the captured text goes to ``<cache dir>/<log_name>``; if the block
+    raised, it is replayed on stderr so nothing that explains the failure is lost.
     """
     sys.stdout.flush()
     sys.stderr.flush()
     saved_out, saved_err = os.dup(1), os.dup(2)
-    announced = threading.Event()
+    announced, finished = threading.Event(), threading.Event()
+    cache = Path(wp.config.kernel_cache_dir or cache_dir())
 
-    def announce():
-        announced.set()
-        os.write(saved_err, (message + "\n").encode())
+    def entries() -> int:
+        with contextlib.suppress(OSError):
+            return sum(1 for _ in cache.iterdir())
+        return 0
+
+    def announce(before=entries()):
+        while not finished.wait(announce_poll_s):
+            if entries() > before:
+                announced.set()
+                os.write(saved_err, (message + "\n").encode())
+                return
 
     with tempfile.TemporaryFile() as captured:
         os.dup2(captured.fileno(), 1)
         os.dup2(captured.fileno(), 2)
-        timer = threading.Timer(announce_after_s, announce)
-        timer.daemon = True
-        timer.start()
+        watcher = threading.Thread(target=announce, daemon=True)
+        watcher.start()
         ok = False
         try:
             yield
             ok = True
         finally:
-            timer.cancel()
+            finished.set()
+            watcher.join()
             sys.stdout.flush()
             sys.stderr.flush()
             os.dup2(saved_out, 1)
