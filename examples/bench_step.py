@@ -10,17 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from wamwarp import Camera, Engine, se3  # noqa: E402
-from wamwarp.gaussians import GaussianState  # noqa: E402
-from wamwarp.scene import EGO, EgoTrajectory, ObjectInfo, SceneState, Trajectory  # noqa: E402
+from wamwarp import Camera, Engine, se3
+from wamwarp.gaussians import GaussianState
+from wamwarp.scene import EGO, EgoTrajectory, ObjectInfo, SceneState, Trajectory
 
 
 def build_scene(n_splats: int, n_objects: int, seed: int = 0) -> SceneState:

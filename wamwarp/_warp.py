@@ -58,8 +58,8 @@ def compiler_output_captured(message: str, *, announce_poll_s: float = 0.25, log
     """Run a block that may compile kernels (a first use of Newton's renderer) with the process's stdout and
     stderr (file descriptors 1 and 2, where Warp's native compiler prints its warnings) sent to a temporary file.
 
-    ``message`` is shown as one line as soon as Warp's kernel cache gains an entry (a compile: once per machine;
-    a warm cache shows nothing).  Afterwards the captured text goes to ``<cache dir>/<log_name>``; if the block
+    ``message`` is shown as one line as soon as this process starts compiling into Warp's kernel cache (once per
+    machine; a warm cache shows nothing).  Afterwards the captured text goes to ``<cache dir>/<log_name>``; if the block
     raised, it is replayed on stderr so nothing that explains the failure is lost.
     """
     sys.stdout.flush()
@@ -67,15 +67,19 @@ def compiler_output_captured(message: str, *, announce_poll_s: float = 0.25, log
     saved_out, saved_err = os.dup(1), os.dup(2)
     announced, finished = threading.Event(), threading.Event()
     cache = Path(wp.config.kernel_cache_dir or cache_dir())
+    # Warp builds each module in a folder named ``…_p<pid>_t<thread>`` under ``<cache>/<warp version>/``: one
+    # carrying this process's id means this process is compiling (other processes' compiles do not count).
+    tag = f"_p{os.getpid()}_"
 
-    def entries() -> int:
+    def compiling() -> bool:
         with contextlib.suppress(OSError):
-            return sum(1 for _ in cache.iterdir())
-        return 0
+            return any(tag in e.name for sub in (cache, cache / wp.config.version) if sub.is_dir()
+                       for e in os.scandir(sub))
+        return False
 
-    def announce(before=entries()):
+    def announce():
         while not finished.wait(announce_poll_s):
-            if entries() > before:
+            if compiling():
                 announced.set()
                 os.write(saved_err, (message + "\n").encode())
                 return

@@ -1,0 +1,37 @@
+"""examples/example_rollout.py runs end to end (state → π → step → render → .rrd) in headless mode."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _example(name: str):
+    """Load ``examples/<name>.py`` as a module (in this process: it shares the loaded Newton/Warp modules)."""
+    spec = importlib.util.spec_from_file_location(f"examples_{name}", REPO / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_example_rollout_headless_writes_a_recording(tmp_path, capsys):
+    from wamwarp.viz.rerun_log import recording_entities
+
+    out = tmp_path / "r.rrd"
+    assert _example("example_rollout").main(["--headless", "--out", str(out), "--size", "96x40", "--h", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "frame 7 → 9:" in printed and "objects" in printed
+    ents = recording_entities(out)
+    assert {"/world/static", "/world/cameras/predicted", "/images/wamwarp"} <= set(ents)
+    assert any(e.startswith("/world/objects/") for e in ents)
+
+
+def test_examples_do_not_edit_sys_path():
+    """Examples import the installed package (editable install), never a patched sys.path; bench_raster.py is
+    the rasterizer helper's and exempt here."""
+    for f in sorted((REPO / "examples").glob("*.py")):
+        if f.name == "bench_raster.py":
+            continue
+        assert "sys.path.insert" not in f.read_text(), f
