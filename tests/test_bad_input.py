@@ -368,7 +368,7 @@ def _metrics_bad(tmp, arg):
     a = rng.random((32, 40, 3)).astype(np.float32)
     b = a.copy()
     if arg == "uint8":
-        b = (a * 255).astype(np.uint8)
+        b = (a > 0.5).astype(np.uint8)          # 0/1 values: in range, still not a float image
     elif arg == "0-255":
         b = a * 255
     elif arg == "empty":
@@ -444,14 +444,11 @@ def _cli(argv, capsys):
 
 @case("refused", "cli-synth-out-proc")
 def _synth_out_proc(tmp, _):
-    import time
-
-    t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "wamwarp.cli", "synth", "--out", "/proc/wamwarp_xx", "--frames", "2"],
-                       capture_output=True, text=True, timeout=120)
+    # a job that would render for hours: only a check before rendering can answer within the timeout
+    r = subprocess.run([sys.executable, "-m", "wamwarp.cli", "synth", "--out", "/proc/wamwarp_xx", "--frames", "9999",
+                        "--size", "4096x4096"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "--out" in r.stderr and "/proc/wamwarp_xx" in r.stderr
-    assert time.perf_counter() - t0 < 60          # refused before any rendering
 
 
 @case("refused", "cli-inspect-json-dir")
@@ -521,6 +518,8 @@ def _ctrl_c(tmp, _):
     try:
         with redirect_stderr(err):
             rc = main(["inspect", str(tmp)])
+    except KeyboardInterrupt:                      # escaping main() would stop pytest itself: fail instead
+        rc = None
     finally:
         insp.run = old
     lines = [line for line in err.getvalue().splitlines() if line.strip()]
@@ -609,6 +608,19 @@ def test_synth_interrupted_overwrite_never_leaves_an_unmarked_mix(small_seq, tmp
             KittiTracking(root).sequence(0)
     syn.write_sequence(other, tmp_path, 0)                      # writing again repairs it
     assert inspect_folder(tmp_path, deep=True)["sequences"]["0000"]["complete"]
+
+
+def test_reader_refuses_a_marked_sequence(small_seq, tmp_path):
+    """A commit cut after the labels moved but before the marker went: complete-looking files, still refused."""
+    from wamwarp.data.kitti import KittiTracking, incomplete_marker
+    from wamwarp.data.synthetic import write_sequence
+
+    root = write_sequence(small_seq, tmp_path, 0)
+    assert KittiTracking(root).sequence(0).labels is not None
+    incomplete_marker(root, "0000").write_text("")
+    with pytest.raises(ValueError, match=r"sequence 0000 is incomplete.*--overwrite"):
+        KittiTracking(root).sequence(0)
+    assert KittiTracking(root).sequence(0, allow_incomplete=True).sid == "0000"
 
 
 def test_synth_manifest_catches_a_file_of_another_run(small_seq, tmp_path):
