@@ -434,11 +434,10 @@ def _make_actors(rng, cfg: SynthConfig, layout: sc.Layout, ego_xy, ego_yaw) -> l
 
 def _build_model(static: sc.StaticScene, actors: list[sc.Actor], textures, device):
     """Newton model: static shapes on the world body, one kinematic body per actor part."""
-    import newton
-
     from .._warp import init_warp
 
-    init_warp()
+    init_warp()          # before Newton: its modules must see the project's kernel cache
+    import newton
     import warp as wp
 
     builder = newton.ModelBuilder()
