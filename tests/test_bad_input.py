@@ -543,7 +543,7 @@ def _help_is_lazy(tmp, _):
 @case("correct", "import-wamwarp-is-cheap")
 def _import_is_cheap(tmp, _):
     code = ("import sys, wamwarp; heavy = [m for m in ('torch', 'warp') if m in sys.modules]; "
-            "import wamwarp.gaussians, warp as wp, wamwarp._warp as w; "
+            "import warp as wp, wamwarp._warp as w; "
             "print(heavy, wp.config.kernel_cache_dir == str(w.cache_dir()))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "[] True", r.stdout + r.stderr

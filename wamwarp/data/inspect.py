@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text
-from .kitti import KittiRaw, KittiTracking, incomplete_marker, read_image, read_velodyne
+from .kitti import (KittiRaw, KittiTracking, TrackingSequence, incomplete_marker, read_depth_png, read_image,
+                    read_velodyne)
 
 __all__ = ["inspect_folder", "add_arguments", "run"]
 
@@ -56,10 +57,10 @@ def _summary(seq, *, deep: bool = False) -> dict:
     calib_ok = bool(seq.has_calib) and parsed(lambda: seq.calib) is not None
     poses = parsed(lambda: seq.poses)
     frames = parsed(lambda: int(seq.frame_count), 0)
-    marker = incomplete_marker(seq.root, seq.sid) if hasattr(seq, "sid") else None
-    if marker is not None and marker.exists():
-        problems.append(f"sequence {seq.sid} is incomplete: an interrupted write left {marker}")
-    if marker is not None:
+    if isinstance(seq, TrackingSequence):          # raw drives have neither markers nor manifests
+        marker = incomplete_marker(seq.root, seq.sid)
+        if marker.exists():
+            problems.append(f"sequence {seq.sid} is incomplete: an interrupted write left {marker}")
         problems.extend(_manifest_problems(seq.root, seq.sid, deep=deep))
     if deep:
         problems.extend(_deep_problems(seq, mots))
@@ -111,20 +112,18 @@ def _manifest_problems(root: Path, sid: str, *, deep: bool) -> list[str]:
 
 
 def _deep_problems(seq, mots) -> list[str]:
-    """Decode everything the folder holds: MOTS RLE rows, camera-2/3 images, depth pngs, velodyne scans."""
-    from .kitti import read_depth_png
+    """Decode everything the folder holds: MOTS RLE rows, camera-2/3 images, depth pngs, velodyne scans.
 
-    problems = []
-    readers = [(lambda: mots.validate()) if mots is not None and hasattr(mots, "validate") else None]
+    One problem per bad file (the reader's message names it); tracking sequences and raw drives alike."""
+    readers = [mots.validate] if mots is not None else []
     for cam in (2, 3):
         readers += [lambda f=f, cam=cam: read_image(seq.image_path(f, cam)) for f in seq.image_frames(cam)]
     readers += [lambda f=f: read_velodyne(seq.velodyne_path(f)) for f in seq.velodyne_frames()]
-    depth_dir = getattr(seq, "root", Path()) / "depth_gt" / getattr(seq, "sid", "")
-    if hasattr(seq, "sid") and depth_dir.is_dir():
+    if isinstance(seq, TrackingSequence):       # exact depth of synthetic sequences
+        depth_dir = seq.root / "depth_gt" / seq.sid
         readers += [lambda p=p: read_depth_png(p) for p in sorted(depth_dir.glob("*.png"))]
+    problems = []
     for read in readers:
-        if read is None:
-            continue
         try:
             read()
         except (ValueError, FileNotFoundError, OSError) as exc:
