@@ -105,8 +105,9 @@ class _BlendPartTwists(torch.autograd.Function):
         n = weights.shape[0]
         gw, gp, gq, gt = (torch.zeros_like(x) for x in (weights, part_twists, action_q, action_t))
         if n:
-            g_rot = torch.zeros(n, 4, dtype=weights.dtype) if g_rot is None else g_rot
-            g_trans = torch.zeros(n, 3, dtype=weights.dtype) if g_trans is None else g_trans
+            # allocate on the inputs' device (never a hard-coded CPU tensor)
+            g_rot = torch.zeros(n, 4, dtype=weights.dtype, device=weights.device) if g_rot is None else g_rot
+            g_trans = torch.zeros(n, 3, dtype=weights.dtype, device=weights.device) if g_trans is None else g_trans
             inputs = [_wp(weights, s), _wp(part0, wp.int32), _wp(nparts, wp.int32), _wp(obj, wp.int32),
                       _wp(part_twists, s), _wp(action_q, v4), _wp(action_t, v3)]
             outputs = [wp.empty(n, dtype=v4, device=inputs[0].device), wp.empty(n, dtype=v3, device=inputs[0].device)]
@@ -154,7 +155,7 @@ def blend_part_twists_reference(weights, splat_part0, splat_nparts, splat_object
     """Pure-torch twin of :func:`blend_part_twists` (autograd)."""
     from wamwarp import se3
 
-    k = torch.arange(MAX_PARTS)
+    k = torch.arange(MAX_PARTS, device=weights.device)
     valid = k[None, :] < splat_nparts[:, None].long()
     idx = (splat_part0[:, None].long() + k[None, :]).clamp(max=part_twists.shape[0] - 1)
     delta = (torch.where(valid, weights, torch.zeros_like(weights))[..., None] * part_twists[idx]).sum(1)

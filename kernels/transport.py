@@ -26,7 +26,8 @@ from wamwarp import _warp  # noqa: F401  (kernel cache)
 
 from .se3 import quat_wp_to_wxyz, quat_wxyz_to_wp
 
-__all__ = ["transport_kernel", "transport_splats", "transport_splats_reference", "TransportSplats"]
+__all__ = ["transport_kernel", "transport_splats", "transport_splats_reference", "TransportSplats",
+           "appearance_transport"]
 
 
 @wp.kernel
@@ -173,3 +174,22 @@ def transport_splats_reference(means, rotations, index, pivots, rot_q, trans):
     means_out = means + (_rotate_like_warp(rot_q[idx], y) - y) + trans[idx]
     rot_out = se3.quat_multiply(rot_q[idx], rotations)
     return means_out, rot_out
+
+
+def appearance_transport(
+    offsets: torch.Tensor,  # [N + 1] int, CSR rows of the splat kNN graph
+    logits: torch.Tensor,  # [E] or [E, 1], MLP_T([φ_i; φ_j; d_ij]) per edge i ← j
+    source: torch.Tensor,  # [E] int, j of each edge
+    rgb: torch.Tensor,  # [S, 3] source colours
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Local colour transport of paper Eq. appearance-transport: ``T_ij = softmax_j(logits)``,
+    ``rgb~_i = Σ_j T_ij rgb_j``. Runs the Warp segment-attention kernel with one head and the source colour
+    as the per-edge value, so gradients reach both the logits and the colours. Returns ``(rgb~ [N, 3],
+    T [E])``; a splat without neighbours gets zeros."""
+    from .knn_attention import segment_attention
+
+    lg = logits.reshape(-1, 1)
+    if source.shape != (lg.shape[0],):
+        raise ValueError(f"source: expected shape [{lg.shape[0]}], got {list(source.shape)}")
+    out, w = segment_attention(offsets, lg, rgb[source.long()])
+    return out[:, 0, :], w[:, 0]

@@ -138,17 +138,17 @@ def test_transport_backward_equals_twin_and_passes_fp64_gradcheck():
         assert torch.allclose(x, y, atol=1e-10)
 
 
-def test_transport_kernel_passes_warp_gradcheck():
-    means, rot, index, pivots, rot_q, trans = _transport_inputs(n=12, m=3, dtype=torch.float32)
-    inputs = [wp.array(means.numpy(), dtype=wp.vec3, requires_grad=True),
-              wp.array(rot.numpy(), dtype=wp.vec4, requires_grad=True),
+def test_transport_kernel_passes_warp_fp64_gradcheck():
+    means, rot, index, pivots, rot_q, trans = _transport_inputs(n=12, m=3, dtype=torch.float64)
+    inputs = [wp.array(means.numpy(), dtype=wp.vec3d, requires_grad=True),
+              wp.array(rot.numpy(), dtype=wp.vec4d, requires_grad=True),
               wp.array(index.numpy(), dtype=wp.int32),
-              wp.array(pivots.numpy(), dtype=wp.vec3, requires_grad=True),
-              wp.array(rot_q.numpy(), dtype=wp.vec4, requires_grad=True),
-              wp.array(trans.numpy(), dtype=wp.vec3, requires_grad=True)]
-    outputs = [wp.zeros(12, dtype=wp.vec3, requires_grad=True), wp.zeros(12, dtype=wp.vec4, requires_grad=True)]
-    assert warp.autograd.gradcheck(transport_kernel, dim=12, inputs=inputs, outputs=outputs, eps=1e-3,
-                                   atol=5e-2, rtol=5e-2, raise_exception=False, show_summary=False)
+              wp.array(pivots.numpy(), dtype=wp.vec3d, requires_grad=True),
+              wp.array(rot_q.numpy(), dtype=wp.vec4d, requires_grad=True),
+              wp.array(trans.numpy(), dtype=wp.vec3d, requires_grad=True)]
+    outputs = [wp.zeros(12, dtype=wp.vec3d, requires_grad=True), wp.zeros(12, dtype=wp.vec4d, requires_grad=True)]
+    assert warp.autograd.gradcheck(transport_kernel, dim=12, inputs=inputs, outputs=outputs, eps=1e-7,
+                                   atol=1e-6, rtol=1e-6, raise_exception=False, show_summary=False)
 
 
 def test_transport_bad_arguments():

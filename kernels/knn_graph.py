@@ -1,0 +1,155 @@
+"""Per-object k-nearest-neighbour graph of splats on a ``wp.HashGrid`` (the world model's splat–splat edges).
+
+For every splat ``i`` of object ``o`` (``group[i] = o``), ``neighbours[i]`` lists the ``k`` nearest *other*
+splats of the same object by Euclidean distance, nearest first (ties broken by the lower index), padded with
+``-1`` when the object has fewer than ``k + 1`` splats.
+
+One hash grid holds every splat of every object; each query walks the radius ``radius[i]`` and keeps the
+``k`` best candidates of its own group by insertion into the output row. A row that found fewer than the
+``min(k, n_o − 1)`` neighbours its object can supply is queried again with twice the radius (only those
+rows), so the result is the exact kNN: once ``k`` points lie inside the radius, the ``k`` nearest do too.
+
+Graph construction has no gradient (indices). The twin :func:`knn_graph_reference` is brute force in torch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import warp as wp
+
+from wamwarp import _warp  # noqa: F401  (kernel cache)
+
+__all__ = ["knn_graph", "knn_graph_reference", "KNN_MAX"]
+
+KNN_MAX = 32
+"""Largest supported ``k`` (the paper uses 16)."""
+
+
+@wp.kernel
+def _knn_query_kernel(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),  # [N]
+    group: wp.array(dtype=wp.int32),  # [N] object index
+    radius: wp.array(dtype=wp.float32),  # [N] query radius
+    todo: wp.array(dtype=wp.int32),  # [T] rows to (re)query
+    k: int,
+    neighbours: wp.array2d(dtype=wp.int32),  # [N, k] out, nearest first, -1 padded
+    dist2: wp.array2d(dtype=wp.float32),  # [N, k] out, squared distances (scratch for the insertion)
+    found: wp.array(dtype=wp.int32),  # [N] out, number of neighbours kept (≤ k)
+):
+    t = wp.tid()
+    i = todo[t]
+    p = points[i]
+    g = group[i]
+    r = radius[i]
+    r2 = r * r
+    for s in range(k):
+        neighbours[i, s] = -1
+        dist2[i, s] = 3.0e38
+    count = int(0)
+    query = wp.hash_grid_query(grid, p, r)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i and group[j] == g:
+            d = points[j] - p
+            dd = wp.dot(d, d)
+            if dd <= r2:
+                # insertion into the sorted row (distance, then index)
+                last = k - 1
+                if dd < dist2[i, last] or (dd == dist2[i, last] and j < neighbours[i, last]) or neighbours[i, last] < 0:
+                    s = last
+                    while s > 0 and (dd < dist2[i, s - 1] or (dd == dist2[i, s - 1] and j < neighbours[i, s - 1])):
+                        dist2[i, s] = dist2[i, s - 1]
+                        neighbours[i, s] = neighbours[i, s - 1]
+                        s = s - 1
+                    dist2[i, s] = dd
+                    neighbours[i, s] = j
+                    if count < k:
+                        count = count + 1
+    found[i] = count
+
+
+def knn_graph(
+    points: torch.Tensor,  # [N, 3] float
+    group: torch.Tensor,  # [N] int, object index of each point
+    *,
+    k: int = 16,
+    max_rounds: int = 24,
+) -> torch.Tensor:
+    """``[N, k]`` int64 indices of each point's ``k`` nearest other points of its group (module docstring).
+
+    The first radius of a group with ``n`` points spread over a box of diagonal ``L`` is ``L·(k / n)^(1/3)``
+    (about ``k`` points of a uniform cloud); rows short of neighbours double it, at most ``max_rounds`` times.
+    Runs on the points' device.
+    """
+    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"points: expected a [N, 3] tensor, got {getattr(points, 'shape', type(points).__name__)}")
+    n = points.shape[0]
+    if not isinstance(group, torch.Tensor) or group.shape != (n,):
+        raise ValueError(f"group: expected an integer tensor of shape [{n}], got {getattr(group, 'shape', group)}")
+    if not 1 <= int(k) <= KNN_MAX:
+        raise ValueError(f"k: must be in 1…{KNN_MAX}, got {k}")
+    k = int(k)
+    if n == 0:
+        return torch.zeros(0, k, dtype=torch.long, device=points.device)
+    pts = points.detach().to(torch.float32).contiguous()
+    if not torch.isfinite(pts).all():
+        raise ValueError("points: contains NaN or inf")
+    grp = group.detach().to(torch.int32).contiguous()
+    if int(grp.min()) < 0:
+        raise ValueError("group: indices must be ≥ 0")
+    device = wp.device_from_torch(pts.device)
+
+    # per-group first radius and the number of neighbours each row can get
+    gl = grp.long()
+    n_groups = int(gl.max()) + 1
+    counts = torch.bincount(gl, minlength=n_groups)
+    lo = torch.full((n_groups, 3), float("inf"), device=pts.device).scatter_reduce(
+        0, gl[:, None].expand(-1, 3), pts, reduce="amin")
+    hi = torch.full((n_groups, 3), float("-inf"), device=pts.device).scatter_reduce(
+        0, gl[:, None].expand(-1, 3), pts, reduce="amax")
+    diag = torch.linalg.vector_norm(hi - lo, dim=1).clamp(min=1e-6)
+    r0 = diag * (k / counts.clamp(min=1).to(torch.float32)).clamp(max=1.0) ** (1.0 / 3.0)
+    radius = r0[gl].contiguous()
+    want = torch.clamp(counts[gl] - 1, max=k).to(torch.int32)
+
+    cell = float(torch.median(r0[counts > 0]).item())
+    dims = int(np.clip(np.ceil(np.cbrt(n / 2.0)), 8, 128))
+    grid = wp.HashGrid(dims, dims, dims, device=device)
+    wp_points = wp.from_torch(pts, dtype=wp.vec3)
+    grid.build(wp_points, cell)
+
+    neighbours = torch.full((n, k), -1, dtype=torch.int32, device=pts.device)
+    dist2 = torch.empty(n, k, dtype=torch.float32, device=pts.device)
+    found = torch.zeros(n, dtype=torch.int32, device=pts.device)
+    todo = torch.arange(n, dtype=torch.int32, device=pts.device)
+    for _ in range(max_rounds):
+        wp.launch(_knn_query_kernel, dim=todo.shape[0],
+                  inputs=[grid.id, wp_points, wp.from_torch(grp), wp.from_torch(radius), wp.from_torch(todo), k],
+                  outputs=[wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)], device=device)
+        short = found < want
+        if not bool(short.any()):
+            break
+        radius = torch.where(short, radius * 2, radius).contiguous()
+        todo = torch.nonzero(short).reshape(-1).to(torch.int32).contiguous()
+    else:
+        raise RuntimeError("knn_graph: rows still short of neighbours after the radius doublings")
+    return neighbours.long()
+
+
+def knn_graph_reference(points: torch.Tensor, group: torch.Tensor, *, k: int = 16) -> torch.Tensor:
+    """Brute-force twin of :func:`knn_graph` (same order: distance, then index; -1 padded)."""
+    n = points.shape[0]
+    out = torch.full((n, k), -1, dtype=torch.long)
+    pts = points.detach().to(torch.float32).cpu()
+    grp = group.cpu().long()
+    for g in torch.unique(grp):
+        idx = torch.nonzero(grp == g).reshape(-1)
+        d = ((pts[idx, None, :] - pts[None, idx, :]) ** 2).sum(-1)
+        d.fill_diagonal_(float("inf"))
+        # stable sort by distance keeps the lower index first among ties (idx is ascending)
+        order = torch.sort(d, dim=1, stable=True).indices[:, :k]
+        m = min(k, len(idx) - 1)
+        out[idx, :m] = idx[order[:, :m]]
+    return out.to(points.device)

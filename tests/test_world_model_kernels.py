@@ -1,0 +1,61 @@
+"""The world model's remaining Warp ops: the HashGrid kNN graph (vs brute force) and appearance transport."""
+
+import pytest
+import torch
+
+from kernels.knn_graph import knn_graph, knn_graph_reference
+from kernels.transport import appearance_transport
+
+
+def _clouds(sizes=(1, 2, 10, 17, 300), seed=0, device="cpu"):
+    g = torch.Generator().manual_seed(seed)
+    pts, grp = [], []
+    for k, n in enumerate(sizes):
+        # objects overlap in space: the graph must still stay inside each object
+        pts.append(torch.randn(n, 3, generator=g) * torch.tensor([2.0, 0.5, 1.0]))
+        grp.append(torch.full((n,), k))
+    return torch.cat(pts).to(device), torch.cat(grp).to(device)
+
+
+def test_knn_graph_equals_brute_force_per_object(device):
+    pts, grp = _clouds(device=device)
+    nbr = knn_graph(pts, grp, k=16)
+    ref = knn_graph_reference(pts, grp, k=16)
+    assert nbr.shape == (330, 16) and nbr.device == pts.device
+    assert torch.equal(nbr, ref)
+    valid = nbr >= 0
+    assert torch.all(grp[nbr.clamp(min=0)][valid] == grp[:, None].expand_as(nbr)[valid])
+    assert torch.all(nbr != torch.arange(330, device=device)[:, None])  # no self edges
+    assert int(valid[grp == 0].sum()) == 0 and int(valid[grp == 2].sum(1).max()) == 9  # small objects: all others
+    assert torch.all(valid[grp == 4])
+
+
+def test_knn_graph_is_exact_for_clustered_points():
+    # a dense cluster and far outliers: the first radius misses the outliers' neighbours, the doubling finds them
+    pts = torch.cat([torch.randn(200, 3) * 0.01, torch.tensor([[50.0, 0, 0], [-40.0, 3, 0], [0, 0, 70.0]])])
+    grp = torch.zeros(203, dtype=torch.long)
+    assert torch.equal(knn_graph(pts, grp, k=16), knn_graph_reference(pts, grp, k=16))
+
+
+def test_knn_graph_bad_arguments():
+    pts, grp = _clouds()
+    with pytest.raises(ValueError, match="k: must be"):
+        knn_graph(pts, grp, k=0)
+    with pytest.raises(ValueError, match="group: expected"):
+        knn_graph(pts, grp[:-1])
+    with pytest.raises(ValueError, match="NaN"):
+        knn_graph(pts * float("nan"), grp)
+
+
+def test_appearance_transport_softmax_and_gradients(device):
+    g = torch.Generator().manual_seed(3)
+    nbr = torch.tensor([[1, 2], [0, 2], [0, 1]])
+    offsets = torch.tensor([0, 2, 4, 6], device=device)
+    source = nbr.reshape(-1).to(device)
+    rgb = torch.rand(3, 3, generator=g, dtype=torch.float64).to(device).requires_grad_()
+    logits = torch.randn(6, generator=g, dtype=torch.float64).to(device).requires_grad_()
+    out, T = appearance_transport(offsets, logits, source, rgb)
+    Tr = torch.softmax(logits.reshape(3, 2), 1)
+    assert torch.allclose(T, Tr.reshape(-1)) and torch.allclose(out, (Tr[..., None] * rgb[nbr.to(device)]).sum(1))
+    assert torch.autograd.gradcheck(lambda lg, c: appearance_transport(offsets, lg, source, c), (logits, rgb),
+                                    eps=1e-6, atol=1e-8)
