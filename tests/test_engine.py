@@ -35,7 +35,9 @@ def test_known_rigid_action_moves_every_splat_exactly_and_static_is_shared():
     c = s.trajectories[moved.id].last_center
     sl = slice(moved.splat_start, moved.splat_start + moved.splat_count)
     mu = s.dynamic.means.numpy()[sl].astype(np.float64)
-    expect = c + (mu - c) @ M[:3, :3].T + M[:3, 3]
+    pivot = mu.mean(0)  # the splats turn about the mean of the object's active splats (W's centre)
+    assert np.linalg.norm(pivot - c) > 0.05  # (the trajectory centre differs: the test can tell them apart)
+    expect = pivot + (mu - pivot) @ M[:3, :3].T + M[:3, 3]
     assert np.allclose(out.dynamic.means.numpy()[sl], expect, atol=2e-5)
     q = se3.matrix_to_quat(M[:3, :3])
     r = s.dynamic.rotations.numpy()[sl].astype(np.float64)
@@ -179,7 +181,9 @@ class _RigidAsWorldModel:
         w[:, 0] = 1
         rot, trans = blend_part_twists(w, obj, torch.ones(n, dtype=torch.int32), obj,
                                        torch.zeros(len(state.objects), 6, dtype=torch.float64), q, t)
-        pivots = np.stack([state.object_center(o.id) for o in state.objects])[obj.numpy()]
+        means = state.dynamic.means.numpy().astype(np.float64)
+        pivots = np.stack([means[o.splat_start:o.splat_start + o.splat_count].mean(0)
+                           for o in state.objects])[obj.numpy()]
         return rot, trans, pivots
 
     def appearance(self, state, actions, h):

@@ -11,6 +11,17 @@ Action semantics (the one definition every part of the project uses; paper appen
 
 Actions are **target-horizon** (cumulative over the ``h`` frames, i.e. already Φ_h-mapped). An actor without
 an action keeps its pose (identity action).
+
+The pivot ``c`` of an object's splats is the mean of its active splats (paper Eq. centered-splats, the world
+model's centre; :func:`wamwarp.models.world_model.object_centers`), for the rigid path and W alike; an object
+without splats uses its trajectory's last centre. The trajectory itself is extended with its last centre
+``+ t(a)``.
+
+**World model.** ``Engine()`` uses the world model shipped in ``wamwarp/assets/world_model/`` when one is
+there (rigid transport otherwise); ``Engine(world_model=None)`` is always rigid; any object implementing
+:class:`WorldModel` may be passed. When W's outputs require grad (training), the next state keeps them as
+torch tensors in ``state.meta["dynamic_torch"]`` and :meth:`Engine.render` renders those, so
+``engine.render(engine.step(state, a, h))`` back-propagates into W.
 """
 
 from __future__ import annotations
@@ -93,7 +104,13 @@ class Engine:
         device: Warp device for the transport kernel (defaults to the state's device).
     """
 
-    def __init__(self, world_model: WorldModel | None = None, *, device=None):
+    def __init__(self, world_model: WorldModel | None | str = "default", *, device=None):
+        if isinstance(world_model, str):
+            if world_model != "default":
+                raise ValueError(f"world_model: expected None, 'default' or a WorldModel, got {world_model!r}")
+            from .models.world_model import load_default_world_model
+
+            world_model = load_default_world_model()
         self.world_model = world_model
         self.device = device
         self.timings: dict[str, float] = {}
@@ -115,17 +132,26 @@ class Engine:
 
         # Per-object transform (R, t) about the current centre c.
         n_obj = len(state.objects)
-        pivots = np.zeros((max(n_obj, 1), 3), np.float64)
+        pivots = _object_pivots(state)
         mats = np.tile(np.eye(4), (max(n_obj, 1), 1, 1))
         for k, o in enumerate(state.objects):
-            pivots[k] = state.object_center(o.id) if (o.splat_count or o.id in state.trajectories) else 0.0
             if o.id in acts:
                 mats[k] = se3.action_to_matrix(acts[o.id])
 
+        meta = {k: v for k, v in state.meta.items() if k != "dynamic_torch"}
         if self.world_model is None:
             rot_q = se3.matrix_to_quat(mats[:, :3, :3])
             index = state.splat_object_index()
             new_dyn = _transport(dyn, index, pivots, rot_q, mats[:, :3, 3], device)
+        elif hasattr(self.world_model, "predict_state"):
+            pred = self.world_model.predict_state(state, acts, hf)
+            new_dyn = dyn if pred is None else _apply_prediction(dyn, pred)
+            if pred is not None and pred.means.requires_grad:
+                sh = dyn.torch()["sh"]
+                sh = torch.cat([pred.sh_dc.to(sh.dtype)[:, None, :], sh[:, 1:]], 1)
+                meta["dynamic_torch"] = {"means": pred.means, "rotations": pred.rotations,
+                                         "log_scales": pred.log_scales, "opacity_logits": pred.opacity_logits,
+                                         "sh": sh}
         else:
             rq, tr, pv = (np.asarray(x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x, np.float64)
                           for x in self.world_model.splat_transforms(state, acts, hf))
@@ -142,14 +168,14 @@ class Engine:
                 continue
             a = acts.get(o.id, np.zeros(6))
             heading = None if traj.headings is None else float(traj.headings[-1] + a[5])
-            trajectories[o.id] = traj.extended(new_frame, pivots[k] + mats[k, :3, 3], heading)
+            trajectories[o.id] = traj.extended(new_frame, traj.last_center + mats[k, :3, 3], heading)
         ego_pose = state.world_from_cam
         if EGO in acts:
             ego_pose = ego_pose @ se3.action_to_matrix(acts[EGO])
             # re-orthonormalise against drift over long rollouts
             ego_pose[:3, :3] = se3.so3_exp(se3.so3_log(ego_pose[:3, :3]))
         ego = state.ego.extended(new_frame, ego_pose)
-        out = state.evolve(dynamic=new_dyn, trajectories=trajectories, ego=ego, frame=new_frame)
+        out = state.evolve(dynamic=new_dyn, trajectories=trajectories, ego=ego, frame=new_frame, meta=meta)
         self.timings["step_s"] = time.perf_counter() - t0
         return out
 
@@ -158,7 +184,27 @@ class Engine:
         """Render the state at ``camera`` (default: the state's current ego camera). See :func:`wamwarp.render`."""
         from .rendering import render
 
-        return render(state.gaussians(), camera or state.camera_at(), **kwargs)
+        return render(self.render_inputs(state), camera or state.camera_at(), **kwargs)
+
+    @staticmethod
+    def render_inputs(state: SceneState):
+        """What :meth:`render` rasterizes: ``state.gaussians()``, or — after a differentiable W step — a
+        mapping of torch tensors (static bank, then the object splats with their autograd graph)."""
+        dyn_t = state.meta.get("dynamic_torch")
+        if dyn_t is None:
+            return state.gaussians()
+        st = state.static.torch()
+        object_id = torch.cat([st["object_id"], state.dynamic.torch()["object_id"]])
+        out = {}
+        for name in ("means", "rotations", "log_scales", "opacity_logits", "sh"):
+            a, b = st[name], dyn_t[name]
+            if name == "sh" and a.shape[1] != b.shape[1]:  # pad SH to the larger degree
+                k = max(a.shape[1], b.shape[1])
+                a = torch.nn.functional.pad(a, (0, 0, 0, k - a.shape[1]))
+                b = torch.nn.functional.pad(b, (0, 0, 0, k - b.shape[1]))
+            out[name] = torch.cat([a.to(b.dtype), b])
+        out["object_id"] = object_id
+        return out
 
     def predict(self, state: SceneState, h, policy: Callable[[SceneState, float], Mapping]) -> SceneState:
         """``step(state, policy(state, h), h)``: the policy's actions for every actor, then the step."""
@@ -178,6 +224,36 @@ class Engine:
             if on_step is not None:
                 on_step(k, cur)
         return states
+
+
+def _object_pivots(state: SceneState) -> np.ndarray:
+    """``[max(n_objects, 1), 3]`` float64: mean of each object's active splats (W's centre, the same numbers),
+    the trajectory's last centre for an object without splats, else 0."""
+    from .models.world_model import object_centers
+
+    n_obj = len(state.objects)
+    pivots = np.zeros((max(n_obj, 1), 3), np.float64)
+    if state.dynamic.count:
+        means = state.dynamic.torch()["means"]
+        index = torch.from_numpy(state.splat_object_index()).to(means.device)
+        active = torch.from_numpy(state.dynamic.active_mask(state.frame)).to(means.device)
+        centres = object_centers(means, index, n_obj, active).to(torch.float64).cpu().numpy()
+    for k, o in enumerate(state.objects):
+        if o.splat_count:
+            pivots[k] = centres[k]
+        elif o.id in state.trajectories:
+            pivots[k] = state.trajectories[o.id].last_center
+    return pivots
+
+
+def _apply_prediction(dyn: GaussianState, pred) -> GaussianState:
+    """A new GaussianState with W's predicted fields (detached copies; SH DC replaced, higher bands kept)."""
+    sh = dyn.torch()["sh"].clone()
+    sh[:, 0, :] = pred.sh_dc.detach().to(sh.dtype)
+    return dyn.replace(means=pred.means.detach().to(torch.float32).clone(),
+                       rotations=pred.rotations.detach().to(torch.float32).clone(),
+                       log_scales=pred.log_scales.detach().to(torch.float32).clone(),
+                       opacity_logits=pred.opacity_logits.detach().to(torch.float32).clone(), sh=sh)
 
 
 def _transport(dyn: GaussianState, index: np.ndarray, pivots, rot_q, trans, device) -> GaussianState:

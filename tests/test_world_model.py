@@ -1,0 +1,210 @@
+"""The world model W: SE(3) equivariance (fp64), identity at init == the rigid step, splat-order invariance,
+K = 1 objects move rigidly, the paper's constants, a differentiable engine step, bad input, checkpoints."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from wamwarp import Engine, se3
+from wamwarp.models.world_model import (
+    APPEARANCE_BOUNDS, OPACITY_CLAMP, PARTS_BY_CATEGORY, TWIST_BOUND, ObjectBatch, WorldModel, WorldModelConfig,
+    build_typed_graph, farthest_point_seeds, parts_for_category)
+from wamwarp.scene import ObjectInfo
+
+from helpers_scene import random_scene
+
+CATS = ("Car", "Cyclist", "Pedestrian")
+
+
+def _model(seed=0, randomise_heads=True, dtype=torch.float64):
+    torch.manual_seed(seed)
+    m = WorldModel().to(dtype).eval()
+    if randomise_heads:  # non-zero residuals, so the tests see W's own motion and appearance, not the action
+        with torch.no_grad():
+            for lin in (m.twist_mlp[-1], m.appearance_head[-1]):
+                lin.weight.normal_(0, 0.3)
+                lin.bias.normal_(0, 0.3)
+    return m
+
+
+def _batch(sizes=(40, 30, 50), cats=CATS, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    n, b = sum(sizes), len(sizes)
+    centres = torch.randn(b, 3, generator=g, dtype=dtype) * 5
+    obj = torch.cat([torch.full((k,), i) for i, k in enumerate(sizes)])
+    means = centres[obj] + torch.randn(n, 3, generator=g, dtype=dtype) * torch.tensor([1.0, 0.6, 0.4], dtype=dtype)
+    a = torch.randn(b, 6, generator=g, dtype=dtype) * torch.tensor([1, 0.2, 1, 0.05, 0.05, 0.3], dtype=dtype)
+    M = se3.action_to_matrix(a)
+    return ObjectBatch(
+        means=means, rotations=torch.nn.functional.normalize(torch.randn(n, 4, generator=g, dtype=dtype), dim=-1),
+        log_scales=torch.randn(n, 3, generator=g, dtype=dtype) * 0.3 - 3,
+        opacity_logits=torch.randn(n, generator=g, dtype=dtype) * 2,
+        sh_dc=torch.randn(n, 3, generator=g, dtype=dtype) * 0.8, splat_object=obj,
+        action_R=M[:, :3, :3], action_t=M[:, :3, 3], h=torch.tensor([1.0, 3.0, 2.0], dtype=dtype)[:b],
+        n_parts=torch.tensor([parts_for_category(c) for c in cats]))
+
+
+def _rot_matrix(q):
+    return se3.quat_to_matrix(q)
+
+
+def test_se3_equivariance_fp64():
+    m, bt = _model(), _batch()
+    g = torch.Generator().manual_seed(5)
+    R0 = se3.so3_exp(torch.randn(3, generator=g, dtype=torch.float64))
+    t0 = torch.randn(3, generator=g, dtype=torch.float64) * 10
+    q0 = se3.matrix_to_quat(R0)
+    moved = ObjectBatch(means=bt.means @ R0.T + t0, rotations=se3.quat_multiply(q0.expand_as(bt.rotations), bt.rotations),
+                        log_scales=bt.log_scales, opacity_logits=bt.opacity_logits, sh_dc=bt.sh_dc,
+                        splat_object=bt.splat_object, action_R=R0 @ bt.action_R @ R0.T, action_t=bt.action_t @ R0.T,
+                        h=bt.h, n_parts=bt.n_parts)
+    with torch.no_grad():
+        a, b = m(bt), m(moved)
+    assert a.part_twists.abs().max() > 1e-2  # W does move the parts away from the action
+    assert (a.means - (b.means - t0) @ R0).abs().max() <= 1e-6
+    assert (R0 @ _rot_matrix(a.rotations) - _rot_matrix(b.rotations)).abs().max() <= 1e-6
+    for name in ("sh_dc", "opacity_logits", "log_scales", "part_weights"):
+        assert (getattr(a, name) - getattr(b, name)).abs().max() <= 1e-6, name
+    assert (a.sh_dc - bt.sh_dc).abs().max() > 1e-3  # the appearance residual is not trivially zero
+
+
+def test_identity_at_init_is_exactly_the_rigid_engine_step():
+    s = random_scene()
+    s = s.evolve(objects=tuple(ObjectInfo(o.id, c, 1.0, o.splat_start, o.splat_count) for o, c in zip(s.objects, CATS)))
+    a = {10: np.array([0.5, 0, 1.0, 0, 0, 0.2]), 11: np.array([0, 0.1, -0.5, 0.02, 0, -0.1]),
+         12: np.array([0.3, 0, 0.2, 0.01, 0.02, 0.4])}
+    torch.manual_seed(0)
+    with torch.no_grad():
+        wm = Engine(world_model=WorldModel().eval()).step(s, a, 3)
+    rigid = Engine(world_model=None).step(s, a, 3)
+    for k, v in rigid.dynamic.numpy().items():
+        assert np.array_equal(wm.dynamic.numpy()[k], v), k
+    for o in s.objects:
+        assert np.array_equal(wm.trajectories[o.id].centers, rigid.trajectories[o.id].centers)
+
+
+def test_splat_order_invariance():
+    m, bt = _model(1), _batch()
+    perm = torch.randperm(len(bt.means), generator=torch.Generator().manual_seed(2))
+    shuffled = ObjectBatch(**{k: (getattr(bt, k)[perm] if k in ("means", "rotations", "log_scales", "opacity_logits",
+                                                                 "sh_dc", "splat_object") else getattr(bt, k))
+                              for k in ("means", "rotations", "log_scales", "opacity_logits", "sh_dc", "splat_object",
+                                        "action_R", "action_t", "h", "n_parts")})
+    with torch.no_grad():
+        a, b = m(bt), m(shuffled)
+    for name in ("means", "rotations", "sh_dc", "opacity_logits", "log_scales", "part_weights"):
+        assert torch.allclose(getattr(a, name)[perm], getattr(b, name), atol=1e-10), name
+
+
+def test_k1_objects_move_rigidly_and_at_init_exactly_by_the_action():
+    m, bt = _model(2), _batch(cats=("Car", "Van", "unknown"))
+    with torch.no_grad():
+        out = m(bt)
+    for o in range(3):
+        sel = bt.splat_object == o
+        assert torch.all(out.part_weights[sel, 0] == 1)
+        assert torch.allclose(out.rot_q[sel], out.rot_q[sel][:1].expand(int(sel.sum()), 4), atol=1e-14)
+        assert torch.allclose(out.trans[sel], out.trans[sel][:1].expand(int(sel.sum()), 3), atol=1e-14)
+    assert out.part_twists.abs().max() > 1e-2
+    with torch.no_grad():
+        zero = WorldModel().double().eval()(bt)
+    assert torch.allclose(zero.trans, bt.action_t[bt.splat_object], atol=1e-14)
+    assert torch.allclose(_rot_matrix(zero.rot_q), bt.action_R[bt.splat_object], atol=1e-12)
+
+
+def test_paper_constants():
+    cfg = WorldModelConfig()
+    assert (cfg.width, cfg.layers, cfg.heads, cfg.vector_channels, cfg.dropout, cfg.knn_k) == (128, 4, 4, 3, 0.05, 16)
+    assert [PARTS_BY_CATEGORY[c] for c in ("car", "van", "truck", "unknown", "cyclist", "pedestrian")] == [1, 1, 1, 1, 3, 5]
+    m = WorldModel()
+    assert m.embed.in_features == 8 and m.embed.out_features == 128 and len(m.layers) == 4
+    assert m.layers[0].attn_out.out_features == 4 and m.layers[0].dropout.p == 0.05
+    # the typed graph: 16 nearest splats, K parts per splat, all splats per part, K − 1 parts per part
+    bt = _batch(dtype=torch.float32)
+    obj = bt.splat_object
+    y = bt.means
+    seeds = farthest_point_seeds(y, obj, bt.n_parts)
+    assert seeds.shape == (9,)
+    part_object = torch.arange(3).repeat_interleave(bt.n_parts)
+    gr = build_typed_graph(y, obj, part_object, torch.cumsum(bt.n_parts, 0) - bt.n_parts, bt.n_parts, cfg.knn_k)
+    sizes = gr.offsets[1:] - gr.offsets[:-1]
+    n = len(y)
+    assert torch.all(sizes[:n] == 16)
+    assert torch.equal(sizes[n:2 * n], bt.n_parts[obj])
+    assert torch.equal(sizes[2 * n:2 * n + 9], torch.tensor([40, 30, 30, 30, 50, 50, 50, 50, 50]))
+    assert torch.equal(sizes[2 * n + 9:], torch.tensor([0, 2, 2, 2, 4, 4, 4, 4, 4]))
+
+
+def test_twist_and_appearance_bounds():
+    assert TWIST_BOUND == 0.2 and OPACITY_CLAMP == 1e-4
+    assert APPEARANCE_BOUNDS == {"lambda_rgb": 0.5, "beta": 0.5, "rgb_residual": 0.5, "opacity_logit": 3.0,
+                                 "log_scale": 0.223}
+    m, bt = WorldModel().double().eval(), _batch()
+    with torch.no_grad():
+        m.twist_mlp[-1].bias.fill_(50.0)  # saturate tanh: every local twist component is the bound
+        head = m.appearance_head[-1]
+        head.bias.copy_(torch.tensor([50.0, 50, 50, 0, 50, 50, 50, 50], dtype=torch.float64))
+        out = m(bt)
+    assert torch.allclose(torch.linalg.vector_norm(out.part_twists[:, :3], dim=1),
+                          torch.full((9,), 0.2 * math.sqrt(3), dtype=torch.float64), atol=1e-9)
+    lim = math.log(1e-4 / (1 - 1e-4))
+    assert torch.allclose(out.opacity_logits, bt.opacity_logits.clamp(lim, -lim) + 3.0, atol=1e-12)
+    assert torch.allclose(out.log_scales, bt.log_scales + 0.223, atol=1e-12)
+    rgb = (0.28209479177387814 * bt.sh_dc + 0.5).clamp(0, 1)  # λ = 0.5, β = 0: d = 0.5·rgb
+    rgb_new = (0.28209479177387814 * out.sh_dc + 0.5).clamp(0, 1)  # displayed colour
+    assert torch.allclose(rgb_new, (1.5 * rgb).clamp(0, 1), atol=1e-9)
+
+
+def test_differentiable_engine_step_back_propagates_into_w():
+    s = random_scene()
+    s = s.evolve(objects=tuple(ObjectInfo(o.id, c, 1.0, o.splat_start, o.splat_count) for o, c in zip(s.objects, CATS)))
+    torch.manual_seed(0)
+    wm = WorldModel()
+    eng = Engine(world_model=wm)
+    a = {10: np.array([0.2, 0, 0.5, 0, 0, 0.1]), 11: np.array([0, 0, 0.3, 0, 0, 0]), 12: np.zeros(6)}
+    nxt = eng.step(s, a, 2)
+    assert "dynamic_torch" in nxt.meta and "dynamic_torch" not in s.meta
+    img = eng.render(nxt)
+    img.rgb.sum().backward()
+    g = wm.twist_mlp[-1].weight.grad
+    assert g is not None and g.abs().max() > 0  # through render → transport → blend → decoder
+    assert wm.appearance_head[-1].weight.grad.abs().max() > 0
+    # the same image as rendering the detached next state
+    ref = Engine(world_model=None).render(nxt.evolve(meta={}))
+    assert torch.allclose(img.rgb.detach(), ref.rgb, atol=1e-6)
+    # a rigid step afterwards drops the graph
+    assert "dynamic_torch" not in Engine(world_model=None).step(nxt, {}, 1).meta
+
+
+def test_bad_input():
+    m, bt = WorldModel().double().eval(), _batch()
+    with pytest.raises(ValueError, match="at least 2 splats"):
+        m(ObjectBatch(**{**bt.__dict__, "splat_object": torch.cat([bt.splat_object[:-1], torch.tensor([3])]),
+                         "action_R": torch.cat([bt.action_R, bt.action_R[:1]]),
+                         "action_t": torch.cat([bt.action_t, bt.action_t[:1]]), "h": torch.cat([bt.h, bt.h[:1]]),
+                         "n_parts": torch.cat([bt.n_parts, bt.n_parts[:1]])}))
+    with pytest.raises(ValueError, match="action_t: contains NaN"):
+        m(ObjectBatch(**{**bt.__dict__, "action_t": bt.action_t * float("nan")}))
+    with pytest.raises(ValueError, match="'Pedestrain' is not a known category"):
+        parts_for_category("Pedestrain")
+    s = random_scene()
+    s1 = s.evolve(objects=(ObjectInfo(10, "Pedestrain", 1.0, 0, 40), *s.objects[1:]))
+    with pytest.raises(ValueError, match="not a known category"):
+        Engine(world_model=WorldModel()).step(s1, {}, 1)
+    with pytest.raises(ValueError, match="NaN"):
+        Engine(world_model=WorldModel()).step(s, {10: np.array([0, np.nan, 0, 0, 0, 0])}, 1)
+
+
+def test_checkpoint_round_trip_and_bad_files(tmp_path):
+    m = _model(3, dtype=torch.float32)
+    m.save(tmp_path / "w.safetensors", extra={"note": "test"})
+    back = WorldModel.load(tmp_path / "w.safetensors")
+    for (k, v), (k2, v2) in zip(m.state_dict().items(), back.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
+    (tmp_path / "w.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable JSON"):
+        WorldModel.load(tmp_path / "w.safetensors")
+    with pytest.raises(FileNotFoundError):
+        WorldModel.load(tmp_path / "missing.safetensors")

@@ -1,0 +1,636 @@
+"""The world model W of 4DGS-WAM (paper Sec. "Future Prediction", appendix "World Model"), number for number.
+
+Per dynamic object ``o`` with ``N`` splats, its target-horizon action ``g_a = (R_a, t_a)`` (a world-frame motion
+about the object centre, the engine's convention) and the horizon ``h`` (frames)::
+
+    c = mean of the active splats,  y_i = μ_i − c                       (Eq. centered-splats)
+    p_1..p_K = farthest-point seeds of {y_i},  K = 1 / 3 / 5            vehicles & unknown / two-wheelers / people
+    φ⁰_i = Emb([log sc_i; rgb_i; α_i; h]),  V⁰_i = [y_i; t_a; ω_a]      (Eq. splat-lift), ω_a = Log R_a
+    φ⁰_k = Emb([0₃; 0₃; 1; h]),            V⁰_k = [p_k; t_a; ω_a]      (Eq. part-lift)
+    4 typed geometric tensor layers (width 128, 4 heads, 3 vector channels, dropout 0.05) on the graph
+        splat←splat kNN (k = 16), splat←part and part←splat complete, part←part complete (no self edges)
+    δ_k = 0.2·tanh MLP_δ([φ_k; vec V_k; t_a; ω_a; ι_a; h])              (Eq. part-twist), last layer zero
+    w_ik = last layer's splat←part attention averaged over heads (Σ_k w_ik = 1, differentiable)
+    δ_i = Σ_k w_ik δ_k,  g_i = Exp(δ_i)∘g_a,  μ̂_i = c + R_i y_i + t_i,  r̂_i = q(R_i) ⊗ r_i
+    appearance: T_ij = softmax_j MLP_T([φ_i; φ_j; d_ij]) on the kNN graph, bounded residual head (zero-init)
+
+Each layer (Eqs. edge-geometry … scalar-update), for an edge i ← j of type τ with Δ_ij = q_j − q_i::
+
+    e_ij = [d_ij; ⟨V_i, V_j⟩_n; ⟨V_i, Δ_ij⟩_n; ⟨V_j, Δ_ij⟩_n]          (1 + 3·3 = 10 invariants, per channel)
+    w^m_ij = softmax over j of the same type of MLP_attn([φ_i; φ_j; e_ij])_m
+    ΔV_i = Σ_m Σ_j w^m_ij (a^m_τ ⊙ Δ_ij + b^m_τ ⊙ V_j)                  (gates per layer, head, type, channel)
+    agg_i = attention-weighted e_ij, averaged over heads, one block per incoming edge type (2 × 10)
+    φ ← φ + s_φ·[(1 + γ) ⊙ Dropout(SwiGLU([RMSNorm φ; agg])) + β],  (γ, β) = FiLM(ι_a),  ι_a = [θ, |t_a|, h]
+    V ← V + s_V · ΔV / RMS(ΔV)                                            (RMS over the node's channels)
+
+Choices the paper leaves open (documented in docs/world_model.md): the softmax runs per (node, edge type),
+which makes Σ_k w_ik = 1 hold exactly; ⟨a, b⟩_n = a·b / (|a||b| + 1e-6); the attention MLP's first layer is
+split per input block (the same function as a linear layer on the concatenation, without materialising
+it per edge), hidden widths are 128 (attention, decoder), 256 (SwiGLU), 64 (transport, appearance);
+the twist decoder reads its vector inputs in a per-part frame built from V_k by Gram–Schmidt and maps its
+output back, so W stays SE(3)-equivariant with the componentwise 0.2·tanh bound of the paper.
+
+The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`kernels.knn_attention.segment_attention`
+(every attention aggregation, per-edge values, gradients into logits, values and weights),
+:func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
+:func:`kernels.transport.transport_splats` (mean/rotation update) and
+:func:`kernels.transport.appearance_transport`. torch does the MLPs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from kernels.blend import MAX_PARTS, blend_part_twists
+from kernels.knn_attention import segment_attention
+from kernels.knn_graph import knn_graph
+from kernels.transport import appearance_transport, transport_splats
+
+__all__ = ["WorldModel", "WorldModelConfig", "ObjectBatch", "WorldOutput", "parts_for_category",
+           "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model", "DEFAULT_WORLD_MODEL_PATH",
+           "TWIST_BOUND", "APPEARANCE_BOUNDS", "OPACITY_CLAMP"]
+
+SH_C0 = 0.28209479177387814
+TWIST_BOUND = 0.2
+"""δ_k = 0.2·tanh(·) (Eq. part-twist)."""
+APPEARANCE_BOUNDS = {"lambda_rgb": 0.5, "beta": 0.5, "rgb_residual": 0.5, "opacity_logit": 3.0, "log_scale": 0.223}
+"""λ^rgb ∈ [−0.5, 0.5]³, β ∈ [−0.5, 0.5], d^rgb clamped to [−0.5, 0.5], d^α ∈ [−3, 3], d^log sc ∈ [−0.223, 0.223]³."""
+OPACITY_CLAMP = 1e-4
+"""α is clamped to [1e-4, 1 − 1e-4] before its logit (Eq. appearance-apply-a)."""
+DEFAULT_WORLD_MODEL_PATH = Path(__file__).resolve().parents[1] / "assets" / "world_model" / "world_model.safetensors"
+FORMAT_NAME = "wamwarp-world-model-v1"
+
+# Part tokens per category (appendix "Part-token construction"); keys are lower-case KITTI class names and
+# aliases. "unknown"/"misc"/"dontcare" are the paper's unrecognised categories (K = 1, the rigid fallback).
+PARTS_BY_CATEGORY: dict[str, int] = {
+    **{c: 1 for c in ("car", "van", "truck", "bus", "tram", "train", "misc", "dontcare", "unknown")},
+    **{c: 3 for c in ("cyclist", "bicycle", "motorcycle", "motorcyclist", "motorbike")},
+    **{c: 5 for c in ("pedestrian", "person", "person_sitting", "people")},
+}
+CATEGORY_GROUPS = {1: "vehicle", 3: "two_wheeler", 5: "person"}
+
+
+def parts_for_category(category) -> int:
+    """K for a category name (case-insensitive); ``ValueError`` for a name not in :data:`PARTS_BY_CATEGORY`."""
+    if not isinstance(category, str) or category.strip().lower() not in PARTS_BY_CATEGORY:
+        raise ValueError(f"category: {category!r} is not a known category (known: {sorted(PARTS_BY_CATEGORY)}; "
+                         "use 'unknown' for an unrecognised object, which gets K = 1)")
+    return PARTS_BY_CATEGORY[category.strip().lower()]
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """Hyper-parameters; the defaults are the paper's (widths of hidden layers it leaves open are ours)."""
+
+    width: int = 128
+    layers: int = 4
+    heads: int = 4
+    vector_channels: int = 3
+    dropout: float = 0.05
+    knn_k: int = 16
+    attn_hidden: int = 128
+    swiglu_hidden: int = 256
+    decoder_hidden: int = 128
+    appearance_hidden: int = 64
+
+    def validate(self) -> None:
+        if self.vector_channels != 3:
+            raise ValueError("vector_channels: the splat/part lifts define exactly 3 vector rows (y, t_a, ω_a)")
+        for name in ("width", "layers", "heads", "knn_k", "attn_hidden", "swiglu_hidden", "decoder_hidden",
+                     "appearance_hidden"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
+
+
+# ---------------------------------------------------------------------------------------------- inputs / outputs
+@dataclass
+class ObjectBatch:
+    """Packed objects (torch tensors on one device, one float dtype).
+
+    Attributes:
+        means ``[N, 3]`` world metres; rotations ``[N, 4]`` (w, x, y, z); log_scales ``[N, 3]``;
+        opacity_logits ``[N]``; sh_dc ``[N, 3]`` (the DC SH coefficient, colour = 0.5 + C0·dc);
+        splat_object ``[N]`` int in [0, B); active ``[N]`` bool (splats that define the centre);
+        action_R ``[B, 3, 3]``, action_t ``[B, 3]``: g_a about the centre; h ``[B]`` frames;
+        n_parts ``[B]`` int K per object.
+    """
+
+    means: torch.Tensor
+    rotations: torch.Tensor
+    log_scales: torch.Tensor
+    opacity_logits: torch.Tensor
+    sh_dc: torch.Tensor
+    splat_object: torch.Tensor
+    action_R: torch.Tensor
+    action_t: torch.Tensor
+    h: torch.Tensor
+    n_parts: torch.Tensor
+    active: torch.Tensor | None = None
+    action_q: torch.Tensor | None = None  # [B, 4] (w, x, y, z) of action_R, when the caller has it exactly
+
+    def validate(self) -> None:
+        n = self.means.shape[0]
+        b = self.action_t.shape[0]
+        for name, x, tail in (("means", self.means, (3,)), ("rotations", self.rotations, (4,)),
+                              ("log_scales", self.log_scales, (3,)), ("opacity_logits", self.opacity_logits, ()),
+                              ("sh_dc", self.sh_dc, (3,)), ("splat_object", self.splat_object, ())):
+            if tuple(x.shape) != (n, *tail):
+                raise ValueError(f"{name}: expected shape {[n, *tail]}, got {list(x.shape)}")
+        if tuple(self.action_R.shape) != (b, 3, 3) or tuple(self.h.shape) != (b,) or tuple(self.n_parts.shape) != (b,):
+            raise ValueError(f"action_R/h/n_parts: expected [{b}, 3, 3], [{b}], [{b}], got "
+                             f"{list(self.action_R.shape)}, {list(self.h.shape)}, {list(self.n_parts.shape)}")
+        for name, x in (("means", self.means), ("action_R", self.action_R), ("action_t", self.action_t),
+                        ("h", self.h)):
+            if not torch.isfinite(x.detach()).all():
+                raise ValueError(f"{name}: contains NaN or inf")
+        if b and not bool((self.h > 0).all()):
+            raise ValueError(f"h: horizons must be > 0 frames, got {self.h.tolist()}")
+        counts = torch.bincount(self.splat_object.long(), minlength=b) if n else torch.zeros(b, dtype=torch.long)
+        if n and (int(self.splat_object.min()) < 0 or int(self.splat_object.max()) >= b):
+            raise ValueError(f"splat_object: indices must lie in [0, {b})")
+        few = torch.nonzero(counts < 2).reshape(-1).tolist()
+        if few:
+            raise ValueError(f"objects {few}: W needs at least 2 splats per object (got {counts[few].tolist()})")
+        if b and (int(self.n_parts.min()) < 1 or int(self.n_parts.max()) > MAX_PARTS):
+            raise ValueError(f"n_parts: must lie in 1…{MAX_PARTS}, got {self.n_parts.tolist()}")
+
+
+@dataclass
+class WorldOutput:
+    """W's prediction for a batch: new splat fields plus the intermediate quantities (all differentiable).
+
+    means ``[N, 3]``, rotations ``[N, 4]``, log_scales ``[N, 3]``, opacity_logits ``[N]``, sh_dc ``[N, 3]``;
+    rot_q ``[N, 4]`` / trans ``[N, 3]`` the composed g_i about pivots ``[N, 3]`` (the object centre);
+    centers ``[B, 3]``; part_twists ``[P, 6]`` (ρ, ω); part_weights ``[N, MAX_PARTS]`` (w_ik);
+    part_seeds ``[P, 3]`` centred; part_object ``[P]``.
+    """
+
+    means: torch.Tensor
+    rotations: torch.Tensor
+    log_scales: torch.Tensor
+    opacity_logits: torch.Tensor
+    sh_dc: torch.Tensor
+    rot_q: torch.Tensor
+    trans: torch.Tensor
+    pivots: torch.Tensor
+    centers: torch.Tensor
+    part_twists: torch.Tensor
+    part_weights: torch.Tensor
+    part_seeds: torch.Tensor
+    part_object: torch.Tensor
+
+
+def object_centers(means: torch.Tensor, splat_object: torch.Tensor, n_objects: int,
+                   active: torch.Tensor | None = None) -> torch.Tensor:
+    """``[B, 3]`` mean of each object's active splats (all its splats when none is active), summed in float64
+    so the engine's rigid pivot and W's centre are the same numbers. Differentiable in ``means``."""
+    idx = splat_object.long()
+    m64 = means.to(torch.float64)
+    w = torch.ones(means.shape[0], dtype=torch.float64, device=means.device)
+    if active is not None:
+        act = active.to(torch.bool)
+        has = torch.zeros(n_objects, dtype=torch.float64, device=means.device).index_add(0, idx, act.to(torch.float64))
+        w = torch.where(act | (has[idx] == 0), w, torch.zeros_like(w))
+    total = torch.zeros(n_objects, 3, dtype=torch.float64, device=means.device).index_add(0, idx, m64 * w[:, None])
+    count = torch.zeros(n_objects, dtype=torch.float64, device=means.device).index_add(0, idx, w)
+    return (total / count.clamp(min=1)[:, None]).to(means.dtype)
+
+
+def farthest_point_seeds(y: torch.Tensor, splat_object: torch.Tensor, n_parts: torch.Tensor) -> torch.Tensor:
+    """Indices ``[P]`` of K_o farthest-point seeds per object, objects in order: the first seed is the splat
+    farthest from the centre (y = 0), each next one the farthest from the seeds so far. Depends only on the
+    positions (not on the splats' order, barring exact ties)."""
+    out = []
+    yd = y.detach()
+    obj = splat_object.long()
+    for o in range(n_parts.shape[0]):
+        idx = torch.nonzero(obj == o).reshape(-1)
+        pts = yd[idx]
+        dist = (pts * pts).sum(1)
+        chosen = []
+        for _ in range(int(n_parts[o])):
+            j = int(torch.argmax(dist))
+            chosen.append(j)
+            dist = torch.minimum(dist, ((pts - pts[j]) ** 2).sum(1))
+            dist[chosen] = -1.0
+        out.append(idx[torch.tensor(chosen, device=idx.device)])
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.long, device=y.device)
+
+
+# ---------------------------------------------------------------------------------------------- the graph
+@dataclass
+class TypedGraph:
+    """CSR segments of the typed graph; node ids: splats 0…N−1, parts N…N+P−1.
+
+    Segments, in order: splat←splat kNN (N), splat←part (N), part←splat (P), part←part (P); edges are sorted by
+    segment; ``offsets [S + 1]``; ``dst``/``src`` ``[E]`` node ids; ``seg_type [S]`` in 0…3."""
+
+    offsets: torch.Tensor
+    dst: torch.Tensor
+    src: torch.Tensor
+    seg_type: torch.Tensor
+    n_splats: int
+    n_parts: int
+    knn_edges: int  # edges 0 … knn_edges−1 are the kNN block (segments 0 … N−1)
+    part_edge_range: tuple[int, int]  # the splat←part block
+
+
+def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: torch.Tensor,
+                      part0: torch.Tensor, n_parts: torch.Tensor, k: int) -> TypedGraph:
+    dev = y.device
+    n, p = y.shape[0], part_object.shape[0]
+    obj = splat_object.long()
+    # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
+    nbr = knn_graph(y, obj, k=k)
+    valid = nbr >= 0
+    cnt0 = valid.sum(1)
+    dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
+    src0 = nbr[valid]
+    # splat ← part: every part of the splat's object
+    kk = n_parts.long()[obj]
+    dst1 = torch.arange(n, device=dev).repeat_interleave(kk)
+    first = torch.cumsum(kk, 0) - kk
+    local = torch.arange(int(kk.sum()), device=dev) - first.repeat_interleave(kk)
+    src1 = n + part0.long()[obj].repeat_interleave(kk) + local
+    # part ← splat: every splat of the part's object (splats grouped by object, stable)
+    order = torch.argsort(obj, stable=True)
+    n_per_obj = torch.bincount(obj, minlength=n_parts.shape[0])
+    obj_first = torch.cumsum(n_per_obj, 0) - n_per_obj
+    cnt2 = n_per_obj[part_object.long()]
+    dst2 = n + torch.arange(p, device=dev).repeat_interleave(cnt2)
+    start2 = obj_first[part_object.long()]
+    local2 = torch.arange(int(cnt2.sum()), device=dev) - (torch.cumsum(cnt2, 0) - cnt2).repeat_interleave(cnt2)
+    src2 = order[start2.repeat_interleave(cnt2) + local2]
+    # part ← part: the other parts of the object
+    kp = n_parts.long()[part_object.long()]
+    dst3_all = torch.arange(p, device=dev).repeat_interleave(kp)
+    base = part0.long()[part_object.long()]
+    local3 = torch.arange(int(kp.sum()), device=dev) - (torch.cumsum(kp, 0) - kp).repeat_interleave(kp)
+    src3_all = base.repeat_interleave(kp) + local3
+    keep = src3_all != dst3_all
+    dst3, src3 = n + dst3_all[keep], n + src3_all[keep]
+    cnt3 = kp - 1
+
+    counts = torch.cat([cnt0, kk, cnt2, cnt3])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)])
+    seg_type = torch.cat([torch.full((n,), 0), torch.full((n,), 1), torch.full((p,), 2), torch.full((p,), 3)]).to(dev)
+    e0, e1 = int(cnt0.sum()), int(cnt0.sum() + kk.sum())
+    return TypedGraph(offsets=offsets, dst=torch.cat([dst0, dst1, dst2, dst3]), src=torch.cat([src0, src1, src2, src3]),
+                      seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0, part_edge_range=(e0, e1))
+
+
+def _normalized_dot(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """⟨a, b⟩_n = a·b / (|a||b| + eps) over the last axis."""
+    return (a * b).sum(-1) / (torch.linalg.vector_norm(a, dim=-1) * torch.linalg.vector_norm(b, dim=-1) + eps)
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x):
+        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+
+
+class SwiGLU(nn.Module):
+    def __init__(self, dim_in: int, hidden: int, dim_out: int):
+        super().__init__()
+        self.gate_up = nn.Linear(dim_in, 2 * hidden)
+        self.down = nn.Linear(hidden, dim_out)
+
+    def forward(self, x):
+        g, u = self.gate_up(x).chunk(2, -1)
+        return self.down(F.silu(g) * u)
+
+
+N_EDGE_TYPES = 4
+N_INVARIANTS = 1 + 3 * 3  # d, ⟨V_i,V_j⟩_n, ⟨V_i,Δ⟩_n, ⟨V_j,Δ⟩_n per vector channel
+
+
+class TypedTensorLayer(nn.Module):
+    """One typed geometric tensor layer (module docstring)."""
+
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        w, m, c = cfg.width, cfg.heads, cfg.vector_channels
+        self.heads = m
+        # MLP_attn([φ_i; φ_j; e_ij]): its first linear layer split per input block
+        self.attn_dst = nn.Linear(w, cfg.attn_hidden)
+        self.attn_src = nn.Linear(w, cfg.attn_hidden, bias=False)
+        self.attn_edge = nn.Linear(N_INVARIANTS, cfg.attn_hidden, bias=False)
+        self.attn_out = nn.Linear(cfg.attn_hidden, m)
+        # gates a^m_τ, b^m_τ per edge type, head and vector channel
+        self.gate_a = nn.Parameter(torch.randn(N_EDGE_TYPES, m, c) * 0.1)
+        self.gate_b = nn.Parameter(torch.ones(N_EDGE_TYPES, m, c) / m)
+        self.norm = RMSNorm(w)
+        self.swiglu = SwiGLU(w + 2 * N_INVARIANTS, cfg.swiglu_hidden, w)
+        self.film = nn.Linear(3, 2 * w)  # ι_a → (γ, β)
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+        self.dropout = nn.Dropout(cfg.dropout)
+        self.scale_phi = nn.Parameter(torch.ones(()))
+        self.scale_vec = nn.Parameter(torch.full((), 0.1))
+
+    def forward(self, phi, V, q, iota, graph: TypedGraph):
+        """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota [Nn, 3] → (phi', V', weights [E, M])."""
+        dst, src = graph.dst, graph.src
+        delta = q[src] - q[dst]  # [E, 3]
+        d = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+        Vi, Vj = V[dst], V[src]  # [E, C, 3]
+        inv = torch.cat([d, _normalized_dot(Vi, Vj), _normalized_dot(Vi, delta[:, None, :]),
+                         _normalized_dot(Vj, delta[:, None, :])], 1)  # [E, 10]
+        hidden = self.attn_dst(phi)[dst] + self.attn_src(phi)[src] + self.attn_edge(inv)
+        logits = self.attn_out(F.silu(hidden))  # [E, M]
+        values = torch.cat([delta, Vj.reshape(-1, Vj.shape[1] * 3), inv], 1)  # [E, 3 + 3C + 10]
+        out, weights = segment_attention(graph.offsets, logits, values)  # out [S, M, 22]
+        c = V.shape[1]
+        out_delta = out[:, :, :3]  # [S, M, 3]
+        out_v = out[:, :, 3:3 + 3 * c].reshape(out.shape[0], self.heads, c, 3)
+        out_inv = out[:, :, 3 + 3 * c:].mean(1)  # pooled across heads [S, 10]
+        a, b = self.gate_a[graph.seg_type], self.gate_b[graph.seg_type]  # [S, M, C]
+        dv_seg = (a[..., None] * out_delta[:, :, None, :] + b[..., None] * out_v).sum(1)  # [S, C, 3]
+        n, p = graph.n_splats, graph.n_parts
+        # each node owns two segments: splats (kNN, parts), parts (splats, parts)
+        dv = torch.cat([dv_seg[:n] + dv_seg[n:2 * n], dv_seg[2 * n:2 * n + p] + dv_seg[2 * n + p:]])
+        agg = torch.cat([torch.cat([out_inv[:n], out_inv[n:2 * n]], 1),
+                         torch.cat([out_inv[2 * n:2 * n + p], out_inv[2 * n + p:]], 1)])  # [Nn, 20]
+        gamma, beta = self.film(iota).chunk(2, -1)
+        upd = (1 + gamma) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) + beta
+        phi = phi + self.scale_phi * upd
+        rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
+        V = V + self.scale_vec * dv / rms
+        return phi, V, weights
+
+
+def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
+    """``[P, 3, 3]`` right-handed frames (columns u1, u2, u3) from two equivariant vectors of each part:
+    u1 ∥ V_k[0], u2 ⊥ u1 in the plane of V_k[0] and V_k[1] + V_k[2] (Gram–Schmidt). R·V → R·frame."""
+    a = Vk[:, 0]
+    b = Vk[:, 1] + Vk[:, 2]
+    u1 = a / (torch.linalg.vector_norm(a, dim=-1, keepdim=True) + eps)
+    b = b - (b * u1).sum(-1, keepdim=True) * u1
+    u2 = b / (torch.linalg.vector_norm(b, dim=-1, keepdim=True) + eps)
+    u3 = torch.linalg.cross(u1, u2, dim=-1)
+    return torch.stack([u1, u2, u3], -1)
+
+
+def _rotation_log(R: torch.Tensor) -> torch.Tensor:
+    from .. import se3
+
+    return se3.so3_log(R)
+
+
+def _rotation_quat(R: torch.Tensor) -> torch.Tensor:
+    from .. import se3
+
+    return se3.matrix_to_quat(R)
+
+
+class WorldModel(nn.Module):
+    """W: per-object part-token geometric tensor network (module docstring). Call :meth:`forward` on an
+    :class:`ObjectBatch`, or use the engine adapter :meth:`predict_state` / :meth:`splat_transforms` /
+    :meth:`appearance` on a :class:`~wamwarp.scene.SceneState`."""
+
+    def __init__(self, config: WorldModelConfig | None = None):
+        super().__init__()
+        cfg = config or WorldModelConfig()
+        cfg.validate()
+        self.config = cfg
+        w = cfg.width
+        self.embed = nn.Linear(3 + 3 + 1 + 1, w)  # Emb([log sc; rgb; α; h])
+        self.layers = nn.ModuleList([TypedTensorLayer(cfg) for _ in range(cfg.layers)])
+        dec_in = w + 9 + 3 + 3 + 3 + 1
+        self.twist_mlp = nn.Sequential(nn.Linear(dec_in, cfg.decoder_hidden), nn.SiLU(),
+                                       nn.Linear(cfg.decoder_hidden, 6))
+        nn.init.zeros_(self.twist_mlp[-1].weight)
+        nn.init.zeros_(self.twist_mlp[-1].bias)
+        ah = cfg.appearance_hidden
+        self.transport_dst = nn.Linear(w, ah)
+        self.transport_src = nn.Linear(w, ah, bias=False)
+        self.transport_dist = nn.Linear(1, ah, bias=False)
+        self.transport_out = nn.Linear(ah, 1)
+        self.appearance_head = nn.Sequential(nn.Linear(w, ah), nn.SiLU(), nn.Linear(ah, 8))
+        nn.init.zeros_(self.appearance_head[-1].weight)
+        nn.init.zeros_(self.appearance_head[-1].bias)
+
+    # ------------------------------------------------------------------ parameter groups
+    def geometry_parameters(self):
+        """Θ_geom of L_anchor: everything but the appearance branch."""
+        appearance = {id(p) for m in (self.transport_dst, self.transport_src, self.transport_dist,
+                                      self.transport_out, self.appearance_head) for p in m.parameters()}
+        return [(n, p) for n, p in self.named_parameters() if id(p) not in appearance]
+
+    # ------------------------------------------------------------------ the network
+    def forward(self, batch: ObjectBatch) -> WorldOutput:
+        batch.validate()
+        dt, dev = batch.means.dtype, batch.means.device
+        n, b = batch.means.shape[0], batch.action_t.shape[0]
+        obj = batch.splat_object.long()
+        centers = object_centers(batch.means, obj, b, batch.active)  # [B, 3]
+        y = batch.means - centers[obj]
+        seeds = farthest_point_seeds(y, obj, batch.n_parts)
+        n_parts = batch.n_parts.long()
+        part_object = torch.arange(b, device=dev).repeat_interleave(n_parts)
+        part0 = torch.cumsum(n_parts, 0) - n_parts
+        p = part_object.shape[0]
+        seed_pos = y[seeds]  # [P, 3]
+
+        # invariant action features ι_a = [θ, |t_a|, h]
+        omega = _rotation_log(batch.action_R)  # [B, 3]
+        iota_obj = torch.stack([torch.linalg.vector_norm(omega, dim=-1), torch.linalg.vector_norm(batch.action_t, dim=-1),
+                                batch.h.to(dt)], 1)
+        h_obj = batch.h.to(dt)[:, None]
+        node_obj = torch.cat([obj, part_object])
+        iota = iota_obj[node_obj]
+
+        alpha = torch.sigmoid(batch.opacity_logits)[:, None]
+        rgb = (SH_C0 * batch.sh_dc + 0.5).clamp(0, 1)
+        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1))
+        part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
+                             h_obj[part_object]], 1)
+        phi = torch.cat([phi_splat, self.embed(part_in)])
+        t_a, w_a = batch.action_t, omega
+        V = torch.cat([torch.stack([y, t_a[obj], w_a[obj]], 1),
+                       torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
+        q = torch.cat([y, seed_pos])
+
+        graph = build_typed_graph(y, obj, part_object, part0, n_parts, self.config.knn_k)
+        weights = None
+        for layer in self.layers:
+            phi, V, weights = layer(phi, V, q, iota, graph)
+
+        # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
+        phi_k, V_k = phi[n:], V[n:]
+        frame = _part_frames(V_k)  # [P, 3, 3]
+        to_local = lambda v: (v[:, None, :] @ frame)[:, 0, :]  # noqa: E731   frameᵀ v
+        v_local = torch.einsum("pcj,pjk->pck", V_k, frame).reshape(p, 9)
+        dec_in = torch.cat([phi_k, v_local, to_local(t_a[part_object]), to_local(w_a[part_object]),
+                            iota_obj[part_object], h_obj[part_object]], 1)
+        local = TWIST_BOUND * torch.tanh(self.twist_mlp(dec_in))  # [P, 6] (ρ, ω) in the part frame
+        twists = torch.cat([(frame @ local[:, :3, None])[..., 0], (frame @ local[:, 3:, None])[..., 0]], 1)
+
+        # w_ik: last layer's splat←part attention, averaged over heads, padded to MAX_PARTS
+        e0, e1 = graph.part_edge_range
+        w_sp = weights[e0:e1].mean(1)  # [Σ K_o over splats]
+        kk = n_parts[obj]
+        slot = torch.arange(e1 - e0, device=dev) - (torch.cumsum(kk, 0) - kk).repeat_interleave(kk)
+        row = torch.arange(n, device=dev).repeat_interleave(kk)
+        w_ik = torch.zeros(n, MAX_PARTS, dtype=dt, device=dev).index_put((row, slot), w_sp)
+
+        action_q = _rotation_quat(batch.action_R) if batch.action_q is None else batch.action_q
+        rot_q, trans = blend_part_twists(w_ik, part0[obj], kk, obj, twists, action_q, t_a)
+        pivots = centers[obj]
+        means_new, rot_new = transport_splats(batch.means, batch.rotations, torch.arange(n, device=dev), pivots,
+                                              rot_q, trans)
+
+        # appearance: local colour transport on the kNN graph and the bounded residual head
+        phi_s = phi[:n]
+        ke = graph.knn_edges
+        dst, src = graph.dst[:ke], graph.src[:ke]
+        dist = torch.linalg.vector_norm(y[src] - y[dst], dim=-1, keepdim=True)
+        t_logits = self.transport_out(F.silu(self.transport_dst(phi_s)[dst] + self.transport_src(phi_s)[src]
+                                             + self.transport_dist(dist)))
+        rgb_tilde, _ = appearance_transport(graph.offsets[:n + 1], t_logits, src, rgb)
+        raw = self.appearance_head(phi_s)
+        bnd = APPEARANCE_BOUNDS
+        lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])
+        beta = bnd["beta"] * torch.tanh(raw[:, 3:4])
+        d_alpha = bnd["opacity_logit"] * torch.tanh(raw[:, 4])
+        d_logsc = bnd["log_scale"] * torch.tanh(raw[:, 5:8])
+        d_rgb = (lam * rgb + beta * (rgb_tilde - rgb)).clamp(-bnd["rgb_residual"], bnd["rgb_residual"])
+        rgb_new = (rgb + d_rgb).clamp(0, 1)
+        sh_dc_new = batch.sh_dc + (rgb_new - rgb) / SH_C0  # exactly sh_dc when the residual is zero
+        lim = math.log(OPACITY_CLAMP / (1 - OPACITY_CLAMP))
+        opacity_new = batch.opacity_logits.clamp(lim, -lim) + d_alpha
+        return WorldOutput(means=means_new, rotations=rot_new, log_scales=batch.log_scales + d_logsc,
+                           opacity_logits=opacity_new, sh_dc=sh_dc_new, rot_q=rot_q, trans=trans, pivots=pivots,
+                           centers=centers, part_twists=twists, part_weights=w_ik, part_seeds=seed_pos,
+                           part_object=part_object)
+
+    # ------------------------------------------------------------------ the engine's adapter
+    def batch_from_state(self, state, actions: Mapping, h: float, *, dtype=torch.float32) -> tuple[ObjectBatch, list]:
+        """Pack the objects of ``state`` that have splats; returns the batch and their indices in
+        ``state.objects``. ``actions`` are the engine's validated float64 6-vectors (missing → identity)."""
+        from .. import se3
+
+        g = state.dynamic.torch()
+        dyn_obj = state.splat_object_index()
+        keep = [k for k, o in enumerate(state.objects) if o.splat_count > 0]
+        remap = np.full(max(len(state.objects), 1), -1, np.int64)
+        remap[keep] = np.arange(len(keep))
+        mats = np.stack([se3.action_to_matrix(np.asarray(actions.get(state.objects[k].id, np.zeros(6)), np.float64))
+                         for k in keep]) if keep else np.zeros((0, 4, 4))
+        quats = se3.matrix_to_quat(mats[:, :3, :3]) if keep else np.zeros((0, 4))  # as the engine's rigid path
+        n_parts = [parts_for_category(state.objects[k].category) for k in keep]
+        dev = g["means"].device
+        active = torch.from_numpy(state.dynamic.active_mask(state.frame)).to(dev)
+        batch = ObjectBatch(
+            means=g["means"].to(dtype), rotations=g["rotations"].to(dtype), log_scales=g["log_scales"].to(dtype),
+            opacity_logits=g["opacity_logits"].to(dtype), sh_dc=g["sh"][:, 0, :].to(dtype),
+            splat_object=torch.from_numpy(remap[dyn_obj]).to(dev), active=active,
+            action_R=torch.as_tensor(mats[:, :3, :3], dtype=dtype, device=dev),
+            action_t=torch.as_tensor(mats[:, :3, 3], dtype=dtype, device=dev),
+            h=torch.full((len(keep),), float(h), dtype=dtype, device=dev),
+            n_parts=torch.tensor(n_parts, dtype=torch.long, device=dev),
+            action_q=torch.as_tensor(quats, dtype=dtype, device=dev))
+        return batch, keep
+
+    def predict_state(self, state, actions: Mapping, h: float) -> WorldOutput | None:
+        """W on every object of ``state`` (None when it has no dynamic splats)."""
+        if state.dynamic.count == 0:
+            return None
+        batch, _ = self.batch_from_state(state, actions, h)
+        return self(batch)
+
+    def splat_transforms(self, state, actions: Mapping, h: float) -> tuple:
+        """:class:`wamwarp.engine.WorldModel` protocol: ``(rot_q [N, 4], trans [N, 3], pivots [N, 3])``."""
+        out = self.predict_state(state, actions, h)
+        if out is None:
+            z = torch.zeros(0, 3)
+            return torch.zeros(0, 4), z, z
+        return out.rot_q, out.trans, out.pivots
+
+    def appearance(self, state, actions: Mapping, h: float) -> dict:
+        """Protocol: the changed pre-activation fields (``sh`` DC replaced, opacity logits, log-scales)."""
+        out = self.predict_state(state, actions, h)
+        if out is None:
+            return {}
+        sh = state.dynamic.torch()["sh"].clone()
+        sh[:, 0, :] = out.sh_dc.to(sh.dtype)
+        return {"sh": sh, "opacity_logits": out.opacity_logits, "log_scales": out.log_scales}
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path, *, extra: Mapping | None = None) -> tuple[Path, Path]:
+        """Write ``path`` (.safetensors) and its ``.json`` sibling atomically."""
+        from safetensors.torch import save as safetensors_bytes
+
+        from .._io import atomic_write_bytes, atomic_write_json
+
+        path = Path(path)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        atomic_write_bytes(path, safetensors_bytes(tensors, metadata={"format": FORMAT_NAME}))
+        meta = {"format": FORMAT_NAME, "config": dataclasses.asdict(self.config), **(dict(extra) if extra else {})}
+        atomic_write_json(path.with_suffix(".json"), meta)
+        return path, path.with_suffix(".json")
+
+    @classmethod
+    def load(cls, path) -> "WorldModel":
+        """Load a checkpoint written by :meth:`save` (a ``.safetensors`` file with its ``.json``, or a folder
+        holding ``world_model.safetensors``). No code is executed; mismatches raise ``ValueError``."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        if path.is_dir():
+            path = path / "world_model.safetensors"
+        meta_path = path.with_suffix(".json")
+        for p_ in (path, meta_path):
+            if not p_.is_file():
+                raise FileNotFoundError(f"{p_}: world-model checkpoint file not found")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{meta_path}: not a readable JSON file ({exc})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+            raise ValueError(f"{meta_path}: not a {FORMAT_NAME} checkpoint")
+        try:
+            cfg = WorldModelConfig(**meta.get("config", {}))
+        except TypeError as exc:
+            raise ValueError(f"{meta_path}: bad config ({exc})") from None
+        model = cls(cfg)
+        try:
+            tensors = load_file(str(path))
+        except (SafetensorError, OSError) as exc:
+            raise ValueError(f"{path}: not a readable safetensors file ({exc})") from None
+        own = model.state_dict()
+        if set(tensors) != set(own):
+            raise ValueError(f"{path}: tensors {sorted(set(tensors) ^ set(own))[:5]} do not match the model")
+        for k, v in tensors.items():
+            if v.shape != own[k].shape:
+                raise ValueError(f"{path}: tensor {k} has shape {list(v.shape)}, expected {list(own[k].shape)}")
+            if not torch.isfinite(v).all():
+                raise ValueError(f"{path}: tensor {k} contains NaN or inf")
+        model.load_state_dict(tensors)
+        model.checkpoint_meta = meta
+        return model.eval()
+
+
+def load_default_world_model() -> WorldModel | None:
+    """The checkpoint shipped in ``wamwarp/assets/world_model/``, or ``None`` when none is shipped."""
+    if not DEFAULT_WORLD_MODEL_PATH.is_file():
+        return None
+    return WorldModel.load(DEFAULT_WORLD_MODEL_PATH)
