@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("wamwarp.data.synthetic", "generate synthetic KITTI-layout driving sequences with Newton"),
     "train-policy": ("training.train_policy", "train the actor policy on KITTI tracking trajectories"),
     "eval-policy": ("training.eval_policy", "evaluate the policy against zero / CV / CA baselines"),
+    "train-world": ("training.train_world", "train the world model W on synthetic Newton sequences"),
+    "eval-world": ("training.eval_world", "evaluate W against rigid transport (splat EPE, mask PSNR) per category"),
 }
 
 

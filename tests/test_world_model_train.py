@@ -1,0 +1,131 @@
+"""train-world / eval-world on a tiny synthetic sequence: the loss terms, 2-process data parallel (identical
+weights on both ranks, equal to one process), resume with a fingerprint check, the eval JSON schema, bad input."""
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wamwarp.errors import UsageError
+from wamwarp.models.world_model import WorldModel
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def synth_dir(tmp_path_factory):
+    from wamwarp.data.synthetic import SynthConfig, generate_sequence, write_sequence
+
+    out = tmp_path_factory.mktemp("synth")
+    seq = generate_sequence(SynthConfig(frames=4, width=320, height=96, seed=7, vehicles=3, parked=2,
+                                        antialias_samples=1))
+    write_sequence(seq, out, 0)
+    return out
+
+
+def _args(data, out, **kw):
+    from training.train_world import add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    argv = ["--data", str(data), "--out", str(out), "--epochs", "1", "--max-prefixes", "2", "--batch-size", "2",
+            "--horizons", "1,2", "--stride", "4", "--lr", "1e-3"]
+    for k, v in kw.items():
+        argv += [f"--{k.replace('_', '-')}"] + ([] if v is True else [str(v)])
+    return p.parse_args(argv)
+
+
+def _weights(path):
+    return WorldModel.load(path).state_dict()
+
+
+def test_prefix_targets_and_loss_terms(synth_dir):
+    from training.train_world import LOSS_WEIGHTS, prefix_loss
+    from training.world_data import load_sequences, make_prefix
+
+    assert LOSS_WEIGHTS == {"photo": 1.0, "miss": 0.2, "splat": 0.5, "center": 0.5, "anchor": 0.05}
+    seq = load_sequences(synth_dir)[0]
+    pre = make_prefix(seq, 1, (1, 2), stride=4)
+    assert pre.state.objects and all(o.splat_count >= 2 for o in pre.state.objects)
+    torch.manual_seed(0)
+    model = WorldModel()
+    loss, terms = prefix_loss(model, pre)
+    assert torch.isfinite(loss) and loss.requires_grad
+    # at init W is the rigid step: its mean displacement is exactly the teacher translation
+    assert terms["center"] < 1e-4 and terms["photo"] > 0 and 0 <= terms["miss"] <= 1
+    loss.backward()
+    assert model.twist_mlp[-1].weight.grad.abs().max() > 0
+
+
+def test_two_process_data_parallel_matches_one_process(synth_dir, tmp_path):
+    from training.train_world import run
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out2 = tmp_path / "two"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(port), "-m", "training.train_world", "--data", str(synth_dir), "--out", str(out2),
+           "--epochs", "1", "--max-prefixes", "2", "--batch-size", "2", "--horizons", "1,2", "--stride", "4",
+           "--lr", "1e-3"]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    log = json.loads((out2 / "train_log.json").read_text())
+    assert log["world_size"] == 2 and log["rank_max_weight_diff"] == 0.0
+    run(_args(synth_dir, tmp_path / "one"))
+    w1, w2 = _weights(tmp_path / "one"), _weights(out2)
+    init = WorldModel().state_dict()
+    moved = max(float((w1[k] - init[k]).abs().max()) for k in w1)
+    assert moved > 1e-4  # the step did change the weights
+    for k in w1:  # same update up to the summation order of the gradients (dropout differs per rank: off here)
+        assert torch.allclose(w1[k], w2[k], atol=2e-4), k
+
+
+def test_resume_continues_the_same_job_and_refuses_another(synth_dir, tmp_path):
+    from training.train_world import run
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    run(_args(synth_dir, full, epochs=2))
+    run(_args(synth_dir, part, epochs=2, stop_after=1))
+    assert json.loads((part / "state.json").read_text())["epochs_done"] == 1
+    run(_args(synth_dir, part, epochs=2, resume=True))
+    a, b = _weights(full), _weights(part)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    with pytest.raises(UsageError, match="another job"):
+        run(_args(synth_dir, part, epochs=2, resume=True, lr=2e-3))
+    with pytest.raises(UsageError, match="no training state"):
+        run(_args(synth_dir, tmp_path / "empty", resume=True))
+
+
+def test_eval_world_schema_and_identity_model(synth_dir, tmp_path):
+    from training.eval_world import evaluate
+
+    torch.manual_seed(0)
+    res = evaluate(WorldModel(), synth_dir, (1, 2), stride=4)
+    assert set(res["horizons"]) == {"1", "2"}
+    keys = {"world_model_epe_m", "rigid_epe_m", "world_model_psnr", "rigid_psnr", "center_error_m", "n_splats",
+            "n_objects"}
+    for h in ("1", "2"):
+        assert set(res["horizons"][h]) == {"vehicle", "two_wheeler", "person"}
+        for g, r in res["horizons"][h].items():
+            assert keys <= set(r)
+            if r["n_splats"]:  # an untrained W is the rigid step: identical numbers
+                assert r["world_model_epe_m"] == r["rigid_epe_m"] and r["world_model_psnr"] == r["rigid_psnr"]
+
+
+def test_cli_bad_input(tmp_path):
+    from wamwarp.cli import main
+
+    assert main(["train-world", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["eval-world", "--ckpt", str(tmp_path / "nope"), "--data", str(tmp_path), "--json",
+                 str(tmp_path / "x.json")]) == 2
+    (tmp_path / "d").mkdir()
+    assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
+                 "--horizons", "0"]) == 2

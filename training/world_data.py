@@ -1,0 +1,199 @@
+"""World-model examples from synthetic Newton sequences (the folders ``wamwarp synth --out`` writes).
+
+One *prefix* = a sequence and an observed frame ``t``; its state ``s_t`` is the ground-truth lift
+(:func:`wamwarp.lift.lift_ground_truth_state`: exact depth, instances and poses). For each horizon ``h`` the
+example holds (paper appendix "Training Objectives"):
+
+* **teacher actions** from the objects' box trajectories (as the policy's teacher): translation = box-centre
+  displacement ``c_{t+h} − c_t``, yaw = heading change, roll = pitch = 0 (``wamwarp.se3`` action convention);
+* **3D correspondences** ``x_j → x_j + f_j`` for every object splat with confidence ``q_j``: each splat of an
+  articulated object is assigned to the rigid part (``synth_meta/SSSS_poses.npz``, ``world_from_part``) whose
+  motion t → t+1 reproduces the exact optical flow (``flow_gt``) at the splat's pixel best, and is carried by
+  that part's exact motion ``T_p(t+h)·T_p(t)⁻¹``; vehicles move with their body. ``q_j = 1`` where the flow
+  match is unambiguous (best part ≥ 0.25 px better than the second, or a single-part object), else 0.5;
+* the target image ``I_{t+h}``, the camera pose at ``t+h`` and the object masks ``M^{(o)}_{t+h}``.
+
+Only objects with ≥ 2 splats are kept in the state (W needs 2).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from wamwarp.errors import UsageError
+
+__all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action"]
+
+
+def category_group(category: str) -> str:
+    """``vehicle`` / ``two_wheeler`` / ``person`` by the world model's part count (K = 1 / 3 / 5)."""
+    from wamwarp.models.world_model import CATEGORY_GROUPS, parts_for_category
+
+    return CATEGORY_GROUPS[parts_for_category(category)]
+
+
+@dataclass
+class SequenceData:
+    """One synthetic sequence read back: the lift's fields plus flow and exact part poses."""
+
+    sid: str
+    root: Path
+    folder: object  # wamwarp.demo._FolderSequence (K, world_from_cam, rgb, depth, instance, objects)
+    flow: np.ndarray  # [F−1, H, W, 2] pixels
+    parts: dict  # track id → world_from_part [F, P, 4, 4]
+    categories: dict  # track id → category
+
+    @property
+    def frames(self) -> int:
+        return self.folder.rgb.shape[0]
+
+
+def load_sequences(root, *, frames: int | None = None) -> list[SequenceData]:
+    """Every labelled sequence under ``root/training`` (or ``root`` itself if it holds ``label_02``)."""
+    from wamwarp.data.kitti import read_flow_png
+    from wamwarp.demo import load_ground_truth_folder
+
+    root = Path(root)
+    base = root / "training" if (root / "training").is_dir() else root
+    labels = base / "label_02"
+    if not labels.is_dir():
+        raise UsageError(f"--data: {root} has no training/label_02 folder (write one with `wamwarp synth --out`)")
+    sids = sorted(p.stem for p in labels.glob("*.txt"))
+    if not sids:
+        raise UsageError(f"--data: {labels} holds no sequences")
+    out = []
+    for sid in sids:
+        meta_path, pose_path = base / "synth_meta" / f"{sid}.json", base / "synth_meta" / f"{sid}_poses.npz"
+        for p in (meta_path, pose_path):
+            if not p.is_file():
+                raise UsageError(f"--data: {p} is missing: world-model training needs the synthetic part poses")
+        try:
+            meta = json.loads(meta_path.read_text())
+            poses = np.load(pose_path)
+            n_frames = len(poses["world_from_cam"]) if frames is None else frames
+        except (OSError, ValueError, KeyError) as exc:
+            raise UsageError(f"--data: cannot read {meta_path} / {pose_path} ({exc})") from None
+        folder = load_ground_truth_folder(base.parent if base.name == "training" else base, sid, n_frames)
+        flow = []
+        for f in range(n_frames - 1):
+            try:
+                flow.append(read_flow_png(base / "flow_gt" / sid / f"{f:06d}.png")[0])
+            except (FileNotFoundError, ValueError) as exc:
+                raise UsageError(f"--data: {exc}") from None
+        parts = {int(o["track_id"]): poses[f"world_from_part_{o['track_id']}"][:n_frames] for o in meta["objects"]}
+        cats = {int(o["track_id"]): o["category"] for o in meta["objects"]}
+        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats))
+    return out
+
+
+def teacher_action(traj_centers: np.ndarray, headings: np.ndarray) -> np.ndarray:
+    """6-vector from two box observations ``[2, 3]`` and headings ``[2]``: (c₁ − c₀, roll 0, pitch 0, Δψ)."""
+    d = float(headings[1] - headings[0])
+    d = math.atan2(math.sin(d), math.cos(d))
+    return np.array([*(traj_centers[1] - traj_centers[0]), 0.0, 0.0, d])
+
+
+@dataclass
+class Target:
+    """Supervision of one horizon: see the module docstring."""
+
+    h: int
+    actions: dict  # object id → 6-vector (teacher)
+    dest: np.ndarray  # [N_dyn, 3] x_j + f_j
+    conf: np.ndarray  # [N_dyn] q_j
+    image: np.ndarray  # [H, W, 3]
+    instance: np.ndarray  # [H, W] track ids (−1 elsewhere)
+    world_from_cam: np.ndarray  # [4, 4]
+
+
+@dataclass
+class Prefix:
+    sid: str
+    t: int
+    state: object  # SceneState
+    targets: list  # list[Target]
+
+
+def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per object id: part index ``[n]`` and confidence ``[n]`` of its splats (by the flow t → t+1)."""
+    from wamwarp.camera import Camera
+
+    f = seq.folder
+    H, W = f.depth.shape[1:]
+    cam0 = Camera(K=f.K, width=W, height=H, world_from_cam=f.world_from_cam[t])
+    cam1 = Camera(K=f.K, width=W, height=H, world_from_cam=f.world_from_cam[t + 1])
+    means = state.dynamic.means.numpy().astype(np.float64)
+    out = {}
+    for o in state.objects:
+        x = means[o.splat_start:o.splat_start + o.splat_count]
+        P = seq.parts[o.id]
+        if P.shape[1] == 1:
+            out[o.id] = (np.zeros(len(x), np.int64), np.ones(len(x)))
+            continue
+        uv0, _ = cam0.project(x)
+        px = np.clip(np.floor(uv0).astype(np.int64), [0, 0], [W - 1, H - 1])
+        measured = uv0 + seq.flow[t][px[:, 1], px[:, 0]]
+        err = []
+        for p in range(P.shape[1]):
+            M = P[t + 1, p] @ np.linalg.inv(P[t, p])
+            uv1, _ = cam1.project(x @ M[:3, :3].T + M[:3, 3])
+            err.append(np.linalg.norm(uv1 - measured, axis=1))
+        err = np.stack(err, 1)
+        order = np.sort(err, 1)
+        label = np.argmin(err, 1)
+        conf = np.where(order[:, 1] - order[:, 0] >= 0.25, 1.0, 0.5)
+        out[o.id] = (label, conf)
+    return out
+
+
+def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2) -> Prefix:
+    """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped."""
+    from wamwarp.lift import lift_ground_truth_state
+    from wamwarp.gaussians import GaussianState
+
+    if t < 1 or t + max(horizons) >= seq.frames:
+        raise ValueError(f"t: frame {t} with horizons {tuple(horizons)} does not fit the {seq.frames} frames")
+    state = lift_ground_truth_state(seq.folder, t, past=past, stride=stride)
+    keep = [o for o in state.objects if o.splat_count >= 2 and o.id in seq.parts]
+    if len(keep) != len(state.objects):
+        blocks, objs, start = [], [], 0
+        for o in keep:
+            blocks.append(state.dynamic.subset(np.arange(o.splat_start, o.splat_start + o.splat_count)))
+            objs.append(type(o)(o.id, o.category, o.confidence, start, o.splat_count))
+            start += o.splat_count
+        dyn = GaussianState.concat(blocks) if blocks else GaussianState.empty()
+        state = state.evolve(dynamic=dyn, objects=tuple(objs),
+                             trajectories={o.id: state.trajectories[o.id] for o in keep})
+    labels = _part_labels(seq, state, t)
+    f = seq.folder
+    means = state.dynamic.means.numpy().astype(np.float64)
+    by_id = {o.track_id: o for o in f.objects}
+    targets = []
+    for h in horizons:
+        dest = means.copy()
+        conf = np.zeros(len(means))
+        actions = {}
+        for o in state.objects:
+            sl = slice(o.splat_start, o.splat_start + o.splat_count)
+            label, q = labels[o.id]
+            P = seq.parts[o.id]
+            for p in np.unique(label):
+                M = P[t + h, p] @ np.linalg.inv(P[t, p])
+                rows = np.arange(sl.start, sl.stop)[label == p]
+                dest[rows] = means[rows] @ M[:3, :3].T + M[:3, 3]
+            conf[sl] = q
+            fo = by_id[o.id]
+            from wamwarp.lift import _yaw_about_vertical, box_center
+
+            Wt, Wh = P[t, 0], P[t + h, 0]
+            centres = np.stack([box_center(Wt, fo.dims[0]), box_center(Wh, fo.dims[0])])
+            heads = np.array([_yaw_about_vertical(Wt[:3, :3]), _yaw_about_vertical(Wh[:3, :3])])
+            actions[o.id] = teacher_action(centres, heads)
+        targets.append(Target(h=h, actions=actions, dest=dest, conf=conf, image=f.rgb[t + h],
+                              instance=f.instance[t + h], world_from_cam=f.world_from_cam[t + h]))
+    return Prefix(seq.sid, t, state, targets)
