@@ -59,6 +59,8 @@ def add_arguments(p) -> None:
     p.add_argument("--horizons", default="1,2,3", help="horizons per prefix, frames")
     p.add_argument("--stride", type=int, default=2, help="pixel block per lifted Gaussian")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-object-splats", type=int, default=None,
+                   help="train on a seeded random subset of at most N splats per object (CPU time)")
     p.add_argument("--every", type=int, default=1, help="observed frames t = 1, 1 + every, … (prefix spacing)")
     p.add_argument("--max-prefixes", type=int, default=None, help="use only the first N prefixes (smoke runs)")
     p.add_argument("--stop-after", type=int, default=None, metavar="STEPS",
@@ -141,7 +143,8 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
     job = {"data": [str(Path(args.data).resolve())] + ([str(Path(args.extra_data).resolve())] if args.extra_data else []),
            "prefixes": [(p.sid, p.t, p.state.dynamic.count) for p in prefixes], "epochs": args.epochs,
            "batch": args.batch_size, "lr": args.lr, "clip": args.clip, "horizons": args.horizons,
-           "stride": args.stride, "every": args.every, "seed": args.seed, "world_size": world_size}
+           "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
+           "seed": args.seed, "world_size": world_size}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -221,7 +224,7 @@ def run(args) -> int:
     prefixes = []
     for s in seqs:
         for t in range(1, s.frames - max(horizons), args.every):
-            prefixes.append(make_prefix(s, t, horizons, stride=args.stride))
+            prefixes.append(make_prefix(s, t, horizons, stride=args.stride, max_object_splats=args.max_object_splats))
     if args.max_prefixes:
         prefixes = prefixes[: args.max_prefixes]
     if not prefixes:
@@ -269,7 +272,7 @@ def run(args) -> int:
             if rank == 0:  # the anchor once per step (every rank holds the same weights)
                 a = LOSS_WEIGHTS["anchor"] * _anchor(model, anchor)
                 a.backward()
-                sums["anchor"] += float(a)
+                sums["anchor"] += float(a.detach())
             if world > 1:
                 flat = torch.cat([p.grad.reshape(-1) for p in params] + [local.reshape(1)])
                 dist.all_reduce(flat)
@@ -284,6 +287,11 @@ def run(args) -> int:
                 g["lr"] = _lr_at(step, total_steps, args.lr)
             opt.step()
             step += 1
+        if world > 1:  # the loss terms were summed on each rank's share: add them up
+            keys = ("photo", "miss", "splat", "center")
+            vec = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
+            dist.all_reduce(vec)
+            sums.update({k: float(v) for k, v in zip(keys, vec)})
         entry = {"epoch": epoch + 1, "steps": step, "wall_s": round(time.time() - t_train, 1),
                  **{k: v / len(prefixes) for k, v in sums.items() if k != "anchor"},
                  "anchor": sums["anchor"] / steps_per_epoch}
@@ -306,7 +314,8 @@ def run(args) -> int:
         n_params = sum(p.numel() for p in model.parameters())
         info = {"training": {"epochs_done": len(log["epochs"]), "complete": done, "prefixes": len(prefixes),
                              "lr": args.lr, "batch_size": args.batch_size, "clip": args.clip, "horizons": horizons,
-                             "stride": args.stride, "every": args.every, "seed": args.seed, "world_size": world,
+                             "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
+                             "seed": args.seed, "world_size": world,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()

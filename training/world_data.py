@@ -151,21 +151,30 @@ def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray
     return out
 
 
-def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2) -> Prefix:
-    """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped."""
-    from wamwarp.lift import lift_ground_truth_state
+def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2,
+                max_object_splats: int | None = None) -> Prefix:
+    """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped.
+
+    ``max_object_splats`` keeps a random subset (seeded by sequence, t and object) of each larger object's
+    splats — a training-time economy: the vehicles' thousands of splats cost most of the CPU time."""
     from wamwarp.gaussians import GaussianState
+    from wamwarp.lift import _yaw_about_vertical, box_center, lift_ground_truth_state
 
     if t < 1 or t + max(horizons) >= seq.frames:
         raise ValueError(f"t: frame {t} with horizons {tuple(horizons)} does not fit the {seq.frames} frames")
     state = lift_ground_truth_state(seq.folder, t, past=past, stride=stride)
     keep = [o for o in state.objects if o.splat_count >= 2 and o.id in seq.parts]
-    if len(keep) != len(state.objects):
+    cap = max_object_splats
+    if len(keep) != len(state.objects) or (cap is not None and any(o.splat_count > cap for o in keep)):
         blocks, objs, start = [], [], 0
         for o in keep:
-            blocks.append(state.dynamic.subset(np.arange(o.splat_start, o.splat_start + o.splat_count)))
-            objs.append(type(o)(o.id, o.category, o.confidence, start, o.splat_count))
-            start += o.splat_count
+            rows = np.arange(o.splat_start, o.splat_start + o.splat_count)
+            if cap is not None and len(rows) > cap:
+                rng = np.random.default_rng([int(seq.sid), t, o.id])
+                rows = np.sort(rng.choice(rows, cap, replace=False))
+            blocks.append(state.dynamic.subset(rows))
+            objs.append(type(o)(o.id, o.category, o.confidence, start, len(rows)))
+            start += len(rows)
         dyn = GaussianState.concat(blocks) if blocks else GaussianState.empty()
         state = state.evolve(dynamic=dyn, objects=tuple(objs),
                              trajectories={o.id: state.trajectories[o.id] for o in keep})
@@ -188,8 +197,6 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
                 dest[rows] = means[rows] @ M[:3, :3].T + M[:3, 3]
             conf[sl] = q
             fo = by_id[o.id]
-            from wamwarp.lift import _yaw_about_vertical, box_center
-
             Wt, Wh = P[t, 0], P[t + h, 0]
             centres = np.stack([box_center(Wt, fo.dims[0]), box_center(Wh, fo.dims[0])])
             heads = np.array([_yaw_about_vertical(Wt[:3, :3]), _yaw_about_vertical(Wh[:3, :3])])

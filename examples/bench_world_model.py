@@ -1,0 +1,94 @@
+"""Time one world-model step on N object splats (default 50 000) against the rigid step, in the same run.
+
+    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init]
+
+The scene holds one car (60 % of the splats), one cyclist and one pedestrian; the splats are random points on
+box surfaces of the objects' sizes. Prints the per-stage wall times of W (graph, layers, decoder, kernels are
+inside one forward) and the ratio to rigid transport; load of the machine beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from wamwarp import Camera, Engine  # noqa: E402
+from wamwarp.gaussians import GaussianState  # noqa: E402
+from wamwarp.models.world_model import WorldModel, load_default_world_model  # noqa: E402
+from wamwarp.scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory  # noqa: E402
+
+
+def _box_surface(rng, n, dims, centre):
+    """n points on the surface of an axis-aligned box of (h, w, l) around ``centre``."""
+    h, w, l = dims
+    half = np.array([l, h, w]) / 2
+    p = rng.uniform(-half, half, (n, 3))
+    face = rng.integers(0, 3, n)
+    sign = rng.choice([-1.0, 1.0], n)
+    p[np.arange(n), face] = sign * half[face]
+    return p + centre
+
+
+def make_scene(n_splats: int, seed: int = 0) -> SceneState:
+    rng = np.random.default_rng(seed)
+    specs = [("Car", 0.6, (1.5, 1.8, 4.2), (0, 1, 15)), ("Cyclist", 0.25, (1.7, 0.6, 1.8), (3, 1, 12)),
+             ("Pedestrian", 0.15, (1.8, 0.6, 0.7), (-3, 1, 10))]
+    counts = [int(n_splats * f) for _, f, _, _ in specs]
+    counts[0] += n_splats - sum(counts)
+    means, oids, objects, trajs, start = [], [], [], {}, 0
+    for k, ((cat, _, dims, c), n) in enumerate(zip(specs, counts)):
+        means.append(_box_surface(rng, n, dims, np.array(c, float)))
+        oids.append(np.full(n, k))
+        objects.append(ObjectInfo(k, cat, 1.0, start, n))
+        trajs[k] = Trajectory(np.array([4, 5]), np.array([c, c], float), headings=np.zeros(2))
+        start += n
+    dyn = GaussianState.from_numpy(means=np.concatenate(means).astype(np.float32), object_id=np.concatenate(oids),
+                                   sh=rng.uniform(-1, 1, (n_splats, 1, 3)).astype(np.float32),
+                                   opacity_logits=np.full(n_splats, 2.0, np.float32))
+    static = GaussianState.empty()
+    cam = Camera(K=np.array([[700.0, 0, 310], [0, 700, 94], [0, 0, 1]]), width=621, height=188,
+                 world_from_cam=np.eye(4))
+    ego = EgoTrajectory(np.array([4, 5]), np.stack([np.eye(4)] * 2))
+    return SceneState(static=static, dynamic=dyn, objects=objects, trajectories=trajs, ego=ego, frame=5, camera=cam)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--splats", type=int, default=50_000)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--ckpt", default="default", help="checkpoint, 'default' (shipped; init if none) or 'init'")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    model = None if args.ckpt == "init" else (load_default_world_model() if args.ckpt == "default"
+                                              else WorldModel.load(args.ckpt))
+    label = args.ckpt if model is not None else "init (untrained)"
+    model = (model or WorldModel()).eval()
+    state = make_scene(args.splats)
+    actions = {0: np.array([0.3, 0, 1.2, 0, 0, 0.05]), 1: np.array([0.5, 0, 0.4, 0, 0, 0.02]),
+               2: np.array([0.1, 0, 0.3, 0, 0, 0.0])}
+    w_eng, r_eng = Engine(world_model=model), Engine(world_model=None)
+    with torch.no_grad():
+        w_eng.step(state, actions, 3)  # warm-up (kernel load)
+        r_eng.step(state, actions, 3)
+        tw, tr = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter(); w_eng.step(state, actions, 3); tw.append(time.perf_counter() - t0)
+            t0 = time.perf_counter(); r_eng.step(state, actions, 3); tr.append(time.perf_counter() - t0)
+    n_params = sum(q.numel() for q in model.parameters())
+    print(f"W ({label}, {n_params} parameters) on {args.splats} object splats (3 objects), torch threads "
+          f"{args.threads}: best {min(tw):.3f} s, median {np.median(tw):.3f} s per step; rigid step best "
+          f"{min(tr) * 1e3:.1f} ms (W / rigid ×{min(tw) / min(tr):.0f}); load {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
