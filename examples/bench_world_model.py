@@ -79,14 +79,17 @@ def main() -> int:
     with torch.no_grad():
         w_eng.step(state, actions, 3)  # warm-up (kernel load)
         r_eng.step(state, actions, 3)
-        tw, tr = [], []
+        tw, tr, cw = [], [], []
         for _ in range(args.repeats):
-            t0 = time.perf_counter(); w_eng.step(state, actions, 3); tw.append(time.perf_counter() - t0)
+            t0, c0 = time.perf_counter(), time.process_time()
+            w_eng.step(state, actions, 3)
+            tw.append(time.perf_counter() - t0); cw.append(time.process_time() - c0)
             t0 = time.perf_counter(); r_eng.step(state, actions, 3); tr.append(time.perf_counter() - t0)
     n_params = sum(q.numel() for q in model.parameters())
     print(f"W ({label}, {n_params} parameters) on {args.splats} object splats (3 objects), torch threads "
           f"{args.threads}: best {min(tw):.3f} s, median {np.median(tw):.3f} s per step; rigid step best "
-          f"{min(tr) * 1e3:.1f} ms (W / rigid ×{min(tw) / min(tr):.0f}); load {os.getloadavg()[0]:.1f}")
+          f"{min(tr) * 1e3:.1f} ms (W / rigid ×{min(tw) / min(tr):.0f}); W process CPU time {min(cw):.2f} s "
+          f"(all threads); load {os.getloadavg()[0]:.1f}")
     return 0
 
 

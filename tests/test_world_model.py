@@ -208,3 +208,16 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
         WorldModel.load(tmp_path / "w.safetensors")
     with pytest.raises(FileNotFoundError):
         WorldModel.load(tmp_path / "missing.safetensors")
+
+
+def test_engine_default_uses_a_shipped_checkpoint_when_present(tmp_path, monkeypatch):
+    import wamwarp.models.world_model as wm_mod
+
+    monkeypatch.setattr(wm_mod, "DEFAULT_WORLD_MODEL_PATH", tmp_path / "none.safetensors")
+    assert Engine().world_model is None and Engine(world_model=None).world_model is None
+    _model(4, dtype=torch.float32).save(tmp_path / "w.safetensors")
+    monkeypatch.setattr(wm_mod, "DEFAULT_WORLD_MODEL_PATH", tmp_path / "w.safetensors")
+    assert isinstance(Engine().world_model, WorldModel)
+    assert Engine(world_model=None).world_model is None
+    with pytest.raises(ValueError, match="world_model"):
+        Engine(world_model="rigid")
