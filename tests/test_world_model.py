@@ -218,6 +218,9 @@ def test_engine_default_uses_a_shipped_checkpoint_when_present(tmp_path, monkeyp
     _model(4, dtype=torch.float32).save(tmp_path / "w.safetensors")
     monkeypatch.setattr(wm_mod, "DEFAULT_WORLD_MODEL_PATH", tmp_path / "w.safetensors")
     assert isinstance(Engine().world_model, WorldModel)
+    s = random_scene()
+    nxt = Engine().step(s, {10: np.array([0.1, 0, 0.2, 0, 0, 0.05])}, 1)
+    assert "dynamic_torch" not in nxt.meta  # the shipped model is for inference: no autograd graph kept
     assert Engine(world_model=None).world_model is None
     with pytest.raises(ValueError, match="world_model"):
         Engine(world_model="rigid")

@@ -631,7 +631,8 @@ class WorldModel(nn.Module):
 
 
 def load_default_world_model() -> WorldModel | None:
-    """The checkpoint shipped in ``wamwarp/assets/world_model/``, or ``None`` when none is shipped."""
+    """The checkpoint shipped in ``wamwarp/assets/world_model/`` for inference (eval mode, parameters frozen, so
+    ``engine.step`` builds no autograd graph), or ``None`` when none is shipped."""
     if not DEFAULT_WORLD_MODEL_PATH.is_file():
         return None
-    return WorldModel.load(DEFAULT_WORLD_MODEL_PATH)
+    return WorldModel.load(DEFAULT_WORLD_MODEL_PATH).requires_grad_(False)
