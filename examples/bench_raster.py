@@ -23,19 +23,17 @@ import os
 import platform
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+import wamwarp
+from wamwarp import Camera
+from wamwarp.gaussians import SH_C0
 
-import wamwarp  # noqa: E402
-from wamwarp import Camera  # noqa: E402
-from wamwarp.gaussians import SH_C0  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 DRIVE = REPO.parent / "shared" / "data" / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_sfnd_sync"
 FULL_W, FULL_H = 1242, 375

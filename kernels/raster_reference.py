@@ -11,9 +11,15 @@ from __future__ import annotations
 
 import torch
 
-from .raster import ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SIGMA_EXTENT, T_MIN
-
 __all__ = ["project_reference", "sh_reference", "composite_reference", "render_reference", "quat_to_rotation"]
+
+# The 3DGS / gsplat numbers, stated here on their own (not imported from the kernel): the tests compare the
+# kernel with this twin, so a changed constant on either side fails them.
+ALPHA_MIN = 1.0 / 255.0  # skip α below this
+ALPHA_MAX = 0.99  # clamp α
+T_MIN = 1e-4  # a blend that would bring T to this or below is not done; the pixel stops
+COV2D_EPS = 0.3  # added to the 2D covariance diagonal (pixels²)
+SIGMA_EXTENT = 3.0  # box half-size in standard deviations
 
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
@@ -178,7 +184,8 @@ def render_reference(
     attribution [A, H, W]."""
     fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     dt = means.dtype
-    bg = torch.zeros(3, dtype=dt) if background is None else background.to(dt)
+    dev = means.device
+    bg = torch.zeros(3, dtype=dt, device=dev) if background is None else background.to(device=dev, dtype=dt)
     sh_count = sh.shape[1] if sh_count is None else sh_count
     proj = project_reference(means, quats, log_scales, opacity_logits, viewmat, fx, fy, cx, cy, width, height,
                              near, far)
@@ -186,7 +193,7 @@ def render_reference(
     d = means - campos
     dirs = d / torch.clamp_min(d.norm(dim=-1, keepdim=True), 1e-12)
     colors = sh_reference(sh, dirs, sh_count)
-    slot = torch.full((means.shape[0],), -1, dtype=torch.long) if slot is None else slot.long()
+    slot = torch.full((means.shape[0],), -1, dtype=torch.long, device=dev) if slot is None else slot.long().to(dev)
     vis = proj["visible"]
     idx = torch.nonzero(vis)[:, 0]
     order = idx[torch.argsort(proj["depth"][idx].detach().to(torch.float32), stable=True)]

@@ -72,11 +72,13 @@ def _reference(scene, cam, **kw):
 
 @pytest.mark.parametrize("n,seed,kind,deg", [(200, 0, "mixed", 0), (800, 1, "overlap", 1), (2000, 2, "mixed", 3),
                                              (1200, 3, "aniso", 2), (1500, 4, "offscreen", 1)])
-def test_forward_matches_twin(n, seed, kind, deg):
+def test_forward_matches_twin(n, seed, kind, deg, device):
     scene, cam = make_scene(n, seed, kind=kind, sh_degree=deg)
-    bg = torch.tensor([0.2, 0.5, 0.9])
+    scene = {k: v.to(device) for k, v in scene.items()}
+    bg = torch.tensor([0.2, 0.5, 0.9], device=device)
     out = wamwarp.render(scene, cam, background=bg)
     ref = _reference(scene, cam, background=bg)
+    assert out.rgb.device == scene["means"].device and ref["rgb"].device == scene["means"].device
     assert out.stats["alpha_evaluations"] > 1000  # the scene really draws something
     for name in ("rgb", "alpha", "depth_sum"):
         err = (getattr(out, name) - ref[name]).abs().max().item()
@@ -141,21 +143,25 @@ def _grad_metrics(a: torch.Tensor, b: torch.Tensor):
 
 def _weighted_loss(rgb, alpha, depth_sum, attribution, seed, depth=None):
     g = torch.Generator().manual_seed(seed)
-    loss = (rgb * torch.randn(rgb.shape, generator=g, dtype=rgb.dtype)).sum()
-    loss = loss + (alpha * torch.randn(alpha.shape, generator=g, dtype=rgb.dtype)).sum()
-    loss = loss + 0.1 * (depth_sum * torch.randn(depth_sum.shape, generator=g, dtype=rgb.dtype)).sum()
+
+    def noise(shape):  # drawn on the CPU, so every device gets the same weights
+        return torch.randn(shape, generator=g, dtype=rgb.dtype).to(rgb.device)
+
+    loss = (rgb * noise(rgb.shape)).sum()
+    loss = loss + (alpha * noise(alpha.shape)).sum()
+    loss = loss + 0.1 * (depth_sum * noise(depth_sum.shape)).sum()
     if attribution is not None:
-        loss = loss + (attribution * torch.randn(attribution.shape, generator=g, dtype=rgb.dtype)).sum()
+        loss = loss + (attribution * noise(attribution.shape)).sum()
     if depth is not None:  # normalised depth where it is well defined
         covered = (alpha.detach() > 0.2).to(rgb.dtype)
-        loss = loss + 0.1 * (depth * covered * torch.randn(depth.shape, generator=g, dtype=rgb.dtype)).sum()
+        loss = loss + 0.1 * (depth * covered * noise(depth.shape)).sum()
     return loss
 
 
-def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None):
-    leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
-    pose = torch.tensor(cam.world_from_cam, dtype=scene["means"].dtype, requires_grad=True)
-    bg = torch.tensor([0.3, 0.1, 0.6], dtype=scene["means"].dtype, requires_grad=True)
+def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None, device="cpu"):
+    leaves = {k: scene[k].to(device).clone().requires_grad_(True) for k in PARAMS}
+    pose = torch.tensor(cam.world_from_cam, dtype=scene["means"].dtype, device=device, requires_grad=True)
+    bg = torch.tensor([0.3, 0.1, 0.6], dtype=scene["means"].dtype, device=device, requires_grad=True)
     if use_kernel:
         g = dict(leaves, object_id=scene.get("object_id"))
         out = wamwarp.render(g, cam, world_from_cam=pose, background=bg, attribution_ids=attribution_ids)
@@ -165,7 +171,7 @@ def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None):
         vm = torch.cat([torch.cat([R.T, (-R.T @ t)[:, None]], 1), pose.new_tensor([[0, 0, 0, 1]])], 0)
         kw = {}
         if attribution_ids is not None:
-            slot = scene["object_id"].long() + 1
+            slot = scene["object_id"].long().to(device) + 1
             kw = dict(slot=slot, attr_count=len(attribution_ids))
         ref = render_reference(*(leaves[k] for k in PARAMS), vm, torch.as_tensor(cam.K), cam.width, cam.height,
                                near=cam.near, far=cam.far, background=bg, **kw)
@@ -176,11 +182,11 @@ def _grads(scene, cam, use_kernel: bool, seed: int, attribution_ids=None):
 
 
 @pytest.mark.parametrize("n,seed,kind,deg", [(300, 10, "mixed", 3), (1500, 11, "overlap", 1), (1000, 12, "aniso", 2)])
-def test_gradients_match_twin(n, seed, kind, deg):
+def test_gradients_match_twin(n, seed, kind, deg, device):
     scene, cam = make_scene(n, seed, kind=kind, sh_degree=deg, n_objects=2)
     ids = [-1, 0, 1] if kind == "mixed" else None
-    gk = _grads(scene, cam, True, seed, ids)
-    gr = _grads(scene, cam, False, seed, ids)
+    gk = _grads(scene, cam, True, seed, ids, device)
+    gr = _grads(scene, cam, False, seed, ids, device)
     for name in gk:
         cos, rel = _grad_metrics(gk[name], gr[name])
         assert cos >= 0.999 and rel <= 1e-3, f"{name}: cosine {cos:.6f}, relative L2 {rel:.2e}"
@@ -326,7 +332,7 @@ def test_warp_tape_entry_matches_torch_gradients():
     weight = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(0))
     tape = wp.Tape()
     with tape:
-        images = render_warp(state, cam)
+        images = render_warp(state, cam, tape=tape)
         loss = wp.zeros(1, dtype=float, requires_grad=True)
         wp.launch(_weighted_sum, dim=(H, W, 3), inputs=[images["rgb"], wp.from_torch(weight)], outputs=[loss])
     tape.backward(loss)

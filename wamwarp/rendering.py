@@ -256,16 +256,16 @@ def render_warp(
     """Warp-native render for Warp autodiff: ``{"rgb": [H, W, 3], "alpha": [H, W], "depth_sum": [H, W]}`` as
     float Warp arrays with gradients.
 
-    If a ``wp.Tape`` is recording (or ``tape`` is given), the hand-written backward is recorded on it as one
-    ``Tape.record_func`` entry: ``tape.backward()`` then adds ∂L/∂(means, rotations, log_scales,
+    Pass the recording ``wp.Tape`` as ``tape``: the hand-written backward is recorded on it as one
+    ``Tape.record_func`` entry, and ``tape.backward()`` then adds ∂L/∂(means, rotations, log_scales,
     opacity_logits, sh) into the ``.grad`` arrays of the GaussianState fields that have one
-    (``requires_grad=True``). The forward launches themselves are not recorded.
+    (``requires_grad=True``). The forward launches themselves are never recorded. (Warp has no public way to
+    ask for the active tape, so it must be passed; without it the images carry no gradient.)
     """
     from kernels.raster import rasterize_backward
 
     if not hasattr(gaussians, "torch") or not hasattr(gaussians, "means"):
         raise TypeError(f"gaussians: render_warp needs a GaussianState, got {type(gaussians).__name__}")
-    tape = tape if tape is not None else wp._src.context.runtime.tape
     names = {"means": "means", "rotations": "quats", "log_scales": "log_scales",
              "opacity_logits": "opacity_logits", "sh": "sh"}
     tensors = gaussians.torch()
@@ -273,7 +273,7 @@ def render_warp(
                  sh_degree=sh_degree, threads=threads)
     plan = out._saved.plan
     images = {"rgb": out.rgb, "alpha": out.alpha, "depth_sum": out.depth_sum}
-    arrays = {k: wp.from_torch(v, requires_grad=True) for k, v in images.items()}
+    arrays = {k: wp.from_torch(v, requires_grad=tape is not None) for k, v in images.items()}
     if tape is not None:
         saved = out._saved
         trans = saved.trans

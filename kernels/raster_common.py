@@ -1,0 +1,275 @@
+"""Shared pieces of the tile rasterizer's stages (:mod:`kernels.raster`): constants, vector types, the
+per-float-type Warp module of each stage, the SH / rotation helpers, the packed ``Splat`` struct and the row-span
+functions that compositing and its backward share (so both walk exactly the same pixels with the same α).
+
+The 3DGS numbers live here (``ALPHA_MAX``, ``T_MIN``, ...); the torch twin (:mod:`kernels.raster_reference`)
+states them again on its own, so a changed constant here makes the kernel–twin tests fail.
+"""
+
+import threading
+from types import SimpleNamespace
+from typing import Any
+
+import warp as wp
+
+from wamwarp import _warp  # noqa: F401  (kernel cache)
+
+__all__ = ["TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+           "DEPTH_KEY_CULLED", "common", "stage_module"]
+
+TILE_SIZE = 16
+ALPHA_MIN = 1.0 / 255.0  # skip α below this
+ALPHA_MAX = 0.99  # clamp α
+T_MIN = 1e-4  # stop once the transmittance would fall to this
+COV2D_EPS = 0.3  # added to the 2D covariance diagonal (pixels²)
+SIGMA_EXTENT = 3.0  # box half-size in standard deviations
+SH_C0 = 0.28209479177387814
+ROW_MARGIN = 0.01  # widen each row's solved x-range (pixels); the per-pixel α test stays exact
+DEPTH_KEY_CULLED = 3.0e38
+
+_LOCK = threading.Lock()
+_COMMON: dict = {}
+
+
+def stage_module(stage: str, real):
+    """The Warp module of one stage for one float type, e.g. ``kernels.raster.f32.composite``: a change to one
+    stage recompiles only that stage. Warp's adjoints are off (the backward is written by hand)."""
+    suffix = "f32" if real == wp.float32 else "f64"
+    module = wp.get_module(f"kernels.raster.{suffix}.{stage}")
+    module.options["enable_backward"] = False
+    return module
+
+
+def common(real) -> SimpleNamespace:
+    """Types, constants and ``wp.func`` helpers for scalar type ``real`` (built once per process)."""
+    with _LOCK:
+        if real not in _COMMON:
+            _COMMON[real] = _build_common(real)
+        return _COMMON[real]
+
+
+def _build_common(real):  # noqa: C901 - one namespace per float type
+    vec2 = wp.types.vector(2, real)
+    vec3 = wp.types.vector(3, real)
+    vec4 = wp.types.vector(4, real)
+    vec5 = wp.types.vector(5, real)
+    vec8 = wp.types.vector(8, real)
+    vec10 = wp.types.vector(10, real)
+    mat33 = wp.types.matrix((3, 3), real)
+    vec16i = wp.types.vector(TILE_SIZE, wp.int32)
+
+    c_half = real(0.5)
+    c_row_margin = real(ROW_MARGIN)
+
+    # ------------------------------------------------------------------ SH, rotation, view direction
+    @wp.func
+    def sh_basis(k: int, x: real, y: real, z: real):
+        """Real SH basis Y_k at unit direction (x, y, z) and its gradient: vec4 (Y, ∂x, ∂y, ∂z); 3DGS constants."""
+        o = real(0.0)
+        if k == 0:
+            return vec4(real(0.28209479177387814), o, o, o)
+        if k == 1:
+            c = real(-0.4886025119029199)
+            return vec4(c * y, o, c, o)
+        if k == 2:
+            c = real(0.4886025119029199)
+            return vec4(c * z, o, o, c)
+        if k == 3:
+            c = real(-0.4886025119029199)
+            return vec4(c * x, c, o, o)
+        if k == 4:
+            c = real(1.0925484305920792)
+            return vec4(c * x * y, c * y, c * x, o)
+        if k == 5:
+            c = real(-1.0925484305920792)
+            return vec4(c * y * z, o, c * z, c * y)
+        if k == 6:
+            c = real(0.31539156525252005)
+            return vec4(c * (real(2.0) * z * z - x * x - y * y), real(-2.0) * c * x, real(-2.0) * c * y,
+                        real(4.0) * c * z)
+        if k == 7:
+            c = real(-1.0925484305920792)
+            return vec4(c * x * z, c * z, o, c * x)
+        if k == 8:
+            c = real(0.5462742152960396)
+            return vec4(c * (x * x - y * y), real(2.0) * c * x, real(-2.0) * c * y, o)
+        if k == 9:
+            c = real(-0.5900435899266435)
+            return vec4(c * y * (real(3.0) * x * x - y * y), real(6.0) * c * x * y,
+                        c * (real(3.0) * x * x - real(3.0) * y * y), o)
+        if k == 10:
+            c = real(2.890611442640554)
+            return vec4(c * x * y * z, c * y * z, c * x * z, c * x * y)
+        if k == 11:
+            c = real(-0.4570457994644658)
+            return vec4(c * y * (real(4.0) * z * z - x * x - y * y), real(-2.0) * c * x * y,
+                        c * (real(4.0) * z * z - x * x - real(3.0) * y * y), real(8.0) * c * y * z)
+        if k == 12:
+            c = real(0.3731763325901154)
+            return vec4(c * z * (real(2.0) * z * z - real(3.0) * x * x - real(3.0) * y * y),
+                        real(-6.0) * c * x * z, real(-6.0) * c * y * z,
+                        c * (real(6.0) * z * z - real(3.0) * x * x - real(3.0) * y * y))
+        if k == 13:
+            c = real(-0.4570457994644658)
+            return vec4(c * x * (real(4.0) * z * z - x * x - y * y),
+                        c * (real(4.0) * z * z - real(3.0) * x * x - y * y), real(-2.0) * c * x * y,
+                        real(8.0) * c * x * z)
+        if k == 14:
+            c = real(1.445305721320277)
+            return vec4(c * z * (x * x - y * y), real(2.0) * c * x * z, real(-2.0) * c * y * z, c * (x * x - y * y))
+        c = real(-0.5900435899266435)
+        return vec4(c * x * (x * x - real(3.0) * y * y), c * (real(3.0) * x * x - real(3.0) * y * y),
+                    real(-6.0) * c * x * y, o)
+
+    @wp.func
+    def sh_coef(sh: wp.array3d(dtype=real), i: int, k: int):
+        return vec3(sh[i, k, 0], sh[i, k, 1], sh[i, k, 2])
+
+    @wp.func
+    def sh_coef(sh: wp.array2d(dtype=vec3), i: int, k: int):  # noqa: F811 - overload: one load per coefficient
+        return sh[i, k]
+
+    @wp.func
+    def sh_color_raw(sh: Any, i: int, sh_count: int, d: vec3):
+        """Σ_k sh_k Y_k(d) + 0.5 (unclamped), the basis unrolled by degree (same values as sh_basis)."""
+        x = d[0]
+        y = d[1]
+        z = d[2]
+        col = vec3(c_half, c_half, c_half) + real(0.28209479177387814) * sh_coef(sh, i, 0)
+        if sh_count > 1:
+            c1 = real(0.4886025119029199)
+            col = col - (c1 * y) * sh_coef(sh, i, 1) + (c1 * z) * sh_coef(sh, i, 2) - (c1 * x) * sh_coef(sh, i, 3)
+        if sh_count > 4:
+            xx = x * x
+            yy = y * y
+            zz = z * z
+            col = col + (real(1.0925484305920792) * x * y) * sh_coef(sh, i, 4)
+            col = col + (real(-1.0925484305920792) * y * z) * sh_coef(sh, i, 5)
+            col = col + (real(0.31539156525252005) * (real(2.0) * zz - xx - yy)) * sh_coef(sh, i, 6)
+            col = col + (real(-1.0925484305920792) * x * z) * sh_coef(sh, i, 7)
+            col = col + (real(0.5462742152960396) * (xx - yy)) * sh_coef(sh, i, 8)
+            if sh_count > 9:
+                col = col + (real(-0.5900435899266435) * y * (real(3.0) * xx - yy)) * sh_coef(sh, i, 9)
+                col = col + (real(2.890611442640554) * x * y * z) * sh_coef(sh, i, 10)
+                col = col + (real(-0.4570457994644658) * y * (real(4.0) * zz - xx - yy)) * sh_coef(sh, i, 11)
+                col = col + (real(0.3731763325901154) * z * (real(2.0) * zz - real(3.0) * xx - real(3.0) * yy)) \
+                    * sh_coef(sh, i, 12)
+                col = col + (real(-0.4570457994644658) * x * (real(4.0) * zz - xx - yy)) * sh_coef(sh, i, 13)
+                col = col + (real(1.445305721320277) * z * (xx - yy)) * sh_coef(sh, i, 14)
+                col = col + (real(-0.5900435899266435) * x * (xx - real(3.0) * yy)) * sh_coef(sh, i, 15)
+        return col
+
+    @wp.func
+    def quat_to_rotation(q: vec4):
+        """Unit (w, x, y, z) quaternion → rotation matrix."""
+        w = q[0]
+        x = q[1]
+        y = q[2]
+        z = q[3]
+        one = real(1.0)
+        two = real(2.0)
+        return mat33(
+            one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
+            two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
+            two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y),
+        )
+
+    @wp.func
+    def view_dir(m: vec3, campos: vec3):
+        """Unit direction camera centre → Gaussian (zero vector when they coincide)."""
+        d = m - campos
+        n = wp.max(wp.length(d), real(1.0e-12))
+        return d / n
+
+
+    @wp.struct
+    class Splat:
+        """Everything compositing reads of one projected Gaussian, packed (one cache line in float32) and stored
+        in front-to-back order on the scatter path, so a tile's list walks memory forwards."""
+
+        uv: vec2  # pixel centre
+        conic: vec3  # (a, b, c) of the inverse 2D covariance
+        opacity: real
+        radius: real  # box half-size
+        tau: real  # 2 ln(255 o): q ≤ τ ⇔ α ≥ 1/255
+        step2: real  # exp(−a), the row recurrence's ratio of ratios
+        y_extent: real  # half-height of the α ≥ 1/255 ellipse (rows beyond it are empty)
+        color: vec3
+        depth: real
+        slot: wp.int32  # attribution channel or −1
+        gid: wp.int32  # Gaussian index (gradient destination)
+
+
+    # ------------------------------------------------------------------ row spans (compositing and backward)
+    @wp.func
+    def gauss_power(dx: real, dy: real, a: real, b: real, c: real):
+        """Exponent −½ dᵀ Q d of the Gaussian at offset (dx, dy) from its centre (same association as the twin)."""
+        return -c_half * (a * dx * dx + c * dy * dy) - b * dx * dy
+
+    @wp.func
+    def span_coefs(u: real, r: real, a: real, b: real, c: real, tau: real, x_begin: int, x_end: int):
+        """Per (Gaussian, tile) constants of :func:`row_span`: the ellipse q ≤ τ meets row offset dy in
+        x − ½ ∈ [cen − hw, cen + hw], cen = u − ½ − (b/a)·dy, hw² = τ/a − (det/a²)·dy² (+ a few ulps of τ/a as
+        slack near the tips); the box ∩ tile bounds on x − ½ (widened by the margin) are folded in once."""
+        inv_a = real(1.0) / a
+        slope = -b * inv_a
+        h0 = wp.max(tau, real(0.0)) * inv_a
+        h2 = (a * c - b * b) * inv_a * inv_a
+        slack = h0 * real(4.0e-7)
+        box_l = wp.max(u - r - c_half - c_row_margin, real(x_begin))
+        box_r = wp.min(u + r - c_half + c_row_margin, real(x_end - 1))
+        return slope, h0 + slack, h2, box_l, box_r
+
+    @wp.func
+    def row_span(u: real, dy: real, r: real, a: real, b: real, c: real, tau: real, slope: real, h0: real,
+                 h2: real, box_l: real, box_r: real, x_begin: int, x_end: int):
+        """The pixels [lo, hi] of one row (clipped to [x_begin, x_end)) the Gaussian blends into: inside its box
+        and with α = min(0.99, o·exp(power)) ≥ 1/255, i.e. q(dx) = a dx² + 2b dx dy + c dy² ≤ τ = 2 ln(255 o).
+        lo > hi when empty.
+
+        The exact x-range of the ellipse (from the per-tile constants of :func:`span_coefs`: one multiply-add
+        and one sqrt per row) is widened by a small margin; the two end pixels then get the exact box and q ≤ τ
+        tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
+        """
+        hw = wp.sqrt(wp.max(h0 - h2 * dy * dy, real(0.0)))
+        cen = u - c_half + slope * dy
+        left = wp.min(wp.max(cen - hw - c_row_margin, box_l), real(x_end))
+        right = wp.max(wp.min(cen + hw + c_row_margin, box_r), real(x_begin - 1))
+        lo = int(wp.ceil(left))
+        hi = int(wp.floor(right))
+        # exact tests of both end pixels, branch-free in the common case where both pass
+        half_tau = -c_half * tau
+        dx_lo = real(lo) + c_half - u
+        dx_hi = real(hi) + c_half - u
+        p_lo = gauss_power(dx_lo, dy, a, b, c)
+        p_hi = gauss_power(dx_hi, dy, a, b, c)
+        ok_lo = (wp.abs(dx_lo) <= r) and (p_lo >= half_tau)
+        ok_hi = (wp.abs(dx_hi) <= r) and (p_hi >= half_tau)
+        if lo <= hi and not (ok_lo and ok_hi):  # rare: the margin admitted an outside pixel at an end
+            while lo <= hi:
+                dx = real(lo) + c_half - u
+                p_lo = gauss_power(dx, dy, a, b, c)
+                if wp.abs(dx) <= r and p_lo >= half_tau:
+                    break
+                lo += 1
+            while hi > lo:
+                dx = real(hi) + c_half - u
+                if wp.abs(dx) <= r and gauss_power(dx, dy, a, b, c) >= half_tau:
+                    break
+                hi -= 1
+        return lo, hi, p_lo
+
+    @wp.func
+    def row_start(lo: int, p_lo: real, u: real, dy: real, a: real, b: real):
+        """exp(power) at pixel lo of the row and the ratio to the next pixel, exp(power(lo + 1) − power(lo));
+        along the row G(x+1) = G(x)·R(x) and R(x+1) = R(x)·exp(−a)."""
+        dx = real(lo) + c_half - u
+        return wp.exp(p_lo), wp.exp(-a * dx - b * dy - c_half * a)
+
+
+    return SimpleNamespace(
+        real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec5=vec5, vec8=vec8, vec10=vec10, mat33=mat33, vec16i=vec16i,
+        c_half=c_half, c_alpha_min=real(ALPHA_MIN), c_alpha_max=real(ALPHA_MAX), c_t_min=real(T_MIN),
+        c_eps2d=real(COV2D_EPS), c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
+        sh_basis=sh_basis, sh_color_raw=sh_color_raw, quat_to_rotation=quat_to_rotation, view_dir=view_dir,
+        Splat=Splat, gauss_power=gauss_power, span_coefs=span_coefs, row_span=row_span, row_start=row_start)

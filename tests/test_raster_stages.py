@@ -1,0 +1,151 @@
+"""Each stage of the tile rasterizer against the twin's stage, and the 3DGS numbers pinned by explicit scenes.
+
+The projection + SH stage (``project_fwd``) is compared with ``project_reference`` / ``sh_reference``; the
+compositing stage with ``composite_reference`` fed the kernel's own projection (so a compositing bug cannot
+hide behind a projection one). float64 runs the same kernels in double precision, so the tolerances are tight.
+The explicit scenes give values computed by hand from the paper's numbers (α clamp 0.99, stop at T ≤ 1e-4,
+2D dilation 0.3), for the kernel and the twin alike: changing one of them on either side fails here.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import wamwarp
+from kernels.raster_reference import composite_reference, project_reference, render_reference, sh_reference
+from wamwarp import Camera
+
+from test_raster import PARAMS, make_scene
+
+
+def _on(scene: dict, device: str) -> dict:
+    return {k: v.to(device) for k, v in scene.items()}
+
+
+def _kernel_projection(scene, cam, device):
+    """Render on ``device`` and read back the projection stage's per-Gaussian outputs (torch, on ``device``)."""
+    out = wamwarp.render(scene, cam)
+    s = out._saved
+    n = s.n
+    import warp as wp
+
+    def t(a, cols=None):
+        x = wp.to_torch(a)[:n]
+        return x if cols is None else x.reshape(n, cols)
+
+    return out, dict(mean2d=t(s.mean2d, 2), conic=t(s.conic, 3), opacity=t(s.opacity), depth=t(s.depth),
+                     radius=t(s.radius), color=t(s.color, 3))
+
+
+@pytest.mark.parametrize("seed,kind,deg", [(50, "mixed", 3), (51, "aniso", 2), (52, "offscreen", 1)])
+def test_projection_stage_matches_twin(seed, kind, deg, device):
+    scene, cam = make_scene(600, seed, kind=kind, sh_degree=deg, dtype=torch.float64)
+    scene = _on(scene, device)
+    _, kp = _kernel_projection(scene, cam, device)
+    vm = torch.as_tensor(cam.cam_from_world, dtype=torch.float64, device=device)
+    ref = project_reference(*(scene[k] for k in PARAMS[:4]), vm, cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
+                            cam.height, cam.near, cam.far)
+    assert kp["radius"].device.type == torch.device(device).type
+    # Culling may differ only where it changes nothing: the kernel culls by its tile rectangle (the α ≥ 1/255
+    # ellipse's bounding box ∩ the box, in whole tiles), the twin by the box reaching a pixel centre. A Gaussian
+    # kept by one side only must draw nothing.
+    vis = kp["radius"] > 0
+    for side, only in (("kernel", vis & ~ref["visible"]), ("twin", ref["visible"] & ~vis)):
+        src = kp if side == "kernel" else ref
+        idx = torch.nonzero(only)[:, 0]
+        _, alpha, *_ = composite_reference(
+            src["mean2d"][idx], src["conic"][idx], src["opacity"][idx], torch.zeros(len(idx), 3, dtype=torch.float64,
+                                                                                    device=device),
+            src["depth"][idx], src["radius"][idx], torch.full((len(idx),), -1, device=device), cam.width, cam.height,
+            torch.zeros(3, dtype=torch.float64, device=device))
+        assert alpha.abs().max().item() == 0, f"a Gaussian only the {side} keeps draws something"
+    vis = vis & ref["visible"]
+    assert 50 < int(vis.sum()) < 600
+    for name in ("mean2d", "conic", "opacity", "depth", "radius"):
+        got, want = kp[name][vis], ref[name][vis]
+        rel = ((got - want).abs() / want.abs().clamp_min(1e-6)).max().item()
+        assert rel <= 1e-9, f"{name}: max relative error {rel:.3g}"
+    campos = -vm[:3, :3].T @ vm[:3, 3]
+    d = scene["means"] - campos
+    colors = sh_reference(scene["sh"], d / d.norm(dim=-1, keepdim=True), (deg + 1) ** 2)
+    assert (kp["color"] - colors).abs().max().item() <= 1e-12
+
+
+@pytest.mark.parametrize("seed,kind", [(60, "overlap"), (61, "mixed")])
+def test_composite_stage_matches_twin(seed, kind, device):
+    """Compositing alone: the twin composites the kernel's own projected Gaussians (stable float32 depth order)."""
+    scene, cam = make_scene(1500, seed, kind=kind, sh_degree=1, dtype=torch.float64, n_objects=2)
+    scene = _on(scene, device)
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64, device=device)
+    out = wamwarp.render(dict(scene), cam, background=bg, attribution_ids=[-1, 0, 1])
+    _, kp = _kernel_projection(scene, cam, device)
+    vis = torch.nonzero(kp["radius"] > 0)[:, 0]
+    order = vis[torch.argsort(kp["depth"][vis].to(torch.float32), stable=True)]
+    slot = (scene["object_id"].long() + 1)[order]
+    rgb, alpha, depth_sum, attribution, _ = composite_reference(
+        kp["mean2d"][order], kp["conic"][order], kp["opacity"][order], kp["color"][order], kp["depth"][order],
+        kp["radius"][order], slot, cam.width, cam.height, bg, attr_count=3)
+    assert out.stats["alpha_evaluations"] > 5000
+    for name, want in (("rgb", rgb), ("alpha", alpha), ("depth_sum", depth_sum), ("attribution", attribution)):
+        err = (getattr(out, name) - want).abs().max().item()
+        assert err <= 1e-9, f"{name}: max abs error {err:.3g}"
+
+
+# ---------------------------------------------------------------------------------------------- 3DGS numbers
+def _stack(opacities, *, log_scale=-3.0, width=33, height=31):
+    """Identical isotropic Gaussians on the optical axis at depths 2, 3, ..., and a camera whose principal point is
+    the centre of pixel (16, 15): the centre pixel sees every Gaussian at its peak (exp(power) = 1)."""
+    n = len(opacities)
+    K = np.array([[40.0, 0, 16.5], [0, 40.0, 15.5], [0, 0, 1]])
+    cam = Camera(K=K, width=width, height=height)
+    z = torch.arange(2.0, 2.0 + n, dtype=torch.float64)
+    o = torch.as_tensor(opacities, dtype=torch.float64)
+    scene = dict(means=torch.stack([torch.zeros(n), torch.zeros(n), z], -1).double(),
+                 rotations=torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(n, 1),
+                 log_scales=torch.full((n, 3), log_scale, dtype=torch.float64),
+                 opacity_logits=torch.log(o / (1 - o)), sh=torch.zeros(n, 1, 3, dtype=torch.float64))
+    return scene, cam
+
+
+def _both(scene, cam, device):
+    """Centre-pixel alpha from the kernel and from the twin."""
+    scene = _on(scene, device)
+    k = wamwarp.render(scene, cam).alpha[15, 16].item()
+    vm = torch.as_tensor(cam.cam_from_world, dtype=torch.float64, device=device)
+    r = render_reference(*(scene[p] for p in PARAMS), vm, torch.as_tensor(cam.K), cam.width, cam.height,
+                         near=cam.near, far=cam.far)["alpha"][15, 16].item()
+    return k, r
+
+
+def test_alpha_clamp_is_0_99(device):
+    scene, cam = _stack([1.0 - 1e-9])
+    for got in _both(scene, cam, device):
+        assert got == pytest.approx(0.99, abs=1e-12)
+
+
+def test_pixel_stops_before_t_reaches_1e_4(device):
+    """Opacity 0.85: T after k blends is 0.15^k = 0.15, 0.0225, 3.4e-3, 5.1e-4, 7.6e-5. The fifth blend would bring
+    T ≤ 1e-4, so it is not done and the pixel stops at alpha = 1 − 0.15⁴ (a stop at 1e-3 would give 1 − 0.15³)."""
+    scene, cam = _stack([0.85] * 7)
+    for got in _both(scene, cam, device):
+        assert got == pytest.approx(1 - 0.15 ** 4, abs=1e-12)
+
+
+def test_2d_covariance_dilation_is_0_3(device):
+    """A Gaussian far smaller than a pixel projects to the dilation alone: Σ₂ᴅ ≈ 0.3·I, conic ≈ (1/0.3, 0, 1/0.3),
+    and its centre-pixel alpha is its opacity; half a pixel off, α = o·exp(−½·0.25/0.3)."""
+    scene, cam = _stack([0.5], log_scale=-12.0)
+    _, kp = _kernel_projection(_on(scene, device), cam, device)
+    assert kp["conic"][0, 0].item() == pytest.approx(1 / 0.3, rel=1e-6)
+    assert kp["conic"][0, 2].item() == pytest.approx(1 / 0.3, rel=1e-6)
+    vm = torch.as_tensor(cam.cam_from_world, dtype=torch.float64)
+    ref = project_reference(*(scene[k] for k in PARAMS[:4]), vm, cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
+                            cam.height, cam.near, cam.far)
+    assert ref["conic"][0, 0].item() == pytest.approx(1 / 0.3, rel=1e-6)
+    # shift the principal point by half a pixel: the centre pixel is then 0.5 px from the Gaussian's centre
+    cam_half = Camera(K=cam.K + np.array([[0, 0, 0.5], [0, 0, 0], [0, 0, 0]]), width=cam.width, height=cam.height)
+    want = 0.5 * math.exp(-0.5 * 0.25 / 0.3)
+    for got in _both(scene, cam_half, device):
+        assert got == pytest.approx(want, rel=1e-6)
