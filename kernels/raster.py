@@ -296,13 +296,14 @@ def rasterize_forward(
     w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
     splats = wp.empty(n_alloc, dtype=K.Splat, device=dev)
     rect_sorted = wp.empty(n_alloc, dtype=wp.vec4i, device=dev)
+    rank = wp.empty(n_alloc, dtype=wp.int32, device=dev)
 
     def pack():
         if n:
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b,
                                             inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
-                                                    b, splats, rect_sorted],
+                                                    b, splats, rect_sorted, rank],
                                             device=dev))
                 for b, e in _split(n, nthreads)
             ])
@@ -354,7 +355,8 @@ def rasterize_forward(
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
     stop = wp.empty(P, dtype=wp.int32, device=dev)
     tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
-    pixel_state = wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=K.vec5, device=dev)
+    pixel_state = wp.empty(T * 5 * TILE_SIZE * TILE_SIZE, dtype=real, device=dev)  # SoA planes
+    row_live = wp.empty(T * TILE_SIZE, dtype=wp.int32, device=dev)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else wp.empty((1, 1), dtype=real, device=dev))
     depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -368,12 +370,12 @@ def rasterize_forward(
         jobs.append(lambda j=j, count=count: _launch(
             K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
-                     pixel_state],
+                     pixel_state, row_live],
             device=dev))
     _run_parallel(jobs)
     timer.lap("composite")
     saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
-                            tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
+                            tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, rank=rank, n=n,
                             total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -414,7 +416,9 @@ def rasterize_backward(
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     slices = nthreads
     grad2d = wp.zeros(slices * n, dtype=K.vec10, device=dev)
-    scratch = [wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=K.vec8, device=dev)]  # tile-major
+    scratch = [wp.empty(T * 7 * TILE_SIZE * TILE_SIZE, dtype=real, device=dev),  # SoA planes, tile-major
+               wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=wp.int32, device=dev),
+               wp.empty(T * TILE_SIZE, dtype=wp.int32, device=dev)]
     w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3)
     w_valpha = _wp(v_alpha.reshape(P))
     w_vdepth = _wp(v_depth_sum.reshape(P))
@@ -437,7 +441,7 @@ def rasterize_backward(
     v_campos = wp.zeros(m_alloc, dtype=K.vec3, device=dev)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, grad2d, slices, int(pose_grad)]
+              W, H, saved.radius, saved.rank, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
     _run_parallel([

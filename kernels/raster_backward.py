@@ -6,22 +6,103 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
 
-__all__ = ["build"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
+
+# The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
+# footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
+# ten gradient sums kept per lane and added into grad[grad_index] once at the end. SoA planes of 256 at
+# base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
+COMPOSITE_PAIR_BWD_SNIPPET = r"""
+    REAL acc_u[16], acc_v[16], acc_a[16], acc_b[16], acc_c[16], acc_o[16], acc_r[16], acc_g[16], acc_bl[16],
+        acc_z[16], fa[16];
+    for (int l = 0; l < 16; ++l) {
+        acc_u[l] = acc_v[l] = acc_a[l] = acc_b[l] = acc_c[l] = acc_o[l] = (REAL)0;
+        acc_r[l] = acc_g[l] = acc_bl[l] = acc_z[l] = fa[l] = (REAL)0;
+    }
+    int touched = 0;
+    const REAL half_tau = (REAL)-0.5 * tau;
+    for (int py = py_lo; py <= py_hi; ++py) {
+        const int ry = py - y0;
+        if (k >= row_stop.data[row_base + ry]) continue;
+        const REAL dy = (REAL)py + (REAL)0.5 - v;
+        if ((dy < (REAL)0 ? -dy : dy) > r) continue;
+        REAL* p0 = state.data + base + ry * 16;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
+        if (sg >= 0) {
+            const REAL* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
+            for (int l = 0; l < nx; ++l) fa[l] = ap[l];
+        }
+        const REAL cdy = c * dy * dy;
+        const REAL bdy = b * dy;
+        int live_any = 0;
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
+        for (int l = 0; l < 16; ++l) {
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+EXP_LANE
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            const bool live = inside & (k < sk[l]);
+            const REAL raw = o * G;
+            const bool unclamped = raw < alpha_max;
+            const REAL al = unclamped ? raw : alpha_max;
+            const REAL one_minus = (REAL)1 - al;
+            const REAL vr = p0[l], vg = p0[l + 256], vb = p0[l + 512], vd = p0[l + 768];
+            const REAL t_behind = p0[l + 1024], behind = p0[l + 1280], tfv = p0[l + 1536];
+            const REAL inv_one_minus = (REAL)1 / one_minus;
+            const REAL t = t_behind * inv_one_minus;
+            const REAL w = al * t;
+            const REAL fv = c0 * vr + c1 * vg + c2 * vb + z * vd + fa[l];
+            const REAL v_al = t * (fv - behind) + tfv * inv_one_minus;
+            const REAL s_new = al * fv + one_minus * behind;
+            p0[l + 1024] = live ? t : t_behind;
+            p0[l + 1280] = live ? s_new : behind;
+            const REAL wl = live ? w : (REAL)0;
+            acc_r[l] += live ? wl * vr : (REAL)0;  // selects, not products: idle lanes may hold anything
+            acc_g[l] += live ? wl * vg : (REAL)0;
+            acc_bl[l] += live ? wl * vb : (REAL)0;
+            acc_z[l] += live ? wl * vd : (REAL)0;
+            const REAL v_pow = (live & unclamped) ? al * v_al : (REAL)0;
+            acc_o[l] += (live & unclamped) ? G * v_al : (REAL)0;
+            acc_a[l] -= (REAL)0.5 * dx * dx * v_pow;
+            acc_b[l] -= dx * dy * v_pow;
+            acc_c[l] -= (REAL)0.5 * dy * dy * v_pow;
+            acc_u[l] += (a * dx + bdy) * v_pow;
+            acc_v[l] += (b * dx + c * dy) * v_pow;
+            live_any |= live ? 1 : 0;
+        }
+        touched |= live_any;
+    }
+    if (touched) {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
+        for (int h = 8; h >= 1; h /= 2) {
+            for (int l = 0; l < h; ++l) {
+                acc_u[l] += acc_u[l + h]; acc_v[l] += acc_v[l + h]; acc_a[l] += acc_a[l + h];
+                acc_b[l] += acc_b[l + h]; acc_c[l] += acc_c[l + h]; acc_o[l] += acc_o[l + h];
+                acc_r[l] += acc_r[l + h]; acc_g[l] += acc_g[l + h]; acc_bl[l] += acc_bl[l + h];
+                acc_z[l] += acc_z[l + h];
+            }
+        }
+        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;
+        gp[0] += acc_u[0]; gp[1] += acc_v[0]; gp[2] += acc_a[0]; gp[3] += acc_b[0]; gp[4] += acc_c[0];
+        gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
+    }
+    return touched;
+"""
 
 
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
     module = stage_module("backward", real)
+    module_c = stage_module("backward_composite", real, wide_simd=True)
     real = C.real
     vec3 = C.vec3
     vec4 = C.vec4
-    vec8 = C.vec8
     vec10 = C.vec10
     mat33 = C.mat33
-    vec16i = C.vec16i
     Splat = C.Splat
     c_half = C.c_half
     c_alpha_max = C.c_alpha_max
@@ -30,11 +111,22 @@ def build(real) -> SimpleNamespace:
     sh_basis = C.sh_basis
     sh_color_raw = C.sh_color_raw
     quat_to_rotation = C.quat_to_rotation
-    span_coefs = C.span_coefs
-    row_span = C.row_span
-    row_start = C.row_start
 
-    @wp.kernel(module=module)
+    ctype = "float" if real == wp.float32 else "double"
+    PLANE = TILE_SIZE * TILE_SIZE
+
+    @wp.func_native(COMPOSITE_PAIR_BWD_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    def composite_pair_bwd(state: wp.array(dtype=real), base: int, stop_tile: wp.array(dtype=wp.int32),
+                           row_stop: wp.array(dtype=wp.int32), row_base: int, v_attr: wp.array2d(dtype=real),
+                           width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
+                           u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
+                           c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
+                           grad: wp.array(dtype=vec10), grad_index: int) -> int:
+        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
+        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        ...
+
+    @wp.kernel(module=module_c)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
@@ -46,16 +138,20 @@ def build(real) -> SimpleNamespace:
         v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
         v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
         v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
-        state: wp.array(dtype=vec8),  # [T·256] scratch per pixel, tile-major: (∂L/∂rgb (3), ∂L/∂depth_sum, T in front of the
-        #   current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − background·∂L/∂rgb), 0)
+        state: wp.array(dtype=real),  # [T·7·256] scratch, tile-major SoA planes: ∂L/∂rgb (3), ∂L/∂depth_sum, T in
+        #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
+        stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
+        row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
-        grad2d: wp.array(dtype=vec10),  # [threads·N] out: (u, v, conic a, b, c, opacity, colour rgb, depth)
+        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by splat slot: (u, v, conic a, b, c, opacity, rgb, depth)
     ):
-        """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same spans, same α values).
+        """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
-        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ).
+        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
+        into this thread's own buffer, at the Gaussian's splat slot (depth rank: a tile's walk moves through it in
+        order), so there are no atomics and no cache line shared between threads.
         """
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -65,101 +161,47 @@ def build(real) -> SimpleNamespace:
         x_end = wp.min(x_begin + TILE_SIZE, width)
         y_end = wp.min(y_begin + TILE_SIZE, height)
         k_begin = tile_start[tile]
+        k_stop = tile_start[tile + 1]
         k_end = k_begin - 1  # last list entry any pixel of the tile blended
-        row_stop = vec16i()  # per tile row: entries at or beyond this index blend into none of its pixels
-        state_base = tile * (TILE_SIZE * TILE_SIZE)  # tile-major scratch (no cache line shared between threads)
+        state_base = tile * (7 * PLANE)
+        pix_base = tile * PLANE
+        row_base = tile * TILE_SIZE
+        for ry_i in range(TILE_SIZE):
+            row_stop[row_base + ry_i] = k_begin
+            for rx_i in range(TILE_SIZE):
+                stop_tile[pix_base + ry_i * TILE_SIZE + rx_i] = -1
         for py in range(y_begin, y_end):
-            row_stop[py - y_begin] = k_begin
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                row_stop[py - y_begin] = wp.max(row_stop[py - y_begin], wp.min(stop[idx], tile_start[tile + 1]))
+                sk = wp.min(stop[idx], k_stop)
+                row_stop[row_base + py - y_begin] = wp.max(row_stop[row_base + py - y_begin], sk)
+                k_end = wp.max(k_end, sk - 1)
+                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                stop_tile[pix_base + (py - y_begin) * TILE_SIZE + px - x_begin] = stop[idx]
                 tf = trans_final[idx]
                 vr = v_rgb[idx]
-                state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin] = vec8(
-                    vr[0], vr[1], vr[2], v_depth_sum[idx], tf, real(0.0),
-                    tf * (v_alpha[idx] - wp.dot(background, vr)), real(0.0))
-                k_end = wp.max(k_end, wp.min(stop[idx], tile_start[tile + 1]) - 1)
+                state[si] = vr[0]
+                state[si + PLANE] = vr[1]
+                state[si + 2 * PLANE] = vr[2]
+                state[si + 3 * PLANE] = v_depth_sum[idx]
+                state[si + 4 * PLANE] = tf
+                state[si + 5 * PLANE] = real(0.0)
+                state[si + 6 * PLANE] = tf * (v_alpha[idx] - wp.dot(background, vr))
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
-            sp = splats[lists[k]]
-            g = sp.gid
-            o = sp.opacity
+            j = lists[k]
+            sp = splats[j]
             r = sp.radius
-            col = sp.color
-            zg = sp.depth
-            sg = sp.slot
-            u = sp.uv[0]
             v = sp.uv[1]
-            ca = sp.conic[0]
-            cb = sp.conic[1]
-            cc = sp.conic[2]
-            tau = sp.tau
-            step2 = sp.step2
-            slope, h0, h2, box_l, box_r = span_coefs(u, r, ca, cb, cc, tau, x_begin, x_end)
             ry = wp.min(r, sp.y_extent) + c_row_margin
-            g_u = real(0.0)
-            g_v = real(0.0)
-            g_a = real(0.0)
-            g_b = real(0.0)
-            g_c = real(0.0)
-            g_o = real(0.0)
-            g_col = vec3(real(0.0), real(0.0), real(0.0))
-            g_z = real(0.0)
-            touched = int(0)
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
-            for py in range(py_lo, py_hi + 1):
-                if k >= row_stop[py - y_begin]:
-                    continue
-                dy = real(py) + c_half - v
-                if wp.abs(dy) > r:
-                    continue
-                lo, hi, p_lo = row_span(u, dy, r, ca, cb, cc, tau, slope, h0, h2, box_l, box_r, x_begin, x_end)
-                if lo > hi:
-                    continue
-                gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
-                idx = py * width + lo
-                si = state_base + (py - y_begin) * TILE_SIZE + lo - x_begin
-                px = lo
-                while px <= hi:  # plain loop (Warp's range() iterator costs instructions per pixel)
-                    if k < stop[idx]:
-                        raw = o * gauss
-                        al = wp.where(raw < c_alpha_max, raw, c_alpha_max)
-                        touched = 1
-                        one_minus = real(1.0) - al
-                        st = state[si]
-                        t = st[4] / one_minus
-                        w = al * t
-                        vr = vec3(st[0], st[1], st[2])
-                        vd = st[3]
-                        fv = wp.dot(col, vr) + zg * vd
-                        if sg >= 0:
-                            fv = fv + v_attr[sg, idx]
-                        g_col = g_col + w * vr
-                        g_z = g_z + w * vd
-                        behind = st[5]
-                        v_al = t * (fv - behind) + st[6] / one_minus
-                        state[si] = vec8(st[0], st[1], st[2], st[3], t, al * fv + one_minus * behind, st[6],
-                                          real(0.0))
-                        if raw < c_alpha_max:
-                            dx = real(px) + c_half - u
-                            g_o = g_o + gauss * v_al
-                            v_pow = al * v_al
-                            g_a = g_a - c_half * dx * dx * v_pow
-                            g_b = g_b - dx * dy * v_pow
-                            g_c = g_c - c_half * dy * dy * v_pow
-                            # ∂power/∂u = a·dx + b·dy, ∂power/∂v = b·dx + c·dy (dx = px + ½ − u)
-                            g_u = g_u + (ca * dx + cb * dy) * v_pow
-                            g_v = g_v + (cb * dx + cc * dy) * v_pow
-                    gauss = gauss * ratio
-                    ratio = ratio * step2
-                    idx += 1
-                    si += 1
-                    px += 1
-            if touched != 0:
-                wp.atomic_add(grad2d, grad_offset + g,
-                              vec10(g_u, g_v, g_a, g_b, g_c, g_o, g_col[0], g_col[1], g_col[2], g_z))
-
+            if py_lo <= py_hi:
+                col = sp.color
+                composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
+                                   y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
+                                   sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
+                                   c_alpha_max, grad2d, grad_offset + j)
 
     @wp.kernel(module=module)
     def project_bwd(
@@ -168,6 +210,7 @@ def build(real) -> SimpleNamespace:
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
+        rank: wp.array(dtype=wp.int32),  # [N] splat slot of each Gaussian
         grad2d: wp.array(dtype=vec10),  # [slices·N]
         slices: int,
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
@@ -181,9 +224,10 @@ def build(real) -> SimpleNamespace:
         i = wp.tid() + begin
         if radius[i] <= real(0.0):
             return
-        gr = grad2d[i]
+        j = rank[i]  # the Gaussian's splat slot (depth rank on the scatter path): where composite_bwd summed it
+        gr = grad2d[j]
         for s in range(1, slices):
-            gr = gr + grad2d[s * radius.shape[0] + i]
+            gr = gr + grad2d[s * radius.shape[0] + j]
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]

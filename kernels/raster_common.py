@@ -14,7 +14,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -27,16 +27,56 @@ SH_C0 = 0.28209479177387814
 ROW_MARGIN = 0.01  # widen each row's solved x-range (pixels); the per-pixel α test stays exact
 DEPTH_KEY_CULLED = 3.0e38
 
+# C++ statement block for the native compositing snippets: ``REAL G = exp(p)`` for one SIMD lane. float: Cephes'
+# expf (Cody–Waite reduction by ln 2, degree-5 minimax on |r| ≤ ½ ln 2, ≤ ~1 ulp for the p ≤ 0 used here,
+# p clamped at −87 so masked lanes stay finite) in plain arithmetic the compiler vectorises; double: wp::exp
+# (the fp64 build serves the finite-difference tests, where accuracy, not speed, counts).
+EXP_LANE = r"""
+#if defined(__CUDA_ARCH__)
+#define WW_RINT rintf
+#define WW_MEMCPY memcpy
+#else
+#define WW_RINT __builtin_rintf
+#define WW_MEMCPY __builtin_memcpy
+#endif
+        REAL G;
+        if (sizeof(REAL) == 4) {
+            const float pc = p < -87.0f ? -87.0f : (float)p;
+            const float kf = WW_RINT(pc * 1.44269504088896341f);
+            float x = pc - kf * 0.693359375f;
+            x = x - kf * -2.12194440e-4f;
+            const float xx = x * x;
+            float y = 1.9875691500e-4f;
+            y = y * x + 1.3981999507e-3f;
+            y = y * x + 8.3334519073e-3f;
+            y = y * x + 4.1665795894e-2f;
+            y = y * x + 1.6666665459e-1f;
+            y = y * x + 5.0000001201e-1f;
+            y = y * xx + x + 1.0f;
+            const int bits = ((int)kf + 127) << 23;
+            float scale;
+            WW_MEMCPY(&scale, &bits, 4);
+            G = (REAL)(y * scale);
+        } else {
+            G = (REAL)wp::exp((double)p);
+        }
+"""
+
 _LOCK = threading.Lock()
 _COMMON: dict = {}
 
 
-def stage_module(stage: str, real):
+def stage_module(stage: str, real, *, wide_simd: bool = False):
     """The Warp module of one stage for one float type, e.g. ``kernels.raster.f32.composite``: a change to one
-    stage recompiles only that stage. Warp's adjoints are off (the backward is written by hand)."""
+    stage recompiles only that stage. Warp's adjoints are off (the backward is written by hand).
+
+    ``wide_simd``: let the compiler use 512-bit vectors where the CPU has them (clang's default for AVX-512 CPUs
+    is 256 bits); the compositing snippets work on 16-pixel tile rows, one AVX-512 register of float32."""
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}.{stage}")
     module.options["enable_backward"] = False
+    if wide_simd:
+        module.options["cpu_compiler_flags"] = "-march=native -mprefer-vector-width=512"
     return module
 
 

@@ -5,19 +5,85 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
 
-__all__ = ["build"]
+__all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
+
+# One (Gaussian, tile) pair of the front-to-back walk: for each row of the Gaussian's box that still has running
+# pixels, all 16 pixels of the tile row at once (the compiler turns the lane loop into masked SIMD): the exact
+# per-pixel footprint test (|dx|, |dy| ≤ r and power ≥ −τ/2, i.e. α ≥ 1/255), exp(power) per lane (EXP_LANE),
+# α = min(0.99, o·G), the stop test and the blend, as selects. Stopped lanes get their stop index and leave
+# their row's live count. REAL is float or double. Returns α evaluations | stopped pixels << 16.
+COMPOSITE_PAIR_SNIPPET = r"""
+    int n_eval = 0, n_stop = 0;
+    const REAL half_tau = (REAL)-0.5 * tau;
+    for (int py = py_lo; py <= py_hi; ++py) {
+        const int ry = py - y0;
+        if (row_live.data[row_live_base + ry] == 0) continue;
+        const REAL dy = (REAL)py + (REAL)0.5 - v;
+        if ((dy < (REAL)0 ? -dy : dy) > r) continue;
+        REAL* pr = state.data + base + ry * 16;
+        REAL* pg = pr + 256;
+        REAL* pb = pr + 512;
+        REAL* pd = pr + 768;
+        REAL* pt = pr + 1024;
+        const REAL cdy = c * dy * dy;
+        const REAL bdy = b * dy;
+        int row_eval = 0, stopped = 0;
+        REAL wl[16];
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
+        for (int l = 0; l < 16; ++l) {
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+EXP_LANE
+            const REAL t = pt[l];
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            const bool live = inside & (t > (REAL)0);
+            const REAL og = o * G;
+            const REAL al = og < alpha_max ? og : alpha_max;
+            const REAL t_next = t * ((REAL)1 - al);
+            const bool ends = t_next <= t_min;
+            const bool stop_here = live & ends;
+            const bool blend = live & !ends;
+            const REAL w = al * t;
+            const REAL r_new = pr[l] + w * c0, g_new = pg[l] + w * c1, b_new = pb[l] + w * c2, d_new = pd[l] + w * z;
+            pr[l] = blend ? r_new : pr[l];
+            pg[l] = blend ? g_new : pg[l];
+            pb[l] = blend ? b_new : pb[l];
+            pd[l] = blend ? d_new : pd[l];
+            pt[l] = stop_here ? -t : (blend ? t_next : t);
+            row_eval += live ? 1 : 0;
+            stopped |= (stop_here ? 1 : 0) << l;
+            wl[l] = blend ? w : (REAL)0;
+        }
+        n_eval += row_eval;
+        if (sg >= 0) {  // attribution: w into the object's channel (adding 0 elsewhere changes nothing)
+            REAL* ap = attribution.data + (long long)sg * attribution.shape[1] + py * width + x0;
+            for (int l = 0; l < nx; ++l) ap[l] = ap[l] + wl[l];
+        }
+        if (stopped) {
+            for (int l = 0; l < 16; ++l) {
+                if ((stopped >> l) & 1) {
+                    stop.data[py * width + x0 + l] = k;
+                    row_live.data[row_live_base + ry] -= 1;
+                    n_stop += 1;
+                }
+            }
+        }
+    }
+    return n_eval | (n_stop << 16);
+"""
 
 
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
-    module = stage_module("composite", real)
+    module = stage_module("composite", real, wide_simd=True)
     real = C.real
     vec2 = C.vec2
     vec3 = C.vec3
-    vec5 = C.vec5
     vec16i = C.vec16i
     Splat = C.Splat
     c_half = C.c_half
@@ -25,9 +91,20 @@ def build(real) -> SimpleNamespace:
     c_alpha_max = C.c_alpha_max
     c_t_min = C.c_t_min
     c_row_margin = C.c_row_margin
-    span_coefs = C.span_coefs
-    row_span = C.row_span
-    row_start = C.row_start
+    ctype = "float" if real == wp.float32 else "double"
+    PLANE = TILE_SIZE * TILE_SIZE  # one channel of a tile's running state
+
+    @wp.func_native(COMPOSITE_PAIR_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    def composite_pair(state: wp.array(dtype=real), base: int, row_live: wp.array(dtype=wp.int32),
+                       row_live_base: int, stop: wp.array(dtype=wp.int32), width: int, k: int,
+                       x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
+                       u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
+                       c0: real, c1: real, c2: real, z: real, sg: int, attribution: wp.array2d(dtype=real),
+                       alpha_max: real, t_min: real) -> int:
+        """Blend one Gaussian into the rows py_lo..py_hi of one tile (SoA running state r, g, b, depth_sum, T:
+        planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row). Returns
+        ``α evaluations | stopped pixels << 16``."""
+        ...
 
     @wp.kernel(module=module)
     def composite_fwd(
@@ -46,7 +123,8 @@ def build(real) -> SimpleNamespace:
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
         tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
-        state: wp.array(dtype=vec5),  # [T·256] scratch: running (r, g, b, depth_sum, T) of each pixel, tile-major
+        state: wp.array(dtype=real),  # [T·5·256] scratch: running (r, g, b, depth_sum, T), tile-major SoA planes
+        row_live: wp.array(dtype=wp.int32),  # [T·16] scratch: running pixels of each tile row
     ):
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -57,94 +135,53 @@ def build(real) -> SimpleNamespace:
         y_end = wp.min(y_begin + TILE_SIZE, height)
         # the running state is stored tile by tile (one contiguous, cache-line aligned block per tile), so the
         # two threads, which composite neighbouring tiles at the same time, never share a cache line of it
-        state_base = tile * (TILE_SIZE * TILE_SIZE)
+        state_base = tile * (5 * PLANE)
         for py in range(y_begin, y_end):
+            row_live[tile * TILE_SIZE + py - y_begin] = x_end - x_begin  # running pixels per row
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                # T = 1; a negative T marks a pixel that has stopped
-                state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin] = vec5(
-                    real(0.0), real(0.0), real(0.0), real(0.0), real(1.0))
+                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                state[si] = real(0.0)
+                state[si + PLANE] = real(0.0)
+                state[si + 2 * PLANE] = real(0.0)
+                state[si + 3 * PLANE] = real(0.0)
+                state[si + 4 * PLANE] = real(1.0)  # T = 1; a negative T marks a pixel that has stopped
                 stop[idx] = 2147483647
                 for s in range(attr_count):
                     attribution[s, idx] = real(0.0)
         n_pixels = (x_end - x_begin) * (y_end - y_begin)
         n_done = int(0)
-        # pixels still running in each row of the tile: a row whose pixels have all stopped is skipped whole
-        row_left = vec16i()
-        for ry_i in range(y_end - y_begin):
-            row_left[ry_i] = x_end - x_begin
         n_eval = int(0)
         k_begin = tile_start[tile]
         k_end = tile_start[tile + 1]
         k = k_begin
         while k < k_end and n_done < n_pixels:
             sp = splats[lists[k]]
-            g = sp.gid
-            o = sp.opacity
             r = sp.radius
-            col = sp.color
-            zg = sp.depth
-            sg = sp.slot
-            u = sp.uv[0]
             v = sp.uv[1]
-            ca = sp.conic[0]
-            cb = sp.conic[1]
-            cc = sp.conic[2]
-            tau = sp.tau
-            step2 = sp.step2
-            slope, h0, h2, box_l, box_r = span_coefs(u, r, ca, cb, cc, tau, x_begin, x_end)
-            ry = wp.min(r, sp.y_extent) + c_row_margin
+            ry = wp.min(r, sp.y_extent) + c_row_margin  # rows beyond the α ≥ 1/255 ellipse are empty
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
-            for py in range(py_lo, py_hi + 1):
-                if row_left[py - y_begin] == 0:
-                    continue
-                dy = real(py) + c_half - v
-                if wp.abs(dy) > r:
-                    continue
-                lo, hi, p_lo = row_span(u, dy, r, ca, cb, cc, tau, slope, h0, h2, box_l, box_r, x_begin, x_end)
-                if lo > hi:
-                    continue
-                # exp(power) along the row by recurrence (two exp per row instead of one per pixel)
-                gauss, ratio = row_start(lo, p_lo, u, dy, ca, cb)
-                # plain while loops: Warp's range() iterator costs several instructions per pixel
-                idx = py * width + lo
-                idx_end = py * width + hi
-                si = state_base + (py - y_begin) * TILE_SIZE + lo - x_begin
-                while idx <= idx_end:
-                    st = state[si]
-                    t = st[4]
-                    if t > real(0.0):
-                        n_eval += 1
-                        og = o * gauss
-                        al = wp.where(og < c_alpha_max, og, c_alpha_max)  # = min(0.99, o·G) without NaN logic
-                        t_next = t * (real(1.0) - al)
-                        if t_next <= c_t_min:
-                            state[si] = vec5(st[0], st[1], st[2], st[3], -t)
-                            stop[idx] = k
-                            n_done += 1
-                            row_left[py - y_begin] = row_left[py - y_begin] - 1
-                        else:
-                            w = al * t
-                            state[si] = vec5(st[0] + w * col[0], st[1] + w * col[1], st[2] + w * col[2],
-                                              st[3] + w * zg, t_next)
-                            if sg >= 0:
-                                attribution[sg, idx] = attribution[sg, idx] + w
-                    gauss = gauss * ratio
-                    ratio = ratio * step2
-                    idx += 1
-                    si += 1
+            if py_lo <= py_hi:
+                col = sp.color
+                packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
+                                        y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
+                                        sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
+                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min)
+                n_eval += packed & 65535
+                n_done += packed >> 16
             k += 1
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
                 idx = py * width + px
-                st = state[state_base + (py - y_begin) * TILE_SIZE + px - x_begin]
-                t = wp.abs(st[4])
+                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                t = wp.abs(state[si + 4 * PLANE])
+                d_sum = state[si + 3 * PLANE]
                 trans[idx] = t
                 alpha[idx] = real(1.0) - t
-                depth_sum[idx] = st[3]
-                depth[idx] = st[3] / wp.max(real(1.0) - t, real(1.0e-10))
-                rgb[idx] = vec3(st[0], st[1], st[2]) + t * background
+                depth_sum[idx] = d_sum
+                depth[idx] = d_sum / wp.max(real(1.0) - t, real(1.0e-10))
+                rgb[idx] = vec3(state[si], state[si + PLANE], state[si + 2 * PLANE]) + t * background
         tile_stats[tile] = wp.vec2i(n_eval, k - k_begin)
 
 
