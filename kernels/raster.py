@@ -42,6 +42,7 @@ accumulates per-Gaussian 2D gradients into one buffer per thread (no races), sum
 """
 
 import threading
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -58,7 +59,7 @@ from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT
 __all__ = [
     "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0",
     "get_kernels", "RasterPlan", "rasterize_forward", "rasterize_backward", "Rasterize",
-    "plain_composite_forward",
+    "plain_composite_forward", "ArrayPool", "POOL",
 ]
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -115,6 +116,73 @@ def _split(n: int, parts: int) -> list[tuple[int, int]]:
     """[0, n) as ``parts`` contiguous (begin, end) ranges, empty ones dropped."""
     bounds = [round(n * p / parts) for p in range(parts + 1)]
     return [(bounds[p], bounds[p + 1]) for p in range(parts) if bounds[p + 1] > bounds[p]]
+
+
+class ArrayPool:
+    """Warp arrays reused across render calls, so that a training loop allocates none per iteration.
+
+    ``take(held, name, count, dtype, device)`` hands out a view of ``count`` elements of a free array of that
+    (name, dtype, device) with room enough (allocating one with 25 % headroom when none has), and records it
+    in the list ``held``; ``give(held)`` returns them. A render's scratch goes back at the end of the call; the
+    arrays its backward reads (projection, lists, stop indices, ...) when the autograd graph / RenderOutput that
+    holds them is freed. So a loop that renders, steps and renders again cycles between two sets of arrays.
+    ``allocations`` counts the arrays ever allocated (the tests check that it stops growing).
+    """
+
+    def __init__(self, keep: int = 3):
+        self._free: dict = {}
+        self._lock = threading.Lock()
+        self._keep = keep
+        self.allocations = 0
+
+    def take(self, held: list, name: str, count: int, dtype, device, zero: bool = False):
+        key = (name, dtype, str(device))
+        count = max(int(count), 1)
+        with self._lock:
+            free = self._free.get(key, [])
+            fits = [i for i, a in enumerate(free) if a.shape[0] >= count]
+            arr = free.pop(min(fits, key=lambda i: free[i].shape[0])) if fits else None
+            if arr is None:
+                self.allocations += 1
+        if arr is None:
+            arr = wp.empty(count + count // 4, dtype=dtype, device=device)
+        held.append((key, arr))
+        view = arr[:count]
+        if zero:
+            view.zero_()
+        return view
+
+    def give(self, held: list) -> None:
+        with self._lock:
+            for key, arr in held:
+                free = self._free.setdefault(key, [])
+                free.append(arr)
+                if len(free) > self._keep:
+                    free.sort(key=lambda a: a.shape[0])
+                    free.pop(0)  # keep the largest
+        held.clear()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+
+
+POOL = ArrayPool()
+
+
+class SavedForward(SimpleNamespace):
+    """What the backward needs of one forward (Warp arrays from :data:`POOL`, returned to it when this is freed)."""
+
+
+_DUMMY: dict = {}
+
+
+def _dummy_2d(dtype, device):
+    """A cached [1, 1] array standing in for an absent attribution input (never read)."""
+    key = (dtype, str(device))
+    if key not in _DUMMY:
+        _DUMMY[key] = wp.zeros((1, 1), dtype=dtype, device=device)
+    return _DUMMY[key]
 
 
 @dataclass
@@ -236,18 +304,24 @@ def rasterize_forward(
     bg = K.vec3(*[float(v) for v in background.detach().cpu().reshape(-1).tolist()])
     real = K.real
     n_alloc = max(n, 1)
-    mean2d = wp.empty(n_alloc, dtype=K.vec2, device=dev)
-    conic = wp.empty(n_alloc, dtype=K.vec3, device=dev)
-    opacity = wp.empty(n_alloc, dtype=real, device=dev)
-    color = wp.empty(n_alloc, dtype=K.vec3, device=dev)
-    depth = wp.empty(n_alloc, dtype=real, device=dev)
-    radius = wp.zeros(n_alloc, dtype=real, device=dev)
-    rect = wp.empty(n_alloc, dtype=wp.vec4i, device=dev)
-    g_tiles = wp.zeros(n_alloc, dtype=wp.int32, device=dev)
-    depth_key = wp.empty(2 * n_alloc, dtype=wp.float32, device=dev)
-    order = wp.empty(2 * n_alloc, dtype=wp.int32, device=dev)
-    depth_key_q = wp.empty(n_alloc, dtype=wp.int64, device=dev)
-    bad = wp.zeros(2, dtype=wp.int32, device=dev)
+    keep: list = []  # pooled arrays the backward reads (returned when `saved` is freed)
+    tmp: list = []  # pooled scratch of this call (returned at its end)
+
+    def take(held, name, count, dt, zero=False):
+        return POOL.take(held, name, count, dt, dev, zero)
+
+    mean2d = take(keep, "mean2d", n_alloc, K.vec2)
+    conic = take(keep, "conic", n_alloc, K.vec3)
+    opacity = take(keep, "opacity", n_alloc, real)
+    color = take(keep, "color", n_alloc, K.vec3)
+    depth = take(keep, "depth", n_alloc, real)
+    radius = take(keep, "radius", n_alloc, real, zero=True)
+    rect = take(tmp, "rect", n_alloc, wp.vec4i)
+    g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32, zero=True)
+    depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
+    order = take(keep, "order", 2 * n_alloc, wp.int32)
+    depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
+    bad = take(tmp, "bad", 2, wp.int32, zero=True)
 
     if n:
         w_means, w_quats, w_scales = _wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3)
@@ -270,8 +344,8 @@ def rasterize_forward(
     timer.lap("project")
 
     # -- binning
-    tile_counts = wp.zeros(T + 1, dtype=wp.int32, device=dev)
-    tile_start = wp.empty(T + 1, dtype=wp.int32, device=dev)
+    tile_counts = take(tmp, "tile_counts", T + 1, wp.int32, zero=True)
+    tile_start = take(keep, "tile_start", T + 1, wp.int32)
     row_bands = _split(plan.tiles_y, nthreads)
     # On the CPU scatter path the depth sort does not depend on the counts: it runs on one thread while the
     # other counts every tile row (one count launch reads all N rectangles either way).
@@ -293,10 +367,10 @@ def rasterize_forward(
     timer.lap("bin_count")
     # -- pack the projected Gaussians in list order (depth order on the scatter path, where the sort is done by
     # now: the scatter then reads the rectangles in that order)
-    w_slot = _wp(slot.to(torch.int32)) if n else wp.full(1, -1, dtype=wp.int32, device=dev)
-    splats = wp.empty(n_alloc, dtype=K.Splat, device=dev)
-    rect_sorted = wp.empty(n_alloc, dtype=wp.vec4i, device=dev)
-    rank = wp.empty(n_alloc, dtype=wp.int32, device=dev)
+    w_slot = _wp(slot.to(torch.int32)) if n else None
+    splats = take(keep, "splats", n_alloc, K.Splat)
+    rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
+    rank = take(keep, "rank", n_alloc, wp.int32)
 
     def pack():
         if n:
@@ -311,14 +385,15 @@ def rasterize_forward(
 
     lists_len = max(total, 1)
     if plan.binning == "scatter":
-        lists = wp.empty(lists_len, dtype=wp.int32, device=dev)
+        lists = take(keep, "lists", lists_len, wp.int32)
         if total:
             if not sort_with_count:
                 wp.utils.radix_sort_pairs(depth_key, order, n)
             timer.lap("depth_sort")
         pack()
         if total:
-            cursor = wp.clone(tile_start)
+            cursor = take(tmp, "cursor", T + 1, wp.int32)
+            wp.copy(cursor, tile_start)
             _run_parallel([
                 (lambda rb=rb, re=re: _launch(K.bin_scatter, dim=1,
                                                 inputs=[rect_sorted, n, plan.tiles_x, rb, re, cursor, lists],
@@ -327,10 +402,10 @@ def rasterize_forward(
             ])
         timer.lap("scatter")
     elif plan.binning == "radix":
-        keys = wp.empty(2 * lists_len, dtype=wp.int64, device=dev)
-        values = wp.empty(2 * lists_len, dtype=wp.int32, device=dev)
+        keys = take(tmp, "keys", 2 * lists_len, wp.int64)
+        values = take(keep, "values", 2 * lists_len, wp.int32)
         if total:
-            offsets = wp.empty(n, dtype=wp.int32, device=dev)
+            offsets = take(tmp, "offsets", n, wp.int32)
             wp.utils.array_scan(g_tiles[:n], offsets, inclusive=False)
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.emit_keys, dim=e - b,
@@ -353,12 +428,12 @@ def rasterize_forward(
     depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
     trans_t = torch.empty((H, W), dtype=dtype, device=tdev)
     attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
-    stop = wp.empty(P, dtype=wp.int32, device=dev)
-    tile_stats = wp.empty(T, dtype=wp.vec2i, device=dev)
-    pixel_state = wp.empty(T * 5 * TILE_SIZE * TILE_SIZE, dtype=real, device=dev)  # SoA planes
-    row_live = wp.empty(T * TILE_SIZE, dtype=wp.int32, device=dev)
+    stop = take(keep, "stop", P, wp.int32)
+    tile_stats = take(keep, "tile_stats", T, wp.vec2i)
+    pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
+    row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
-              else wp.empty((1, 1), dtype=real, device=dev))
+              else _dummy_2d(real, dev))
     depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
@@ -374,9 +449,11 @@ def rasterize_forward(
             device=dev))
     _run_parallel(jobs)
     timer.lap("composite")
-    saved = SimpleNamespace(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
-                            tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, rank=rank, n=n,
-                            total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
+    POOL.give(tmp)
+    saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
+                          tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, rank=rank, n=n,
+                          total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
+    weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
 
@@ -415,14 +492,15 @@ def rasterize_backward(
         return grads
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     slices = nthreads
-    grad2d = wp.zeros(slices * n, dtype=K.vec10, device=dev)
-    scratch = [wp.empty(T * 7 * TILE_SIZE * TILE_SIZE, dtype=real, device=dev),  # SoA planes, tile-major
-               wp.empty(T * TILE_SIZE * TILE_SIZE, dtype=wp.int32, device=dev),
-               wp.empty(T * TILE_SIZE, dtype=wp.int32, device=dev)]
+    tmp: list = []  # pooled scratch of this call
+    grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev, zero=True)
+    scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
+               POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
+               POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
     w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3)
     w_valpha = _wp(v_alpha.reshape(P))
     w_vdepth = _wp(v_depth_sum.reshape(P))
-    w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else wp.zeros((1, 1), dtype=real, device=dev)
+    w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
     head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
     jobs = []
@@ -436,9 +514,9 @@ def rasterize_backward(
     timer.lap("composite_bwd")
 
     m_alloc = n if pose_grad else 1
-    v_rot = wp.zeros(m_alloc, dtype=K.mat33, device=dev)
-    v_trans = wp.zeros(m_alloc, dtype=K.vec3, device=dev)
-    v_campos = wp.zeros(m_alloc, dtype=K.vec3, device=dev)
+    v_rot = POOL.take(tmp, "v_rot", m_alloc, K.mat33, dev, zero=True)
+    v_trans = POOL.take(tmp, "v_trans", m_alloc, K.vec3, dev, zero=True)
+    v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
               W, H, saved.radius, saved.rank, grad2d, slices, int(pose_grad)]
@@ -452,6 +530,7 @@ def rasterize_backward(
         grads["rot_cw"] = wp.to_torch(v_rot).sum(0)
         grads["trans_cw"] = wp.to_torch(v_trans).sum(0)
         grads["campos"] = wp.to_torch(v_campos).sum(0)
+    POOL.give(tmp)
     timer.lap("project_bwd")
     return grads
 

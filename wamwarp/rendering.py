@@ -239,9 +239,10 @@ def render(
                       threads=int(threads), binning=binning, attr_count=attr_count, timings=timings)
     rgb, alpha, depth_sum, depth, attribution = Rasterize.apply(plan, means, quats, log_scales, opacity_logits, sh,
                                                                 viewmat, bg, slot)
+    saved, plan.saved = plan.saved, None  # no plan ↔ saved cycle: the pooled arrays go back as soon as it is freed
     return RenderOutput(rgb=rgb, alpha=alpha, depth=depth, depth_sum=depth_sum,
                         attribution=attribution if attribution_ids is not None else None,
-                        _saved=plan.saved)
+                        _saved=saved)
 
 
 def render_warp(
