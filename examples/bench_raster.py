@@ -132,16 +132,17 @@ def _stage_ms(scene, cam, repeats, clock="wall", **kw) -> dict:
     return {k: round(1e3 * v / repeats, 2) for k, v in acc.items() if k != "_clock"}
 
 
-def _critical_path_ms(scene, cam, repeats: int) -> dict:
-    """The 2-thread forward's critical path in per-thread CPU time: the main thread's own work outside the
-    parallel sections plus, for each parallel section, its slowest job (``time.thread_time``). On two free cores
-    this is what the wall time would be; unlike the wall time it does not grow when another job holds a core."""
+def _critical_path_ms(prepare, timed, repeats: int) -> tuple[float, float]:
+    """Median critical path of ``timed(prepare())`` with two threads, in per-thread CPU time: the main thread's own
+    work outside the parallel sections plus, for each parallel section, its slowest job (``time.thread_time``).
+    On two free cores this is what the wall time would be; unlike the wall time it does not grow when another
+    job holds a core. Returns (critical path, serial main-thread part) in ms."""
     import kernels.raster as kr
 
     orig = kr._run_parallel
     sections: list[list[float]] = []
 
-    def timed(jobs):
+    def timed_sections(jobs):
         times = [0.0] * len(jobs)
 
         def wrap(i, job):
@@ -154,22 +155,34 @@ def _critical_path_ms(scene, cam, repeats: int) -> dict:
         orig([wrap(i, j) for i, j in enumerate(jobs)])
         sections.append(times)
 
-    wamwarp.render(scene, cam, threads=2)  # warm-up
+    timed(prepare())  # warm-up
     paths, serial = [], []
-    kr._run_parallel = timed
+    kr._run_parallel = timed_sections
     try:
         for _ in range(repeats):
+            arg = prepare()
             sections.clear()
             t0 = time.thread_time()
-            wamwarp.render(scene, cam, threads=2)
+            timed(arg)
             main = time.thread_time() - t0
             own = sum(t[0] for t in sections)  # the first job of each section runs on this thread
             serial.append(main - own)
             paths.append(main - own + sum(max(t) for t in sections))
     finally:
         kr._run_parallel = orig
-    return {"forward_critical_path_ms": round(1e3 * statistics.median(paths), 2),
-            "forward_serial_main_thread_ms": round(1e3 * statistics.median(serial), 2)}
+    return 1e3 * statistics.median(paths), 1e3 * statistics.median(serial)
+
+
+def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
+    """Median per-thread CPU milliseconds of ``timed(prepare())`` run on one thread (``threads=1`` renders)."""
+    timed(prepare())
+    out = []
+    for _ in range(repeats):
+        arg = prepare()
+        t0 = time.thread_time()
+        timed(arg)
+        out.append(time.thread_time() - t0)
+    return 1e3 * statistics.median(out)
 
 
 def bench_scene(name, scene, cam, repeats: int) -> dict:
@@ -189,7 +202,12 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["thread_speedup_forward"] = round(fwd1 / fwd2, 3)
     res["blends_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
     res["blends_per_cpu_s"] = stats["alpha_evaluations"] / (fwd1_cpu * 1e-3)
-    res.update(_critical_path_ms(scene, cam, repeats))
+    crit, serial = _critical_path_ms(lambda: None, lambda _: wamwarp.render(scene, cam, threads=2), repeats)
+    res["forward_critical_path_ms"] = round(crit, 2)
+    res["forward_serial_main_thread_ms"] = round(serial, 2)
+    res["forward_1thread_thread_cpu_ms"] = round(
+        _thread_cpu_ms(lambda: None, lambda _: wamwarp.render(scene, cam, threads=1), repeats), 2)
+    res["thread_speedup_forward_cpu"] = round(res["forward_1thread_thread_cpu_ms"] / crit, 3)
     res["blends_per_s_critical_path"] = stats["alpha_evaluations"] / (res["forward_critical_path_ms"] * 1e-3)
     res["forward_stages_ms"] = _stage_ms(scene, cam, repeats, threads=2)
     res["forward_stages_cpu_ms_1thread"] = _stage_ms(scene, cam, repeats, clock="cpu", threads=1)
@@ -223,7 +241,22 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
                                  if k in ("composite_bwd", "project_bwd")}
     res["thread_speedup_backward"] = round(res["backward_1thread_ms"] / res["backward_ms"], 3)
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
-    res["fwd_plus_bwd_over_fwd_cpu"] = round((fwd1_cpu + res["backward_1thread_cpu_ms"]) / fwd1_cpu, 3)
+
+    def graph(threads):
+        for v in leaves.values():
+            v.grad = None
+        o = wamwarp.render(leaves, cam, threads=threads)
+        return (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
+
+    bcrit, _ = _critical_path_ms(lambda: graph(2), lambda loss: loss.backward(), repeats)
+    b1 = _thread_cpu_ms(lambda: graph(1), lambda loss: loss.backward(), repeats)
+    res["backward_critical_path_ms"] = round(bcrit, 2)
+    res["backward_1thread_thread_cpu_ms"] = round(b1, 2)
+    res["thread_speedup_backward_cpu"] = round(b1 / bcrit, 3)
+    # fwd + bwd over fwd: in 1-thread CPU time and over the 2-thread critical paths (both load-independent)
+    res["fwd_plus_bwd_over_fwd_cpu"] = round((res["forward_1thread_thread_cpu_ms"] + b1)
+                                             / res["forward_1thread_thread_cpu_ms"], 3)
+    res["fwd_plus_bwd_over_fwd_critical_path"] = round((crit + bcrit) / crit, 3)
 
     # plain per-tile kernel on the same binned lists (compositing stage against compositing stage),
     # measured alternately with ours so that load drift hits both alike
@@ -253,7 +286,43 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["plain_composite_cpu_ms_1thread"] = round(cmp[1][1], 2)
     res["speedup_vs_plain_composite_cpu"] = round(cmp[1][1] / cmp[1][0], 3)
     res["speedup_vs_plain_full_forward"] = round((fwd2 - cmp[2][0] + cmp[2][1]) / fwd2, 3)
+    f1 = res["forward_1thread_thread_cpu_ms"]
+    res["speedup_vs_plain_full_forward_cpu"] = round((f1 - cmp[1][0] + cmp[1][1]) / f1, 3)
     return res
+
+
+def bench_training_loop(scene, cam, iterations: int) -> dict:
+    """A training-shaped loop: ``iterations`` × (render, L1 + alpha loss against a fixed target, backward, Adam
+    step) on all Gaussian parameters. Wall and CPU time per iteration, and the Warp arrays allocated during it
+    (the array pool should allocate none after the first two iterations)."""
+    from kernels.raster import POOL
+
+    leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
+    opt = torch.optim.Adam(list(leaves.values()), lr=1e-3)
+    with torch.no_grad():
+        target = wamwarp.render(scene, cam).rgb.flip(1)  # a different image of the same statistics
+
+    def step():
+        out = wamwarp.render(leaves, cam)
+        loss = (out.rgb - target).abs().mean() + 0.1 * (1 - out.alpha).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    step()
+    step()
+    allocated_before = POOL.allocations
+    t0, c0 = time.perf_counter(), time.process_time()
+    first = last = None
+    for it in range(iterations):
+        last = step()
+        first = last if first is None else first
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"iterations": iterations, "ms_per_iteration": round(1e3 * wall / iterations, 2),
+            "cpu_ms_per_iteration": round(1e3 * cpu / iterations, 2),
+            "pool_arrays_allocated_in_loop": POOL.allocations - allocated_before,
+            "loss_first": round(first, 5), "loss_last": round(last, 5)}
 
 
 def bench_twin(scene, cam, chunk_elements: float, time_limit_s: float) -> dict:
@@ -296,6 +365,7 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="smaller scenes (smoke run)")
+    ap.add_argument("--train-iterations", type=int, default=100, help="iterations of the training-shaped loop")
     ap.add_argument("--twin-chunk", type=float, default=2e7,
                     help="N·pixels the dense twin evaluates at once (memory: ~60 bytes per element)")
     args = ap.parse_args(argv)
@@ -325,9 +395,14 @@ def main(argv=None):
         print(f"     2-thread critical path (per-thread CPU: serial main-thread work + slowest job of each parallel "
               f"section) {r['forward_critical_path_ms']:.1f} ms (serial {r['forward_serial_main_thread_ms']:.1f} ms): "
               f"{r['blends_per_s_critical_path']:.3g} blends/s on two free cores")
+        print(f"     1-thread forward {r['forward_1thread_thread_cpu_ms']:.1f} ms thread-CPU: 2-thread speed-up over "
+              f"the critical path ×{r['thread_speedup_forward_cpu']:.2f}")
         print(f"     backward {r['backward_ms']:.1f} ms wall (1 thread {r['backward_1thread_ms']:.1f} ms, "
-              f"×{r['thread_speedup_backward']:.2f}); fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd "
-              f"({r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in CPU time)")
+              f"×{r['thread_speedup_backward']:.2f}); thread-CPU: 1 thread {r['backward_1thread_thread_cpu_ms']:.1f} "
+              f"ms, 2-thread critical path {r['backward_critical_path_ms']:.1f} ms "
+              f"(×{r['thread_speedup_backward_cpu']:.2f})")
+        print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
+              f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
         print(f"     forward stages, CPU, 1 thread:           {r['forward_stages_cpu_ms_1thread']}")
         print(f"     forward stages, wall, 2 threads, radix:   {r['forward_stages_ms_radix']} "
@@ -336,24 +411,37 @@ def main(argv=None):
         print(f"     compositing vs plain per-tile kernel: {r['our_composite_ms']} vs {r['plain_composite_ms']} ms "
               f"wall (×{r['speedup_vs_plain_composite']:.2f}); 1-thread CPU {r['our_composite_cpu_ms_1thread']} vs "
               f"{r['plain_composite_cpu_ms_1thread']} ms (×{r['speedup_vs_plain_composite_cpu']:.2f}); "
-              f"whole forward ×{r['speedup_vs_plain_full_forward']:.2f}")
+              f"whole forward ×{r['speedup_vs_plain_full_forward']:.2f} wall, "
+              f"×{r['speedup_vs_plain_full_forward_cpu']:.2f} in 1-thread CPU time")
         if key == "a":
             scene_a = (scene, cam)
+            loop = bench_training_loop(scene, cam, args.train_iterations)
+            result["training_loop_a"] = loop
+            print(f"[a] training loop, {loop['iterations']} × (render + L1 loss + backward + Adam step): "
+                  f"{loop['ms_per_iteration']} ms wall / {loop['cpu_ms_per_iteration']} ms CPU per iteration; "
+                  f"{loop['pool_arrays_allocated_in_loop']} Warp arrays allocated in the loop; loss "
+                  f"{loop['loss_first']} → {loop['loss_last']}")
     twin = bench_twin(*scene_a, args.twin_chunk, 60.0)
     result["twin"] = twin
     if twin:
         print(f"[twin] largest under a minute: {twin['gaussians']} Gaussians {twin['width']}×{twin['height']}: "
               f"twin {twin['twin_forward_ms']} ms, kernel {twin['kernel_forward_ms']} ms, ×{twin['speedup']} "
               f"(max |Δrgb| {twin['max_abs_rgb_error']:.2g})")
-    a = result["scenes"]["a"]
-    result["bars_scene_a"] = {
-        "blends_per_s>=1e8": a["blends_per_s"] >= 1e8,
-        "fwd_plus_bwd<=4x_fwd": a["fwd_plus_bwd_over_fwd"] <= 4.0,
-        "thread_speedup>=1.7": a["thread_speedup_forward"] >= 1.7,
-        "speedup_vs_plain_composite>=1.5": a["speedup_vs_plain_composite"] >= 1.5,
+    a, b = result["scenes"]["a"], result["scenes"]["b"]
+    # the issue's bars, in the load-independent measures (1-thread CPU time and 2-thread critical paths)
+    result["bars"] = {
+        "a: forward >= 3x plain per-tile kernel (1-thread CPU)": a["speedup_vs_plain_full_forward_cpu"] >= 3.0,
+        "a: fwd+bwd <= 2x fwd (critical path)": a["fwd_plus_bwd_over_fwd_critical_path"] <= 2.0,
+        "b: fwd+bwd <= 2x fwd (critical path)": b["fwd_plus_bwd_over_fwd_critical_path"] <= 2.0,
+        "a: 2-thread speed-up >= 1.7 forward and backward": min(a["thread_speedup_forward_cpu"],
+                                                                a["thread_speedup_backward_cpu"]) >= 1.7,
+        "b: 2-thread speed-up >= 1.7 forward and backward": min(b["thread_speedup_forward_cpu"],
+                                                                b["thread_speedup_backward_cpu"]) >= 1.7,
+        "a: blends/s >= 3e8 on two cores (critical path)": a["blends_per_s_critical_path"] >= 3e8,
     }
     result["machine"]["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]
-    print("bars (scene a):", result["bars_scene_a"])
+    for bar, ok in result["bars"].items():
+        print(f"bar {'met    ' if ok else 'NOT met'}  {bar}")
     print("load average start/end:", result["machine"]["load_avg_at_start"], result["machine"]["load_avg_at_end"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
