@@ -40,6 +40,16 @@ COMPOSITE_PAIR_BWD_SNIPPET = r"""
 #if !defined(__CUDA_ARCH__)
 #pragma clang loop vectorize(enable)
 #endif
+        for (int l = 0; l < 16; ++l) {  // a cheap first pass: skip the row when no pixel of it takes part
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            live_any |= (inside & (k < sk[l])) ? 1 : 0;
+        }
+        if (!live_any) continue;
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
         for (int l = 0; l < 16; ++l) {
             const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
             const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;

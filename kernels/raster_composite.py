@@ -31,6 +31,17 @@ COMPOSITE_PAIR_SNIPPET = r"""
         const REAL bdy = b * dy;
         int row_eval = 0, stopped = 0;
         REAL wl[16];
+        int any_live = 0;  // a cheap first pass: skip the row when its footprint holds no running pixel
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
+        for (int l = 0; l < 16; ++l) {
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            any_live |= (inside & (pt[l] > (REAL)0)) ? 1 : 0;
+        }
+        if (!any_live) continue;
 #if !defined(__CUDA_ARCH__)
 #pragma clang loop vectorize(enable)
 #endif
