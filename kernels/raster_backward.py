@@ -265,13 +265,14 @@ def build(real) -> SimpleNamespace:
             if raw[ch] > real(0.0):
                 v_raw[ch] = v_col[ch]
         v_d = vec3(real(0.0), real(0.0), real(0.0))
-        for k in range(sh_count):
-            yb = sh_basis(k, d[0], d[1], d[2])
-            v_sh[i, k, 0] = yb[0] * v_raw[0]
-            v_sh[i, k, 1] = yb[0] * v_raw[1]
-            v_sh[i, k, 2] = yb[0] * v_raw[2]
-            s_dot = sh[i, k, 0] * v_raw[0] + sh[i, k, 1] * v_raw[1] + sh[i, k, 2] * v_raw[2]
-            v_d = v_d + s_dot * vec3(yb[1], yb[2], yb[3])
+        for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
+            if k < sh_count:
+                yb = sh_basis(k, d[0], d[1], d[2])
+                v_sh[i, k, 0] = yb[0] * v_raw[0]
+                v_sh[i, k, 1] = yb[0] * v_raw[1]
+                v_sh[i, k, 2] = yb[0] * v_raw[2]
+                s_dot = sh[i, k, 0] * v_raw[0] + sh[i, k, 1] * v_raw[1] + sh[i, k, 2] * v_raw[2]
+                v_d = v_d + s_dot * vec3(yb[1], yb[2], yb[3])
         v_dvec = (v_d - d * wp.dot(d, v_d)) / dn
         v_m = v_dvec
 
