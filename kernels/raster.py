@@ -482,15 +482,20 @@ def rasterize_backward(
     nthreads = plan.launch_threads
     real = K.real
     timer = _Timer(plan)
-    grads = dict(means=torch.zeros_like(means), quats=torch.zeros_like(quats),
-                 log_scales=torch.zeros_like(log_scales), opacity_logits=torch.zeros_like(opacity_logits),
-                 sh=torch.zeros_like(sh))
     if n == 0 or saved.total == 0:
+        grads = dict(means=torch.zeros_like(means), quats=torch.zeros_like(quats),
+                     log_scales=torch.zeros_like(log_scales), opacity_logits=torch.zeros_like(opacity_logits),
+                     sh=torch.zeros_like(sh))
         if pose_grad:
             z = means.new_zeros(3)
             grads.update(rot_cw=means.new_zeros(3, 3), trans_cw=z, campos=z.clone())
         return grads
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
+    # project_bwd writes every entry (zeros for culled Gaussians and unused SH coefficients): no memset here
+    # (contiguous, so that the Warp views below write into these very tensors)
+    grads = {k: torch.empty(x.shape, dtype=x.dtype, device=x.device) for k, x in
+             (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
+              ("sh", sh))}
     slices = nthreads
     tmp: list = []  # pooled scratch of this call
     grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev, zero=True)

@@ -226,13 +226,26 @@ def build(real) -> SimpleNamespace:
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
-        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array3d(dtype=real),  # zero-initialised
+        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array3d(dtype=real),  # out, every entry written
         v_rot_cw: wp.array(dtype=mat33),  # [N] ∂L/∂R_cw per Gaussian (when pose_grad)
         v_trans_cw: wp.array(dtype=vec3),  # [N] ∂L/∂t_cw per Gaussian
         v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
     ):
         i = wp.tid() + begin
+        # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
+        for k in range(sh_count, v_sh.shape[1]):
+            v_sh[i, k, 0] = real(0.0)
+            v_sh[i, k, 1] = real(0.0)
+            v_sh[i, k, 2] = real(0.0)
         if radius[i] <= real(0.0):
+            v_means[i] = vec3(real(0.0), real(0.0), real(0.0))
+            v_quats[i] = vec4(real(0.0), real(0.0), real(0.0), real(0.0))
+            v_log_scales[i] = vec3(real(0.0), real(0.0), real(0.0))
+            v_opacity_logits[i] = real(0.0)
+            for k in range(sh_count):
+                v_sh[i, k, 0] = real(0.0)
+                v_sh[i, k, 1] = real(0.0)
+                v_sh[i, k, 2] = real(0.0)
             return
         j = rank[i]  # the Gaussian's splat slot (depth rank on the scatter path): where composite_bwd summed it
         gr = grad2d[j]
