@@ -3,7 +3,7 @@
 OpenSplat (https://github.com/pierotofy/OpenSplat, AGPL-3.0) is the 3DGS trainer CPU users actually have; its CPU
 path projects with torch ops and rasterizes with ``rasterizer/gsplat-cpu/gsplat_cpu.cpp``. This script fetches
 nothing: point it at a local OpenSplat checkout and it builds that file as a torch C++ extension
-(``torch.utils.cpp_extension.load``, into a temporary build folder) behind a thin binding of its own, then times
+(``torch.utils.cpp_extension.load``, into ``--build-dir``, reused by later runs) behind a thin binding of its own, then times
 
 * forward: projection + SH colour + rasterization of one image;
 * forward + backward: the same plus ``loss.backward()`` of a fixed random-weighted loss on the image, down to the
@@ -185,13 +185,14 @@ def _median_ms(fn, repeats: int) -> tuple[float, float]:
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
-def run(opensplat: Path, scene_key: str, repeats: int, verbose: bool = False) -> dict:
+def run(opensplat: Path, scene_key: str, repeats: int, verbose: bool = False, build_dir: Path | None = None) -> dict:
     spec = importlib.util.spec_from_file_location("_bench_raster", HERE / "bench_raster.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     n, w, h = {"a": (100_000, 621, 188), "b": (300_000, 1242, 375)}[scene_key]
     scene, cam, source = bench.build_scene(n, w, h)
-    build_dir = Path(tempfile.mkdtemp(prefix="wamwarp-opensplat-"))
+    build_dir = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="wamwarp-opensplat-"))
+    build_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
         ext = build_extension(opensplat, build_dir, verbose)
@@ -252,7 +253,6 @@ def run(opensplat: Path, scene_key: str, repeats: int, verbose: bool = False) ->
         a, b = leaves_os[k].grad.flatten(), leaves_ww[k].grad.flatten()
         cos[k] = round((a @ b / (a.norm() * b.norm()).clamp_min(1e-30)).item(), 4)
     res["gradient_cosine"] = cos
-    shutil.rmtree(build_dir, ignore_errors=True)
     return res
 
 
@@ -263,6 +263,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--verbose", action="store_true", help="show the extension build")
+    ap.add_argument("--build-dir", type=Path, default=Path.home() / ".cache" / "wamwarp" / "opensplat-ext",
+                    help="where the extension is built (reused by later runs; default %(default)s)")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     reason = missing_prerequisite(args.opensplat.expanduser().resolve() if args.opensplat else None)
@@ -270,7 +272,7 @@ def main(argv=None):
     if reason:
         res = skip(reason)
     else:
-        res = run(args.opensplat.expanduser().resolve(), args.scene, args.repeats, args.verbose)
+        res = run(args.opensplat.expanduser().resolve(), args.scene, args.repeats, args.verbose, args.build_dir)
         if "skipped" not in res:
             print(f"[{res['scene']}] {res['gaussians']} Gaussians {res['width']}×{res['height']} ({res['source']})")
             print(f"     forward:            OpenSplat {res['opensplat_forward_ms']} ms, wamwarp "
