@@ -248,7 +248,8 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
         o = wamwarp.render(leaves, cam, threads=threads)
         return (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
 
-    bcrit, _ = _critical_path_ms(lambda: graph(2), lambda loss: loss.backward(), repeats)
+    bcrit, bserial = _critical_path_ms(lambda: graph(2), lambda loss: loss.backward(), repeats)
+    res["backward_serial_main_thread_ms"] = round(bserial, 2)
     b1 = _thread_cpu_ms(lambda: graph(1), lambda loss: loss.backward(), repeats)
     res["backward_critical_path_ms"] = round(bcrit, 2)
     res["backward_1thread_thread_cpu_ms"] = round(b1, 2)
@@ -293,36 +294,53 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
 
 def bench_training_loop(scene, cam, iterations: int) -> dict:
     """A training-shaped loop: ``iterations`` × (render, L1 + alpha loss against a fixed target, backward, Adam
-    step) on all Gaussian parameters. Wall and CPU time per iteration, and the Warp arrays allocated during it
-    (the array pool should allocate none after the first two iterations)."""
+    step) on all Gaussian parameters. The target is the scene rendered with its colours jittered, so the
+    Gaussians stay near where they are (the per-iteration work stays that of the scene). Wall and CPU time per
+    iteration and per part, α evaluations at the start and the end, and the Warp arrays allocated during the
+    loop (the array pool should allocate none after the first two iterations)."""
     from kernels.raster import POOL
 
     leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
     opt = torch.optim.Adam(list(leaves.values()), lr=1e-3)
+    g = torch.Generator().manual_seed(3)
+    jittered = dict(scene, sh=scene["sh"] + 0.1 * torch.randn(scene["sh"].shape, generator=g))
     with torch.no_grad():
-        target = wamwarp.render(scene, cam).rgb.flip(1)  # a different image of the same statistics
+        target = wamwarp.render(jittered, cam).rgb
+    parts = {"render": [0.0, 0.0], "loss+backward": [0.0, 0.0], "adam": [0.0, 0.0]}
+
+    def lap(name, t0, c0):
+        t, c = time.perf_counter(), time.process_time()
+        parts[name][0] += t - t0
+        parts[name][1] += c - c0
+        return t, c
 
     def step():
+        t, c = time.perf_counter(), time.process_time()
         out = wamwarp.render(leaves, cam)
+        t, c = lap("render", t, c)
         loss = (out.rgb - target).abs().mean() + 0.1 * (1 - out.alpha).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        t, c = lap("loss+backward", t, c)
         opt.step()
-        return loss.item()
+        lap("adam", t, c)
+        return loss.item(), out.stats["alpha_evaluations"]
 
     step()
     step()
+    for v in parts.values():
+        v[:] = [0.0, 0.0]
     allocated_before = POOL.allocations
     t0, c0 = time.perf_counter(), time.process_time()
-    first = last = None
-    for it in range(iterations):
-        last = step()
-        first = last if first is None else first
+    history = [step() for _ in range(iterations)]
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"iterations": iterations, "ms_per_iteration": round(1e3 * wall / iterations, 2),
             "cpu_ms_per_iteration": round(1e3 * cpu / iterations, 2),
+            "parts_ms_per_iteration_wall_cpu": {k: [round(1e3 * x / iterations, 2) for x in v]
+                                                 for k, v in parts.items()},
             "pool_arrays_allocated_in_loop": POOL.allocations - allocated_before,
-            "loss_first": round(first, 5), "loss_last": round(last, 5)}
+            "loss_first": round(history[0][0], 5), "loss_last": round(history[-1][0], 5),
+            "alpha_evaluations_first": history[0][1], "alpha_evaluations_last": history[-1][1]}
 
 
 def bench_twin(scene, cam, chunk_elements: float, time_limit_s: float) -> dict:
@@ -400,7 +418,7 @@ def main(argv=None):
         print(f"     backward {r['backward_ms']:.1f} ms wall (1 thread {r['backward_1thread_ms']:.1f} ms, "
               f"×{r['thread_speedup_backward']:.2f}); thread-CPU: 1 thread {r['backward_1thread_thread_cpu_ms']:.1f} "
               f"ms, 2-thread critical path {r['backward_critical_path_ms']:.1f} ms "
-              f"(×{r['thread_speedup_backward_cpu']:.2f})")
+              f"(serial {r['backward_serial_main_thread_ms']:.1f} ms; ×{r['thread_speedup_backward_cpu']:.2f})")
         print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
               f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
@@ -420,7 +438,9 @@ def main(argv=None):
             print(f"[a] training loop, {loop['iterations']} × (render + L1 loss + backward + Adam step): "
                   f"{loop['ms_per_iteration']} ms wall / {loop['cpu_ms_per_iteration']} ms CPU per iteration; "
                   f"{loop['pool_arrays_allocated_in_loop']} Warp arrays allocated in the loop; loss "
-                  f"{loop['loss_first']} → {loop['loss_last']}")
+                  f"{loop['loss_first']} → {loop['loss_last']}, α evaluations {loop['alpha_evaluations_first']} → "
+                  f"{loop['alpha_evaluations_last']}")
+            print(f"     per iteration [wall, CPU] ms: {loop['parts_ms_per_iteration_wall_cpu']}")
     twin = bench_twin(*scene_a, args.twin_chunk, 60.0)
     result["twin"] = twin
     if twin:

@@ -14,14 +14,19 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
    ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
    the scatter path (the lists hold depth ranks, so a tile's walk moves forwards through memory).
-3. **compositing** (``composite_fwd``, one thread per tile): one walk of the tile's list; for each Gaussian only
-   the rows of its box inside the tile, and in each row only the exact x-range of the α ≥ 1/255 ellipse
-   (solved with a small margin; the two end pixels get the exact test). Along a row ``exp(power)`` comes from
-   the recurrence ``G(x+1) = G(x)·R(x), R(x+1) = R(x)·exp(−a)`` (two ``exp`` per row instead of one per pixel;
-   relative error ≲ 1e-5 in float32; the blend decisions use exact arithmetic only).
-4. **backward** (``composite_bwd`` back to front per tile over the same spans and α values, then
-   ``project_bwd`` per Gaussian), written by hand: Warp's generated adjoint is not trustworthy through the
-   dynamic, early-terminating compositing loop (and Warp's adjoints are disabled for these modules).
+3. **compositing** (``composite_fwd``, one thread per tile, :mod:`kernels.raster_composite`): one walk of the
+   tile's list; for each Gaussian the rows of its α ≥ 1/255 ellipse inside the tile, each row's 16 pixels at
+   once in a native snippet the compiler turns into masked SIMD (one 512-bit register of float32 per row where
+   the CPU has AVX-512): the exact per-pixel footprint test, ``exp(power)`` per lane (a vectorised Cephes
+   ``expf``, ≤ ~1 ulp), the α clamp, the stop test and the blend as selects. A cheap first pass skips a row
+   whose footprint holds no running pixel.
+4. **backward** (``composite_bwd`` back to front per tile over the same footprints and α values, then
+   ``project_bwd`` per Gaussian, :mod:`kernels.raster_backward`), written by hand: Warp's generated adjoint is
+   not trustworthy through the dynamic, early-terminating compositing loop (and Warp's adjoints are disabled
+   for these modules). Each (Gaussian, tile) pair keeps its gradient sums per SIMD lane and adds them once,
+   into the launching thread's own buffer at the Gaussian's splat slot: no atomics, no shared cache lines.
+
+Warp arrays come from :data:`POOL` (an :class:`ArrayPool`): a training loop allocates none per iteration.
 
 Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
 
@@ -498,7 +503,7 @@ def rasterize_backward(
               ("sh", sh))}
     slices = nthreads
     tmp: list = []  # pooled scratch of this call
-    grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev, zero=True)
+    grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev)  # each job zeroes its own slice, in parallel
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
                POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
@@ -509,12 +514,18 @@ def rasterize_backward(
     w_trans = _wp(trans.reshape(P))
     head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
     jobs = []
-    for j in range(min(nthreads, T)):
-        count = (T - j + nthreads - 1) // nthreads
-        jobs.append(lambda j=j, count=count: _launch(
-            K.composite_bwd, dim=count,
-            inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vattr]
-            + scratch + [j * n, grad2d], device=dev))
+    n_jobs = min(nthreads, T)
+    if n_jobs < slices:
+        grad2d[n_jobs * n:].zero_()
+
+    def composite_job(j, count):
+        grad2d[j * n:(j + 1) * n].zero_()
+        _launch(K.composite_bwd, dim=count,
+                inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vattr]
+                + scratch + [j * n, grad2d], device=dev)
+
+    for j in range(n_jobs):
+        jobs.append(lambda j=j, count=(T - j + nthreads - 1) // nthreads: composite_job(j, count))
     _run_parallel(jobs)
     timer.lap("composite_bwd")
 

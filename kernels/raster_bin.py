@@ -44,7 +44,6 @@ def build(real) -> SimpleNamespace:
             sp.conic = cn
             sp.opacity = o
             sp.tau = real(2.0) * wp.log(real(255.0) * o)
-            sp.step2 = wp.exp(-cn[0])
             # the ellipse q ≤ τ has half-height sqrt(τ Σyy), Σyy = a / det(conic)
             sp.y_extent = wp.sqrt(wp.max(sp.tau, real(0.0)) * cn[0] / (cn[0] * cn[2] - cn[1] * cn[1]))
             sp.color = color[g]

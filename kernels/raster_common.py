@@ -1,6 +1,7 @@
 """Shared pieces of the tile rasterizer's stages (:mod:`kernels.raster`): constants, vector types, the
-per-float-type Warp module of each stage, the SH / rotation helpers, the packed ``Splat`` struct and the row-span
-functions that compositing and its backward share (so both walk exactly the same pixels with the same α).
+per-float-type Warp module of each stage, the SH / rotation helpers, the packed ``Splat`` struct, and the
+``exp`` lane code of the native compositing snippets (compositing and its backward share it, so both see
+exactly the same α).
 
 The 3DGS numbers live here (``ALPHA_MAX``, ``T_MIN``, ...); the torch twin (:mod:`kernels.raster_reference`)
 states them again on its own, so a changed constant here makes the kernel–twin tests fail.
@@ -24,7 +25,7 @@ T_MIN = 1e-4  # stop once the transmittance would fall to this
 COV2D_EPS = 0.3  # added to the 2D covariance diagonal (pixels²)
 SIGMA_EXTENT = 3.0  # box half-size in standard deviations
 SH_C0 = 0.28209479177387814
-ROW_MARGIN = 0.01  # widen each row's solved x-range (pixels); the per-pixel α test stays exact
+ROW_MARGIN = 0.01  # widen the rows a Gaussian visits (pixels); the per-pixel α test stays exact
 DEPTH_KEY_CULLED = 3.0e38
 
 # C++ statement block for the native compositing snippets: ``REAL G = exp(p)`` for one SIMD lane. float: Cephes'
@@ -232,7 +233,7 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         opacity: real
         radius: real  # box half-size
         tau: real  # 2 ln(255 o): q ≤ τ ⇔ α ≥ 1/255
-        step2: real  # exp(−a), the row recurrence's ratio of ratios
+        pad: real  # unused: keeps the struct at 64 bytes (one cache line) in float32
         y_extent: real  # half-height of the α ≥ 1/255 ellipse (rows beyond it are empty)
         color: vec3
         depth: real
@@ -240,76 +241,9 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         gid: wp.int32  # Gaussian index (gradient destination)
 
 
-    # ------------------------------------------------------------------ row spans (compositing and backward)
-    @wp.func
-    def gauss_power(dx: real, dy: real, a: real, b: real, c: real):
-        """Exponent −½ dᵀ Q d of the Gaussian at offset (dx, dy) from its centre (same association as the twin)."""
-        return -c_half * (a * dx * dx + c * dy * dy) - b * dx * dy
-
-    @wp.func
-    def span_coefs(u: real, r: real, a: real, b: real, c: real, tau: real, x_begin: int, x_end: int):
-        """Per (Gaussian, tile) constants of :func:`row_span`: the ellipse q ≤ τ meets row offset dy in
-        x − ½ ∈ [cen − hw, cen + hw], cen = u − ½ − (b/a)·dy, hw² = τ/a − (det/a²)·dy² (+ a few ulps of τ/a as
-        slack near the tips); the box ∩ tile bounds on x − ½ (widened by the margin) are folded in once."""
-        inv_a = real(1.0) / a
-        slope = -b * inv_a
-        h0 = wp.max(tau, real(0.0)) * inv_a
-        h2 = (a * c - b * b) * inv_a * inv_a
-        slack = h0 * real(4.0e-7)
-        box_l = wp.max(u - r - c_half - c_row_margin, real(x_begin))
-        box_r = wp.min(u + r - c_half + c_row_margin, real(x_end - 1))
-        return slope, h0 + slack, h2, box_l, box_r
-
-    @wp.func
-    def row_span(u: real, dy: real, r: real, a: real, b: real, c: real, tau: real, slope: real, h0: real,
-                 h2: real, box_l: real, box_r: real, x_begin: int, x_end: int):
-        """The pixels [lo, hi] of one row (clipped to [x_begin, x_end)) the Gaussian blends into: inside its box
-        and with α = min(0.99, o·exp(power)) ≥ 1/255, i.e. q(dx) = a dx² + 2b dx dy + c dy² ≤ τ = 2 ln(255 o).
-        lo > hi when empty.
-
-        The exact x-range of the ellipse (from the per-tile constants of :func:`span_coefs`: one multiply-add
-        and one sqrt per row) is widened by a small margin; the two end pixels then get the exact box and q ≤ τ
-        tests (the interior ones are ≥ 0.99 px inside), so the pixel set is the per-pixel test's.
-        """
-        hw = wp.sqrt(wp.max(h0 - h2 * dy * dy, real(0.0)))
-        cen = u - c_half + slope * dy
-        left = wp.min(wp.max(cen - hw - c_row_margin, box_l), real(x_end))
-        right = wp.max(wp.min(cen + hw + c_row_margin, box_r), real(x_begin - 1))
-        lo = int(wp.ceil(left))
-        hi = int(wp.floor(right))
-        # exact tests of both end pixels, branch-free in the common case where both pass
-        half_tau = -c_half * tau
-        dx_lo = real(lo) + c_half - u
-        dx_hi = real(hi) + c_half - u
-        p_lo = gauss_power(dx_lo, dy, a, b, c)
-        p_hi = gauss_power(dx_hi, dy, a, b, c)
-        ok_lo = (wp.abs(dx_lo) <= r) and (p_lo >= half_tau)
-        ok_hi = (wp.abs(dx_hi) <= r) and (p_hi >= half_tau)
-        if lo <= hi and not (ok_lo and ok_hi):  # rare: the margin admitted an outside pixel at an end
-            while lo <= hi:
-                dx = real(lo) + c_half - u
-                p_lo = gauss_power(dx, dy, a, b, c)
-                if wp.abs(dx) <= r and p_lo >= half_tau:
-                    break
-                lo += 1
-            while hi > lo:
-                dx = real(hi) + c_half - u
-                if wp.abs(dx) <= r and gauss_power(dx, dy, a, b, c) >= half_tau:
-                    break
-                hi -= 1
-        return lo, hi, p_lo
-
-    @wp.func
-    def row_start(lo: int, p_lo: real, u: real, dy: real, a: real, b: real):
-        """exp(power) at pixel lo of the row and the ratio to the next pixel, exp(power(lo + 1) − power(lo));
-        along the row G(x+1) = G(x)·R(x) and R(x+1) = R(x)·exp(−a)."""
-        dx = real(lo) + c_half - u
-        return wp.exp(p_lo), wp.exp(-a * dx - b * dy - c_half * a)
-
-
     return SimpleNamespace(
         real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec5=vec5, vec8=vec8, vec10=vec10, mat33=mat33, vec16i=vec16i,
         c_half=c_half, c_alpha_min=real(ALPHA_MIN), c_alpha_max=real(ALPHA_MAX), c_t_min=real(T_MIN),
         c_eps2d=real(COV2D_EPS), c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
         sh_basis=sh_basis, sh_color_raw=sh_color_raw, quat_to_rotation=quat_to_rotation, view_dir=view_dir,
-        Splat=Splat, gauss_power=gauss_power, span_coefs=span_coefs, row_span=row_span, row_start=row_start)
+        Splat=Splat)
