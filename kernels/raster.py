@@ -184,9 +184,17 @@ _DUMMY: dict = {}
 
 def _dummy_2d(dtype, device):
     """A cached [1, 1] array standing in for an absent attribution input (never read)."""
-    key = (dtype, str(device))
+    key = (dtype, str(device), 2)
     if key not in _DUMMY:
         _DUMMY[key] = wp.zeros((1, 1), dtype=dtype, device=device)
+    return _DUMMY[key]
+
+
+def _dummy_1d(dtype, device):
+    """A cached [1] array standing in for an absent output gradient (never read: a flag says it is absent)."""
+    key = (dtype, str(device), 1)
+    if key not in _DUMMY:
+        _DUMMY[key] = wp.zeros(1, dtype=dtype, device=device)
     return _DUMMY[key]
 
 
@@ -469,11 +477,13 @@ def rasterize_backward(
     trans: torch.Tensor,  # [H, W] forward final transmittance
     means: torch.Tensor, quats: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
     sh: torch.Tensor, viewmat: np.ndarray,
-    v_rgb: torch.Tensor,  # [H, W, 3]
-    v_alpha: torch.Tensor,  # [H, W]
-    v_depth_sum: torch.Tensor,  # [H, W]
+    v_rgb: torch.Tensor | None,  # [H, W, 3] (None: zero)
+    v_alpha: torch.Tensor | None,  # [H, W]
+    v_depth_sum: torch.Tensor | None,  # [H, W]
     v_attr: torch.Tensor | None,  # [A, H, W]
     pose_grad: bool,
+    v_depth: torch.Tensor | None = None,  # [H, W] ∂L/∂depth, depth = depth_sum / max(alpha, 1e-10)
+    depth_sum: torch.Tensor | None = None,  # [H, W] forward depth_sum (needed with v_depth)
 ):
     """Hand-written backward: per-tile back-to-front compositing adjoint, then the per-Gaussian projection/SH
     adjoint. Returns a dict of torch gradients (means, quats, log_scales, opacity_logits, sh, and when
@@ -507,9 +517,13 @@ def rasterize_backward(
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
                POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
-    w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3)
-    w_valpha = _wp(v_alpha.reshape(P))
-    w_vdepth = _wp(v_depth_sum.reshape(P))
+    dummy = _dummy_1d(real, dev)
+    flags = sum(bit for bit, g in ((1, v_rgb), (2, v_alpha), (4, v_depth_sum), (8, v_depth)) if g is not None)
+    w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3) if v_rgb is not None else _dummy_1d(K.vec3, dev)
+    w_valpha = _wp(v_alpha.reshape(P)) if v_alpha is not None else dummy
+    w_vdepth = _wp(v_depth_sum.reshape(P)) if v_depth_sum is not None else dummy
+    w_vdepth_n = _wp(v_depth.reshape(P)) if v_depth is not None else dummy
+    w_depth_sum = _wp(depth_sum.reshape(P)) if v_depth is not None else dummy
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
     head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
@@ -521,7 +535,8 @@ def rasterize_backward(
     def composite_job(j, count):
         grad2d[j * n:(j + 1) * n].zero_()
         _launch(K.composite_bwd, dim=count,
-                inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vattr]
+                inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
+                               w_depth_sum, flags, w_vattr]
                 + scratch + [j * n, grad2d], device=dev)
 
     for j in range(n_jobs):
@@ -576,23 +591,19 @@ class Rasterize(torch.autograd.Function):
         plan = ctx.plan
         H, W = plan.height, plan.width
 
-        def dense(g, shape):
-            return torch.zeros(shape, dtype=means.dtype, device=means.device) if g is None else g.contiguous()
-
-        v_rgb = dense(v_rgb, (H, W, 3))
-        v_alpha = dense(v_alpha, (H, W))
-        v_depth_sum = dense(v_depth_sum, (H, W))
-        if v_depth is not None:  # depth = depth_sum / max(alpha, 1e-10)
-            alpha = 1 - trans
-            denom = alpha.clamp_min(1e-10)
-            v_depth_sum = v_depth_sum + v_depth / denom
-            v_alpha = v_alpha - torch.where(alpha >= 1e-10, v_depth * depth_sum / (denom * denom),
-                                            torch.zeros_like(alpha))
-        v_attr = dense(v_attr, (plan.attr_count, H, W)) if plan.attr_count else None
+        # absent output gradients stay None (zero) and ∂depth is chained inside composite_bwd: no dense zero
+        # images and no per-pixel torch temporaries on this (serial) path
+        v_rgb, v_alpha, v_depth_sum, v_depth = (None if g is None else g.contiguous()
+                                                for g in (v_rgb, v_alpha, v_depth_sum, v_depth))
+        if plan.attr_count:
+            v_attr = (torch.zeros((plan.attr_count, H, W), dtype=means.dtype, device=means.device)
+                      if v_attr is None else v_attr.contiguous())
+        else:
+            v_attr = None
         pose_grad = bool(ctx.needs_input_grad[6])
         g = rasterize_backward(plan, ctx.saved, trans, means.detach(), quats.detach(), log_scales.detach(),
                                opacity_logits.detach(), sh.detach(), ctx.vm, v_rgb, v_alpha, v_depth_sum, v_attr,
-                               pose_grad)
+                               pose_grad, v_depth, depth_sum)
         v_viewmat = None
         if pose_grad:
             vm = viewmat.detach()
@@ -604,7 +615,7 @@ class Rasterize(torch.autograd.Function):
             v_viewmat[:3, 3] = g["trans_cw"].to(vm.dtype) - R @ v_c
         v_bg = None
         if ctx.needs_input_grad[7]:
-            v_bg = (trans[..., None] * v_rgb).sum((0, 1))
+            v_bg = (trans[..., None] * v_rgb).sum((0, 1)) if v_rgb is not None else trans.new_zeros(3)
         return None, g["means"], g["quats"], g["log_scales"], g["opacity_logits"], g["sh"], v_viewmat, v_bg, None
 
 

@@ -147,6 +147,9 @@ def build(real) -> SimpleNamespace:
         v_rgb: wp.array(dtype=vec3),  # [H·W] ∂L/∂rgb
         v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
         v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
+        v_depth: wp.array(dtype=real),  # [H·W] ∂L/∂depth (the normalised depth)
+        depth_sum: wp.array(dtype=real),  # [H·W] forward depth_sum (for ∂depth/∂alpha)
+        grad_flags: int,  # which of v_rgb (1), v_alpha (2), v_depth_sum (4), v_depth (8) are given
         v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
         state: wp.array(dtype=real),  # [T·7·256] scratch, tile-major SoA planes: ∂L/∂rgb (3), ∂L/∂depth_sum, T in
         #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
@@ -189,14 +192,30 @@ def build(real) -> SimpleNamespace:
                 si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
                 stop_tile[pix_base + (py - y_begin) * TILE_SIZE + px - x_begin] = stop[idx]
                 tf = trans_final[idx]
-                vr = v_rgb[idx]
+                # absent output gradients are zero (flags), so none is materialised as a dense zero image
+                vr = vec3(real(0.0), real(0.0), real(0.0))
+                if grad_flags & 1 != 0:
+                    vr = v_rgb[idx]
+                va = real(0.0)
+                if grad_flags & 2 != 0:
+                    va = v_alpha[idx]
+                vds = real(0.0)
+                if grad_flags & 4 != 0:
+                    vds = v_depth_sum[idx]
+                if grad_flags & 8 != 0:  # depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
+                    vdn = v_depth[idx]
+                    al_px = real(1.0) - tf
+                    denom = wp.max(al_px, real(1.0e-10))
+                    vds = vds + vdn / denom
+                    if al_px >= real(1.0e-10):
+                        va = va - vdn * depth_sum[idx] / (denom * denom)
                 state[si] = vr[0]
                 state[si + PLANE] = vr[1]
                 state[si + 2 * PLANE] = vr[2]
-                state[si + 3 * PLANE] = v_depth_sum[idx]
+                state[si + 3 * PLANE] = vds
                 state[si + 4 * PLANE] = tf
                 state[si + 5 * PLANE] = real(0.0)
-                state[si + 6 * PLANE] = tf * (v_alpha[idx] - wp.dot(background, vr))
+                state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
             j = lists[k]

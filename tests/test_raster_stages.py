@@ -149,3 +149,25 @@ def test_2d_covariance_dilation_is_0_3(device):
     want = 0.5 * math.exp(-0.5 * 0.25 / 0.3)
     for got in _both(scene, cam_half, device):
         assert got == pytest.approx(want, rel=1e-6)
+
+
+def test_absent_output_gradients_act_as_zeros():
+    """A loss on some outputs only (the others' gradients are None in the backward) gives the gradients of the
+    same loss with the other outputs multiplied by zero (dense zero gradients), background included."""
+    scene, cam = make_scene(700, 80, kind="overlap", sh_degree=1)
+    bg = torch.tensor([0.3, 0.2, 0.1])
+
+    def grads(use_all: bool, which: str):
+        leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+        b = bg.clone().requires_grad_(True)
+        out = wamwarp.render(leaves, cam, background=b)
+        loss = getattr(out, which).square().sum()
+        if use_all:
+            loss = loss + 0 * (out.rgb.sum() + out.alpha.sum() + out.depth_sum.sum() + out.depth.sum())
+        loss.backward()
+        return [leaves[k].grad for k in PARAMS] + [b.grad]
+
+    for which in ("alpha", "depth", "rgb"):
+        for a, b in zip(grads(False, which), grads(True, which)):
+            assert torch.allclose(a, b, rtol=1e-6, atol=1e-9), which
+        assert grads(False, which)[0].abs().max() > 0
