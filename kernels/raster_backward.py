@@ -1,0 +1,414 @@
+"""Stage 4 of the tile rasterizer: the hand-written backward. ``composite_bwd`` walks each tile's list back to
+front over the forward's spans and α values; ``project_bwd`` chains the 2D gradients through the projection
+and the SH per Gaussian."""
+
+from types import SimpleNamespace
+
+import warp as wp
+
+from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
+
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
+
+# The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
+# footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
+# ten gradient sums kept per lane and added into grad[grad_index] once at the end. SoA planes of 256 at
+# base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
+COMPOSITE_PAIR_BWD_SNIPPET = r"""
+    REAL acc_u[16], acc_v[16], acc_a[16], acc_b[16], acc_c[16], acc_o[16], acc_r[16], acc_g[16], acc_bl[16],
+        acc_z[16], fa[16];
+    for (int l = 0; l < 16; ++l) {
+        acc_u[l] = acc_v[l] = acc_a[l] = acc_b[l] = acc_c[l] = acc_o[l] = (REAL)0;
+        acc_r[l] = acc_g[l] = acc_bl[l] = acc_z[l] = fa[l] = (REAL)0;
+    }
+    int touched = 0;
+    const REAL half_tau = (REAL)-0.5 * tau;
+    for (int py = py_lo; py <= py_hi; ++py) {
+        const int ry = py - y0;
+        if (k >= row_stop.data[row_base + ry]) continue;
+        const REAL dy = (REAL)py + (REAL)0.5 - v;
+        if ((dy < (REAL)0 ? -dy : dy) > r) continue;
+        REAL* p0 = state.data + base + ry * 16;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
+        if (sg >= 0) {
+            const REAL* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
+            for (int l = 0; l < nx; ++l) fa[l] = ap[l];
+        }
+        const REAL cdy = c * dy * dy;
+        const REAL bdy = b * dy;
+        int live_any = 0;
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
+        for (int l = 0; l < 16; ++l) {  // a cheap first pass: skip the row when no pixel of it takes part
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            live_any |= (inside & (k < sk[l])) ? 1 : 0;
+        }
+        if (!live_any) continue;
+#if !defined(__CUDA_ARCH__)
+#pragma clang loop vectorize(enable)
+#endif
+        for (int l = 0; l < 16; ++l) {
+            const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
+            const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
+EXP_LANE
+            const bool inside = (l < nx) & ((dx < (REAL)0 ? -dx : dx) <= r) & (p >= half_tau);
+            const bool live = inside & (k < sk[l]);
+            const REAL raw = o * G;
+            const bool unclamped = raw < alpha_max;
+            const REAL al = unclamped ? raw : alpha_max;
+            const REAL one_minus = (REAL)1 - al;
+            const REAL vr = p0[l], vg = p0[l + 256], vb = p0[l + 512], vd = p0[l + 768];
+            const REAL t_behind = p0[l + 1024], behind = p0[l + 1280], tfv = p0[l + 1536];
+            const REAL inv_one_minus = (REAL)1 / one_minus;
+            const REAL t = t_behind * inv_one_minus;
+            const REAL w = al * t;
+            const REAL fv = c0 * vr + c1 * vg + c2 * vb + z * vd + fa[l];
+            const REAL v_al = t * (fv - behind) + tfv * inv_one_minus;
+            const REAL s_new = al * fv + one_minus * behind;
+            p0[l + 1024] = live ? t : t_behind;
+            p0[l + 1280] = live ? s_new : behind;
+            const REAL wl = live ? w : (REAL)0;
+            acc_r[l] += live ? wl * vr : (REAL)0;  // selects, not products: idle lanes may hold anything
+            acc_g[l] += live ? wl * vg : (REAL)0;
+            acc_bl[l] += live ? wl * vb : (REAL)0;
+            acc_z[l] += live ? wl * vd : (REAL)0;
+            const REAL v_pow = (live & unclamped) ? al * v_al : (REAL)0;
+            acc_o[l] += (live & unclamped) ? G * v_al : (REAL)0;
+            acc_a[l] -= (REAL)0.5 * dx * dx * v_pow;
+            acc_b[l] -= dx * dy * v_pow;
+            acc_c[l] -= (REAL)0.5 * dy * dy * v_pow;
+            acc_u[l] += (a * dx + bdy) * v_pow;
+            acc_v[l] += (b * dx + c * dy) * v_pow;
+            live_any |= live ? 1 : 0;
+        }
+        touched |= live_any;
+    }
+    if (touched) {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
+        for (int h = 8; h >= 1; h /= 2) {
+            for (int l = 0; l < h; ++l) {
+                acc_u[l] += acc_u[l + h]; acc_v[l] += acc_v[l + h]; acc_a[l] += acc_a[l + h];
+                acc_b[l] += acc_b[l + h]; acc_c[l] += acc_c[l + h]; acc_o[l] += acc_o[l + h];
+                acc_r[l] += acc_r[l + h]; acc_g[l] += acc_g[l + h]; acc_bl[l] += acc_bl[l + h];
+                acc_z[l] += acc_z[l + h];
+            }
+        }
+        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;
+        gp[0] += acc_u[0]; gp[1] += acc_v[0]; gp[2] += acc_a[0]; gp[3] += acc_b[0]; gp[4] += acc_c[0];
+        gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
+    }
+    return touched;
+"""
+
+
+def build(real) -> SimpleNamespace:
+    """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
+    C = common(real)
+    module = stage_module("backward", real)
+    module_c = stage_module("backward_composite", real, wide_simd=True)
+    real = C.real
+    vec3 = C.vec3
+    vec4 = C.vec4
+    vec10 = C.vec10
+    mat33 = C.mat33
+    Splat = C.Splat
+    c_half = C.c_half
+    c_alpha_max = C.c_alpha_max
+    c_eps2d = C.c_eps2d
+    c_row_margin = C.c_row_margin
+    sh_basis = C.sh_basis
+    sh_color_raw = C.sh_color_raw
+    quat_to_rotation = C.quat_to_rotation
+
+    ctype = "float" if real == wp.float32 else "double"
+    PLANE = TILE_SIZE * TILE_SIZE
+
+    @wp.func_native(COMPOSITE_PAIR_BWD_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    def composite_pair_bwd(state: wp.array(dtype=real), base: int, stop_tile: wp.array(dtype=wp.int32),
+                           row_stop: wp.array(dtype=wp.int32), row_base: int, v_attr: wp.array2d(dtype=real),
+                           width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
+                           u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
+                           c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
+                           grad: wp.array(dtype=vec10), grad_index: int) -> int:
+        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
+        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        ...
+
+    @wp.kernel(module=module_c)
+    def composite_bwd(
+        tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
+        splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
+        width: int, height: int, tiles_x: int, tile_offset: int, tile_stride: int,
+        background: vec3,
+        trans_final: wp.array(dtype=real),  # [H·W] forward T
+        stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
+        v_rgb: wp.array(dtype=vec3),  # [H·W] ∂L/∂rgb
+        v_alpha: wp.array(dtype=real),  # [H·W] ∂L/∂alpha
+        v_depth_sum: wp.array(dtype=real),  # [H·W] ∂L/∂depth_sum
+        v_depth: wp.array(dtype=real),  # [H·W] ∂L/∂depth (the normalised depth)
+        depth_sum: wp.array(dtype=real),  # [H·W] forward depth_sum (for ∂depth/∂alpha)
+        grad_flags: int,  # which of v_rgb (1), v_alpha (2), v_depth_sum (4), v_depth (8) are given
+        v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
+        state: wp.array(dtype=real),  # [T·7·256] scratch, tile-major SoA planes: ∂L/∂rgb (3), ∂L/∂depth_sum, T in
+        #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
+        stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
+        row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
+        grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
+        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by splat slot: (u, v, conic a, b, c, opacity, rgb, depth)
+    ):
+        """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
+
+        With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
+        behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
+        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
+        into this thread's own buffer, at the Gaussian's splat slot (depth rank: a tile's walk moves through it in
+        order), so there are no atomics and no cache line shared between threads.
+        """
+        tile = tile_offset + tile_stride * wp.tid()
+        ty = tile / tiles_x
+        tx = tile - ty * tiles_x
+        x_begin = tx * TILE_SIZE
+        y_begin = ty * TILE_SIZE
+        x_end = wp.min(x_begin + TILE_SIZE, width)
+        y_end = wp.min(y_begin + TILE_SIZE, height)
+        k_begin = tile_start[tile]
+        k_stop = tile_start[tile + 1]
+        k_end = k_begin - 1  # last list entry any pixel of the tile blended
+        state_base = tile * (7 * PLANE)
+        pix_base = tile * PLANE
+        row_base = tile * TILE_SIZE
+        for ry_i in range(TILE_SIZE):
+            row_stop[row_base + ry_i] = k_begin
+            for rx_i in range(TILE_SIZE):
+                stop_tile[pix_base + ry_i * TILE_SIZE + rx_i] = -1
+        for py in range(y_begin, y_end):
+            for px in range(x_begin, x_end):
+                idx = py * width + px
+                sk = wp.min(stop[idx], k_stop)
+                row_stop[row_base + py - y_begin] = wp.max(row_stop[row_base + py - y_begin], sk)
+                k_end = wp.max(k_end, sk - 1)
+                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                stop_tile[pix_base + (py - y_begin) * TILE_SIZE + px - x_begin] = stop[idx]
+                tf = trans_final[idx]
+                # absent output gradients are zero (flags), so none is materialised as a dense zero image
+                vr = vec3(real(0.0), real(0.0), real(0.0))
+                if grad_flags & 1 != 0:
+                    vr = v_rgb[idx]
+                va = real(0.0)
+                if grad_flags & 2 != 0:
+                    va = v_alpha[idx]
+                vds = real(0.0)
+                if grad_flags & 4 != 0:
+                    vds = v_depth_sum[idx]
+                if grad_flags & 8 != 0:  # depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
+                    vdn = v_depth[idx]
+                    al_px = real(1.0) - tf
+                    denom = wp.max(al_px, real(1.0e-10))
+                    vds = vds + vdn / denom
+                    if al_px >= real(1.0e-10):
+                        va = va - vdn * depth_sum[idx] / (denom * denom)
+                state[si] = vr[0]
+                state[si + PLANE] = vr[1]
+                state[si + 2 * PLANE] = vr[2]
+                state[si + 3 * PLANE] = vds
+                state[si + 4 * PLANE] = tf
+                state[si + 5 * PLANE] = real(0.0)
+                state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
+        for kk in range(k_end - k_begin + 1):
+            k = k_end - kk  # back to front
+            j = lists[k]
+            sp = splats[j]
+            r = sp.radius
+            v = sp.uv[1]
+            ry = wp.min(r, sp.y_extent) + c_row_margin
+            py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
+            py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
+            if py_lo <= py_hi:
+                col = sp.color
+                composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
+                                   y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
+                                   sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
+                                   c_alpha_max, grad2d, grad_offset + j)
+
+    @wp.kernel(module=module)
+    def project_bwd(
+        means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+        opacity_logits: wp.array(dtype=real), sh: wp.array3d(dtype=real), sh_count: int,
+        rot_cw: mat33, trans_cw: vec3, campos: vec3,
+        fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+        radius: wp.array(dtype=real),  # [N] forward; 0 = culled
+        rank: wp.array(dtype=wp.int32),  # [N] splat slot of each Gaussian
+        grad2d: wp.array(dtype=vec10),  # [slices·N]
+        slices: int,
+        pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
+        begin: int,
+        v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
+        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array3d(dtype=real),  # out, every entry written
+        v_rot_cw: wp.array(dtype=mat33),  # [N] ∂L/∂R_cw per Gaussian (when pose_grad)
+        v_trans_cw: wp.array(dtype=vec3),  # [N] ∂L/∂t_cw per Gaussian
+        v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
+    ):
+        i = wp.tid() + begin
+        # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
+        for k in range(sh_count, v_sh.shape[1]):
+            v_sh[i, k, 0] = real(0.0)
+            v_sh[i, k, 1] = real(0.0)
+            v_sh[i, k, 2] = real(0.0)
+        if radius[i] <= real(0.0):
+            v_means[i] = vec3(real(0.0), real(0.0), real(0.0))
+            v_quats[i] = vec4(real(0.0), real(0.0), real(0.0), real(0.0))
+            v_log_scales[i] = vec3(real(0.0), real(0.0), real(0.0))
+            v_opacity_logits[i] = real(0.0)
+            for k in range(sh_count):
+                v_sh[i, k, 0] = real(0.0)
+                v_sh[i, k, 1] = real(0.0)
+                v_sh[i, k, 2] = real(0.0)
+            return
+        j = rank[i]  # the Gaussian's splat slot (depth rank on the scatter path): where composite_bwd summed it
+        gr = grad2d[j]
+        for s in range(1, slices):
+            gr = gr + grad2d[s * radius.shape[0] + j]
+        v_u = gr[0]
+        v_v = gr[1]
+        v_ca = gr[2]
+        v_cb = gr[3]
+        v_cc = gr[4]
+        v_o = gr[5]
+        v_col = vec3(gr[6], gr[7], gr[8])
+        v_z = gr[9]
+        m = means[i]
+        q = quats[i]
+        ls = log_scales[i]
+        logit = opacity_logits[i]
+
+        # -- opacity
+        o = real(1.0) / (real(1.0) + wp.exp(-logit))
+        v_opacity_logits[i] = v_o * o * (real(1.0) - o)
+
+        # -- colour (SH); the clamp at 0 stops the gradient
+        dvec = m - campos
+        dn = wp.max(wp.length(dvec), real(1.0e-12))
+        d = dvec / dn
+        raw = sh_color_raw(sh, i, sh_count, d)
+        v_raw = vec3(real(0.0), real(0.0), real(0.0))
+        for ch in range(3):
+            if raw[ch] > real(0.0):
+                v_raw[ch] = v_col[ch]
+        v_d = vec3(real(0.0), real(0.0), real(0.0))
+        for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
+            if k < sh_count:
+                yb = sh_basis(k, d[0], d[1], d[2])
+                v_sh[i, k, 0] = yb[0] * v_raw[0]
+                v_sh[i, k, 1] = yb[0] * v_raw[1]
+                v_sh[i, k, 2] = yb[0] * v_raw[2]
+                s_dot = sh[i, k, 0] * v_raw[0] + sh[i, k, 1] * v_raw[1] + sh[i, k, 2] * v_raw[2]
+                v_d = v_d + s_dot * vec3(yb[1], yb[2], yb[3])
+        v_dvec = (v_d - d * wp.dot(d, v_d)) / dn
+        v_m = v_dvec
+
+        # -- recompute the projection
+        pc = rot_cw * m + trans_cw
+        z = pc[2]
+        qn2 = wp.dot(q, q)
+        qnorm = wp.sqrt(qn2)
+        qn = q / qnorm
+        rg = quat_to_rotation(qn)
+        sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
+        mm = rg * wp.diag(sc)
+        cov_w = mm * wp.transpose(mm)
+        cov_c = rot_cw * cov_w * wp.transpose(rot_cw)
+        rz = real(1.0) / z
+        tan_x = c_half * real(width) / fx
+        tan_y = c_half * real(height) / fy
+        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
+        lim_x_neg = cx / fx + real(0.3) * tan_x
+        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
+        lim_y_neg = cy / fy + real(0.3) * tan_y
+        xr = pc[0] * rz
+        yr = pc[1] * rz
+        x_free = xr >= -lim_x_neg and xr <= lim_x_pos
+        y_free = yr >= -lim_y_neg and yr <= lim_y_pos
+        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, xr))
+        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, yr))
+        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
+        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
+        a = wp.dot(j0, cov_c * j0) + c_eps2d
+        b = wp.dot(j0, cov_c * j1)
+        c = wp.dot(j1, cov_c * j1) + c_eps2d
+        det = a * c - b * b
+        ia = c / det
+        ib = -b / det
+        ic = a / det
+
+        # -- conic (A, B, C) = (c, −b, a)/det → 2D covariance entries (a, b, c)
+        v_a = -ia * ia * v_ca - ia * ib * v_cb - ib * ib * v_cc
+        v_b = real(-2.0) * ia * ib * v_ca - (ia * ic + ib * ib) * v_cb - real(2.0) * ib * ic * v_cc
+        v_c = -ib * ib * v_ca - ib * ic * v_cb - ic * ic * v_cc
+
+        # -- a = j0ᵀ Σc j0, b = j0ᵀ Σc j1, c = j1ᵀ Σc j1
+        cov_c_t = wp.transpose(cov_c)
+        v_j0 = v_a * ((cov_c + cov_c_t) * j0) + v_b * (cov_c * j1)
+        v_j1 = v_c * ((cov_c + cov_c_t) * j1) + v_b * (cov_c_t * j0)
+        v_cov_c = v_a * wp.outer(j0, j0) + v_b * wp.outer(j0, j1) + v_c * wp.outer(j1, j1)
+
+        # -- Σc = R Σ Rᵀ
+        v_cov_w = wp.transpose(rot_cw) * v_cov_c * rot_cw
+        v_rot = v_cov_c * rot_cw * wp.transpose(cov_w) + wp.transpose(v_cov_c) * rot_cw * cov_w
+
+        # -- Σ = M Mᵀ, M = R(q) diag(s)
+        v_mm = (v_cov_w + wp.transpose(v_cov_w)) * mm
+        v_rg = v_mm * wp.diag(sc)
+        v_ls = vec3(real(0.0), real(0.0), real(0.0))
+        for col_j in range(3):
+            acc = real(0.0)
+            for row_i in range(3):
+                acc = acc + v_mm[row_i, col_j] * rg[row_i, col_j]
+            v_ls[col_j] = acc * sc[col_j]
+        v_log_scales[i] = v_ls
+        w = qn[0]
+        x = qn[1]
+        y = qn[2]
+        zq = qn[3]
+        two = real(2.0)
+        g_w = two * (-zq * v_rg[0, 1] + y * v_rg[0, 2] + zq * v_rg[1, 0] - x * v_rg[1, 2] - y * v_rg[2, 0]
+                     + x * v_rg[2, 1])
+        g_x = two * (y * v_rg[0, 1] + zq * v_rg[0, 2] + y * v_rg[1, 0] - two * x * v_rg[1, 1] - w * v_rg[1, 2]
+                     + zq * v_rg[2, 0] + w * v_rg[2, 1] - two * x * v_rg[2, 2])
+        g_y = two * (-two * y * v_rg[0, 0] + x * v_rg[0, 1] + w * v_rg[0, 2] + x * v_rg[1, 0] + zq * v_rg[1, 2]
+                     - w * v_rg[2, 0] + zq * v_rg[2, 1] - two * y * v_rg[2, 2])
+        g_z = two * (-two * zq * v_rg[0, 0] - w * v_rg[0, 1] + x * v_rg[0, 2] + w * v_rg[1, 0]
+                     - two * zq * v_rg[1, 1] + y * v_rg[1, 2] + x * v_rg[2, 0] + y * v_rg[2, 1])
+        v_qn = vec4(g_w, g_x, g_y, g_z)
+        v_quats[i] = (v_qn - qn * wp.dot(qn, v_qn)) / qnorm
+
+        # -- J (with the FOV clamp) and the projected mean → camera point
+        v_pc = vec3(real(0.0), real(0.0), v_z)
+        rz2 = rz * rz
+        rz3 = rz2 * rz
+        v_pc[2] = v_pc[2] - fx * rz2 * v_j0[0] - fy * rz2 * v_j1[1]
+        if x_free:
+            v_pc[0] = v_pc[0] - fx * rz2 * v_j0[2]
+            v_pc[2] = v_pc[2] + real(2.0) * fx * tx * rz3 * v_j0[2]
+        else:
+            v_pc[2] = v_pc[2] + fx * tx * rz3 * v_j0[2]
+        if y_free:
+            v_pc[1] = v_pc[1] - fy * rz2 * v_j1[2]
+            v_pc[2] = v_pc[2] + real(2.0) * fy * ty * rz3 * v_j1[2]
+        else:
+            v_pc[2] = v_pc[2] + fy * ty * rz3 * v_j1[2]
+        v_pc[0] = v_pc[0] + fx * rz * v_u
+        v_pc[1] = v_pc[1] + fy * rz * v_v
+        v_pc[2] = v_pc[2] - fx * pc[0] * rz2 * v_u - fy * pc[1] * rz2 * v_v
+
+        # -- p = R μ + t
+        v_m = v_m + wp.transpose(rot_cw) * v_pc
+        v_means[i] = v_m
+        if pose_grad != 0:
+            v_rot_cw[i] = v_rot + wp.outer(v_pc, m)
+            v_trans_cw[i] = v_pc
+            v_campos[i] = -v_dvec
+
+
+    return SimpleNamespace(composite_bwd=composite_bwd, project_bwd=project_bwd)
