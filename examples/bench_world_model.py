@@ -18,9 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from wamwarp import Camera, Engine  # noqa: E402
+from wamwarp import Camera, Engine
 from wamwarp.gaussians import GaussianState  # noqa: E402
 from wamwarp.models.world_model import WorldModel, load_default_world_model  # noqa: E402
 from wamwarp.scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory  # noqa: E402

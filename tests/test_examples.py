@@ -29,9 +29,6 @@ def test_example_rollout_headless_writes_a_recording(tmp_path, capsys):
 
 
 def test_examples_do_not_edit_sys_path():
-    """Examples import the installed package (editable install), never a patched sys.path; bench_raster.py is
-    the rasterizer helper's and exempt here."""
+    """Examples import the installed package (editable install), never a patched sys.path."""
     for f in sorted((REPO / "examples").glob("*.py")):
-        if f.name == "bench_raster.py":
-            continue
         assert "sys.path.insert" not in f.read_text(), f
