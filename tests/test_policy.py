@@ -387,7 +387,7 @@ def _train_args(data, out, **kw):
     p = argparse.ArgumentParser()
     add_arguments(p)
     argv = ["--data", str(data), "--sequences", "0000", "--out", str(out), "--epochs", "2", "--batch-size", "4",
-            "--quiet"]
+            "--quiet", "--val-sequences", "none"]
     for k, v in kw.items():
         argv += [f"--{k}"] if v is True else [f"--{k}", str(v)]
     return p.parse_args(argv)
@@ -407,7 +407,7 @@ def test_training_is_deterministic_and_resumable(tmp_path):
         assert torch.equal(ta[k], tb[k]), k
     assert any(float(v.abs().sum()) > 0 for k, v in ta.items() if k.startswith("head.2"))  # it trained
     meta = json.loads((tmp_path / "a" / "policy.json").read_text())
-    assert meta["training"]["epochs"] == 2 and meta["training"]["sequences"] == ["0000"]
+    assert meta["training"]["epochs"] == 2 and meta["training"]["train_sequences"] == ["0000"]
     with pytest.raises(ValueError, match="sequence"):
         train(_train_args(tmp_path / "kitti", tmp_path / "c", sequences="0007"))
 
@@ -428,11 +428,14 @@ def test_eval_json_layout(tmp_path):
 
     _fake_kitti(tmp_path / "kitti")
     res = evaluate(_model(), tmp_path / "kitti", ["0000"], [1, 3])
-    assert set(res) == {"horizons"} and set(res["horizons"]) == {"1", "3"}
+    assert {"horizons", "sequences", "moving_speed_mps"} == set(res) and set(res["horizons"]) == {"1", "3"}
     for h, e in res["horizons"].items():
         assert set(e) == {"policy", "cv", "ca", "zero"}
-        for m in e.values():
-            assert set(m) == {"object_ade_m", "object_yaw_deg", "ego_ade_m", "ego_yaw_deg", "n_objects", "n_ego"}
+        for m in e.values():  # the first six keys are the original schema; the groups were added (issue 14)
+            assert set(m) == {"object_ade_m", "object_yaw_deg", "ego_ade_m", "ego_yaw_deg", "n_objects", "n_ego",
+                              "all_objects", "moving_objects", "ego"}
+            for g in ("all_objects", "moving_objects", "ego"):
+                assert set(m[g]) == {"ade_m", "fde_m", "n"}
         # untrained policy = CV; on constant-acceleration data CA is exact, CV lags by 0.01·h(h+1)/2 for one car
         assert e["policy"]["object_ade_m"] == pytest.approx(e["cv"]["object_ade_m"], abs=1e-5)
         hh = int(h)
@@ -493,7 +496,9 @@ def test_tangent_headings_use_a_metre_baseline():
     c = np.array([1.0, 1.5, 10.0]) + frames[:, None] * v
     psi, ok = track_headings(frames, c, 1.0, 10)
     assert not ok[:4].any() and ok[4:].all()  # 4 frames = 1.2 m is the first baseline ≥ 1 m
-    np.testing.assert_allclose(psi[ok], 0.4, atol=1e-12)
+    # the project's rotation_y convention (se3.heading_of): forward (sin 0.4, 0, cos 0.4) is θ = 0.4 − π/2
+    np.testing.assert_allclose(psi[ok], 0.4 - math.pi / 2, atol=1e-12)
+    np.testing.assert_allclose(psi[ok], se3.heading_of(v), atol=1e-12)
     jitter = np.random.default_rng(0).normal(size=(12, 3)) * 0.05 + np.array([3.0, 1.5, 20.0])
     assert not track_headings(frames, jitter, 1.0, 10)[1].any()  # a parked car has no heading
     gap = np.array([0, 1, 20, 21])  # a baseline never spans more than max_lag frames

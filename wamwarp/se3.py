@@ -49,6 +49,7 @@ __all__ = [
     "horizon_unmap",
     "make_transform",
     "invert_transform",
+    "heading_of",
 ]
 
 _SMALL = 1e-4  # below this angle (rad) the closed forms switch to Taylor series
@@ -370,3 +371,12 @@ def _scale_action(a: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
 def angle_wrap(x):
     """Wrap angles to (−π, π]."""
     return (x + math.pi) % (2 * math.pi) - math.pi
+
+
+def heading_of(direction) -> np.ndarray:
+    """The project's one heading definition: forward vectors ``[..., 3]`` (world or camera, y down) → θ ``[...]``
+    radians in KITTI's ``rotation_y`` convention, forward = Ry(θ)·x̂ = (cos θ, 0, −sin θ), i.e.
+    θ = atan2(−d_z, d_x). A yaw action adds to it (Ry(yaw)·Ry(θ) = Ry(θ + yaw)); a camera looking along +z has
+    θ = −π/2. Used by the lifting, ``Trajectory.headings`` and the policy (numpy in, numpy float64 out)."""
+    d = np.asarray(direction, dtype=np.float64)
+    return np.arctan2(-d[..., 2], d[..., 0])

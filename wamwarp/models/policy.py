@@ -32,9 +32,11 @@ are conjugated back to world coordinates on output; the ego lives in its camera-
 frame matches up to the camera's small pitch/roll. Positions enter the tokens divided by ``position_scale`` (20 m),
 velocities (per frame) divided by σ[:3] = (0.9, 0.1, 0.9), the residual's units. This makes π invariant to the arbitrary world frame of a sequence.
 
-Object heading ψ (for the yaw prior and the yaw teacher) is *tangent-derived*: ψ_n = atan2(Δx, Δz) of the
-ground-plane displacement from the latest earlier observation at least ``heading_baseline`` (1 m) away, within
-``heading_max_lag`` (10) frames; invalid otherwise. A caller may pass measured headings (same convention) instead.
+Object heading θ (for the yaw prior and the yaw teacher) is *tangent-derived*: θ_n = se3.heading_of(Δ) — the
+project's one heading definition, KITTI's ``rotation_y`` convention, forward = (cos θ, 0, −sin θ) — of the
+ground-plane displacement Δ from the latest earlier observation at least ``heading_baseline`` (1 m) away, within
+``heading_max_lag`` (10) frames; invalid otherwise. A caller may pass measured headings (same convention, e.g.
+``Trajectory.headings``) instead; only heading differences enter π.
 
 Public API::
 
@@ -78,6 +80,9 @@ __all__ = [
     "canonical_to_world_actions",
     "load_default_policy",
     "DEFAULT_POLICY_PATH",
+    "FEATURE_SETS",
+    "FRAME_RATE_HZ",
+    "MOVING_SPEED_MPS",
 ]
 
 EGO_ID = EGO  # the one ego actor id, wamwarp.scene.EGO
@@ -86,6 +91,9 @@ FORMAT_NAME = "wamwarp-policy"
 FORMAT_VERSION = 1
 DEFAULT_POLICY_PATH = Path(__file__).resolve().parents[1] / "assets" / "policy" / "policy.safetensors"
 _EPS = 1e-6  # Charbonnier stabiliser ε (paper)
+FEATURE_SETS = {"paper": 9, "motion": 14}  # token feature set → token_dim (see PolicyConfig.features)
+FRAME_RATE_HZ = 10.0  # KITTI frame rate: speeds in m/s = m/frame × 10
+MOVING_SPEED_MPS = 0.5  # an actor "moves" when its mean speed over the observed window is at least this
 
 
 @dataclass(frozen=True)
@@ -106,6 +114,16 @@ class PolicyConfig:
     heading_baseline: float = 1.0  # metres of ground-plane displacement for a tangent heading
     heading_max_lag: int = 10  # frames searched back for that displacement
     max_yaw_rate: float = 0.15  # rad/frame; clamp of the tangent-derived CV yaw rate (noise guard)
+    # "paper": z_n = [c; c − c_prev; ν] (9). "motion" (issue 14, an option chosen by validation) appends
+    # [(v_n − v_t) / accel_scale (3); (t − frame_n) / history (1); yaw rate / yaw_rate_scale (1)] (14): the
+    # velocity change against the latest one, the observation's age and its yaw rate (ego: camera, objects:
+    # tangent headings), which the attention cannot form precisely from raw centres.
+    features: str = "paper"
+    accel_scale: float = 0.05  # m/frame; velocity changes are divided by this ("motion" features)
+    yaw_rate_scale: float = 0.05  # rad/frame; yaw rates are divided by this ("motion" features)
+
+    def __post_init__(self):
+        _validate_config(self)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -120,17 +138,49 @@ class PolicyConfig:
         if unknown:
             raise ValueError(f"{source}: unknown policy config keys {unknown} (this wamwarp knows {sorted(known)})")
         kw = dict(d)
-        for key, n in (("sigma", 6), ("velocity_scale", 3)):
+        for key in ("sigma", "velocity_scale"):
             if key in kw:
-                kw[key] = tuple(float(v) for v in kw[key])
-                if len(kw[key]) != n:
-                    raise ValueError(f"{source}: {key} must have {n} entries, got {len(kw[key])}")
-        cfg = cls(**kw)
-        if cfg.width % cfg.heads:
-            raise ValueError(f"{source}: width {cfg.width} is not divisible by heads {cfg.heads}")
-        if cfg.token_dim != 9:
-            raise ValueError(f"{source}: token_dim must be 9 ([c; c − c_prev; ν]), got {cfg.token_dim}")
-        return cfg
+                if not isinstance(kw[key], (list, tuple)):
+                    raise ValueError(f"{source}: config {key} must be a list of numbers, got {kw[key]!r}")
+                kw[key] = tuple(kw[key])
+        try:
+            return cls(**kw)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
+
+
+_INT_FIELDS = ("width", "heads", "blocks", "history", "knn", "token_dim", "ffn_hidden", "heading_max_lag")
+_FLOAT_FIELDS = ("position_scale", "horizon_scale", "heading_baseline", "max_yaw_rate", "accel_scale",
+                 "yaw_rate_scale")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _validate_config(cfg: PolicyConfig) -> None:
+    """Every config value of the right type and range (a checkpoint's JSON is user input): ValueError naming it."""
+    for name in _INT_FIELDS:
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"config {name} must be an integer ≥ 1, got {v!r}")
+    for name in _FLOAT_FIELDS:
+        v = getattr(cfg, name)
+        if not _is_number(v) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"config {name} must be a finite number > 0, got {v!r}")
+    for name, n in (("sigma", 6), ("velocity_scale", 3)):
+        v = getattr(cfg, name)
+        if not isinstance(v, (tuple, list)) or len(v) != n:
+            raise ValueError(f"config {name} must have {n} entries, got {v!r}")
+        if not all(_is_number(x) and math.isfinite(x) and x > 0 for x in v):
+            raise ValueError(f"config {name} entries must be finite numbers > 0, got {list(v)!r}")
+    if cfg.features not in FEATURE_SETS:
+        raise ValueError(f"config features must be one of {sorted(FEATURE_SETS)}, got {cfg.features!r}")
+    if cfg.token_dim != FEATURE_SETS[cfg.features]:
+        raise ValueError(f"config token_dim must be {FEATURE_SETS[cfg.features]} for features "
+                         f"{cfg.features!r}, got {cfg.token_dim}")
+    if cfg.width % cfg.heads:
+        raise ValueError(f"config width {cfg.width} is not divisible by heads {cfg.heads}")
 
 
 # ============================================================================================ feature building
@@ -139,7 +189,8 @@ class ActorTrack:
     """One actor's observed trajectory (world frame, metres).
 
     frames [T] int (strictly increasing), centers [T, 3] world-frame centres, headings [T] optional world headings
-    (radians, ψ with Ry(ψ)·ẑ = forward; NaN = unknown), confidence q ≥ 0 (loss weight), uncertainty [T, 3] optional ν.
+    (radians, the project's ``rotation_y`` convention of :func:`wamwarp.se3.heading_of`, forward = (cos θ, 0, −sin θ);
+    NaN = unknown), confidence q ≥ 0 (loss weight), uncertainty [T, 3] optional ν.
     """
 
     frames: np.ndarray
@@ -182,8 +233,9 @@ def track_headings(frames: np.ndarray, centers: np.ndarray, min_baseline: float,
                    max_lag: int) -> tuple[np.ndarray, np.ndarray]:
     """Tangent-derived world headings of a trajectory (causal: observation k uses k and earlier ones).
 
-    frames [T] int, centers [T, 3] world (y down) → (psi [T] radians with Ry(psi)·ẑ along the motion, valid [T]
-    bool). ψ_k = atan2(Δx, Δz) of the ground-plane (x, z) displacement c_k − c_j from the latest earlier
+    frames [T] int, centers [T, 3] world (y down) → (psi [T] radians with Ry(psi)·x̂ along the motion, valid [T]
+    bool). ψ_k = :func:`wamwarp.se3.heading_of` (the ``rotation_y`` convention) of the ground-plane (x, z)
+    displacement c_k − c_j from the latest earlier
     observation j that lies at least ``min_baseline`` metres away, searched within ``max_lag`` frames; invalid when
     there is none (slow or static actors). The baseline keeps label jitter (a few cm) from dominating the tangent.
     """
@@ -201,7 +253,7 @@ def _tangent_heading(frames, centers, k: int, min_baseline: float, max_lag: int)
     while j >= 0 and frames[k] - frames[j] <= max_lag:
         dx, dz = centers[k, 0] - centers[j, 0], centers[k, 2] - centers[j, 2]
         if dx * dx + dz * dz >= min_baseline * min_baseline:
-            return math.atan2(dx, dz), True
+            return float(se3.heading_of((dx, 0.0, dz))), True
         j -= 1
     return 0.0, False
 
@@ -211,7 +263,12 @@ def _heading_at(track: ActorTrack, k: int, cfg: PolicyConfig) -> tuple[float, bo
     if track.headings is not None:
         v = float(np.asarray(track.headings, dtype=np.float64)[k])
         return (v, True) if math.isfinite(v) else (0.0, False)
-    return _tangent_heading(track.frames, track.centers, k, cfg.heading_baseline, cfg.heading_max_lag)
+    key = (cfg.heading_baseline, cfg.heading_max_lag)
+    cache = track.__dict__.setdefault("_tangent_cache", {})  # a track is read by many samples: derive once
+    if key not in cache:
+        cache[key] = track_headings(track.frames, track.centers, *key)
+    psi, valid = cache[key]
+    return float(psi[k]), bool(valid[k])
 
 
 def _rot_y(psi: float) -> np.ndarray:
@@ -227,7 +284,8 @@ class SceneSample:
     centre at each actor's latest observation (metres, for the kNN), prior [A, 6] per-step CV prior in the model
     frame (objects: canonical; ego: camera-t), has_prior [A] bool (False: one observation only → zero prior),
     is_ego [A] bool, canon_R [3, 3] world_from_canonical rotation, canon_origin [3] (world), actor_ids [A],
-    latest_frame [A] int.
+    latest_frame [A] int, speed [A] mean speed over the observed window (net displacement of the latest ≤ H
+    observations ≤ t over their frame span, m/frame; 0 for one observation).
     """
 
     tokens: np.ndarray
@@ -240,15 +298,24 @@ class SceneSample:
     canon_origin: np.ndarray
     actor_ids: list = field(default_factory=list)
     latest_frame: np.ndarray | None = None
+    speed: np.ndarray | None = None
+
+    def moving(self) -> np.ndarray:
+        """[A] bool: mean speed over the observed window ≥ MOVING_SPEED_MPS (0.5 m/s at 10 Hz)."""
+        return self.speed * FRAME_RATE_HZ >= MOVING_SPEED_MPS
 
 
-def _actor_tokens(frames, centers_can, uncertainty, t, H, scale, vscale):
-    """Tokens of the latest ≤ H observations with frame ≤ t. Returns (tokens [H, 9], valid [H], n_used, idx_last)."""
+def _actor_tokens(frames, centers_can, uncertainty, t, cfg, yaw_rate_fn=None):
+    """Tokens of the latest ≤ H observations with frame ≤ t.
+
+    Returns (tokens [H, token_dim], valid [H], n_used, idx_last, speed m/frame). ``yaw_rate_fn(k)`` gives the yaw
+    rate (rad/frame) of observation k for the "motion" features (0 when not known)."""
+    H = cfg.history
     keep = np.nonzero(frames <= t)[0]
-    tok = np.zeros((H, 9))
+    tok = np.zeros((H, cfg.token_dim))
     valid = np.zeros(H, dtype=bool)
     if keep.size == 0:
-        return tok, valid, 0, -1
+        return tok, valid, 0, -1, 0.0
     sel = keep[-H:]
     n = sel.size
     c = centers_can[sel]
@@ -257,12 +324,31 @@ def _actor_tokens(frames, centers_can, uncertainty, t, H, scale, vscale):
     for j, k in enumerate(sel):
         if k > 0:
             vel[j] = (centers_can[k] - centers_can[k - 1]) / float(frames[k] - frames[k - 1])
-    tok[H - n:, 0:3] = c / scale
-    tok[H - n:, 3:6] = vel / vscale
+    tok[H - n:, 0:3] = c / cfg.position_scale
+    tok[H - n:, 3:6] = vel / np.asarray(cfg.velocity_scale)
     if uncertainty is not None:
         tok[H - n:, 6:9] = np.nan_to_num(np.asarray(uncertainty, dtype=np.float64)[sel])
+    if cfg.features == "motion":
+        tok[H - n:, 9:12] = (vel - vel[-1]) / cfg.accel_scale
+        tok[H - n:, 12] = (t - frames[sel]) / float(H)
+        if yaw_rate_fn is not None:
+            tok[H - n:, 13] = [yaw_rate_fn(int(k)) / cfg.yaw_rate_scale for k in sel]
     valid[H - n:] = True
-    return tok, valid, n, int(sel[-1])
+    span = float(frames[sel[-1]] - frames[sel[0]])
+    speed = float(np.linalg.norm(c[-1] - c[0]) / span) if span > 0 else 0.0
+    return tok, valid, n, int(sel[-1]), speed
+
+
+def _object_yaw_rate(track: "ActorTrack", k: int, cfg: PolicyConfig) -> float:
+    """Yaw rate (rad/frame) of observation k of a track from its headings at k and k−1, clamped to
+    ±max_yaw_rate; 0 when either heading is unknown (static actors)."""
+    if k <= 0:
+        return 0.0
+    (p1, ok1), (p0, ok0) = _heading_at(track, k, cfg), _heading_at(track, k - 1, cfg)
+    if not (ok1 and ok0):
+        return 0.0
+    rate = float(_wrap(p1 - p0)) / float(track.frames[k] - track.frames[k - 1])
+    return float(np.clip(rate, -cfg.max_yaw_rate, cfg.max_yaw_rate))
 
 
 def build_scene_sample(
@@ -294,15 +380,22 @@ def build_scene_sample(
     fwd = P_t[:3, 2]
     canon_R = _rot_y(math.atan2(fwd[0], fwd[2]))
     origin = P_t[:3, 3].copy()
-    H, scale, vscale = cfg.history, cfg.position_scale, np.asarray(cfg.velocity_scale)
 
     def to_canon(p):
         return (p - origin) @ canon_R  # R^T (p − o), row vectors
 
+    def ego_yaw_rate(k):  # camera yaw rate of ego observation k (rad/frame), from inv(P_{k−1}) P_k
+        if k <= 0:
+            return 0.0
+        M = se3.invert_transform(ego_poses[k - 1]) @ ego_poses[k]
+        return float(se3.matrix_to_action(M)[5]) / float(ego_frames[k] - ego_frames[k - 1])
+
     rows_tok, rows_valid, rows_c, rows_prior, rows_hp, rows_ego, ids, latest = [], [], [], [], [], [], [], []
+    speeds = []
     # --- ego
     e_can = to_canon(ego_poses[:, :3, 3])
-    tok, valid, n, last = _actor_tokens(ego_frames, e_can, None, t, H, scale, vscale)
+    tok, valid, n, last, speed = _actor_tokens(ego_frames, e_can, None, t, cfg, ego_yaw_rate)
+    speeds.append(speed)
     prior = np.zeros(6)
     if last > 0:
         M = se3.invert_transform(ego_poses[last - 1]) @ ego_poses[last]
@@ -312,17 +405,16 @@ def build_scene_sample(
     # --- objects
     for aid, tr in tracks.items():
         c_can = to_canon(tr.centers)
-        tok, valid, n, last = _actor_tokens(tr.frames, c_can, tr.uncertainty, t, H, scale, vscale)
+        tok, valid, n, last, speed = _actor_tokens(tr.frames, c_can, tr.uncertainty, t, cfg,
+                                                   lambda k, tr=tr: _object_yaw_rate(tr, k, cfg))
         if n == 0:
             continue
+        speeds.append(speed)
         prior = np.zeros(6)
         if last > 0:
             gap = float(tr.frames[last] - tr.frames[last - 1])
             prior[:3] = (c_can[last] - c_can[last - 1]) / gap
-            (p1, ok1), (p0, ok0) = _heading_at(tr, last, cfg), _heading_at(tr, last - 1, cfg)
-            if ok1 and ok0:
-                rate = float(_wrap(p1 - p0)) / gap
-                prior[5] = float(np.clip(rate, -cfg.max_yaw_rate, cfg.max_yaw_rate))
+            prior[5] = _object_yaw_rate(tr, last, cfg)
         rows_tok.append(tok), rows_valid.append(valid), rows_c.append(c_can[last]), rows_prior.append(prior)
         rows_hp.append(last > 0), rows_ego.append(False), ids.append(aid), latest.append(int(tr.frames[last]))
     return SceneSample(
@@ -336,6 +428,7 @@ def build_scene_sample(
         canon_origin=origin,
         actor_ids=ids,
         latest_frame=np.array(latest),
+        speed=np.array(speeds),
     )
 
 
@@ -392,14 +485,14 @@ def teacher_targets(
 def collate_samples(samples: Sequence[SceneSample], horizons: Sequence[float]) -> dict[str, torch.Tensor]:
     """Pad a list of scene samples into one batch (B samples, A = max actors).
 
-    Returns float32 tensors tokens [B, A, H, 9], token_valid [B, A, H] bool, centers [B, A, 3], prior [B, A, 6],
+    Returns float32 tensors tokens [B, A, H, token_dim], token_valid [B, A, H] bool, centers [B, A, 3], prior [B, A, 6],
     actor_valid [B, A] bool, has_prior [B, A] bool, is_ego [B, A] bool, horizon [B].
     """
     B = len(samples)
     A = max(len(s.actor_ids) for s in samples)
-    H = samples[0].tokens.shape[1]
+    H, Z = samples[0].tokens.shape[1:]
     out = {
-        "tokens": torch.zeros(B, A, H, 9),
+        "tokens": torch.zeros(B, A, H, Z),
         "token_valid": torch.zeros(B, A, H, dtype=torch.bool),
         "centers": torch.zeros(B, A, 3),
         "prior": torch.zeros(B, A, 6),
@@ -637,8 +730,8 @@ class PolicyModel(nn.Module):
     ) -> dict[object, np.ndarray]:
         """One target-horizon action per actor for horizon ``h`` (integer frames ≥ 1), in one evaluation.
 
-        trajectories: {actor_id: (frames [T] int, centers [T, 3] world metres, yaw [T] world headings or None,
-        confidence)}; ego_poses [N, 4, 4] world_from_cam at ``ego_frames`` (default 0..N−1); the current time t is
+        trajectories: {actor_id: (frames [T] int, centers [T, 3] world metres, yaw [T] world headings in the
+        ``rotation_y`` convention of :func:`wamwarp.se3.heading_of` (NaN = unknown) or None, confidence)}; ego_poses [N, 4, 4] world_from_cam at ``ego_frames`` (default 0..N−1); the current time t is
         the last ego frame. Returns {actor_id: float64 action [6]} — objects in the world frame about their centre,
         ``EGO_ID`` ("ego") as inv(P_t)·P_{t+h} in camera-t coordinates (module docstring). Fallbacks: an actor with
         a single observation ≤ t gets the CV prior with zero velocity (the zero action); an actor last seen before t
@@ -749,7 +842,8 @@ def state_policy(model: PolicyModel):
     """Adapt a :class:`PolicyModel` to the engine's ``policy(state, h) -> {actor: action}`` (``Engine.predict``).
 
     Headings are left to the policy (``yaw=None``): it derives them from the trajectory tangent, as it was
-    trained; ``Trajectory.headings`` use KITTI's ``rotation_y`` while the policy's ψ is measured from +z.
+    trained. ``Trajectory.headings`` share the policy's convention (``rotation_y``, :func:`wamwarp.se3.heading_of`),
+    so a caller may pass them, but box headings of standing cars would feed it yaw-rate noise it never saw.
     """
 
     def policy(state, h):

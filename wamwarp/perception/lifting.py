@@ -18,16 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..se3 import heading_of  # the one heading definition (rotation_y convention), re-exported
 from .geometry import sample_bilinear, sample_nearest, unproject_depth
 
 __all__ = ["ObjectTrack", "lift_object_tracks", "label_tracks", "FlowCorrespondences", "flow_correspondences",
            "EgoPath", "ego_trajectory", "heading_of", "robust_center"]
-
-
-def heading_of(direction: np.ndarray) -> np.ndarray:
-    """Forward vectors ``[..., 3]`` (world, y down) → heading θ ``[...]`` with forward = (cos θ, 0, −sin θ)."""
-    d = np.asarray(direction)
-    return np.arctan2(-d[..., 2], d[..., 0])
 
 
 @dataclass
