@@ -483,9 +483,12 @@ def test_shipped_policy_loads_and_beats_cv_on_a_held_out_sequence():
         pytest.skip("no shipped checkpoint in wamwarp/assets/policy")
     m = load_default_policy()
     assert m.parameter_count() < 1_000_000
-    assert m.meta["training"]["sequences"] == [f"{i:04d}" for i in range(13)]
-    res = evaluate(m, DATA, ["0014"], [3])["horizons"]["3"]  # held out (trained on 0000-0012)
-    assert res["policy"]["object_ade_m"] < 0.97 * res["cv"]["object_ade_m"]
+    tr = m.meta["training"]
+    assert tr["val_sequences"] == ["0004", "0011"]  # selected on the validation split, never on 0013-0015
+    assert tr["train_sequences"] == [f"{i:04d}" for i in range(13) if i not in (4, 11)]
+    res = evaluate(m, DATA, ["0014"], [3])["horizons"]["3"]  # held out (trained on 0000-0012 minus validation)
+    assert res["policy"]["object_ade_m"] < 0.9 * res["cv"]["object_ade_m"]  # measured 0.76
+    assert res["policy"]["ego"]["ade_m"] < 0.9 * res["cv"]["ego"]["ade_m"]  # measured 0.66
 
 
 def test_tangent_headings_use_a_metre_baseline():

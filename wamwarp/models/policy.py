@@ -4,6 +4,7 @@ For every actor — each tracked dynamic object and the ego camera — π reads 
 and a queried horizon ``h`` (frames, integer ≥ 1) and returns one target-horizon SE(3) action in one evaluation::
 
     z_n = [c_n ; c_n − c_{n−1} ; ν_n] ∈ R⁹           latest 8 observations per actor (fewer: masked)
+                                                     (features="motion": + [v_n − v_t ; age ; yaw rate] ∈ R¹⁴)
     x_n = W_z z_n + W_h h,   m' = m + W_h h           width 96, learned memory token m appended last
     3 × causal temporal block (4 heads, RMSNorm, SwiGLU)   m sees every valid observation, history never sees m
     3D kNN interaction (k = 4) among the actors of a scene, on the memory features
@@ -731,7 +732,8 @@ class PolicyModel(nn.Module):
         """One target-horizon action per actor for horizon ``h`` (integer frames ≥ 1), in one evaluation.
 
         trajectories: {actor_id: (frames [T] int, centers [T, 3] world metres, yaw [T] world headings in the
-        ``rotation_y`` convention of :func:`wamwarp.se3.heading_of` (NaN = unknown) or None, confidence)}; ego_poses [N, 4, 4] world_from_cam at ``ego_frames`` (default 0..N−1); the current time t is
+        ``rotation_y`` convention of :func:`wamwarp.se3.heading_of` (NaN = unknown) or None, confidence)};
+        ego_poses [N, 4, 4] world_from_cam at ``ego_frames`` (default 0..N−1); the current time t is
         the last ego frame. Returns {actor_id: float64 action [6]} — objects in the world frame about their centre,
         ``EGO_ID`` ("ego") as inv(P_t)·P_{t+h} in camera-t coordinates (module docstring). Fallbacks: an actor with
         a single observation ≤ t gets the CV prior with zero velocity (the zero action); an actor last seen before t
