@@ -170,16 +170,28 @@ def test_negative_lr_floor_is_refused_by_the_schedule_too():
 
 
 # ============================================================================ resume = the same job only
-@pytest.fixture()
-def half_trained(tmp_path):
-    """A 2-epoch job stopped after epoch 1 (validation on a second sequence)."""
+@pytest.fixture(scope="module")
+def _trained_once(tmp_path_factory):
+    """A 2-epoch job stopped after epoch 1 (validation on a second sequence), trained once per module."""
     from training.train_policy import TrainConfig, train
 
-    data = _kitti(tmp_path / "k", sids=("0000", "0001"))
-    cfg = TrainConfig(data=str(data), out=str(tmp_path / "o"), sequences="0-1", val_sequences="1", epochs=2,
+    root = tmp_path_factory.mktemp("half")
+    data = _kitti(root / "k", sids=("0000", "0001"))
+    cfg = TrainConfig(data=str(data), out=str(root / "o"), sequences="0-1", val_sequences="1", epochs=2,
                       batch_size=4, stop_after=1, quiet=True)
     train(cfg)
-    return cfg
+    return root, cfg
+
+
+@pytest.fixture()
+def half_trained(_trained_once, tmp_path):
+    """A private copy of that job (data and state) for a test to resume or damage."""
+    import dataclasses
+    import shutil
+
+    root, cfg = _trained_once
+    shutil.copytree(root, tmp_path / "job")
+    return dataclasses.replace(cfg, data=str(tmp_path / "job" / "k"), out=str(tmp_path / "job" / "o"))
 
 
 def _resume(cfg, **changes):
