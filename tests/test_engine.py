@@ -35,7 +35,9 @@ def test_known_rigid_action_moves_every_splat_exactly_and_static_is_shared():
     c = s.trajectories[moved.id].last_center
     sl = slice(moved.splat_start, moved.splat_start + moved.splat_count)
     mu = s.dynamic.means.numpy()[sl].astype(np.float64)
-    expect = c + (mu - c) @ M[:3, :3].T + M[:3, 3]
+    pivot = mu.mean(0)  # the splats turn about the mean of the object's active splats (W's centre)
+    assert np.linalg.norm(pivot - c) > 0.05  # (the trajectory centre differs: the test can tell them apart)
+    expect = pivot + (mu - pivot) @ M[:3, :3].T + M[:3, 3]
     assert np.allclose(out.dynamic.means.numpy()[sl], expect, atol=2e-5)
     q = se3.matrix_to_quat(M[:3, :3])
     r = s.dynamic.rotations.numpy()[sl].astype(np.float64)
@@ -138,17 +140,17 @@ def test_transport_backward_equals_twin_and_passes_fp64_gradcheck():
         assert torch.allclose(x, y, atol=1e-10)
 
 
-def test_transport_kernel_passes_warp_gradcheck():
-    means, rot, index, pivots, rot_q, trans = _transport_inputs(n=12, m=3, dtype=torch.float32)
-    inputs = [wp.array(means.numpy(), dtype=wp.vec3, requires_grad=True),
-              wp.array(rot.numpy(), dtype=wp.vec4, requires_grad=True),
+def test_transport_kernel_passes_warp_fp64_gradcheck():
+    means, rot, index, pivots, rot_q, trans = _transport_inputs(n=12, m=3, dtype=torch.float64)
+    inputs = [wp.array(means.numpy(), dtype=wp.vec3d, requires_grad=True),
+              wp.array(rot.numpy(), dtype=wp.vec4d, requires_grad=True),
               wp.array(index.numpy(), dtype=wp.int32),
-              wp.array(pivots.numpy(), dtype=wp.vec3, requires_grad=True),
-              wp.array(rot_q.numpy(), dtype=wp.vec4, requires_grad=True),
-              wp.array(trans.numpy(), dtype=wp.vec3, requires_grad=True)]
-    outputs = [wp.zeros(12, dtype=wp.vec3, requires_grad=True), wp.zeros(12, dtype=wp.vec4, requires_grad=True)]
-    assert warp.autograd.gradcheck(transport_kernel, dim=12, inputs=inputs, outputs=outputs, eps=1e-3,
-                                   atol=5e-2, rtol=5e-2, raise_exception=False, show_summary=False)
+              wp.array(pivots.numpy(), dtype=wp.vec3d, requires_grad=True),
+              wp.array(rot_q.numpy(), dtype=wp.vec4d, requires_grad=True),
+              wp.array(trans.numpy(), dtype=wp.vec3d, requires_grad=True)]
+    outputs = [wp.zeros(12, dtype=wp.vec3d, requires_grad=True), wp.zeros(12, dtype=wp.vec4d, requires_grad=True)]
+    assert warp.autograd.gradcheck(transport_kernel, dim=12, inputs=inputs, outputs=outputs, eps=1e-7,
+                                   atol=1e-6, rtol=1e-6, raise_exception=False, show_summary=False)
 
 
 def test_transport_bad_arguments():
@@ -179,7 +181,9 @@ class _RigidAsWorldModel:
         w[:, 0] = 1
         rot, trans = blend_part_twists(w, obj, torch.ones(n, dtype=torch.int32), obj,
                                        torch.zeros(len(state.objects), 6, dtype=torch.float64), q, t)
-        pivots = np.stack([state.object_center(o.id) for o in state.objects])[obj.numpy()]
+        means = state.dynamic.means.numpy().astype(np.float64)
+        pivots = np.stack([means[o.splat_start:o.splat_start + o.splat_count].mean(0)
+                           for o in state.objects])[obj.numpy()]
         return rot, trans, pivots
 
     def appearance(self, state, actions, h):

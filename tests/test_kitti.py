@@ -178,7 +178,9 @@ def test_real_inspect(tmp_path):
     rep = json.loads(js.read_text())
     assert rep["kind"] == "kitti_tracking" and len(rep["sequences"]) == 16
     s = rep["sequences"]["0001"]
-    assert set(s) == {"frames", "images", "labels", "tracks", "mots_masks", "poses", "velodyne", "calib"}
+    assert set(s) == {"frames", "images", "labels", "tracks", "mots_masks", "poses", "velodyne", "calib",
+                      "complete", "problems"}
+    assert s["complete"] is True and s["problems"] == []
     assert s["frames"] == 447 and s["poses"] == 447 and s["images"] == 3 and s["calib"] is True
     lab = kitti.read_tracking_labels(TRACKING / "label_02" / "0001.txt")
     assert s["labels"] == int((~lab.is_dontcare).sum())
@@ -188,7 +190,7 @@ def test_real_inspect(tmp_path):
     raw = inspect_folder(RAW)
     assert raw == {"kind": "kitti_raw", "sequences": {"2011_09_26_drive_sfnd_sync": {
         "frames": 48, "images": 48, "labels": 0, "tracks": {}, "mots_masks": 0, "poses": 0, "velodyne": 48,
-        "calib": True}}}
+        "calib": True, "complete": True, "problems": []}}}
 
 
 # ============================================================================ synthetic folders
@@ -205,7 +207,7 @@ def test_synthetic_layout_and_inspect(tmp_path):
     rep = inspect_folder(tmp_path)
     assert rep == {"kind": "kitti_tracking", "sequences": {"0000": {
         "frames": 4, "images": 4, "labels": 8, "tracks": {"Car": 1, "Pedestrian": 1}, "mots_masks": 4,
-        "poses": 4, "velodyne": 0, "calib": True}}}
+        "poses": 4, "velodyne": 0, "calib": True, "complete": True, "problems": []}}}
     # centres and corners: the bottom centre raised by h/2, 8 corners around it
     lab = s.labels.at_frame(0).without_dontcare()
     np.testing.assert_allclose(lab.centers()[0], [1.0, 1.6 - 0.75, 10])

@@ -88,7 +88,7 @@ class OdometrySequence:
     @cached_property
     def poses(self) -> np.ndarray | None:
         """``[N, 4, 4]`` world_from_cam of the project's camera, pose 0 = identity, or None without a pose file."""
-        from .kitti import _to_camera2, read_pose_file
+        from ._readers import _to_camera2, read_pose_file
 
         if self.pose_source is None:
             return None

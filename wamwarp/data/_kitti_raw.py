@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._text import numbered_files, parse_floats, read_lines, require_file
+from .._checks import check_intrinsics, check_projection, check_rotation
+from ._readers import TrackingCalib, oxts_to_poses, read_image, read_oxts, read_velodyne
+from ._text import numbered_files, read_lines, require_file
 
 
 def _read_key_values(path, what: str) -> dict[str, tuple[np.ndarray | str, int]]:
@@ -32,6 +34,11 @@ def _read_key_values(path, what: str) -> dict[str, tuple[np.ndarray | str, int]]
         except ValueError:
             out[key.strip()] = (rest.strip(), no)  # e.g. calib_time
     return out
+
+
+def _where(kv, key, path) -> str:
+    """``file:line: key`` of a key read by :func:`_read_key_values` (for error messages)."""
+    return f"{path}:{kv[key][1]}: {key}"
 
 
 def _get(kv, key, size, path) -> np.ndarray:
@@ -67,9 +74,7 @@ class RawCalib:
     imu_to_velo: np.ndarray | None
     folder: Path
 
-    def to_tracking_calib(self):
-        from .kitti import TrackingCalib
-
+    def to_tracking_calib(self) -> TrackingCalib:
         return TrackingCalib(
             P0=self.P_rect.get(0), P1=self.P_rect.get(1), P2=self.P_rect[2], P3=self.P_rect.get(3),
             R_rect=self.R_rect_00, Tr_velo_cam=self.velo_to_cam[:3], path=self.folder / "calib_cam_to_cam.txt",
@@ -78,7 +83,7 @@ class RawCalib:
 
 
 def _rt(kv, path) -> np.ndarray:
-    R = _get(kv, "R", 9, path).reshape(3, 3)
+    R = check_rotation(_get(kv, "R", 9, path).reshape(3, 3), _where(kv, "R", path))
     T = _get(kv, "T", 3, path)
     out = np.eye(4)
     out[:3, :3] = R
@@ -94,16 +99,16 @@ def read_raw_calib(date_folder) -> RawCalib:
     P, S, K, D = {}, {}, {}, {}
     for i in range(4):
         if f"P_rect_0{i}" in kv:
-            P[i] = _get(kv, f"P_rect_0{i}", 12, c2c).reshape(3, 4)
+            P[i] = check_projection(_get(kv, f"P_rect_0{i}", 12, c2c).reshape(3, 4), _where(kv, f"P_rect_0{i}", c2c))
         if f"S_rect_0{i}" in kv:
             S[i] = tuple(int(x) for x in _get(kv, f"S_rect_0{i}", 2, c2c))
         if f"K_0{i}" in kv:
-            K[i] = _get(kv, f"K_0{i}", 9, c2c).reshape(3, 3)
+            K[i] = check_intrinsics(_get(kv, f"K_0{i}", 9, c2c).reshape(3, 3), _where(kv, f"K_0{i}", c2c))
         if f"D_0{i}" in kv:
             D[i] = _get(kv, f"D_0{i}", 5, c2c)
     if 2 not in P:
         raise ValueError(f"{c2c}: no P_rect_02 line (the left colour camera)")
-    R0 = _get(kv, "R_rect_00", 9, c2c).reshape(3, 3)
+    R0 = check_rotation(_get(kv, "R_rect_00", 9, c2c).reshape(3, 3), _where(kv, "R_rect_00", c2c))
     v2c_path = require_file(folder / "calib_velo_to_cam.txt", "KITTI raw calib")
     v2c = _rt(_read_key_values(v2c_path, "calib_velo_to_cam"), v2c_path)
     i2v_path = folder / "calib_imu_to_velo.txt"
@@ -171,8 +176,6 @@ class RawDrive:
         return p
 
     def image(self, frame: int, cam: int = 2) -> np.ndarray:
-        from .kitti import read_image
-
         return read_image(self.image_path(frame, cam))
 
     def velodyne_dir(self) -> Path:
@@ -188,8 +191,6 @@ class RawDrive:
         return p
 
     def velodyne(self, frame: int) -> np.ndarray:
-        from .kitti import read_velodyne
-
         return read_velodyne(self.velodyne_path(frame))
 
     def timestamps(self, sensor: str = "image_02") -> np.ndarray | None:
@@ -198,15 +199,11 @@ class RawDrive:
 
     @cached_property
     def oxts(self):
-        from .kitti import read_oxts
-
         d = self.path / "oxts" / "data"
         return read_oxts(d) if d.is_dir() and numbered_files(d, ".txt") else None
 
     @cached_property
     def poses(self) -> np.ndarray | None:
-        from .kitti import oxts_to_poses
-
         if self.oxts is None:
             return None
         return oxts_to_poses(self.oxts, self.calib.imu_to_cam2)

@@ -14,20 +14,16 @@ forward vector d.  A camera looking along +z has θ = −π/2.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..se3 import heading_of  # the one heading definition (rotation_y convention), re-exported
 from .geometry import sample_bilinear, sample_nearest, unproject_depth
 
 __all__ = ["ObjectTrack", "lift_object_tracks", "label_tracks", "FlowCorrespondences", "flow_correspondences",
            "EgoPath", "ego_trajectory", "heading_of", "robust_center"]
-
-
-def heading_of(direction: np.ndarray) -> np.ndarray:
-    """Forward vectors ``[..., 3]`` (world, y down) → heading θ ``[...]`` with forward = (cos θ, 0, −sin θ)."""
-    d = np.asarray(direction)
-    return np.arctan2(-d[..., 2], d[..., 0])
 
 
 @dataclass
@@ -119,6 +115,11 @@ def lift_object_tracks(masks: dict, depths: dict, K: np.ndarray, world_from_cam:
             conf = score * (sel_d.sum() / area) * (1 - np.exp(-keep.sum() / min_points))
             obs.setdefault(int(tid), []).append((f, c, conf, int(keep.sum())))
             cats.setdefault(int(tid), []).append(m.categories[k] if k < len(m.categories) else "Unknown")
+    if masks and not obs:
+        n_inst = sum(len(m.track_ids) for m in masks.values())
+        why = ("the masks hold no instance" if n_inst == 0 else
+               f"none of {n_inst} instance masks has ≥ {min_points} pixels with valid depth")
+        warnings.warn(f"lift_object_tracks: no object track from {len(masks)} frame(s): {why}", stacklevel=2)
     out = {}
     for tid, rows in obs.items():
         frames = np.array([r[0] for r in rows])
