@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("wamwarp.data.synthetic", "generate synthetic KITTI-layout driving sequences with Newton"),
     "train-policy": ("training.train_policy", "train the actor policy on KITTI tracking trajectories"),
     "eval-policy": ("training.eval_policy", "evaluate the policy against zero / CV / CA baselines"),
+    "eval-future": ("wamwarp.evaluation.future", "future prediction end to end: stream frames, predict at t + h, "
+                    "score against baselines"),
 }
 
 

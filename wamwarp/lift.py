@@ -132,7 +132,12 @@ def lift_ground_truth_state(
     static_pts, static_rgb, static_fp = [], [], []
     obj_local: dict[int, list] = {}
     objects_by_id = {o.track_id: o for o in seq.objects}
-    visible_at_t = {int(i) for i in np.unique(seq.instance[t]) if i >= 0
+
+    def posed(oid: int, n: int) -> bool:  # a labelled pose at frame n (folders label only some frames)
+        o = objects_by_id.get(oid)
+        return o is not None and np.isfinite(o.world_from_object[n]).all()
+
+    visible_at_t = {int(i) for i in np.unique(seq.instance[t]) if i >= 0 and posed(int(i), t)
                     and (seq.instance[t] == i).sum() >= _MIN_OBJECT_PIXELS}
     cam_t = Camera(K=K, width=W, height=H, world_from_cam=seq.world_from_cam[t])
     for n in frames:
@@ -147,7 +152,7 @@ def lift_ground_truth_state(
         static_pts.append(pts[s]); static_rgb.append(rgb[s]); static_fp.append(fp[s])
         for oid in visible_at_t:
             o = objects_by_id.get(oid)
-            if o is None or (n != t and o.category in ARTICULATED_CATEGORIES):
+            if o is None or not posed(oid, n) or (n != t and o.category in ARTICULATED_CATEGORIES):
                 continue
             m = inst == oid
             if not m.any():
@@ -177,7 +182,7 @@ def lift_ground_truth_state(
         objects.append(ObjectInfo(oid, o.category, 1.0, start, g.count))
         start += g.count
         seen = [n for n in range(max(0, t - history + 1), t + 1)
-                if (seq.instance[n] == oid).sum() >= _MIN_OBJECT_PIXELS]
+                if posed(oid, n) and (seq.instance[n] == oid).sum() >= _MIN_OBJECT_PIXELS]
         if t not in seen:
             seen.append(t)
         trajectories[oid] = Trajectory(
