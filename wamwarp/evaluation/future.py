@@ -24,6 +24,7 @@ import hashlib
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ from ..errors import UsageError
 from .pipeline import METHODS, UNDERLAYS, FuturePipeline
 from .scoring import score_prediction, summarise
 
-__all__ = ["add_arguments", "run", "prediction_points", "evaluate_point", "EvalJob"]
+__all__ = ["add_arguments", "run", "prediction_points", "evaluate_point", "Prediction", "EvalJob",
+           "write_prediction_images", "log_prediction", "open_source"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -150,14 +152,29 @@ def _file_digest(path: Path) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- one point
-def evaluate_point(source, pipeline: FuturePipeline, t: int, horizons, *, lpips_fn=None, out: Path | None = None,
-                   recorder=None) -> dict:
-    """Predict from s_t for every ``h`` with every method, score against frame t + h, write the PNGs and grids.
+@dataclass
+class Prediction:
+    """What :func:`evaluate_point` hands its ``on_prediction`` callbacks for one (t, h): the state at t, the
+    target image and given camera pose at t + h, every method's output and scores, and the true object centres."""
 
-    → the point's record: ``{"t", "horizons": {h: {"target", "methods": {name: scores + errors}}}, "seconds"}``.
+    t: int
+    h: int
+    state: object
+    target: np.ndarray
+    given_pose: np.ndarray
+    outputs: dict
+    scores: dict
+    true_centers: dict
+
+
+def evaluate_point(source, pipeline: FuturePipeline, t: int, horizons, *, lpips_fn=None,
+                   on_prediction=()) -> dict:
+    """Predict from s_t for every ``h`` with every method and score against frame t + h.
+
+    ``on_prediction``: callables ``f(Prediction)`` run after each horizon (write PNGs, log to rerun; their time
+    is reported as ``writing``). → the point's record: ``{"t", "state", "horizons": {h: {"target", "methods":
+    {name: scores + errors}}}, "seconds": {stage: s}}``.
     """
-    from ..demo import _grid, _write_png
-
     timings: dict[str, float] = {}
     pipeline.timings = {}
     t0 = time.perf_counter()
@@ -191,19 +208,37 @@ def evaluate_point(source, pipeline: FuturePipeline, t: int, horizons, *, lpips_
         record["horizons"][str(h)] = {"target": int(tp), "methods": methods,
                                       "moving_pixels": int(moving.sum()) if moving is not None else None}
         tw = time.perf_counter()
-        if out is not None:
-            for name, p in preds.items():
-                _write_png(out / "pred" / name / f"t{t:06d}_h{h}.png", _u8(p.image))
-            tiles = [("GT", gt)] + [(n.replace("_", " "), preds[n].image) for n in METHODS]
-            _write_png(out / "grids" / f"t{t:06d}_h{h}.png", _grid([tiles[:4], tiles[4:]]))
-        if recorder is not None:
-            _log_prediction(recorder, source, state, t, h, gt, given, preds, methods, true_centres)
+        for callback in on_prediction:
+            callback(Prediction(int(t), int(h), state, gt, given, preds, methods, true_centres))
         write_s += time.perf_counter() - tw
-    timings.update({k: v for k, v in pipeline.timings.items()})
+    timings.update(pipeline.timings)
     timings["scoring"], timings["writing"] = score_s, write_s
     timings["point"] = time.perf_counter() - t0
     record["seconds"] = {k: round(v, 4) for k, v in timings.items()}
     return record
+
+
+def write_prediction_images(out: Path):
+    """An ``on_prediction`` callback writing ``pred/{method}/t{t:06d}_h{h}.png`` and ``grids/t{t:06d}_h{h}.png``."""
+    from ..demo import _grid, _write_png
+
+    def write(p: Prediction) -> None:
+        for name, o in p.outputs.items():
+            _write_png(out / "pred" / name / f"t{p.t:06d}_h{p.h}.png", _u8(o.image))
+        tiles = [("GT", p.target)] + [(n.replace("_", " "), p.outputs[n].image) for n in METHODS]
+        _write_png(out / "grids" / f"t{p.t:06d}_h{p.h}.png", _grid([tiles[:4], tiles[4:]]))
+
+    return write
+
+
+def log_prediction(recorder, source):
+    """An ``on_prediction`` callback logging the state at t and the prediction at t + h to a rerun recorder."""
+
+    def log(p: Prediction) -> None:
+        _log_prediction(recorder, source, p.state, p.t, p.h, p.target, p.given_pose, p.outputs, p.scores,
+                        p.true_centers)
+
+    return log
 
 
 def _u8(img: np.ndarray) -> np.ndarray:
@@ -311,6 +346,7 @@ def run(args) -> int:
 
         recorder = RolloutRecorder(out / "eval.rrd", app_id="wamwarp eval-future")
 
+    callbacks = [write_prediction_images(out)] + ([log_prediction(recorder, source)] if recorder else [])
     from tqdm import tqdm
 
     last_needed = max(todo) if todo else frames[0] - 1
@@ -325,7 +361,7 @@ def run(args) -> int:
             if f in todo:
                 bar.set_postfix_str(f"predicting from t={f}")
                 rec = evaluate_point(source, pipeline, f, [h for h in horizons if f + h <= frames[1]],
-                                     lpips_fn=lpips_fn, out=out, recorder=recorder)
+                                     lpips_fn=lpips_fn, on_prediction=callbacks)
                 rec["seconds"]["observe_since_last_point"] = round(sum(observe_s), 4)
                 observe_s = []
                 atomic_write_json(job.point_path(f), rec)

@@ -8,8 +8,8 @@ Entity layout (all in the world frame = first camera frame, OpenCV axes; the vie
     world/cameras/given          Transform3D + Pinhole + Image   the true future camera (GT image)
     world/cameras/predicted      Transform3D + Pinhole + Image   the ego-predicted future camera (prediction)
     world/trajectories/<actor>/{past,predicted,true}   LineStrips3D
-    images/{gt,wamwarp,copy_last,static_only}          Image
-    metrics/<method>/<metric>    Scalars
+    images/{gt,<method>}         Image          the target and each method's prediction (wamwarp.evaluation)
+    metrics/h<h>/<method>/<metric>    Scalars
 
 Timelines: ``frame`` (the frame index shown) and ``horizon`` (h of the prediction being shown).
 Quaternions are converted from the project's (w, x, y, z) to rerun's (x, y, z, w) in :func:`_xyzw`, the one
