@@ -31,7 +31,7 @@ def cv_policy(tmp_path_factory):
 def demo_run(tmp_path_factory, cv_policy):
     out = tmp_path_factory.mktemp("demo")
     rc = main(["demo", "--out", str(out), "--size", "192x64", "--frame", "3", "--horizons", "1,2",
-               "--policy", str(cv_policy)])
+               "--iterations", "30", "--policy", str(cv_policy)])
     assert rc == 0
     return out
 
@@ -55,9 +55,11 @@ def test_demo_writes_grids_metrics_and_recording(demo_run):
         assert methods["wamwarp"]["camera"] == "given" and methods["wamwarp_predicted_camera"]["camera"] == "predicted"
         assert m["horizons"][h]["moving_pixels"] > 0 and methods["wamwarp"]["dyn_psnr"] is not None
         assert set(m["horizons"][h]["timings_ms"]) == {"policy", "engine_step", "render"}
-    assert m["lifted"]["objects"] >= 1 and m["reconstruction_at_t"]["psnr"] > 15
+    # the state is reconstructed from the sequence's (exact) cues, not lifted from the ground truth
+    assert m["state_source"].startswith("streaming reconstruction") and "ground-truth" not in m["state_source"]
+    assert m["state"]["objects"] >= 1 and m["reconstruction_at_t"]["psnr"] > 15
     assert m["lpips"]["available"] == HAS_LPIPS and m["underlay"] == "none"
-    assert "total" in m["timings_s"] and m["providers"]["depth"].startswith("exact")
+    assert "total" in m["timings_s"] and m["providers"]["depth"] == "depth_gt"
     ents = recording_entities(out / "rollout.rrd")
     assert "Ellipsoids3D:centers" in ents["/world/static"]
     assert any(e.startswith("/world/objects/") for e in ents)
@@ -87,6 +89,7 @@ def test_demo_rigid_transport_beats_copy_last_frame(demo_run):
     (["--horizons", "a"], "--horizons"),
     (["--size", "10x10"], "--size"),
     (["--frame", "0"], "--frame"),
+    (["--iterations", "-1"], "--iterations"),
     (["--frame", "99990"], "at most"),  # would render 99,994 synthetic frames: refused, not hours of rendering
     (["--data", "/nonexistent/folder"], "--data"),
     (["--lpips-weights", "/nonexistent.safetensors"], "--lpips-weights"),

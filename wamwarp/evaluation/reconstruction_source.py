@@ -1,25 +1,128 @@
-"""The streaming reconstruction (``wamwarp.reconstruction``, issue 10) as a :class:`StateSource`.
+"""The streaming reconstruction (:mod:`wamwarp.reconstruction`, issue 10) as a :class:`~.sources.StateSource`.
 
-Until that package is part of the checkout, real KITTI cannot be evaluated: :func:`open_reconstruction_source`
-says so with a clear error (the ground-truth lift of synthetic folders works without it).
+Frames arrive one at a time: :meth:`ReconstructionSource.observe` adds each to the reconstructor
+(``add_frame``: its unexplained pixels are lifted from the depth cue into the static bank, the far field and the
+tracked objects), optionally followed by ``frame_iterations`` warm-started refinement iterations; before a
+prediction, :meth:`ReconstructionSource.state` refines ``iterations`` more (``streaming=True``: half of the samples
+on the newest frame) and exports s_t. Nothing from frames after t enters the Gaussians, the poses or the
+trajectories at t (the cue providers' own look-ahead is the provider's: see ``providers``).
+
+For scoring at a target frame the source gives the cues there: the moving objects' mask is the mask provider's
+instances at t + h (motion segmentation on raw drives and odometry, exact instances on synthetic folders); the
+"true" object centre is the median of the mask's pixels lifted by the depth cue at t + h (the estimator the
+reconstruction initialises object centres with).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import time
+
+import numpy as np
 
 from ..errors import UsageError
 
-__all__ = ["open_reconstruction_source", "reconstruction_available"]
+__all__ = ["ReconstructionSource", "open_reconstruction_source", "reconstruction_available"]
 
 
 def reconstruction_available() -> bool:
     return importlib.util.find_spec("wamwarp.reconstruction") is not None
 
 
-def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=None, iterations=None):
+class ReconstructionSource:
+    """s_t from the streaming reconstruction of an :class:`~wamwarp.reconstruction.ObservedSequence`.
+
+    Args:
+        seq: from :func:`wamwarp.reconstruction.open_sequence`.
+        iterations: refinement iterations run before each exported state (warm start).
+        frame_iterations: refinement iterations after each added frame.
+        config: a :class:`~wamwarp.reconstruction.ReconstructionConfig` (default: its defaults).
+    """
+
+    def __init__(self, seq, *, iterations: int = 20, frame_iterations: int = 0, config=None):
+        from ..reconstruction import ReconstructionConfig, Reconstructor
+
+        if iterations < 0 or frame_iterations < 0:
+            raise UsageError(f"iterations: must be ≥ 0, got {iterations} / {frame_iterations}")
+        self.seq = seq
+        # Object pose refinement is off by default: in the reconstruction's first version it drifts objects by
+        # metres within 30 iterations (synthetic, exact cues: the render at t falls 19.6 → 16.3 dB with it,
+        # rises to 21.4 dB without it). Pass a config to turn it back on.
+        self.rec = Reconstructor(seq, config or ReconstructionConfig(lr_pose_t=0.0, lr_pose_r=0.0))
+        self.config = self.rec.config
+        self.iterations, self.frame_iterations = int(iterations), int(frame_iterations)
+        self.frames = tuple(seq.frames)
+        self.K = np.asarray(seq.K, np.float64)
+        self.width, self.height = (int(x) for x in seq.size)
+        self.providers = dict(seq.providers)
+        pose = "on" if (self.config.lr_pose_t or self.config.lr_pose_r) else "off"
+        self.name = (f"streaming reconstruction (wamwarp.reconstruction; {seq.kind} {seq.name}; {self.frame_iterations} "
+                     f"iterations per frame + {self.iterations} before each prediction; object pose refinement "
+                     f"{pose})")
+        self.timings = {"add_frame": 0.0, "refine": 0.0}
+        self._refined_at: int | None = None
+
+    def image(self, t: int) -> np.ndarray:
+        return self.seq.image(t)
+
+    def camera_pose(self, t: int) -> np.ndarray:
+        return self.seq.world_from_cam(t)
+
+    def depth(self, t: int) -> np.ndarray:
+        return np.asarray(self.seq.depth(t).depth, np.float32)
+
+    def observe(self, t: int) -> None:
+        t0 = time.perf_counter()
+        self.rec.add_frame(int(t))
+        t1 = time.perf_counter()
+        if self.frame_iterations:
+            self.rec.refine(self.frame_iterations, streaming=True)
+        self.timings["add_frame"] += t1 - t0
+        self.timings["refine"] += time.perf_counter() - t1
+
+    def state(self, t: int):
+        if not self.rec.frames or self.rec.frames[-1] != t:
+            raise ValueError(f"state: frame {t} is not the newest observed frame "
+                             f"({self.rec.frames[-1] if self.rec.frames else 'none yet'})")
+        if self.iterations and self._refined_at != t:
+            t0 = time.perf_counter()
+            self.rec.refine(self.iterations, streaming=True)
+            self.timings["refine"] += time.perf_counter() - t0
+            self._refined_at = t
+        return self.rec.state(t)
+
+    def moving_mask(self, t: int) -> np.ndarray:
+        return np.asarray(self.seq.masks(t).ids) >= 0
+
+    def object_centers(self, t: int) -> dict:
+        m, dm, cam = self.seq.masks(t), self.seq.depth(t), self.seq.camera(t)
+        out = {}
+        for tid in m.track_ids:
+            sel = (m.ids == tid) & dm.valid
+            if sel.sum() < 20:
+                continue
+            vs, us = np.nonzero(sel)
+            pts = cam.unproject(np.stack([us + 0.5, vs + 0.5], -1), dm.depth[vs, us])
+            out[int(tid)] = np.median(pts, 0)
+        return out
+
+
+def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=None, iterations=None,
+                               frame_iterations=0):
+    """Open the data with :func:`wamwarp.reconstruction.open_sequence` (clear errors for missing frames,
+    calibration, scans) and wrap it in a :class:`ReconstructionSource`."""
     if not reconstruction_available():
         raise UsageError(f"--data {root}: real frames need the streaming reconstruction (wamwarp.reconstruction), "
                          "which this checkout does not have; a `wamwarp synth` folder (with depth_gt/) is evaluated "
                          "with the ground-truth lift")
-    raise UsageError("the streaming reconstruction adapter is not wired in this checkout")
+    import warnings
+
+    from ..reconstruction import open_sequence
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        seq = open_sequence(root, drive=drive, sequence=sequence, frames=frames, size=size)
+    src = ReconstructionSource(seq, iterations=20 if iterations is None else iterations,
+                               frame_iterations=frame_iterations)
+    src.warnings = [str(w.message) for w in caught]
+    return src

@@ -24,7 +24,7 @@ import numpy as np
 from ..lift import box_center, lift_ground_truth_state
 from ..scene import SceneState
 
-__all__ = ["StateSource", "GroundTruthLiftSource", "MOVING_SPEED_M_PER_FRAME"]
+__all__ = ["StateSource", "GroundTruthLiftSource", "ScoredAgainstTruth", "MOVING_SPEED_M_PER_FRAME"]
 
 MOVING_SPEED_M_PER_FRAME = 0.05
 """An object counts as moving at frame t when its centre moved more than this between t − 1 and t (0.5 m/s)."""
@@ -135,3 +135,45 @@ class GroundTruthLiftSource:
             if c is not None:
                 out[int(oid)] = c
         return out
+
+
+class ScoredAgainstTruth:
+    """A state source whose *state* comes from ``state_source`` (e.g. the reconstruction from cues) while what
+    scoring needs at the target frames — images, given cameras, the moving objects' masks and their centres —
+    comes from ``truth`` (a :class:`GroundTruthLiftSource` of the same synthetic sequence)."""
+
+    def __init__(self, state_source, truth: GroundTruthLiftSource):
+        if (state_source.width, state_source.height) != (truth.width, truth.height):
+            raise ValueError(f"sizes differ: state {state_source.width}x{state_source.height}, "
+                             f"truth {truth.width}x{truth.height}")
+        self.inner, self.truth = state_source, truth
+        self.name = state_source.name
+        self.frames, self.K = state_source.frames, state_source.K
+        self.width, self.height = state_source.width, state_source.height
+        self.providers = dict(state_source.providers, scoring="synthetic ground truth (masks, object centres)")
+
+    def __getattr__(self, name):  # timings, warnings, … of the state source
+        if name in ("inner", "truth"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def observe(self, t: int) -> None:
+        self.inner.observe(t)
+
+    def state(self, t: int) -> SceneState:
+        return self.inner.state(t)
+
+    def depth(self, t: int) -> np.ndarray:
+        return self.inner.depth(t)
+
+    def image(self, t: int) -> np.ndarray:
+        return self.truth.image(t)
+
+    def camera_pose(self, t: int) -> np.ndarray:
+        return self.truth.camera_pose(t)
+
+    def moving_mask(self, t: int) -> np.ndarray:
+        return self.truth.moving_mask(t)
+
+    def object_centers(self, t: int) -> dict:
+        return self.truth.object_centers(t)
