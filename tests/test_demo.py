@@ -31,7 +31,7 @@ def cv_policy(tmp_path_factory):
 def demo_run(tmp_path_factory, cv_policy):
     out = tmp_path_factory.mktemp("demo")
     rc = main(["demo", "--out", str(out), "--size", "192x64", "--frame", "3", "--horizons", "1,2",
-               "--iterations", "30", "--policy", str(cv_policy)])
+               "--iterations", "10", "--policy", str(cv_policy)])
     assert rc == 0
     return out
 

@@ -231,3 +231,61 @@ def test_pipeline_uses_the_engine_world_model_for_wamwarp_only(synth_folder, cv_
 
     gt = src.image(5)
     assert psnr(under["static_only"].image, gt) >= psnr(rigid["static_only"].image, gt) - 0.05
+
+
+class _Spy:
+    """Wraps a source and records, for every state(t), the newest frame observed before it."""
+
+    def __init__(self, inner):
+        self.inner, self.observed, self.asked = inner, [], []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def observe(self, t):
+        self.observed.append(t)
+        self.inner.observe(t)
+
+    def state(self, t):
+        self.asked.append((t, max(self.observed)))
+        return self.inner.state(t)
+
+
+def test_frames_arrive_one_at_a_time_and_no_future_frame_is_observed(synth_folder, cv_policy, tmp_path, monkeypatch):
+    from wamwarp.evaluation import future
+
+    spies = []
+    real_open = future.open_source
+
+    def spy_open(args, frames, size):
+        src, kind = real_open(args, frames, size)
+        spies.append(_Spy(src))
+        return spies[-1], kind
+
+    monkeypatch.setattr(future, "open_source", spy_open)
+    assert main(_argv(synth_folder, tmp_path / "o", cv_policy, "--no-rrd")) == 0
+    spy = spies[0]
+    assert spy.observed == list(range(0, 7))  # frames 0…6 (the last prediction point), in order, once each
+    assert spy.asked == [(2, 2), (4, 4), (6, 6)]  # each state is built when its frame is the newest one
+
+
+def test_reconstruction_source_streams_the_reconstructor(synth_folder):
+    from wamwarp.evaluation.reconstruction_source import ReconstructionSource, reconstruction_available
+
+    if not reconstruction_available():
+        pytest.skip("wamwarp.reconstruction is not in this checkout")
+    from wamwarp.reconstruction import open_sequence
+
+    seq = open_sequence(synth_folder, sequence="0000", frames=(0, 4), cues="exact")
+    src = ReconstructionSource(seq, iterations=1)
+    assert src.config.lr_pose_t == 0 and "pose refinement off" in src.name
+    for t in (0, 1):
+        src.observe(t)
+    state = src.state(1)
+    assert src.rec.frames == [0, 1] and state.frame == 1 and state.static.count > 0
+    with pytest.raises(ValueError, match="newest"):
+        src.state(0)
+    assert src.moving_mask(3).shape == (48, 128) and src.depth(1).shape == (48, 128)
+    centres = src.object_centers(1)
+    assert all(c.shape == (3,) and np.isfinite(c).all() for c in centres.values())
+    assert src.camera_pose(4).shape == (4, 4) and src.image(4).shape == (48, 128, 3)
