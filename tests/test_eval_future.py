@@ -289,3 +289,34 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
     centres = src.object_centers(1)
     assert all(c.shape == (3,) and np.isfinite(c).all() for c in centres.values())
     assert src.camera_pose(4).shape == (4, 4) and src.image(4).shape == (48, 128, 3)
+
+
+RAW = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "kitti_raw", "2011_09_26")
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not os.path.isdir(RAW), reason="the KITTI raw drive is not in ../shared/data")
+@pytest.mark.parametrize("change, message", [
+    (["--frames", "0-99"], "outside"),
+    (["--drive", "2011_09_26_drive_0000_sync"], "2011_09_26_drive_0000_sync"),
+])
+def test_real_kitti_bad_input_is_refused_before_the_reconstruction(tmp_path, capsys, change, message):
+    argv = ["eval-future", "--data", RAW, "--drive", "2011_09_26_drive_sfnd_sync", "--frames", "0-47",
+            "--size", "621x188", "--out", str(tmp_path / "o")]
+    for k in range(0, len(change), 2):
+        i = argv.index(change[k])
+        argv[i + 1] = change[k + 1]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o" / "job.json").exists()
+
+
+def test_a_refused_resume_does_not_open_the_data(tmp_path, capsys, monkeypatch, synth_folder, cv_policy):
+    from wamwarp.evaluation import future
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "job.json").write_text(json.dumps({"data": "elsewhere"}))
+    monkeypatch.setattr(future, "open_source", lambda *a: pytest.fail("opened the data before the job check"))
+    assert main(_argv(synth_folder, out, cv_policy, "--resume")) == 2
+    assert "different job" in capsys.readouterr().err

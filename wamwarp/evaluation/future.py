@@ -115,8 +115,8 @@ class EvalJob:
     def point_path(self, t: int) -> Path:
         return self.out / "points" / f"t{t:06d}.json"
 
-    def prepare(self, resume: bool) -> list[int]:
-        """Write (or check) ``job.json``; → prediction points already done."""
+    def check(self, resume: bool) -> None:
+        """Refuse a used ``--out`` without ``--resume`` and a different job with it (before any long work)."""
         job_file = self.out / "job.json"
         if job_file.is_file():
             try:
@@ -130,7 +130,11 @@ class EvalJob:
             if diff:
                 raise UsageError(f"--resume: {self.out} holds a different job (differs in {', '.join(diff)}); "
                                  "choose another --out")
-        atomic_write_json(job_file, self.fingerprint)
+
+    def prepare(self, resume: bool) -> list[int]:
+        """Check, then write ``job.json``; → prediction points already done."""
+        self.check(resume)
+        atomic_write_json(self.out / "job.json", self.fingerprint)
         done = []
         for t in self.points:
             p = self.point_path(t)
@@ -294,14 +298,20 @@ def _is_ground_truth_folder(root: Path, sid: str) -> bool:
     return any((d / "depth_gt" / sid).is_dir() for d in (root, root / "training"))
 
 
+def _source_kind(args) -> str:
+    if args.source != "auto":
+        return args.source
+    gt = args.sequence is not None and Path(args.data).is_dir() and _is_ground_truth_folder(Path(args.data),
+                                                                                             args.sequence)
+    return "ground-truth" if gt else "reconstruction"
+
+
 def open_source(args, frames: tuple[int, int], size):
     """The state source for ``args`` (see ``--source``); fails before any long work on bad input."""
     root = Path(args.data)
     if not root.is_dir():
         raise UsageError(f"--data: {root} is not a folder")
-    kind = args.source
-    gt_folder = args.sequence is not None and _is_ground_truth_folder(root, args.sequence)
-    if kind == "ground-truth" or (kind == "auto" and gt_folder):
+    if _source_kind(args) == "ground-truth":
         if args.drive is not None:
             raise UsageError("--source ground-truth: needs --sequence ID of a `wamwarp synth` folder")
         from ..demo import load_ground_truth_folder
@@ -340,8 +350,10 @@ def run(args) -> int:
         raise UsageError(f"--lpips-weights: {args.lpips_weights} not found")
     if args.policy is not None and not Path(args.policy).exists():
         raise UsageError(f"--policy: {args.policy} not found")
-    source, source_kind = open_source(args, frames, size)
-    job = EvalJob(args, frames, horizons, (source.width, source.height), points, source_kind)
+    source_kind = _source_kind(args)
+    job = EvalJob(args, frames, horizons, size, points, source_kind)
+    job.check(args.resume)  # a refused resume costs nothing: opening real data runs ICP and segmentation
+    source, _ = open_source(args, frames, size)
     done = set(job.prepare(args.resume))
 
     from ..lpips import lpips_status
