@@ -122,6 +122,7 @@ def test_resume_continues_at_the_next_point_and_refuses_another_job(run_dir, syn
     (("--frames", "0-40"), "has 9 frames"),
     (("--size", "64x32"), "--size"),
     (("--lpips-weights", "/nonexistent.safetensors"), "--lpips-weights"),
+    (("--lpips-weights", __file__), "--lpips-weights: "),  # exists, but is no weights file
 ])
 def test_bad_input_fails_before_the_long_work(tmp_path, capsys, synth_folder, cv_policy, change, message):
     argv = _argv(synth_folder, tmp_path / "o", cv_policy)

@@ -279,6 +279,8 @@ def _load(job: _Job, prog: _Progress) -> _Loaded:
     args = job.args
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     ok, info = lpips_status("alex", args.lpips_weights)
+    if args.lpips_weights is not None and not ok:  # a file the user named must work, not be skipped
+        raise UsageError(f"--lpips-weights: {info}")
     lpips_fn = (lambda a, b: lpips_metric(a, b, weights=args.lpips_weights)) if ok else None
     policy_model = PolicyModel.load(args.policy) if args.policy else load_default_policy()
     pipeline = FuturePipeline(policy_model, underlay=args.underlay)

@@ -350,17 +350,20 @@ def run(args) -> int:
         raise UsageError(f"--lpips-weights: {args.lpips_weights} not found")
     if args.policy is not None and not Path(args.policy).exists():
         raise UsageError(f"--policy: {args.policy} not found")
+    from ..lpips import lpips_status
+
+    lp_ok, lp_info = lpips_status("alex", args.lpips_weights)
+    if args.lpips_weights is not None and not lp_ok:  # a file the user named must work, not be skipped
+        raise UsageError(f"--lpips-weights: {lp_info}")
     source_kind = _source_kind(args)
     job = EvalJob(args, frames, horizons, size, points, source_kind)
     job.check(args.resume)  # a refused resume costs nothing: opening real data runs ICP and segmentation
     source, _ = open_source(args, frames, size)
     done = set(job.prepare(args.resume))
 
-    from ..lpips import lpips_status
     from ..metrics import lpips as lpips_metric
     from ..models.policy import PolicyModel, load_default_policy
 
-    lp_ok, lp_info = lpips_status("alex", args.lpips_weights)
     lpips_fn = (lambda a, b: lpips_metric(a, b, weights=args.lpips_weights)) if lp_ok else None
     policy_model = PolicyModel.load(args.policy) if args.policy else load_default_policy()
     pipeline = FuturePipeline(policy_model, underlay=args.underlay)
@@ -373,6 +376,7 @@ def run(args) -> int:
 
     callbacks = [write_prediction_images(out)] + ([log_prediction(recorder, source)] if recorder else [])
     from tqdm import tqdm
+
 
     last_needed = max(todo) if todo else frames[0] - 1
     observe_s, t_run = [], time.perf_counter()
