@@ -279,7 +279,7 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
 
     seq = open_sequence(synth_folder, sequence="0000", frames=(0, 4), cues="exact")
     src = ReconstructionSource(seq, iterations=1)
-    assert src.config.lr_pose_t == 0 and "pose refinement off" in src.name
+    assert src.config.lr_pose_t > 0 and "pose refinement on" in src.name
     for t in (0, 1):
         src.observe(t)
     state = src.state(1)

@@ -329,7 +329,7 @@ def _reconstruction_source(job: _Job, seq, truth, prog: _Progress):
         root, sid = Path(args.data), args.sequence
     seq_obs = open_sequence(root, sequence=sid, frames=(0, job.frames_needed - 1), cues=args.cues)
     rec = ReconstructionSource(seq_obs, iterations=args.iterations,
-                               config=ReconstructionConfig(stride=max(2, args.stride), lr_pose_t=0.0, lr_pose_r=0.0))
+                               config=ReconstructionConfig(stride=max(2, args.stride)))
     return ScoredAgainstTruth(rec, truth)
 
 

@@ -45,10 +45,7 @@ class ReconstructionSource:
         if iterations < 0 or frame_iterations < 0:
             raise UsageError(f"iterations: must be ≥ 0, got {iterations} / {frame_iterations}")
         self.seq = seq
-        # Object pose refinement is off by default: in the reconstruction's first version it drifts objects by
-        # metres within 30 iterations (synthetic, exact cues: the render at t falls 19.6 → 16.3 dB with it,
-        # rises to 21.4 dB without it). Pass a config to turn it back on.
-        self.rec = Reconstructor(seq, config or ReconstructionConfig(lr_pose_t=0.0, lr_pose_r=0.0))
+        self.rec = Reconstructor(seq, config or ReconstructionConfig())
         self.config = self.rec.config
         self.iterations, self.frame_iterations = int(iterations), int(frame_iterations)
         self.frames = tuple(seq.frames)

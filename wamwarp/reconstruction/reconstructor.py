@@ -12,8 +12,8 @@ Representation during the fit:
   lifespan (first to last frame its mask is observed): initialised from the median 3D flow of its pixels
   (flow + depth at both ends) and refined by the photometric loss (a per-frame se(3) correction).
 
-``add_frame(t)`` renders the current model at frame ``t``; pixel blocks the model already explains (alpha ≥ 0.6
-and depth within 10 %) spawn nothing; the others are lifted, deduplicated in space against existing Gaussians
+``add_frame(t)`` renders the current model at frame ``t``; pixel blocks the model already explains (alpha ≥ 0.6,
+depth within 10 %, colour error ≤ ``covered_colour_error``) spawn nothing; the others are lifted, deduplicated in space against existing Gaussians
 (Warp HashGrid, radius half the block's footprint) and appended. ``refine(n)`` runs ``n`` Adam iterations on
 ``(1 − 0.2)·L1 + 0.2·(1 − SSIM)`` (+ an optional depth term), sampling the frames added so far (in streaming
 half of the samples go to the newest frame), with the SH degree ramp and the densify/prune strategy.
@@ -56,15 +56,19 @@ class ReconstructionConfig:
         far_depth: depth (m) at which pixels without depth are lifted (far field).
         sh_degree: final SH degree; the degree grows by one every ``sh_ramp`` iterations.
         lr_means: position learning rate ×  scene extent (3DGS 1.6e-4), decayed to ``lr_means_final``.
-        lr_sh0, lr_shN, lr_opacity, lr_scales, lr_quats: 3DGS per-parameter rates.
+        lr_sh0, lr_shN, lr_opacity, lr_scales, lr_quats: per-parameter rates (3DGS: 2.5e-3, 2.5e-3/20, 0.025,
+            5e-3, 1e-3; SH DC, opacity and scales here ×4, ×2, ×2 for fits of a few hundred iterations per frame).
         lr_pose_t, lr_pose_r: object pose refinement (m, rad per step); lr_background.
         ssim_lambda: D-SSIM weight (0.2); depth_weight: weight of the relative depth L1 (0 = off).
-        densify: run the densify/prune strategy; densify_every, densify_grad (pixels⁻¹), max_gaussians.
+        densify: run the densify/prune strategy; densify_every, densify_grad (per NDC unit, 3DGS 2e-4),
+            max_gaussians.
         objects: False = the static-3DGS ablation (no object decomposition, everything in the static bank).
         min_object_pixels: smaller masks are ignored (static).
+        covered_colour_error: a new frame's pixel counts as explained by the model (spawns no Gaussian) when
+            the render's alpha ≥ 0.6, its depth is within 10 % and its mean colour error ≤ this.
         newest_share: share of iterations on the newest frame in streaming refinement.
         seed: frame sampling and split sampling.
-        threads: rasterizer CPU threads.
+        threads: rasterizer CPU threads; torch_threads: torch's intra-op threads during refine (the loss).
     """
 
     stride: int = 2
@@ -75,10 +79,10 @@ class ReconstructionConfig:
     sh_ramp: int = 250
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
-    lr_sh0: float = 2.5e-3
+    lr_sh0: float = 1e-2
     lr_shN: float = 2.5e-3 / 20
-    lr_opacity: float = 0.025
-    lr_scales: float = 5e-3
+    lr_opacity: float = 0.05
+    lr_scales: float = 1e-2
     lr_quats: float = 1e-3
     lr_pose_t: float = 2e-3
     lr_pose_r: float = 5e-4
@@ -88,13 +92,15 @@ class ReconstructionConfig:
     densify: bool = True
     densify_every: int = 100
     densify_start: int = 100
-    densify_grad: float = 4e-4
-    max_gaussians: int = 250_000
+    densify_grad: float = 2e-4
+    max_gaussians: int = 200_000
     objects: bool = True
     min_object_pixels: int = 150
+    covered_colour_error: float = 0.1
     newest_share: float = 0.5
     seed: int = 0
     threads: int = 2
+    torch_threads: int = 1
 
     def validate(self) -> "ReconstructionConfig":
         checks = [("stride", self.stride >= 1), ("scale_factor", self.scale_factor > 0),
@@ -102,7 +108,7 @@ class ReconstructionConfig:
                   ("sh_degree", self.sh_degree in (0, 1, 2, 3)), ("sh_ramp", self.sh_ramp >= 1),
                   ("ssim_lambda", 0 <= self.ssim_lambda <= 1), ("depth_weight", self.depth_weight >= 0),
                   ("max_gaussians", self.max_gaussians >= 1), ("newest_share", 0 <= self.newest_share <= 1),
-                  ("threads", self.threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1)]
+                  ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1)]
         for name, ok in checks:
             if not ok:
                 raise UsageError(f"ReconstructionConfig.{name}: out of range ({getattr(self, name)!r})")
@@ -230,6 +236,7 @@ class Reconstructor:
                                      start=self.config.densify_start, max_count=self.config.max_gaussians)
         self.adam = _RowAdam(self.p, self._lrs())
         self.pose_adam: torch.optim.Optimizer | None = None
+        self._pose_scale = torch.tensor([self.config.lr_pose_t] * 3 + [self.config.lr_pose_r] * 3)
         self.flow_correspondences: list = []
         self.timings: dict[str, float] = {"init": 0.0, "fit": 0.0, "cues": 0.0}
         self.history: list[dict] = []
@@ -280,11 +287,10 @@ class Reconstructor:
     def _pose_tensor(self, obj: _Object, t: int) -> torch.Tensor:
         """world_from_object at ``t`` as a torch [4, 4] with the refinement delta applied (differentiable)."""
         base = torch.as_tensor(obj.base_pose(t), dtype=torch.float32)
-        key = (obj.track_id, t)
-        delta = self.pose_delta.get(key)
+        delta = self.pose_delta.get((obj.track_id, t))
         if delta is None:
             return base
-        return base @ se3.se3_exp(delta)
+        return base @ se3.se3_exp(delta * self._pose_scale)
 
     def _ensure_delta(self, obj: _Object, t: int) -> None:
         key = (obj.track_id, t)
@@ -293,17 +299,17 @@ class Reconstructor:
             self._rebuild_pose_adam()
 
     def _rebuild_pose_adam(self) -> None:
-        c = self.config
         old = self.pose_adam.state if self.pose_adam is not None else {}
         groups = []
         for delta in self.pose_delta.values():
             groups.append({"params": [delta], "lr": 1.0})
+        # Adam's step is ~lr whatever the gradient's scale, so the per-component rates enter as a scaling of the
+        # parameter: delta · (lr_t, lr_t, lr_t, lr_r, lr_r, lr_r) is the se(3) correction, stepped at lr 1
         self.pose_adam = torch.optim.Adam(groups, lr=1.0, eps=1e-15)
         for g in self.pose_adam.param_groups:
             p = g["params"][0]
             if p in old:
                 self.pose_adam.state[p] = old[p]
-        self._pose_scale = torch.tensor([c.lr_pose_t] * 3 + [c.lr_pose_r] * 3)
 
     # ---------------------------------------------------------------- rendering the model at a frame
     def _assemble(self, t: int, *, objects: bool = True):
@@ -381,7 +387,8 @@ class Reconstructor:
                 d = out.depth.detach().numpy()
                 zt = dm.depth
                 ok_depth = np.where(zt > 0, np.abs(d - zt) <= 0.1 * np.maximum(zt, 1e-3), d > 0.5 * c.far_depth)
-                covered = (a >= 0.6) & ok_depth
+                ok_colour = np.abs(out.rgb.detach().numpy() - img).mean(-1) <= c.covered_colour_error
+                covered = (a >= 0.6) & ok_depth & ok_colour
         s = c.stride
         hb, wb = H // s, W // s
         blk = lambda x: x[:hb * s, :wb * s].reshape(hb, s, wb, s, *x.shape[2:])  # noqa: E731
@@ -478,9 +485,8 @@ class Reconstructor:
 
         prev = max(k for k in obj.poses if k < t)
         base = obj.base_pose(prev)
-        delta = self.pose_delta.get((obj.track_id, prev))
-        if delta is not None:
-            base = base @ se3.se3_exp(delta.detach().double()).numpy()
+        if (obj.track_id, prev) in self.pose_delta:
+            base = self.object_pose(obj, prev)
         shift = None
         if prev == t - 1:
             seq = self.seq
@@ -546,13 +552,18 @@ class Reconstructor:
         self._schedule = (self.iteration, max(int(iterations), 1))
         loss_v = float("nan")
         done = 0
-        for _ in range(int(iterations)):
-            if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
-                break
-            loss_v = self._iterate(self._sample_frame(streaming))
-            done += 1
-            if progress is not None:
-                progress(self.iteration, loss_v)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(c.torch_threads)  # image-sized torch ops: extra threads mostly spin on a busy machine
+        try:
+            for _ in range(int(iterations)):
+                if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
+                    break
+                loss_v = self._iterate(self._sample_frame(streaming))
+                done += 1
+                if progress is not None:
+                    progress(self.iteration, loss_v)
+        finally:
+            torch.set_num_threads(threads)
         self.timings["fit"] += time.perf_counter() - t_start
         return {"iterations": done, "loss": loss_v}
 
@@ -592,18 +603,16 @@ class Reconstructor:
                 self.background -= c.lr_background * torch.sign(self.background.grad)
                 self.background.clamp_(0, 1)
             if self.pose_adam is not None:
-                for delta in self.pose_delta.values():
-                    if delta.grad is not None:
-                        delta.grad *= self._pose_scale
                 self.pose_adam.step()
-        # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f
+        # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f (per pixel), × W/2 to
+        # express it per NDC unit as 3DGS's threshold is
         if c.densify and g["means"].grad is not None:
             with torch.no_grad():
                 gw = g["means"].grad
                 Rcw = torch.as_tensor(cam.cam_from_world[:3, :3], dtype=torch.float32)
                 tcw = torch.as_tensor(cam.cam_from_world[:3, 3], dtype=torch.float32)
                 z = (g["means"].detach() @ Rcw[2] + tcw[2]).clamp_min(1e-3)
-                screen = gw.norm(dim=1) * z / (0.5 * (cam.fx + cam.fy))
+                screen = gw.norm(dim=1) * z / (0.5 * (cam.fx + cam.fy)) * (0.5 * cam.width)
                 full = torch.zeros(self.count)
                 vis = torch.zeros(self.count, dtype=torch.bool)
                 full[index] = screen
@@ -747,3 +756,72 @@ class Reconstructor:
         else:
             fwd = np.zeros((n, 6))
         return fwd, bwd
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def checkpoint_data(rec: Reconstructor) -> tuple[dict, dict]:
+    """Everything needed to continue a fit: ``(tensors, doc)`` for safetensors + JSON (no pickling).
+
+    Holds the Gaussian parameters and their owners, Adam's moments, the objects with their base poses and
+    refinement deltas (the pose optimiser's moments are not kept: it restarts, a small perturbation), the
+    background, the iteration, the frames added, the flow correspondences and the frame sampler's state."""
+    tensors = {f"p_{k}": v.detach().contiguous() for k, v in rec.p.items()}
+    tensors.update({f"m_{k}": v.contiguous() for k, v in rec.adam.m.items()})
+    tensors.update({f"v_{k}": v.contiguous() for k, v in rec.adam.v.items()})
+    tensors["owner"] = rec.owner.contiguous()
+    tensors["background"] = rec.background.detach().contiguous()
+    deltas = []
+    for k, (key, d) in enumerate(rec.pose_delta.items()):
+        tensors[f"delta_{k}"] = d.detach().contiguous()
+        deltas.append([int(key[0]), int(key[1])])
+    for k, fc in enumerate(rec.flow_correspondences):
+        for name in ("x", "f", "track", "confidence"):
+            tensors[f"flow{k}_{name}"] = torch.as_tensor(fc[name]).contiguous()
+    objects = [{"track_id": o.track_id, "category": o.category, "index": o.index,
+                "observed": {str(f): n for f, n in o.observed.items()},
+                "poses": {str(f): p.tolist() for f, p in o.poses.items()}, "scores": o.scores}
+               for o in rec.objects.values()]
+    doc = {"frames": rec.frames, "iteration": rec.iteration, "adam_t": rec.adam.t, "objects": objects,
+           "deltas": deltas, "background_set": rec._background_set, "timings": rec.timings,
+           "flows": [{"t": fc["t"], "t2": fc["t2"], "provider": fc["provider"]} for fc in rec.flow_correspondences],
+           "rng": rec.rng.bit_generator.state, "torch_rng": rec.torch_gen.get_state().tolist(),
+           "history": rec.history}
+    return tensors, doc
+
+
+def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstructor:
+    """Load :func:`checkpoint_data` output into a fresh Reconstructor of the same sequence and config."""
+    try:
+        rec.p = {k: tensors[f"p_{k}"].clone().requires_grad_(True) for k in _PARAMS}
+        rec.adam = _RowAdam(rec.p, rec._lrs())
+        rec.adam.m = {k: tensors[f"m_{k}"].clone() for k in _PARAMS}
+        rec.adam.v = {k: tensors[f"v_{k}"].clone() for k in _PARAMS}
+        rec.adam.t = int(doc["adam_t"])
+        rec.owner = tensors["owner"].clone()
+        with torch.no_grad():
+            rec.background.copy_(tensors["background"])
+        rec._background_set = bool(doc["background_set"])
+        rec.frames = [int(f) for f in doc["frames"]]
+        rec.iteration = int(doc["iteration"])
+        rec.objects = {}
+        for o in doc["objects"]:
+            rec.objects[int(o["track_id"])] = _Object(
+                track_id=int(o["track_id"]), category=o["category"], index=int(o["index"]),
+                observed={int(f): int(n) for f, n in o["observed"].items()},
+                poses={int(f): np.array(p) for f, p in o["poses"].items()}, scores=list(o["scores"]))
+        rec.pose_delta = {}
+        for k, (tid, f) in enumerate(doc["deltas"]):
+            rec.pose_delta[(int(tid), int(f))] = tensors[f"delta_{k}"].clone().requires_grad_(True)
+        rec.pose_adam = None
+        if rec.pose_delta:
+            rec._rebuild_pose_adam()
+        rec.flow_correspondences = [{**fc, **{n: tensors[f"flow{k}_{n}"].numpy() for n in
+                                              ("x", "f", "track", "confidence")}} for k, fc in enumerate(doc["flows"])]
+        rec.timings = {k: float(v) for k, v in doc["timings"].items()}
+        rec.rng.bit_generator.state = doc["rng"]
+        rec.torch_gen.set_state(torch.tensor(doc["torch_rng"], dtype=torch.uint8))
+        rec.history = list(doc.get("history", []))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise UsageError(f"checkpoint: incomplete or corrupt ({exc})") from None
+    rec.strategy.reset(rec.count)
+    return rec
