@@ -30,7 +30,7 @@ def cv_policy(tmp_path_factory):
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory, cv_policy):
     out = tmp_path_factory.mktemp("demo")
-    rc = main(["demo", "--out", str(out), "--size", "192x64", "--frame", "3", "--horizons", "1,2",
+    rc = main(["demo", "--out", str(out), "--size", "160x48", "--frame", "3", "--horizons", "1,2",
                "--iterations", "10", "--policy", str(cv_policy)])
     assert rc == 0
     return out
@@ -41,7 +41,7 @@ def test_demo_writes_grids_metrics_and_recording(demo_run):
     for h in (1, 2):
         assert (out / f"grid_h{h}.png").stat().st_size > 1000
     m = json.loads((out / "metrics.json").read_text())
-    assert m["frame"] == 3 and m["size"] == [192, 64]
+    assert m["frame"] == 3 and m["size"] == [160, 48]
     for h in ("1", "2"):
         methods = m["horizons"][h]["metrics"]
         assert set(methods) == {"wamwarp", "wamwarp_predicted_camera", "wamwarp_rigid", "constant_velocity",

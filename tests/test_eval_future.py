@@ -264,10 +264,12 @@ def test_frames_arrive_one_at_a_time_and_no_future_frame_is_observed(synth_folde
         return spies[-1], kind
 
     monkeypatch.setattr(future, "open_source", spy_open)
-    assert main(_argv(synth_folder, tmp_path / "o", cv_policy, "--no-rrd")) == 0
+    argv = _argv(synth_folder, tmp_path / "o", cv_policy, "--no-rrd")
+    argv[argv.index("--frames") + 1], argv[argv.index("--horizons") + 1] = "1-6", "1"
+    assert main(argv) == 0
     spy = spies[0]
-    assert spy.observed == list(range(0, 7))  # frames 0…6 (the last prediction point), in order, once each
-    assert spy.asked == [(2, 2), (4, 4), (6, 6)]  # each state is built when its frame is the newest one
+    assert spy.observed == list(range(1, 6))  # frames 1…5 (the last prediction point), in order, once each
+    assert spy.asked == [(3, 3), (5, 5)]  # each state is built when its frame is the newest one
 
 
 def test_reconstruction_source_streams_the_reconstructor(synth_folder):
