@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-world": ("training.eval_world", "evaluate W against rigid transport (splat EPE, mask PSNR) per category"),
     "reconstruct": ("wamwarp.reconstruction.command", "past 4DGS reconstruction of observed frames (KITTI raw / "
                                                       "tracking / odometry / synth), batch or streaming"),
+    "eval-future": ("wamwarp.evaluation.future", "future prediction end to end: stream frames, predict at t + h, "
+                    "score against baselines"),
 }
 
 # What Ctrl-C keeps when the subcommand does not say more (every output is written atomically, wamwarp._io).
