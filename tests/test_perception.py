@@ -275,6 +275,45 @@ def test_motion_segmentation_tracks_a_moving_patch(baseline, step):
         ms.run([6 - baseline])
 
 
+class _RecordingSeq(FakeSeq):
+    """A FakeSeq that records which frames' images were read."""
+
+    def __init__(self, images):
+        super().__init__(images)
+        self.read = set()
+
+    def image(self, f, cam=2):
+        self.read.add(int(f))
+        return super().image(f, cam)
+
+
+@pytest.mark.parametrize("baseline, step", [(1, 4), (3, 2)])
+def test_causal_motion_segmentation_reads_no_later_frame(baseline, step):
+    """causal=True pairs t with t − k: the masks of frames ≤ t read images of frames ≤ t only, and still find and
+    track the moving patch; a frame without k predecessors is refused."""
+    imgs, truth = _moving_patch_sequence(n=6, step=step)
+    seq = _RecordingSeq(imgs)
+    poses = np.tile(np.eye(4), (len(imgs), 1, 1))
+    ms = MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, min_area=200, baseline=baseline,
+                            causal=True)
+    last = baseline + 2
+    out = ms.run(range(baseline, last + 1))
+    assert max(seq.read) == last, f"read frames {sorted(seq.read)} beyond {last}"
+    ids = set()
+    for f in range(baseline, last + 1):
+        m = out[f]
+        assert len(m.track_ids) == 1, f"frame {f}: {m.track_ids}"
+        seg = m.mask(m.track_ids[0])
+        iou = (seg & truth[f]).sum() / (seg | truth[f]).sum()
+        assert iou > 0.6, f"frame {f}: IoU {iou:.2f}"
+        ids.add(int(m.track_ids[0]))
+    assert len(ids) == 1  # one identity over time, tracked with the past-pointing flow
+    assert ms.name.startswith("motion_seg_causal(")
+    with pytest.raises(ValueError, match=f"needs frame {-1}"):
+        MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, baseline=baseline, causal=True).run(
+            [baseline - 1])
+
+
 def test_mots_provider_real():
     need_data()
     seq = kitti.KittiTracking(TRACKING).sequence("0001")

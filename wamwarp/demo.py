@@ -327,7 +327,8 @@ def _reconstruction_source(job: _Job, seq, truth, prog: _Progress):
         root, sid = write_sequence(seq, job.out / "input", 0), "0000"
     else:
         root, sid = Path(args.data), args.sequence
-    seq_obs = open_sequence(root, sequence=sid, frames=(0, job.frames_needed - 1), cues=args.cues)
+    seq_obs = open_sequence(root, sequence=sid, frames=(0, job.frames_needed - 1), cues=args.cues,
+                            causal_masks=True)  # frame t's masks never read a later frame
     rec = ReconstructionSource(seq_obs, iterations=args.iterations,
                                config=ReconstructionConfig(stride=max(2, args.stride)))
     return ScoredAgainstTruth(rec, truth)

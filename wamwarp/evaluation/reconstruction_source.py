@@ -118,7 +118,8 @@ def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        seq = open_sequence(root, drive=drive, sequence=sequence, frames=frames, size=size)
+        # causal: the masks of an observed frame never read a later one (the prediction at t sees frames ≤ t only)
+        seq = open_sequence(root, drive=drive, sequence=sequence, frames=frames, size=size, causal_masks=True)
     src = ReconstructionSource(seq, iterations=20 if iterations is None else iterations,
                                frame_iterations=frame_iterations)
     src.warnings = [str(w.message) for w in caught]

@@ -156,6 +156,10 @@ class MotionSegmentation:
     extent (``Truck`` when longer than 6 m or taller than 2.6 m, else ``Car``); score = 1 − exp(−(mean normalised
     residual − 1)); components scoring below ``min_score`` are dropped.
 
+    ``causal=True`` pairs frame t with t − k instead of t + k (flow, depth and pose of the past frame only), so
+    the masks of frame t never read a later frame: what a streaming predictor at t may use.  The first k frames
+    of a sequence then get no masks.
+
     Call :meth:`run` over consecutive frames (tracking needs the previous frame); ``masks(frame)`` returns
     what ``run`` computed.
     """
@@ -164,7 +168,8 @@ class MotionSegmentation:
 
     def __init__(self, seq, depth_provider, flow_provider, ego, *, abs_px: float = 2.5, rel: float = 0.3,
                  min_area: int = 800, min_overlap: float = 0.3, min_score: float = 0.12, baseline: int = 3,
-                 depth_edge: float | None = None, split_m: float = 0.4, max_jump_m: float = 3.0):
+                 depth_edge: float | None = None, split_m: float = 0.4, max_jump_m: float = 3.0,
+                 causal: bool = False):
         self.seq = seq
         self.depth_provider = depth_provider
         self.flow_provider = flow_provider
@@ -182,6 +187,11 @@ class MotionSegmentation:
         self.max_jump_m = float(max_jump_m)
         if self.baseline < 1:
             raise ValueError(f"baseline: frames between the flow's ends must be ≥ 1, got {baseline}")
+        self.causal = bool(causal)
+        # the other end of the flow window: t + k, or t − k when causal (no later frame is read)
+        self.step = -self.baseline if self.causal else self.baseline
+        if self.causal:
+            self.name = f"motion_seg_causal({depth_provider.name},{flow_provider.name})"
         self._votes: dict[int, list] = {}
         self._last_centre: dict[int, np.ndarray] = {}  # world-frame median of each track's lifted points
 
@@ -189,10 +199,10 @@ class MotionSegmentation:
         """Bool ``[H, W]`` moving-pixel mask and the normalised residual ``[H, W]`` at ``frame`` (t → t+1)."""
         K = self.seq.calib.K2
         dm = self.depths.get(frame) or self.depth_provider.depth(frame)
-        fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + self.baseline)
+        fl = self.flows.get(frame) or self.flow_provider.flow(frame, frame + self.step)
         self.depths[frame], self.flows[frame] = dm, fl
         t0 = time.perf_counter()
-        T = np.linalg.inv(self.poses[frame + self.baseline]) @ self.poses[frame]
+        T = np.linalg.inv(self.poses[frame + self.step]) @ self.poses[frame]
         rf, ok = rigid_flow(dm.depth, K, T)
         res = np.linalg.norm(fl.flow - rf, axis=-1)
         thr = self.abs_px + self.rel * np.linalg.norm(rf, axis=-1)
@@ -209,8 +219,8 @@ class MotionSegmentation:
             out &= ~(cv2.dilate((grad > self.depth_edge).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
         # 3D scene flow in the world frame, X(t+k) − X(t), from the flow and depth at both ends: constant over a
         # translating rigid object whatever its depth, so it separates touching objects that move differently
-        Kinv_dep = self.depths.get(frame + self.baseline) or self.depth_provider.depth(frame + self.baseline)
-        self.depths[frame + self.baseline] = Kinv_dep
+        Kinv_dep = self.depths.get(frame + self.step) or self.depth_provider.depth(frame + self.step)
+        self.depths[frame + self.step] = Kinv_dep
         h, w = dm.depth.shape
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         tx = np.clip(np.rint(gx + fl.flow[..., 0]), 0, w - 1).astype(int)
@@ -218,7 +228,7 @@ class MotionSegmentation:
         z2 = Kinv_dep.depth[ty, tx]
         X1 = unproject_depth(dm.depth, K)
         X2 = np.stack([(tx + 0.5 - K[0, 2]) / K[0, 0] * z2, (ty + 0.5 - K[1, 2]) / K[1, 1] * z2, z2], -1)
-        P1, P2 = self.poses[frame], self.poses[frame + self.baseline]
+        P1, P2 = self.poses[frame], self.poses[frame + self.step]
         self._scene_flow = (X2 @ P2[:3, :3].T + P2[:3, 3]) - (X1 @ P1[:3, :3].T + P1[:3, 3])
         self._scene_flow[z2 <= 0] = np.nan
         self._residual_seconds = time.perf_counter() - t0
@@ -275,7 +285,9 @@ class MotionSegmentation:
         if prev is not None:
             # where each pixel of t was at t−1: the backward one-frame flow, or for a longer baseline the
             # forward flow t → t+k scaled by −1/k (constant motion over the window)
-            if self.baseline == 1 and self.flows[frame - 1].backward is not None:
+            if self.causal:  # the flow t → t−k scaled by 1/k
+                back = self.flows[frame].flow / self.baseline
+            elif self.baseline == 1 and self.flows[frame - 1].backward is not None:
                 back = self.flows[frame - 1].backward
             else:
                 back = -self.flows[frame].flow / self.baseline
@@ -329,11 +341,11 @@ class MotionSegmentation:
                              seconds=time.perf_counter() - t0 + self._residual_seconds)
 
     def run(self, frames) -> dict[int, InstanceMasks]:
-        """Segment and track over consecutive ``frames`` (each needs frame + baseline for flow and pose)."""
+        """Segment and track over consecutive ``frames`` (each needs frame ± baseline for flow and pose)."""
         prev = None
         for f in frames:
-            if f + self.baseline >= len(self.poses):
-                raise ValueError(f"motion segmentation at frame {f} needs frame {f + self.baseline} "
+            if not 0 <= f + self.step < len(self.poses):
+                raise ValueError(f"motion segmentation at frame {f} needs frame {f + self.step} "
                                  f"(poses: {len(self.poses)})")
             if prev is not None and prev.frame != f - 1:
                 prev = None

@@ -147,21 +147,23 @@ class _ResizedFlow:
 
 class _PrecomputedMotionMasks:
     """Motion segmentation run once over the whole range (its tracking needs consecutive frames); frames whose
-    flow baseline would leave the sequence get no objects."""
+    flow baseline would leave the sequence (or, causal, precede the first frame) get no objects."""
 
     def __init__(self, seg, frames, frame_count, size):
         self.seg, self.frames, self.size = seg, list(frames), size
         self.name = seg.name
-        self.last_ok = frame_count - 1 - seg.baseline
+        causal = getattr(seg, "causal", False)
+        self.first_ok = self.frames[0] + seg.baseline if causal else self.frames[0]
+        self.last_ok = frame_count - 1 if causal else frame_count - 1 - seg.baseline
         self._done = False
 
     def masks(self, frame):
         from ..perception.cues import InstanceMasks
 
         if not self._done:
-            self.seg.run([f for f in self.frames if f <= self.last_ok])
+            self.seg.run([f for f in self.frames if self.first_ok <= f <= self.last_ok])
             self._done = True
-        if frame > self.last_ok or frame not in self.seg._out:
+        if not self.first_ok <= frame <= self.last_ok or frame not in self.seg._out:
             return InstanceMasks(ids=np.full(self.size[::-1], -1, np.int32), track_ids=np.zeros(0, np.int64),
                                  categories=[], scores=np.zeros(0), provider=self.name, frame=frame)
         return self.seg.masks(frame)
@@ -264,7 +266,8 @@ def _parse_frames(frames, count: int, what: str) -> list[int]:
 
 
 def open_sequence(data_root, *, drive: str | None = None, sequence: str | None = None, frames=None,
-                  size: tuple[int, int] | None = None, cues: str = "auto", device=None) -> ObservedSequence:
+                  size: tuple[int, int] | None = None, cues: str = "auto", causal_masks: bool = False,
+                  device=None) -> ObservedSequence:
     """Open a KITTI raw drive (``drive``), a KITTI tracking / ``wamwarp synth`` sequence or a KITTI odometry
     sequence (``sequence``) for reconstruction.
 
@@ -276,6 +279,8 @@ def open_sequence(data_root, *, drive: str | None = None, sequence: str | None =
         cues: ``auto`` (exact cues where the data has them, else estimated), ``exact`` (synthetic ground truth:
             depth_gt, flow_gt, instances; fails elsewhere) or ``estimated`` (stereo/lidar depth, DIS flow,
             motion segmentation even where exact cues exist).
+        causal_masks: motion segmentation of frame t reads only frames ≤ t (flow t → t−3; the first 3 frames get
+            no objects) — what a streaming predictor may use; the default pairs t with t+3 (batch reconstruction).
 
     Cues chosen (written into ``providers``): raw drives — lidar depth (+completion for the initialisation),
     oxts poses or lidar ICP, motion segmentation, DIS flow; odometry — stereo SGBM depth, the given poses,
@@ -381,9 +386,9 @@ def _build(view, kind, name, frame_list, count, exact, root, device) -> Observed
         masks = BoxDepthMasks(view, depth_target, size=size)
     else:
         seg = MotionSegmentation(view, depth_init, DisFlow(view, preset="medium"), poses,
-                                 min_area=max(50, int(800 * area)))
+                                 min_area=max(50, int(800 * area)), causal=causal_masks)
         masks = _PrecomputedMotionMasks(seg, frame_list, count, size)
-        if frame_list[-1] > masks.last_ok:
+        if not causal_masks and frame_list[-1] > masks.last_ok:
             warnings.warn(f"motion segmentation needs frame t+{seg.baseline}: frames after {masks.last_ok} get no "
                           f"objects", stacklevel=3)
     return ObservedSequence(view=view, kind=kind, name=name, frames=frame_list, poses=poses, depth_init=depth_init,
