@@ -134,6 +134,8 @@ def image_metrics(pred, target, lpips: "LPIPS | bool | None" = True) -> dict[str
     ``lpips``: an :class:`LPIPS` instance, ``True`` (default) for the installed weights when there are any
     (``None`` otherwise — see :func:`wamwarp.lpips.lpips_status` for the reason), or ``None``/``False`` to skip.
     """
+    # PSNR and SSIM first: they validate the pair (dtype, range, equal shapes) with the errors that name it
+    scores = {"psnr": psnr(pred, target), "ssim": ssim(pred, target)}
     value = None
     if isinstance(lpips, LPIPS):
         value = lpips(pred, target)
@@ -144,4 +146,4 @@ def image_metrics(pred, target, lpips: "LPIPS | bool | None" = True) -> dict[str
             value = _lpips(pred, target)
         except LpipsUnavailable:
             value = None
-    return {"psnr": psnr(pred, target), "ssim": ssim(pred, target), "lpips": value}
+    return {**scores, "lpips": value}
