@@ -111,6 +111,23 @@ def test_odometry_reader_gives_the_tracking_interface():
     assert rep["kind"] == "kitti_odometry" and rep["sequences"]["91"]["frames"] == 51
 
 
+@needs_odo
+def test_causal_masks_read_no_later_frame():
+    """open_sequence(causal_masks=True) (what eval-future and the demo use) segments motion from the past: the
+    provider says so, frames without 3 predecessors get no objects, and the masks of frame t read no image after t."""
+    from wamwarp.reconstruction import open_sequence
+
+    seq = open_sequence(ODO, sequence="91", frames=(0, 5), size=(306, 92), causal_masks=True)
+    assert seq.providers["masks"].startswith("motion_seg_causal(")
+    read = []
+    original = seq.view.image
+    seq.view.image = lambda f, *a, **k: (read.append(int(f)), original(f, *a, **k))[1]
+    for t in range(3):
+        assert len(seq.masks(t).track_ids) == 0
+    seq.masks(5)
+    assert read and max(read) <= 5, sorted(set(read))
+
+
 # ------------------------------------------------------------------------------------ the fit
 def test_tiny_scene_fit_improves_on_the_initialisation(fitted):
     rec, init, fit = fitted

@@ -334,10 +334,10 @@ def open_sequence(data_root, *, drive: str | None = None, sequence: str | None =
     if cues == "exact" and kind != "synthetic":
         raise UsageError(f"cues='exact' needs a synthetic sequence (depth_gt/, flow_gt/); {name} is {kind}")
     exact = kind == "synthetic" and cues in ("auto", "exact")
-    return _build(view, kind, name, frame_list, count, exact, root, device)
+    return _build(view, kind, name, frame_list, count, exact, root, device, causal_masks=causal_masks)
 
 
-def _build(view, kind, name, frame_list, count, exact, root, device) -> ObservedSequence:
+def _build(view, kind, name, frame_list, count, exact, root, device, *, causal_masks: bool = False) -> ObservedSequence:
     from ..perception.depth import ExactDepth, LidarDepth, StereoDepth
     from ..perception.ego import LidarICP, SequencePoses
     from ..perception.flow import DisFlow, ExactFlow
