@@ -44,3 +44,18 @@ def atomic_write_text(path, text: str) -> Path:
 
 def atomic_write_json(path, obj, indent: int = 2) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+
+
+def check_writable_dir(out: Path, *, arg: str = "--out") -> None:
+    """Create folder ``out`` and write/remove a probe file in it now, so a bad output folder fails before any long
+    work; raises :class:`~wamwarp.errors.UsageError` naming ``arg`` and the folder."""
+    from .errors import UsageError
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".wamwarp-write-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{arg}: cannot write to {out} ({exc.strerror or exc})") from None

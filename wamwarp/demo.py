@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_bytes, atomic_write_json
+from ._io import atomic_write_bytes, atomic_write_json, check_writable_dir
 from .errors import UsageError
 
 DEFAULT_OUT = Path("out/demo")
@@ -79,16 +79,6 @@ def _parse_horizons(text: str) -> list[int]:
     if not hs or any(h <= 0 for h in hs):
         raise UsageError(f"--horizons: horizons must be integers > 0, got {text!r}")
     return sorted(set(hs))
-
-
-def _check_writable(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-probe-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise UsageError(f"--out: cannot write to {out} ({exc.strerror or exc})") from None
 
 
 class _Progress:
@@ -243,7 +233,7 @@ def _check_args(args) -> _Job:
     if args.iterations < 0:
         raise UsageError(f"--iterations: must be ≥ 0, got {args.iterations}")
     out = Path(args.out)
-    _check_writable(out)
+    check_writable_dir(out)
     if args.data is not None and not Path(args.data).is_dir():
         raise UsageError(f"--data: {args.data} is not a folder")
     if args.lpips_weights is not None and not Path(args.lpips_weights).is_file():

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_text
+from .._io import atomic_write_text, check_writable_dir
 from . import _synth_scene as sc
 from ._mots import encode_rle
 from .kitti import incomplete_marker
@@ -888,18 +888,6 @@ def sequence_seed(base_seed: int, sequence_id: int) -> int:
     return int(np.random.SeedSequence([int(base_seed), int(sequence_id)]).generate_state(1)[0])
 
 
-def _check_writable(out: Path) -> None:
-    """Create ``out`` and write/remove a probe file in it now, so a bad ``--out`` fails before any rendering."""
-    from ..errors import UsageError
-
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = atomic_write_text(out / f".wamwarp_write_probe_{os.getpid()}", "")
-        probe.unlink()
-    except OSError as exc:
-        raise UsageError(f"--out: cannot write to {out}: {exc.strerror or exc}") from None
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -919,7 +907,7 @@ def run(args) -> int:
         raise UsageError(f"--out: {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UsageError(f"--out: {out} is not empty (pass --overwrite to write into it)")
-    _check_writable(out)
+    check_writable_dir(out)
     total = args.sequences * args.frames
     t0 = time.perf_counter()
     written: list[str] = []

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_json
+from .._io import atomic_write_json, check_writable_dir
 from ..errors import UsageError
 from .pipeline import METHODS, UNDERLAYS, FuturePipeline
 from .scoring import score_prediction, summarise
@@ -332,7 +332,7 @@ def open_source(args, frames: tuple[int, int], size):
 
 # ---------------------------------------------------------------------------------------------- the run
 def run(args) -> int:
-    from ..demo import _check_writable, _parse_horizons, _parse_size
+    from ..demo import _parse_horizons, _parse_size
 
     horizons = _parse_horizons(args.horizons)
     frames = _parse_frames(args.frames)
@@ -343,9 +343,9 @@ def run(args) -> int:
     if args.frame_iterations < 0:
         raise UsageError(f"--frame-iterations: must be ≥ 0, got {args.frame_iterations}")
     out = Path(args.out)
-    _check_writable(out)
+    check_writable_dir(out)
     if args.json is not None:
-        _check_writable(Path(args.json).parent if str(Path(args.json).parent) else Path("."))
+        check_writable_dir(Path(args.json).parent if str(Path(args.json).parent) else Path("."), arg="--json")
     if args.lpips_weights is not None and not Path(args.lpips_weights).is_file():
         raise UsageError(f"--lpips-weights: {args.lpips_weights} not found")
     if args.policy is not None and not Path(args.policy).exists():

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_json
+from .._io import atomic_write_bytes, atomic_write_json, check_writable_dir
 from ..errors import UsageError
 
 __all__ = ["add_arguments", "run"]
@@ -85,16 +85,6 @@ def _parse_size(text: str | None):
     if w <= 0 or h <= 0:
         raise UsageError(f"--size: width and height must be positive, got {text!r}")
     return w, h
-
-
-def _check_writable(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-probe-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise UsageError(f"--out: cannot write to {out} ({exc.strerror or exc})") from None
 
 
 def _job(args, config, frames, size) -> dict:
@@ -232,7 +222,7 @@ def run(args) -> int:
     if args.lpips_weights is not None and not args.lpips_weights.is_file():
         raise UsageError(f"--lpips-weights: {args.lpips_weights} not found")
     out = args.out
-    _check_writable(out)
+    check_writable_dir(out)
     ck = out / "checkpoint"
     if (ck / "checkpoint.json").is_file() and not args.resume:
         raise UsageError(f"--out: {out} holds a checkpoint of an earlier run; pass --resume to continue it or "
