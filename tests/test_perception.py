@@ -255,15 +255,10 @@ class ConstDepth:
         return cues.DepthMap(depth=d, valid=np.ones((H, W), bool), provider=self.name)
 
 
-@pytest.mark.parametrize("baseline, step", [(1, 4), (3, 2)])  # DIS on this small image keeps up to ~6 px
-def test_motion_segmentation_tracks_a_moving_patch(baseline, step):
-    imgs, truth = _moving_patch_sequence(n=6, step=step)
-    seq = FakeSeq(imgs)
-    poses = np.tile(np.eye(4), (len(imgs), 1, 1))
-    ms = MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, min_area=200, baseline=baseline)
-    out = ms.run(range(3))
+def _assert_one_tracked_patch(out, frames, truth) -> None:
+    """Each frame holds exactly one instance overlapping the true patch (IoU > 0.6), with one identity over time."""
     ids = set()
-    for f in range(3):
+    for f in frames:
         m = out[f]
         assert len(m.track_ids) == 1, f"frame {f}: {m.track_ids}"
         seg = m.mask(m.track_ids[0])
@@ -271,6 +266,16 @@ def test_motion_segmentation_tracks_a_moving_patch(baseline, step):
         assert iou > 0.6, f"frame {f}: IoU {iou:.2f}"
         ids.add(int(m.track_ids[0]))
     assert len(ids) == 1  # one identity over time
+
+
+@pytest.mark.parametrize("baseline, step", [(1, 4), (3, 2)])  # DIS on this small image keeps up to ~6 px
+def test_motion_segmentation_tracks_a_moving_patch(baseline, step):
+    imgs, truth = _moving_patch_sequence(n=6, step=step)
+    seq = FakeSeq(imgs)
+    poses = np.tile(np.eye(4), (len(imgs), 1, 1))
+    ms = MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, min_area=200, baseline=baseline)
+    out = ms.run(range(3))
+    _assert_one_tracked_patch(out, range(3), truth)
     with pytest.raises(ValueError, match=f"needs frame {6 - baseline + baseline}"):
         ms.run([6 - baseline])
 
@@ -299,15 +304,7 @@ def test_causal_motion_segmentation_reads_no_later_frame(baseline, step):
     last = baseline + 2
     out = ms.run(range(baseline, last + 1))
     assert max(seq.read) == last, f"read frames {sorted(seq.read)} beyond {last}"
-    ids = set()
-    for f in range(baseline, last + 1):
-        m = out[f]
-        assert len(m.track_ids) == 1, f"frame {f}: {m.track_ids}"
-        seg = m.mask(m.track_ids[0])
-        iou = (seg & truth[f]).sum() / (seg | truth[f]).sum()
-        assert iou > 0.6, f"frame {f}: IoU {iou:.2f}"
-        ids.add(int(m.track_ids[0]))
-    assert len(ids) == 1  # one identity over time, tracked with the past-pointing flow
+    _assert_one_tracked_patch(out, range(baseline, last + 1), truth)  # tracked with the past-pointing flow
     assert ms.name.startswith("motion_seg_causal(")
     with pytest.raises(ValueError, match=f"needs frame {-1}"):
         MotionSegmentation(seq, ConstDepth(20.0), DisFlow(seq), poses, baseline=baseline, causal=True).run(
