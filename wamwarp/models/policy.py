@@ -64,6 +64,7 @@ from torch import nn
 from wamwarp import se3
 from wamwarp.scene import EGO
 from wamwarp._io import atomic_write_bytes, atomic_write_text
+from wamwarp.models._layers import RMSNorm
 
 __all__ = [
     "state_policy",
@@ -557,18 +558,6 @@ def residual_targets(per_step: torch.Tensor, prior: torch.Tensor, sigma: Sequenc
 
 
 # ============================================================================================ network
-class RMSNorm(nn.Module):
-    """x / rms(x) · g over the last dimension."""
-
-    def __init__(self, dim: int, eps: float = 1e-6):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(dim))
-        self.eps = eps
-
-    def forward(self, x):
-        return x * torch.rsqrt((x * x).mean(-1, keepdim=True) + self.eps) * self.weight
-
-
 class SwiGLU(nn.Module):
     """W2 (SiLU(W1 x) ⊙ W3 x)."""
 

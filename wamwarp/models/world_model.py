@@ -56,6 +56,7 @@ from kernels.blend import MAX_PARTS, blend_part_twists
 from kernels.knn_attention import segment_attention
 from kernels.knn_graph import knn_graph
 from kernels.transport import appearance_transport, transport_splats
+from wamwarp.models._layers import RMSNorm
 
 __all__ = ["WorldModel", "WorldModelConfig", "ObjectBatch", "WorldOutput", "parts_for_category",
            "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model", "DEFAULT_WORLD_MODEL_PATH",
@@ -295,16 +296,6 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
 def _normalized_dot(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """⟨a, b⟩_n = a·b / (|a||b| + eps) over the last axis."""
     return (a * b).sum(-1) / (torch.linalg.vector_norm(a, dim=-1) * torch.linalg.vector_norm(b, dim=-1) + eps)
-
-
-class RMSNorm(nn.Module):
-    def __init__(self, dim: int, eps: float = 1e-6):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(dim))
-        self.eps = eps
-
-    def forward(self, x):
-        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
 
 
 class SwiGLU(nn.Module):
