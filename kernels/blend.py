@@ -21,7 +21,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from wamwarp import _warp  # noqa: F401  (kernel cache)
+from wamwarp import _warp
 
 from .se3 import quat_wp_to_wxyz, quat_wxyz_to_wp, se3_exp_translation, so3_exp
 
@@ -94,7 +94,7 @@ class _BlendPartTwists(torch.autograd.Function):
             wp.launch(blend_kernel, dim=n, inputs=[_wp(weights, s), _wp(part0, wp.int32), _wp(nparts, wp.int32),
                                                    _wp(obj, wp.int32), _wp(part_twists, s), _wp(action_q, v4),
                                                    _wp(action_t, v3)],
-                      outputs=[_wp(rot, v4), _wp(trans, v3)], device=wp.device_from_torch(weights.device))
+                      outputs=[_wp(rot, v4), _wp(trans, v3)], device=_warp.device_of(weights))
         ctx.save_for_backward(weights, part0, nparts, obj, part_twists, action_q, action_t)
         return rot, trans
 
@@ -114,7 +114,7 @@ class _BlendPartTwists(torch.autograd.Function):
             wp.launch(blend_kernel, dim=n, inputs=inputs, outputs=outputs,
                       adj_inputs=[_wp(gw, s), None, None, None, _wp(gp, s), _wp(gq, v4), _wp(gt, v3)],
                       adj_outputs=[_wp(g_rot.contiguous(), v4), _wp(g_trans.contiguous(), v3)], adjoint=True,
-                      device=wp.device_from_torch(weights.device))
+                      device=_warp.device_of(weights))
         return gw, None, None, None, gp, gq, gt
 
 

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from wamwarp import _warp  # noqa: F401  (kernel cache)
+from wamwarp import _warp
 
 __all__ = ["knn_attention", "knn_attention_reference", "segment_attention", "segment_attention_reference"]
 
@@ -127,7 +127,7 @@ class _KnnAttention(torch.autograd.Function):
         out = torch.empty(n, m, c, dtype=values.dtype, device=values.device)
         if n and k:
             wp.launch(_forward_kernel, dim=(n, m), inputs=[_wp(nbr), _wp(logits), _wp(values)],
-                      outputs=[_wp(weights), _wp(out)], device=wp.device_from_torch(values.device))
+                      outputs=[_wp(weights), _wp(out)], device=_warp.device_of(values))
         else:
             out.zero_()
             weights.zero_()
@@ -146,7 +146,7 @@ class _KnnAttention(torch.autograd.Function):
             g_weights = torch.zeros_like(weights) if g_weights is None else g_weights
             wp.launch(_backward_kernel, dim=(n, m),
                       inputs=[_wp(nbr), _wp(weights), _wp(values), _wp(g_out), _wp(g_weights)],
-                      outputs=[_wp(g_logits), _wp(g_values)], device=wp.device_from_torch(values.device))
+                      outputs=[_wp(g_logits), _wp(g_values)], device=_warp.device_of(values))
         return None, g_logits, g_values
 
 
@@ -288,7 +288,7 @@ class _SegmentAttention(torch.autograd.Function):
         out = torch.zeros(s, m, c, dtype=values.dtype, device=values.device)
         if s and m and c:
             wp.launch(_segment_forward_kernel, dim=s, inputs=[_wp(offsets), _wp(logits), _wp(values)],
-                      outputs=[_wp(weights), _wp(out)], device=wp.device_from_torch(values.device))
+                      outputs=[_wp(weights), _wp(out)], device=_warp.device_of(values))
         ctx.save_for_backward(offsets, weights, values)
         return out, weights
 
@@ -304,7 +304,7 @@ class _SegmentAttention(torch.autograd.Function):
         if s and weights.shape[1] and values.shape[1]:
             wp.launch(_segment_backward_kernel, dim=s,
                       inputs=[_wp(offsets), _wp(weights), _wp(values), _wp(g_out), _wp(g_weights)],
-                      outputs=[_wp(g_logits), _wp(g_values)], device=wp.device_from_torch(values.device))
+                      outputs=[_wp(g_logits), _wp(g_values)], device=_warp.device_of(values))
         return None, g_logits, g_values
 
 

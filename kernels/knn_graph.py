@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from wamwarp import _warp  # noqa: F401  (kernel cache)
+from wamwarp import _warp
 
 __all__ = ["knn_graph", "knn_graph_reference", "KNN_MAX"]
 
@@ -99,7 +99,7 @@ def knn_graph(
     grp = group.detach().to(torch.int32).contiguous()
     if int(grp.min()) < 0:
         raise ValueError("group: indices must be ≥ 0")
-    device = wp.device_from_torch(pts.device)
+    device = _warp.device_of(pts)
 
     # per-group first radius and the number of neighbours each row can get
     gl = grp.long()

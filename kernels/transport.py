@@ -22,7 +22,7 @@ from typing import Any
 import torch
 import warp as wp
 
-from wamwarp import _warp  # noqa: F401  (kernel cache)
+from wamwarp import _warp
 
 from .se3 import quat_wp_to_wxyz, quat_wxyz_to_wp
 
@@ -84,7 +84,7 @@ class TransportSplats(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, rotations, index, pivots, rot_q, trans):
         v3, v4 = _vec_dtypes(means.dtype)
-        device = wp.device_from_torch(means.device)
+        device = _warp.device_of(means)
         n = means.shape[0]
         means_out = torch.empty_like(means)
         rot_out = torch.empty_like(rotations)
@@ -100,7 +100,7 @@ class TransportSplats(torch.autograd.Function):
     def backward(ctx, g_means, g_rot):
         means, rotations, index, pivots, rot_q, trans = ctx.saved_tensors
         v3, v4 = _vec_dtypes(means.dtype)
-        device = wp.device_from_torch(means.device)
+        device = _warp.device_of(means)
         grads = [torch.zeros_like(x) for x in (means, rotations)] + [None] + [
             torch.zeros_like(x) for x in (pivots, rot_q, trans)
         ]

@@ -53,6 +53,12 @@ def resolve_device(device=None) -> "wp.context.Device":
     return wp.get_device(device)
 
 
+def device_of(tensor) -> "wp.context.Device":
+    """The Warp device of a torch tensor (starting Warp's runtime first: ``wp.device_from_torch`` needs it)."""
+    init_warp()
+    return wp.device_from_torch(tensor.device)
+
+
 @contextlib.contextmanager
 def compiler_output_captured(message: str, *, announce_poll_s: float = 0.25, log_name: str = "compile.log"):
     """Run a block that may compile kernels (a first use of Newton's renderer) with the process's stdout and

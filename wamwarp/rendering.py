@@ -183,7 +183,7 @@ def render(
             raise ValueError(f"{name}: on {x.device}, means on {tdev}")
 
     try:
-        wdev = _warp.resolve_device(device if device is not None else wp.device_from_torch(tdev))
+        wdev = _warp.resolve_device(device) if device is not None else _warp.device_of(means)
     except Exception as exc:
         raise ValueError(f"device: cannot use {device!r} ({exc})") from None
     if wp.device_from_torch(tdev) != wdev:  # render elsewhere: move the tensors (differentiably)
