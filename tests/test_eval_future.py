@@ -114,6 +114,34 @@ def test_resume_continues_at_the_next_point_and_refuses_another_job(run_dir, syn
     assert "--resume" in capsys.readouterr().err
 
 
+def _frames_logged(path, entity: str) -> set[int]:
+    import rerun.chunk as rc
+
+    out = set()
+    for chunk in rc.RrdReader(str(path)).store().stream():
+        if chunk.entity_path == entity:
+            out.update(chunk.to_record_batch().column("frame").to_pylist())
+    return out
+
+
+def test_a_resumed_run_records_every_point_in_one_recording(tmp_path, synth_folder, cv_policy):
+    out = tmp_path / "o"
+    assert main(_argv(synth_folder, out, cv_policy)) == 0
+    assert sorted(p.name for p in (out / "rrd").iterdir()) == ["t000002.rrd", "t000004.rrd", "t000006.rrd"]
+    # frames logged for the metrics of h = 1 are the targets t + 1
+    assert _frames_logged(out / "eval.rrd", "/metrics/h1/wamwarp/psnr") == {3, 5, 7}
+    (out / "points" / "t000004.json").unlink()  # killed while predicting from t = 4: its recording is gone too
+    (out / "rrd" / "t000004.rrd").unlink()
+    (out / "points" / "t000006.json").unlink()
+    (out / "rrd" / "t000006.rrd").unlink()
+    (out / "eval.rrd").unlink()
+    assert main(_argv(synth_folder, out, cv_policy, "--resume")) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["resumed_points"] == [2] and s["recording"]["path"] == "eval.rrd"
+    assert s["recording"]["points_missing"] == []
+    assert _frames_logged(out / "eval.rrd", "/metrics/h1/wamwarp/psnr") == {3, 5, 7}  # t = 2 from the first run
+
+
 @pytest.mark.parametrize("change, message", [
     (("--stride", "0"), "--stride"),
     (("--horizons", "0,1"), "--horizons"),

@@ -10,8 +10,10 @@ Outputs under ``--out DIR``:
 * ``job.json`` — what the run is (a resumed run must be the same job); ``summary.json`` (and ``--json FILE``) —
   per target and mean ± std of PSNR, SSIM, LPIPS, dyn-PSNR, dyn-LPIPS, ego / object position errors, seconds per
   stage and per prediction point, the state source, the providers, the world model and the underlay;
-* ``eval.rrd`` — the rerun recording of this invocation's prediction points (cameras, splats, trajectories
-  past / predicted / true, GT vs predicted images, metrics).
+* ``rrd/t{t:06d}.rrd`` — the rerun recording of one prediction point (cameras, splats, trajectories past /
+  predicted / true, GT vs predicted images, metrics), closed before the point's ``points/`` record is written;
+  all share one recording id (derived from the job), and ``eval.rrd`` is their merge (``rerun rrd merge``), so
+  a resumed run's recording holds every point, the earlier invocations' included.
 
 A killed run restarted with ``--resume`` observes the frames again (the state is streamed) and continues at the
 first prediction point without a ``points/`` record.
@@ -111,6 +113,8 @@ class EvalJob:
         }
         self.out = Path(args.out)
         self.points = points
+        digest = hashlib.sha256(json.dumps(self.fingerprint, sort_keys=True).encode()).hexdigest()
+        self.recording_id = f"wamwarp-eval-future-{digest[:16]}"  # one recording across resumed invocations
 
     def point_path(self, t: int) -> Path:
         return self.out / "points" / f"t{t:06d}.json"
@@ -367,47 +371,68 @@ def run(args) -> int:
     lpips_fn = (lambda a, b: lpips_metric(a, b, weights=args.lpips_weights)) if lp_ok else None
     policy_model = PolicyModel.load(args.policy) if args.policy else load_default_policy()
     pipeline = FuturePipeline(policy_model, underlay=args.underlay)
-    recorder = None
     todo = [t for t in points if t not in done]
-    if todo and not args.no_rrd:
-        from ..viz.rerun_log import RolloutRecorder
-
-        recorder = RolloutRecorder(out / "eval.rrd", app_id="wamwarp eval-future")
-
-    callbacks = [write_prediction_images(out)] + ([log_prediction(recorder, source)] if recorder else [])
     from tqdm import tqdm
-
 
     last_needed = max(todo) if todo else frames[0] - 1
     observe_s, t_run = [], time.perf_counter()
     bar = tqdm(range(frames[0], last_needed + 1), desc="eval-future", unit="frame", file=sys.stderr,
                disable=not todo)
-    try:
-        for f in bar:
-            t0 = time.perf_counter()
-            source.observe(f)
-            observe_s.append(time.perf_counter() - t0)
-            if f in todo:
-                bar.set_postfix_str(f"predicting from t={f}")
+    for f in bar:
+        t0 = time.perf_counter()
+        source.observe(f)
+        observe_s.append(time.perf_counter() - t0)
+        if f in todo:
+            bar.set_postfix_str(f"predicting from t={f}")
+            with _point_recorder(job, f, enabled=not args.no_rrd) as recorder:
+                callbacks = [write_prediction_images(out)] + ([log_prediction(recorder, source)] if recorder else [])
                 rec = evaluate_point(source, pipeline, f, [h for h in horizons if f + h <= frames[1]],
                                      lpips_fn=lpips_fn, on_prediction=callbacks)
-                rec["seconds"]["observe_since_last_point"] = round(sum(observe_s), 4)
-                observe_s = []
-                atomic_write_json(job.point_path(f), rec)
-    except BaseException:
-        if recorder is not None:
-            recorder.__exit__(*sys.exc_info())
-        raise
-    if recorder is not None:
-        recorder.close()
+            rec["seconds"]["observe_since_last_point"] = round(sum(observe_s), 4)
+            observe_s = []
+            atomic_write_json(job.point_path(f), rec)  # after its recording: a record implies its .rrd
+    recording = None if args.no_rrd else _merge_point_recordings(job)
     records = [json.loads(job.point_path(t).read_text()) for t in points]
     summary = _summary(records, horizons, source, pipeline, job, lp_ok, lp_info, time.perf_counter() - t_run,
                        resumed=sorted(done))
+    summary["recording"] = recording
     atomic_write_json(out / "summary.json", summary)
     if args.json is not None:
         atomic_write_json(Path(args.json), summary)
     _print_table(summary, horizons)
     return 0
+
+
+def _point_recorder(job: EvalJob, t: int, *, enabled: bool):
+    """A recorder for prediction point t (``rrd/t{t:06d}.rrd``; kept only when the point completes), or a
+    context yielding ``None``."""
+    import contextlib
+
+    if not enabled:
+        return contextlib.nullcontext(None)
+    from ..viz.rerun_log import RolloutRecorder
+
+    return RolloutRecorder(job.out / "rrd" / f"t{t:06d}.rrd", app_id="wamwarp eval-future",
+                           recording_id=job.recording_id)
+
+
+def _merge_point_recordings(job: EvalJob) -> dict:
+    """Merge every point's recording into ``eval.rrd``; → what the summary says about the recording."""
+    from ..viz.rerun_log import merge_recordings
+
+    parts = [job.out / "rrd" / f"t{t:06d}.rrd" for t in job.points]
+    present = [p for p in parts if p.is_file()]
+    missing = [int(p.stem[1:]) for p in parts if not p.is_file()]  # points done by an invocation with --no-rrd
+    info = {"path": None, "parts": [str(p.relative_to(job.out)) for p in present], "points_missing": missing}
+    if not present:
+        return info
+    try:
+        info["path"] = str(merge_recordings(present, job.out / "eval.rrd").relative_to(job.out))
+    except RuntimeError as exc:  # the per-point files stay: `rerun rrd/*.rrd` shows them as one recording
+        print(f"eval-future: eval.rrd not written ({exc}); the per-point recordings are in {job.out / 'rrd'}",
+              file=sys.stderr)
+        info["error"] = str(exc)
+    return info
 
 
 def _summary(records, horizons, source, pipeline, job, lp_ok, lp_info, wall, resumed) -> dict:

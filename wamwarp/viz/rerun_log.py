@@ -26,7 +26,7 @@ import rerun as rr
 from ..gaussians import GaussianState, sh_dc_to_rgb
 from ..se3 import wxyz_to_xyzw
 
-__all__ = ["RolloutRecorder"]
+__all__ = ["RolloutRecorder", "merge_recordings", "recording_entities", "rerun_executable"]
 
 
 def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
@@ -42,11 +42,13 @@ class RolloutRecorder:
     a truncated ``.rrd`` under the final name.
     """
 
-    def __init__(self, path, app_id: str = "wamwarp", *, max_splats: int = 60_000, seed: int = 0):
+    def __init__(self, path, app_id: str = "wamwarp", *, max_splats: int = 60_000, seed: int = 0,
+                 recording_id: str | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(f".{self.path.name}.tmp")
-        self.rec = rr.RecordingStream(app_id)
+        # files that share a recording id are one recording in the viewer and merge into one (merge_recordings)
+        self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
         self.rec.save(str(self._tmp))
         self.max_splats = max_splats
         self._rng = np.random.default_rng(seed)
@@ -117,6 +119,34 @@ def _to_u8(image: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         img = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
     return img
+
+
+def rerun_executable() -> str | None:
+    """The ``rerun`` command-line tool of the installed rerun-sdk (beside this interpreter, else on PATH)."""
+    import shutil
+    import sys
+
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def merge_recordings(parts, path) -> Path:
+    """Merge ``.rrd`` files into one at ``path`` (atomically) with ``rerun rrd merge``.
+
+    Raises ``RuntimeError`` naming the reason when the tool is missing or fails."""
+    import subprocess
+
+    exe = rerun_executable()
+    if exe is None:
+        raise RuntimeError("the rerun command-line tool (part of rerun-sdk) is not installed")
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.merge.tmp")
+    r = subprocess.run([exe, "rrd", "merge", *map(str, parts), "-o", str(tmp)], capture_output=True, text=True)
+    if r.returncode != 0 or not tmp.is_file():
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(f"rerun rrd merge failed: {(r.stderr or r.stdout).strip()[-500:]}")
+    tmp.replace(path)
+    return path
 
 
 def recording_entities(path) -> dict[str, set[str]]:
