@@ -322,6 +322,42 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
     assert src.camera_pose(4).shape == (4, 4) and src.image(4).shape == (48, 128, 3)
 
 
+def test_a_resumed_reconstruction_restarts_from_its_checkpoint_not_the_first_frame(tmp_path, synth_folder,
+                                                                                     cv_policy):
+    from wamwarp.evaluation.reconstruction_source import reconstruction_available
+
+    if not reconstruction_available():
+        pytest.skip("wamwarp.reconstruction is not in this checkout")
+    out = tmp_path / "o"
+    argv = _argv(synth_folder, out, cv_policy, "--source", "reconstruction", "--iterations", "2", "--no-rrd")
+    argv[argv.index("--horizons") + 1] = "1"
+    assert main(argv) == 0
+    first = json.loads((out / "points" / "t000006.json").read_text())
+    assert json.loads((out / "stream" / "stream.json").read_text())["frame"] == 4  # after the last point but one
+    (out / "points" / "t000006.json").unlink()  # killed while predicting from t = 6
+    assert main(argv + ["--resume"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["restored_stream_at"] == 4 and s["resumed_points"] == [2, 4]
+    again = json.loads((out / "points" / "t000006.json").read_text())
+    assert again["seconds"]["observe_since_last_point"] < first["seconds"]["observe_since_last_point"] + 5
+    assert again["state"]["static_gaussians"] == first["state"]["static_gaussians"]  # the same state, restored
+    for m in ("wamwarp", "static_only"):
+        assert abs(again["horizons"]["1"]["methods"][m]["psnr"] - first["horizons"]["1"]["methods"][m]["psnr"]) < 0.05
+    # only this job's checkpoint, at the frame asked for, with the tensors its record names, is used
+    from wamwarp.evaluation.reconstruction_source import ReconstructionSource
+    from wamwarp.reconstruction import open_sequence
+
+    src = ReconstructionSource(open_sequence(synth_folder, sequence="0000", frames=(0, 8)), iterations=0)
+    tag = json.loads((out / "stream" / "stream.json").read_text())["tag"]
+    assert not src.restore(out / "stream", tag="another job", frame=4)
+    assert not src.restore(out / "stream", tag=tag, frame=2)
+    blob = (out / "stream" / "stream.safetensors").read_bytes()
+    (out / "stream" / "stream.safetensors").write_bytes(blob[:-8] + b"corrupt!")
+    assert not src.restore(out / "stream", tag=tag, frame=4) and src.rec.frames == []
+    (out / "stream" / "stream.safetensors").write_bytes(blob)
+    assert src.restore(out / "stream", tag=tag, frame=4) and src.rec.frames == [0, 1, 2, 3, 4]
+
+
 RAW = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "kitti_raw", "2011_09_26")
 
 

@@ -15,8 +15,10 @@ Outputs under ``--out DIR``:
   all share one recording id (derived from the job), and ``eval.rrd`` is their merge (``rerun rrd merge``), so
   a resumed run's recording holds every point, the earlier invocations' included.
 
-A killed run restarted with ``--resume`` observes the frames again (the state is streamed) and continues at the
-first prediction point without a ``points/`` record.
+A killed run restarted with ``--resume`` continues at the first prediction point without a ``points/`` record.
+A source that checkpoints (the streaming reconstruction: ``stream/``, written after each point) restarts from the
+state after the last point of the unbroken done prefix; otherwise (the ground-truth lift, or no usable
+checkpoint) the frames are observed again from the first.
 """
 
 from __future__ import annotations
@@ -375,8 +377,10 @@ def run(args) -> int:
     from tqdm import tqdm
 
     last_needed = max(todo) if todo else frames[0] - 1
+    restored_at = _restore_stream(source, job, points, done) if todo else None
+    first = frames[0] if restored_at is None else restored_at + 1
     observe_s, t_run = [], time.perf_counter()
-    bar = tqdm(range(frames[0], last_needed + 1), desc="eval-future", unit="frame", file=sys.stderr,
+    bar = tqdm(range(first, last_needed + 1), desc="eval-future", unit="frame", file=sys.stderr,
                disable=not todo)
     for f in bar:
         t0 = time.perf_counter()
@@ -391,16 +395,35 @@ def run(args) -> int:
             rec["seconds"]["observe_since_last_point"] = round(sum(observe_s), 4)
             observe_s = []
             atomic_write_json(job.point_path(f), rec)  # after its recording: a record implies its .rrd
+            if hasattr(source, "checkpoint") and f != last_needed:
+                source.checkpoint(job.out / "stream", tag=job.recording_id)
     recording = None if args.no_rrd else _merge_point_recordings(job)
     records = [json.loads(job.point_path(t).read_text()) for t in points]
     summary = _summary(records, horizons, source, pipeline, job, lp_ok, lp_info, time.perf_counter() - t_run,
                        resumed=sorted(done))
     summary["recording"] = recording
+    summary["restored_stream_at"] = restored_at
     atomic_write_json(out / "summary.json", summary)
     if args.json is not None:
         atomic_write_json(Path(args.json), summary)
     _print_table(summary, horizons)
     return 0
+
+
+def _restore_stream(source, job: EvalJob, points, done) -> int | None:
+    """On a resume, load the streamed state checkpointed after the last of the points done in an unbroken run
+    from the first (a source without checkpoints, or none usable, re-observes from the first frame);
+    → that point's frame, or ``None``."""
+    if not hasattr(source, "restore"):
+        return None
+    prefix = None
+    for t in points:
+        if t not in done:
+            break
+        prefix = t
+    if prefix is None:
+        return None
+    return prefix if source.restore(job.out / "stream", tag=job.recording_id, frame=prefix) else None
 
 
 def _point_recorder(job: EvalJob, t: int, *, enabled: bool):

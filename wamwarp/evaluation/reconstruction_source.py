@@ -15,11 +15,15 @@ reconstruction initialises object centres with).
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_bytes, atomic_write_json
 from ..errors import UsageError
 
 __all__ = ["ReconstructionSource", "open_reconstruction_source", "reconstruction_available"]
@@ -87,6 +91,44 @@ class ReconstructionSource:
             self.timings["refine"] += time.perf_counter() - t0
             self._refined_at = t
         return self.rec.state(t)
+
+    # ------------------------------------------------------------------ checkpoints (resume without re-observing)
+    def checkpoint(self, folder: Path, *, tag: str) -> None:
+        """Write the streamed state (:func:`wamwarp.reconstruction.reconstructor.checkpoint_data`) to ``folder``:
+        ``stream.safetensors`` then ``stream.json`` (each atomically; the JSON holds the tensors' sha256, so a
+        kill between the two writes leaves a pair that :meth:`restore` refuses, never a mixed one). ``tag``
+        names the job (a checkpoint of another job is never restored)."""
+        from safetensors.torch import save
+
+        from ..reconstruction.reconstructor import checkpoint_data
+
+        tensors, doc = checkpoint_data(self.rec)
+        blob = save(tensors)
+        folder = Path(folder)
+        atomic_write_bytes(folder / "stream.safetensors", blob)
+        atomic_write_json(folder / "stream.json", {
+            "tag": tag, "frame": self.rec.frames[-1], "refined_at": self._refined_at,
+            "sha256": hashlib.sha256(blob).hexdigest(), "timings": self.timings, "reconstructor": doc})
+
+    def restore(self, folder: Path, *, tag: str, frame: int) -> bool:
+        """Load the checkpoint in ``folder`` if it is this job's (``tag``) at ``frame`` and intact; → whether it
+        was loaded (otherwise nothing changed and the frames are observed again)."""
+        from safetensors.torch import load
+
+        from ..reconstruction.reconstructor import restore_checkpoint
+
+        folder = Path(folder)
+        try:
+            doc = json.loads((folder / "stream.json").read_text())
+            blob = (folder / "stream.safetensors").read_bytes()
+        except (OSError, ValueError):
+            return False
+        if doc.get("tag") != tag or doc.get("frame") != frame or hashlib.sha256(blob).hexdigest() != doc.get("sha256"):
+            return False
+        restore_checkpoint(self.rec, load(blob), doc["reconstructor"])
+        self._refined_at = doc["refined_at"]
+        self.timings = {k: float(v) for k, v in doc["timings"].items()}
+        return True
 
     def moving_mask(self, t: int) -> np.ndarray:
         return np.asarray(self.seq.masks(t).ids) >= 0
