@@ -330,11 +330,12 @@ def test_motion_features_velocity_change_age_and_yaw_rate():
     assert PolicyModel(cfg).parameter_count() == 454_950 + 5 * 96  # only the token projection grows
 
 
-def test_motion_features_mirror_consistently():
+@pytest.mark.parametrize("features", ["motion", "motion-fit"])
+def test_motion_features_mirror_consistently(features):
     from training.policy_data import PolicySample
     from training.train_policy import make_batch
 
-    cfg = _motion_cfg()
+    cfg = PolicyConfig(features=features, token_dim=FEATURE_SETS[features])
     poses = _poses(14, speed=1.0, yaw_rate=0.02)
     frames = np.arange(14)
     curve = np.c_[3 * np.sin(0.08 * frames), np.full(14, 1.5), 10 + 1.1 * frames + 0.02 * frames**2]
@@ -350,8 +351,56 @@ def test_motion_features_mirror_consistently():
     a = make_batch([sample(curve, poses)], [3], np.array([True]))
     b = make_batch([sample(curve * [-1.0, 1, 1], S @ poses @ S)], [3])
     assert float(a["tokens"][0, :, :, 13].abs().max()) > 0.1  # the yaw-rate feature is exercised
+    if features == "motion-fit":  # the fit's lateral terms are exercised (their sign flips)
+        assert float(a["tokens"][0, 1, :, 20].abs().max()) > 0.01 and float(a["tokens"][0, 1, :, 14].abs().max()) > 0.01
     for k in ("tokens", "centers", "prior", "u_target"):
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-5)
+
+
+# ============================================================================ "motion-fit" features
+def test_motion_fit_features_recover_velocity_acceleration_and_label_offsets():
+    from wamwarp.models.policy import quadratic_fit_features
+
+    cfg = PolicyConfig(features="motion-fit", token_dim=FEATURE_SETS["motion-fit"])
+    frames = np.arange(12)
+    acc = np.array([0.02, 0.0, -0.03])  # m/frame²
+    v0 = np.array([0.3, 0.0, 0.9])
+    quad = np.array([1.0, 1.5, 12.0]) + frames[:, None] * v0 + 0.5 * frames[:, None] ** 2 * acc
+    poses = _poses(12)
+    sc = build_scene_sample({3: ActorTrack(frames=frames, centers=quad)}, poses, 11, cfg)
+    car = sc.tokens[1].astype(np.float64)
+    np.testing.assert_allclose(car[:, 14:17], 0.0, atol=1e-4)  # on the smooth track: no label offset
+    v_fit, v_last = v0 + 11 * acc, v0 + 10.5 * acc  # v(τ = 0) and the last difference quotient (midpoint)
+    np.testing.assert_allclose(car[-1, 17:20] * cfg.accel_scale, v_fit - v_last, atol=1e-5)
+    np.testing.assert_allclose(car[:, 20:23] * cfg.accel_scale, np.tile(acc, (8, 1)), atol=1e-5)
+    np.testing.assert_allclose(car[:, :14], build_scene_sample({3: ActorTrack(frames=frames, centers=quad)}, poses,
+                                                               11, _motion_cfg()).tokens[1], atol=1e-6)
+    # a jittered latest label shows as its offset from the fit: its least-squares share (1 − leverage)
+    jit = quad.copy()
+    jit[-1] += [0.0, 0.05, 0.0]
+    off = build_scene_sample({3: ActorTrack(frames=frames, centers=jit)}, poses, 11, cfg).tokens[1, -1, 14:17]
+    tau = np.arange(-7.0, 1.0)
+    X = np.c_[np.ones(8), tau, tau**2 / 2]
+    leverage = (X @ np.linalg.solve(X.T @ X, X.T))[-1, -1]
+    assert off[1] * cfg.accel_scale == pytest.approx(0.05 * (1 - leverage), rel=1e-4)
+    assert abs(off[0]) < 1e-4 and abs(off[2]) < 1e-4
+    # the ego's fit is of its camera centres: a camera braking at 0.05 m/frame² has a = (0, 0, −0.05)
+    P = [np.eye(4)]
+    for k in range(1, 12):
+        step = np.eye(4)
+        step[2, 3] = 1.0 - 0.05 * (k - 0.5)
+        P.append(P[-1] @ step)
+    ego = build_scene_sample({}, np.stack(P), 11, cfg).tokens[0]
+    np.testing.assert_allclose(ego[:, 20:23] * cfg.accel_scale, np.tile([0, 0, -0.05], (8, 1)), atol=1e-5)
+    # short windows: two observations fit a line (no acceleration), one has no fit
+    off2, dv2, a2 = quadratic_fit_features(np.array([4, 6]), np.array([[0.0, 0, 0], [1.0, 0, 2.0]]),
+                                           np.array([0.5, 0, 1.0]))
+    np.testing.assert_allclose(off2, 0, atol=1e-12) and np.testing.assert_allclose(dv2, 0, atol=1e-12)
+    assert not a2.any() and not any(x.any() for x in quadratic_fit_features(np.array([3]), np.ones((1, 3)),
+                                                                            np.ones(3)))
+    assert PolicyModel(cfg).parameter_count() == 454_950 + 14 * 96  # only the token projection grows
+    with pytest.raises(ValueError, match="token_dim"):
+        PolicyConfig(features="motion-fit", token_dim=14)
 
 
 # ============================================================================ one heading convention

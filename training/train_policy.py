@@ -145,7 +145,9 @@ def add_arguments(p) -> None:
                    help="object rows the loss supervises: all actors, or only moving ones (mean speed over the "
                         "observed window ≥ 0.5 m/s; the paper's dynamic objects); the ego is always supervised")
     p.add_argument("--features", default=d.features, choices=sorted(FEATURE_SETS),
-                   help="token features: 'paper' [c; Δc; ν] or 'motion' (+ velocity change, age, yaw rate)")
+                   help="token features: 'paper' [c; Δc; ν], 'motion' (+ velocity change, age, yaw rate) or "
+                        "'motion-fit' (+ a least-squares quadratic fit of the window: label offsets, smoothed "
+                        "velocity change, acceleration)")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors (same job only)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--mirror", action="store_true",
@@ -162,8 +164,11 @@ def add_arguments(p) -> None:
 
 def _mirror_dims(token_dim: int) -> list[int]:
     """Token dims that change sign under x ↦ −x: x of the centre and velocity ("motion": also of the velocity
-    change, and the yaw rate); ν is a magnitude and the age a time."""
-    return [0, 3] if token_dim == 9 else [0, 3, 9, 13]
+    change, and the yaw rate; "motion-fit": also of the fit's offsets, velocity change and acceleration); ν is a
+    magnitude and the age a time."""
+    if token_dim == 9:
+        return [0, 3]
+    return [0, 3, 9, 13] if token_dim == 14 else [0, 3, 9, 13, 14, 17, 20]  # "motion-fit": + the fit's x
 
 
 _MIRROR_ACTION_DIMS = [0, 3, 5]  # S·M·S with S = diag(−1, 1, 1): dx, roll and yaw change sign

@@ -85,6 +85,7 @@ __all__ = [
     "FEATURE_SETS",
     "FRAME_RATE_HZ",
     "MOVING_SPEED_MPS",
+    "quadratic_fit_features",
 ]
 
 EGO_ID = EGO  # the one ego actor id, wamwarp.scene.EGO
@@ -93,7 +94,7 @@ FORMAT_NAME = "wamwarp-policy"
 FORMAT_VERSION = 1
 DEFAULT_POLICY_PATH = Path(__file__).resolve().parents[1] / "assets" / "policy" / "policy.safetensors"
 _EPS = 1e-6  # Charbonnier stabiliser ε (paper)
-FEATURE_SETS = {"paper": 9, "motion": 14}  # token feature set → token_dim (see PolicyConfig.features)
+FEATURE_SETS = {"paper": 9, "motion": 14, "motion-fit": 23}  # token feature set → token_dim (PolicyConfig.features)
 FRAME_RATE_HZ = 10.0  # KITTI frame rate: speeds in m/s = m/frame × 10
 MOVING_SPEED_MPS = 0.5  # an actor "moves" when its mean speed over the observed window is at least this
 
@@ -119,7 +120,10 @@ class PolicyConfig:
     # "paper": z_n = [c; c − c_prev; ν] (9). "motion" (issue 14, an option chosen by validation) appends
     # [(v_n − v_t) / accel_scale (3); (t − frame_n) / history (1); yaw rate / yaw_rate_scale (1)] (14): the
     # velocity change against the latest one, the observation's age and its yaw rate (ego: camera, objects:
-    # tangent headings), which the attention cannot form precisely from raw centres.
+    # tangent headings), which the attention cannot form precisely from raw centres. "motion-fit" (issue 14,
+    # second round) appends a least-squares quadratic fit ĉ(τ) = p + v τ + a τ²/2 of the window's centres
+    # (τ = frame − latest frame): [(c_n − ĉ(τ_n)) (3); v(0) − v_t (3); a (3)], each / accel_scale (23): a
+    # smoothed velocity and acceleration and how far each label lies off the smooth track (label jitter).
     features: str = "paper"
     accel_scale: float = 0.05  # m/frame; velocity changes are divided by this ("motion" features)
     yaw_rate_scale: float = 0.05  # rad/frame; yaw rates are divided by this ("motion" features)
@@ -330,15 +334,44 @@ def _actor_tokens(frames, centers_can, uncertainty, t, cfg, yaw_rate_fn=None):
     tok[H - n:, 3:6] = vel / np.asarray(cfg.velocity_scale)
     if uncertainty is not None:
         tok[H - n:, 6:9] = np.nan_to_num(np.asarray(uncertainty, dtype=np.float64)[sel])
-    if cfg.features == "motion":
+    if cfg.features in ("motion", "motion-fit"):
         tok[H - n:, 9:12] = (vel - vel[-1]) / cfg.accel_scale
         tok[H - n:, 12] = (t - frames[sel]) / float(H)
         if yaw_rate_fn is not None:
             tok[H - n:, 13] = [yaw_rate_fn(int(k)) / cfg.yaw_rate_scale for k in sel]
+    if cfg.features == "motion-fit":
+        off, dv, acc = quadratic_fit_features(frames[sel], c, vel[-1])
+        tok[H - n:, 14:17] = off / cfg.accel_scale
+        tok[H - n:, 17:20] = dv / cfg.accel_scale
+        tok[H - n:, 20:23] = acc / cfg.accel_scale
     valid[H - n:] = True
     span = float(frames[sel[-1]] - frames[sel[0]])
     speed = float(np.linalg.norm(c[-1] - c[0]) / span) if span > 0 else 0.0
     return tok, valid, n, int(sel[-1]), speed
+
+
+def quadratic_fit_features(frames: np.ndarray, centers: np.ndarray,
+                           latest_velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares fit ĉ(τ) = p + v τ + a τ²/2 of a window of centres ("motion-fit" token features).
+
+    frames [n] int (increasing), centers [n, 3] metres, latest_velocity [3] m/frame (the token velocity v_t of the
+    latest observation). τ = frame − latest frame (≤ 0). Returns (offsets [n, 3] = c_n − ĉ(τ_n) in metres,
+    dv [3] = v − v_t in m/frame, a [3] in m/frame²). Fewer than 3 distinct frames: a straight-line fit (a = 0);
+    one observation: all zero (no fit, dv = 0). Why: a fixed quadratic extrapolation of the ego's last 8 centres
+    is 0.78 / 0.71 / 0.67 × the CV error at h = 1 / 3 / 5 on the validation split, and CV doubles the jitter of
+    the latest label that the offsets expose.
+    """
+    n = len(frames)
+    offsets = np.zeros((n, 3))
+    if n < 2:
+        return offsets, np.zeros(3), np.zeros(3)
+    tau = (np.asarray(frames, dtype=np.float64) - float(frames[-1]))
+    degree = 2 if n >= 3 else 1
+    design = np.stack([tau ** p / (2.0 if p == 2 else 1.0) for p in range(degree + 1)], 1)  # [n, degree + 1]
+    coef, *_ = np.linalg.lstsq(design, centers, rcond=None)  # [degree + 1, 3]
+    offsets = centers - design @ coef
+    acc = coef[2] if degree == 2 else np.zeros(3)
+    return offsets, coef[1] - np.asarray(latest_velocity, dtype=np.float64), acc
 
 
 def _object_yaw_rate(track: "ActorTrack", k: int, cfg: PolicyConfig) -> float:
