@@ -487,8 +487,8 @@ def test_shipped_policy_loads_and_beats_cv_on_a_held_out_sequence():
     assert tr["val_sequences"] == ["0004", "0011"]  # selected on the validation split, never on 0013-0015
     assert tr["train_sequences"] == [f"{i:04d}" for i in range(13) if i not in (4, 11)]
     res = evaluate(m, DATA, ["0014"], [3])["horizons"]["3"]  # held out (trained on 0000-0012 minus validation)
-    assert res["policy"]["object_ade_m"] < 0.9 * res["cv"]["object_ade_m"]  # measured 0.76
-    assert res["policy"]["ego"]["ade_m"] < 0.9 * res["cv"]["ego"]["ade_m"]  # measured 0.66
+    assert res["policy"]["object_ade_m"] < 0.9 * res["cv"]["object_ade_m"]  # measured 0.71 (motion-fit, 20 epochs)
+    assert res["policy"]["ego"]["ade_m"] < 0.9 * res["cv"]["ego"]["ade_m"]  # measured 0.63
 
 
 def test_tangent_headings_use_a_metre_baseline():
