@@ -395,7 +395,8 @@ def test_motion_fit_features_recover_velocity_acceleration_and_label_offsets():
     # short windows: two observations fit a line (no acceleration), one has no fit
     off2, dv2, a2 = quadratic_fit_features(np.array([4, 6]), np.array([[0.0, 0, 0], [1.0, 0, 2.0]]),
                                            np.array([0.5, 0, 1.0]))
-    np.testing.assert_allclose(off2, 0, atol=1e-12) and np.testing.assert_allclose(dv2, 0, atol=1e-12)
+    np.testing.assert_allclose(off2, 0, atol=1e-12)
+    np.testing.assert_allclose(dv2, 0, atol=1e-12)  # the line's slope (0.5, 0, 1) is the latest velocity
     assert not a2.any() and not any(x.any() for x in quadratic_fit_features(np.array([3]), np.ones((1, 3)),
                                                                             np.ones(3)))
     assert PolicyModel(cfg).parameter_count() == 454_950 + 14 * 96  # only the token projection grows

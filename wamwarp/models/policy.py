@@ -4,7 +4,8 @@ For every actor — each tracked dynamic object and the ego camera — π reads 
 and a queried horizon ``h`` (frames, integer ≥ 1) and returns one target-horizon SE(3) action in one evaluation::
 
     z_n = [c_n ; c_n − c_{n−1} ; ν_n] ∈ R⁹           latest 8 observations per actor (fewer: masked)
-                                                     (features="motion": + [v_n − v_t ; age ; yaw rate] ∈ R¹⁴)
+                                                     (features="motion": + [v_n − v_t ; age ; yaw rate] ∈ R¹⁴;
+                                                      "motion-fit": + a quadratic fit's [offset ; Δv ; a] ∈ R²³)
     x_n = W_z z_n + W_h h,   m' = m + W_h h           width 96, learned memory token m appended last
     3 × causal temporal block (4 heads, RMSNorm, SwiGLU)   m sees every valid observation, history never sees m
     3D kNN interaction (k = 4) among the actors of a scene, on the memory features
