@@ -550,7 +550,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, saved.rank, grad2d, slices, int(pose_grad)]
+              W, H, saved.radius, saved.color, saved.rank, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
     _run_parallel([

@@ -116,11 +116,10 @@ def build(real) -> SimpleNamespace:
     Splat = C.Splat
     c_half = C.c_half
     c_alpha_max = C.c_alpha_max
-    c_eps2d = C.c_eps2d
     c_row_margin = C.c_row_margin
     sh_basis = C.sh_basis
-    sh_color_raw = C.sh_color_raw
-    quat_to_rotation = C.quat_to_rotation
+    covariance_world = C.covariance_world
+    ewa_project = C.ewa_project
 
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE
@@ -239,6 +238,7 @@ def build(real) -> SimpleNamespace:
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
+        color: wp.array(dtype=vec3),  # [N] forward clamped SH colour (its zeros are the clamp's)
         rank: wp.array(dtype=wp.int32),  # [N] splat slot of each Gaussian
         grad2d: wp.array(dtype=vec10),  # [slices·N]
         slices: int,
@@ -291,10 +291,11 @@ def build(real) -> SimpleNamespace:
         dvec = m - campos
         dn = wp.max(wp.length(dvec), real(1.0e-12))
         d = dvec / dn
-        raw = sh_color_raw(sh, i, sh_count, d)
+        # colour = max(raw, 0): the forward's clamped colour is > 0 exactly where raw > 0 (no SH re-evaluation)
+        col_fwd = color[i]
         v_raw = vec3(real(0.0), real(0.0), real(0.0))
         for ch in range(3):
-            if raw[ch] > real(0.0):
+            if col_fwd[ch] > real(0.0):
                 v_raw[ch] = v_col[ch]
         v_d = vec3(real(0.0), real(0.0), real(0.0))
         for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
@@ -314,29 +315,10 @@ def build(real) -> SimpleNamespace:
         qn2 = wp.dot(q, q)
         qnorm = wp.sqrt(qn2)
         qn = q / qnorm
-        rg = quat_to_rotation(qn)
-        sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
-        mm = rg * wp.diag(sc)
-        cov_w = mm * wp.transpose(mm)
+        rg, sc, mm, cov_w = covariance_world(qn, ls)
         cov_c = rot_cw * cov_w * wp.transpose(rot_cw)
+        a, b, c, j0, j1, x_free, y_free, tx, ty = ewa_project(pc, cov_c, fx, fy, cx, cy, width, height)
         rz = real(1.0) / z
-        tan_x = c_half * real(width) / fx
-        tan_y = c_half * real(height) / fy
-        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
-        lim_x_neg = cx / fx + real(0.3) * tan_x
-        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
-        lim_y_neg = cy / fy + real(0.3) * tan_y
-        xr = pc[0] * rz
-        yr = pc[1] * rz
-        x_free = xr >= -lim_x_neg and xr <= lim_x_pos
-        y_free = yr >= -lim_y_neg and yr <= lim_y_pos
-        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, xr))
-        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, yr))
-        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
-        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
-        a = wp.dot(j0, cov_c * j0) + c_eps2d
-        b = wp.dot(j0, cov_c * j1)
-        c = wp.dot(j1, cov_c * j1) + c_eps2d
         det = a * c - b * b
         ia = c / det
         ib = -b / det

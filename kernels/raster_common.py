@@ -101,6 +101,7 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
 
     c_half = real(0.5)
     c_row_margin = real(ROW_MARGIN)
+    c_eps2d = real(COV2D_EPS)
 
     # ------------------------------------------------------------------ SH, rotation, view direction
     @wp.func
@@ -216,6 +217,43 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         )
 
     @wp.func
+    def covariance_world(q_unit: vec4, log_scale: vec3):
+        """3D covariance Σ = M Mᵀ, M = R(q) diag(exp(log_scale)), of a unit (w, x, y, z) quaternion.
+        Returns (R(q), scales, M, Σ): the backward chains through each of them."""
+        rg = quat_to_rotation(q_unit)
+        sc = vec3(wp.exp(log_scale[0]), wp.exp(log_scale[1]), wp.exp(log_scale[2]))
+        mm = rg * wp.diag(sc)
+        return rg, sc, mm, mm * wp.transpose(mm)
+
+    @wp.func
+    def ewa_project(pc: vec3, cov_c: mat33, fx: real, fy: real, cx: real, cy: real, width: int, height: int):
+        """EWA projection of a camera-space covariance ``cov_c`` at camera point ``pc`` (z > 0): the rows j0, j1 of
+        the Jacobian, with x/z and y/z clamped to 1.3× the field of view (gsplat), and the dilated 2D covariance
+        (a, b, c) = (j0ᵀΣj0 + 0.3, j0ᵀΣj1, j1ᵀΣj1 + 0.3) in pixels². Also returns, for the backward, whether x/z
+        and y/z lie inside the clamp (x_free, y_free) and the clamped tx = z·clamp(x/z), ty = z·clamp(y/z).
+        One function for project_fwd and project_bwd, so both see the same numbers."""
+        z = pc[2]
+        rz = real(1.0) / z
+        tan_x = c_half * real(width) / fx
+        tan_y = c_half * real(height) / fy
+        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
+        lim_x_neg = cx / fx + real(0.3) * tan_x
+        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
+        lim_y_neg = cy / fy + real(0.3) * tan_y
+        xr = pc[0] * rz
+        yr = pc[1] * rz
+        x_free = xr >= -lim_x_neg and xr <= lim_x_pos
+        y_free = yr >= -lim_y_neg and yr <= lim_y_pos
+        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, xr))
+        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, yr))
+        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
+        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
+        a = wp.dot(j0, cov_c * j0) + c_eps2d
+        b = wp.dot(j0, cov_c * j1)
+        c = wp.dot(j1, cov_c * j1) + c_eps2d
+        return a, b, c, j0, j1, x_free, y_free, tx, ty
+
+    @wp.func
     def view_dir(m: vec3, campos: vec3):
         """Unit direction camera centre → Gaussian (zero vector when they coincide)."""
         d = m - campos
@@ -244,6 +282,7 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
     return SimpleNamespace(
         real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec5=vec5, vec8=vec8, vec10=vec10, mat33=mat33, vec16i=vec16i,
         c_half=c_half, c_alpha_min=real(ALPHA_MIN), c_alpha_max=real(ALPHA_MAX), c_t_min=real(T_MIN),
-        c_eps2d=real(COV2D_EPS), c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
+        c_eps2d=c_eps2d, c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
         sh_basis=sh_basis, sh_color_raw=sh_color_raw, quat_to_rotation=quat_to_rotation, view_dir=view_dir,
+        covariance_world=covariance_world, ewa_project=ewa_project,
         Splat=Splat)

@@ -21,10 +21,10 @@ def build(real) -> SimpleNamespace:
     mat33 = C.mat33
     c_half = C.c_half
     c_alpha_min = C.c_alpha_min
-    c_eps2d = C.c_eps2d
     c_extent = C.c_extent
     sh_color_raw = C.sh_color_raw
-    quat_to_rotation = C.quat_to_rotation
+    covariance_world = C.covariance_world
+    ewa_project = C.ewa_project
     view_dir = C.view_dir
 
     @wp.kernel(module=module)
@@ -84,25 +84,10 @@ def build(real) -> SimpleNamespace:
         z = pc[2]
         if z < near or z > far:
             return
-        rg = quat_to_rotation(q / wp.sqrt(qn2))
-        sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
-        mm = rg * wp.diag(sc)
-        cov_w = mm * wp.transpose(mm)
+        _rg, _sc, _mm, cov_w = covariance_world(q / wp.sqrt(qn2), ls)
         cov_c = rot_cw * cov_w * wp.transpose(rot_cw)
+        a, b, c, _j0, _j1, _x_free, _y_free, _tx, _ty = ewa_project(pc, cov_c, fx, fy, cx, cy, width, height)
         rz = real(1.0) / z
-        tan_x = c_half * real(width) / fx
-        tan_y = c_half * real(height) / fy
-        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
-        lim_x_neg = cx / fx + real(0.3) * tan_x
-        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
-        lim_y_neg = cy / fy + real(0.3) * tan_y
-        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, pc[0] * rz))
-        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, pc[1] * rz))
-        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
-        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
-        a = wp.dot(j0, cov_c * j0) + c_eps2d
-        b = wp.dot(j0, cov_c * j1)
-        c = wp.dot(j1, cov_c * j1) + c_eps2d
         det = a * c - b * b
         if not (det > real(0.0)) or not wp.isfinite(det):
             return
