@@ -8,7 +8,7 @@ import warp as wp
 
 from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
 
-__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "PREFETCH_GRAD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
@@ -102,6 +102,26 @@ EXP_LANE
     return touched;
 """
 
+# project_bwd reads each Gaussian's 2D gradient sums at its splat slot (depth rank): a random gather over the
+# threads' buffers (N·40 bytes each, beyond L2), and the long per-Gaussian body leaves the core no room to
+# overlap those misses (half of project_bwd's time was this one load). On the CPU, where a launch walks the
+# Gaussians in order, prefetch the entries PREFETCH_AHEAD Gaussians ahead. Changes no value.
+PREFETCH_AHEAD = 12
+PREFETCH_GRAD_SNIPPET = r"""
+#if !defined(__CUDA_ARCH__)
+    const int ahead = i + PREFETCH_AHEAD;
+    if (ahead < end) {
+        const long long j = rank.data[ahead];
+        for (int s = 0; s < slices; ++s) {
+            const char* p = (const char*)(grad2d.data + (long long)s * n + j);
+            __builtin_prefetch(p, 0, 3);
+            __builtin_prefetch(p + sizeof(grad2d.data[0]) - 1, 0, 3);
+        }
+    }
+#endif
+    return 0;
+"""
+
 
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
@@ -120,6 +140,7 @@ def build(real) -> SimpleNamespace:
     sh_basis = C.sh_basis
     covariance_world = C.covariance_world
     ewa_project = C.ewa_project
+    scale_columns = C.scale_columns
 
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE
@@ -231,6 +252,13 @@ def build(real) -> SimpleNamespace:
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
                                    c_alpha_max, grad2d, grad_offset + j)
 
+    @wp.func_native(PREFETCH_GRAD_SNIPPET.replace("PREFETCH_AHEAD", str(PREFETCH_AHEAD)))
+    def prefetch_grad2d(rank: wp.array(dtype=wp.int32), grad2d: wp.array(dtype=vec10), slices: int, n: int,
+                        i: int, end: int) -> int:
+        """Prefetch grad2d[s·n + rank[i + PREFETCH_AHEAD]] for every slice s < slices when i + PREFETCH_AHEAD < end
+        (CPU only; changes no value). Returns 0."""
+        ...
+
     @wp.kernel(module=module)
     def project_bwd(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
@@ -251,6 +279,7 @@ def build(real) -> SimpleNamespace:
         v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
     ):
         i = wp.tid() + begin
+        prefetch_grad2d(rank, grad2d, slices, radius.shape[0], i, radius.shape[0])
         # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
         for k in range(sh_count, v_sh.shape[1]):
             v_sh[i, k, 0] = real(0.0)
@@ -337,11 +366,10 @@ def build(real) -> SimpleNamespace:
 
         # -- Σc = R Σ Rᵀ
         v_cov_w = wp.transpose(rot_cw) * v_cov_c * rot_cw
-        v_rot = v_cov_c * rot_cw * wp.transpose(cov_w) + wp.transpose(v_cov_c) * rot_cw * cov_w
 
         # -- Σ = M Mᵀ, M = R(q) diag(s)
         v_mm = (v_cov_w + wp.transpose(v_cov_w)) * mm
-        v_rg = v_mm * wp.diag(sc)
+        v_rg = scale_columns(v_mm, sc)
         v_ls = vec3(real(0.0), real(0.0), real(0.0))
         for col_j in range(3):
             acc = real(0.0)
@@ -387,7 +415,8 @@ def build(real) -> SimpleNamespace:
         # -- p = R μ + t
         v_m = v_m + wp.transpose(rot_cw) * v_pc
         v_means[i] = v_m
-        if pose_grad != 0:
+        if pose_grad != 0:  # Σc = R Σ Rᵀ, p = R μ + t (only with a pose gradient: four 3×3 products saved)
+            v_rot = v_cov_c * rot_cw * wp.transpose(cov_w) + wp.transpose(v_cov_c) * rot_cw * cov_w
             v_rot_cw[i] = v_rot + wp.outer(v_pc, m)
             v_trans_cw[i] = v_pc
             v_campos[i] = -v_dvec

@@ -217,12 +217,20 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         )
 
     @wp.func
+    def scale_columns(m: mat33, s: vec3):
+        """m · diag(s), as nine products (the same values as the matrix product, whose zero terms the compiler
+        may not drop without fast-math)."""
+        return mat33(m[0, 0] * s[0], m[0, 1] * s[1], m[0, 2] * s[2],
+                     m[1, 0] * s[0], m[1, 1] * s[1], m[1, 2] * s[2],
+                     m[2, 0] * s[0], m[2, 1] * s[1], m[2, 2] * s[2])
+
+    @wp.func
     def covariance_world(q_unit: vec4, log_scale: vec3):
         """3D covariance Σ = M Mᵀ, M = R(q) diag(exp(log_scale)), of a unit (w, x, y, z) quaternion.
         Returns (R(q), scales, M, Σ): the backward chains through each of them."""
         rg = quat_to_rotation(q_unit)
         sc = vec3(wp.exp(log_scale[0]), wp.exp(log_scale[1]), wp.exp(log_scale[2]))
-        mm = rg * wp.diag(sc)
+        mm = scale_columns(rg, sc)
         return rg, sc, mm, mm * wp.transpose(mm)
 
     @wp.func
@@ -284,5 +292,5 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         c_half=c_half, c_alpha_min=real(ALPHA_MIN), c_alpha_max=real(ALPHA_MAX), c_t_min=real(T_MIN),
         c_eps2d=c_eps2d, c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
         sh_basis=sh_basis, sh_color_raw=sh_color_raw, quat_to_rotation=quat_to_rotation, view_dir=view_dir,
-        covariance_world=covariance_world, ewa_project=ewa_project,
+        covariance_world=covariance_world, ewa_project=ewa_project, scale_columns=scale_columns,
         Splat=Splat)
