@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
+from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY_GRAD, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "PREFETCH_GRAD_SNIPPET"]
 
@@ -156,6 +156,13 @@ def build(real) -> SimpleNamespace:
         (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
         ...
 
+    @wp.func_native(PREFETCH_ENTRY_GRAD)
+    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), grad: wp.array(dtype=vec10),
+                       grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch the Splat of list entry k and its slot of ``grad`` (at grad_offset + slot) when k_lo ≤ k < k_hi
+        (CPU only; changes no value). Returns 0."""
+        ...
+
     @wp.kernel(module=module_c)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
@@ -238,6 +245,7 @@ def build(real) -> SimpleNamespace:
                 state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
+            prefetch_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
             j = lists[k]
             sp = splats[j]
             r = sp.radius

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
+from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 
@@ -117,6 +117,12 @@ def build(real) -> SimpleNamespace:
         ``α evaluations | stopped pixels << 16``."""
         ...
 
+    @wp.func_native(PREFETCH_ENTRY)
+    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
+                       k_hi: int) -> int:
+        """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
+        ...
+
     @wp.kernel(module=module)
     def composite_fwd(
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
@@ -167,6 +173,7 @@ def build(real) -> SimpleNamespace:
         k_end = tile_start[tile + 1]
         k = k_begin
         while k < k_end and n_done < n_pixels:
+            prefetch_entry(lists, splats, k + LIST_PREFETCH, k_begin, k_end)
             sp = splats[lists[k]]
             r = sp.radius
             v = sp.uv[1]
