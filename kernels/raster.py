@@ -24,7 +24,7 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``project_bwd`` per Gaussian, :mod:`kernels.raster_backward`), written by hand: Warp's generated adjoint is
    not trustworthy through the dynamic, early-terminating compositing loop (and Warp's adjoints are disabled
    for these modules). Each (Gaussian, tile) pair keeps its gradient sums per SIMD lane and adds them once,
-   into the launching thread's own buffer at the Gaussian's splat slot: no atomics, no shared cache lines.
+   into the launching thread's own buffer at the Gaussian's index: no atomics, no shared cache lines.
 
 Warp arrays come from :data:`POOL` (an :class:`ArrayPool`): a training loop allocates none per iteration.
 
@@ -383,14 +383,13 @@ def rasterize_forward(
     w_slot = _wp(slot.to(torch.int32)) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
-    rank = take(keep, "rank", n_alloc, wp.int32)
 
     def pack():
         if n:
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b,
                                             inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
-                                                    b, splats, rect_sorted, rank],
+                                                    b, splats, rect_sorted],
                                             device=dev))
                 for b, e in _split(n, nthreads)
             ])
@@ -464,7 +463,7 @@ def rasterize_forward(
     timer.lap("composite")
     POOL.give(tmp)
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
-                          tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, rank=rank, n=n,
+                          tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
@@ -550,7 +549,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, saved.color, saved.rank, grad2d, slices, int(pose_grad)]
+              W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
     _run_parallel([

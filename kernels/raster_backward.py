@@ -6,9 +6,9 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY_GRAD, TILE_SIZE, common, stage_module
+from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
 
-__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "PREFETCH_GRAD_SNIPPET"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
@@ -102,26 +102,6 @@ EXP_LANE
     return touched;
 """
 
-# project_bwd reads each Gaussian's 2D gradient sums at its splat slot (depth rank): a random gather over the
-# threads' buffers (N·40 bytes each, beyond L2), and the long per-Gaussian body leaves the core no room to
-# overlap those misses (half of project_bwd's time was this one load). On the CPU, where a launch walks the
-# Gaussians in order, prefetch the entries PREFETCH_AHEAD Gaussians ahead. Changes no value.
-PREFETCH_AHEAD = 12
-PREFETCH_GRAD_SNIPPET = r"""
-#if !defined(__CUDA_ARCH__)
-    const int ahead = i + PREFETCH_AHEAD;
-    if (ahead < end) {
-        const long long j = rank.data[ahead];
-        for (int s = 0; s < slices; ++s) {
-            const char* p = (const char*)(grad2d.data + (long long)s * n + j);
-            __builtin_prefetch(p, 0, 3);
-            __builtin_prefetch(p + sizeof(grad2d.data[0]) - 1, 0, 3);
-        }
-    }
-#endif
-    return 0;
-"""
-
 
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
@@ -156,11 +136,17 @@ def build(real) -> SimpleNamespace:
         (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
         ...
 
-    @wp.func_native(PREFETCH_ENTRY_GRAD)
-    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), grad: wp.array(dtype=vec10),
-                       grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
-        """Prefetch the Splat of list entry k and its slot of ``grad`` (at grad_offset + slot) when k_lo ≤ k < k_hi
-        (CPU only; changes no value). Returns 0."""
+    @wp.func_native(PREFETCH_ENTRY)
+    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
+                       k_hi: int) -> int:
+        """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
+        ...
+
+    @wp.func_native(PREFETCH_GRAD_OF_ENTRY)
+    def prefetch_grad_of_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
+                               grad: wp.array(dtype=vec10), grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch grad[grad_offset + gid] of list entry k's Gaussian when k_lo ≤ k < k_hi (its Splat should be
+        in cache already; CPU only; changes no value). Returns 0."""
         ...
 
     @wp.kernel(module=module_c)
@@ -183,15 +169,15 @@ def build(real) -> SimpleNamespace:
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
-        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by splat slot: (u, v, conic a, b, c, opacity, rgb, depth)
+        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
         background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
-        into this thread's own buffer, at the Gaussian's splat slot (depth rank: a tile's walk moves through it in
-        order), so there are no atomics and no cache line shared between threads.
+        into this thread's own buffer, at the Gaussian's index (project_bwd then reads the buffers in order; the walk
+        prefetches the slot a few entries ahead), so there are no atomics and no cache line shared between threads.
         """
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -245,7 +231,8 @@ def build(real) -> SimpleNamespace:
                 state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
-            prefetch_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
             j = lists[k]
             sp = splats[j]
             r = sp.radius
@@ -258,14 +245,7 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + j)
-
-    @wp.func_native(PREFETCH_GRAD_SNIPPET.replace("PREFETCH_AHEAD", str(PREFETCH_AHEAD)))
-    def prefetch_grad2d(rank: wp.array(dtype=wp.int32), grad2d: wp.array(dtype=vec10), slices: int, n: int,
-                        i: int, end: int) -> int:
-        """Prefetch grad2d[s·n + rank[i + PREFETCH_AHEAD]] for every slice s < slices when i + PREFETCH_AHEAD < end
-        (CPU only; changes no value). Returns 0."""
-        ...
+                                   c_alpha_max, grad2d, grad_offset + sp.gid)
 
     @wp.kernel(module=module)
     def project_bwd(
@@ -275,7 +255,6 @@ def build(real) -> SimpleNamespace:
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
         color: wp.array(dtype=vec3),  # [N] forward clamped SH colour (its zeros are the clamp's)
-        rank: wp.array(dtype=wp.int32),  # [N] splat slot of each Gaussian
         grad2d: wp.array(dtype=vec10),  # [slices·N]
         slices: int,
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
@@ -287,7 +266,6 @@ def build(real) -> SimpleNamespace:
         v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
     ):
         i = wp.tid() + begin
-        prefetch_grad2d(rank, grad2d, slices, radius.shape[0], i, radius.shape[0])
         # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
         for k in range(sh_count, v_sh.shape[1]):
             v_sh[i, k, 0] = real(0.0)
@@ -303,10 +281,9 @@ def build(real) -> SimpleNamespace:
                 v_sh[i, k, 1] = real(0.0)
                 v_sh[i, k, 2] = real(0.0)
             return
-        j = rank[i]  # the Gaussian's splat slot (depth rank on the scatter path): where composite_bwd summed it
-        gr = grad2d[j]
+        gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
         for s in range(1, slices):
-            gr = gr + grad2d[s * radius.shape[0] + j]
+            gr = gr + grad2d[s * radius.shape[0] + i]
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]

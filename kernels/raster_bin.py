@@ -28,11 +28,9 @@ def build(real) -> SimpleNamespace:
         begin: int,
         splats: wp.array(dtype=Splat),  # [N] out
         rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
-        rank: wp.array(dtype=wp.int32),  # [N] out: splat slot of each Gaussian (where its backward sums go)
     ):
         j = wp.tid() + begin
         g = order[j]
-        rank[g] = j
         rect_sorted[j] = rect[g]
         sp = Splat()
         sp.gid = g

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "PREFETCH_ENTRY", "PREFETCH_ENTRY_GRAD", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -63,29 +63,33 @@ EXP_LANE = r"""
         }
 """
 
-# C++ bodies of the native ``prefetch_entry`` helpers (CPU only; they change no value). A tile's list walk loads
-# one 64-byte Splat per entry, at depth ranks scattered over the whole array, and the backward also adds into
-# the thread's gradient buffer at that rank: each entry's loads missed the caches, and the long per-entry SIMD
+# C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte
+# Splat per entry, at depth ranks scattered over the whole array, and the backward also adds into the thread's
+# gradient buffer at the entry's Gaussian: each entry's loads missed the caches, and the long per-entry SIMD
 # body leaves the core no room to overlap them (a third of composite_bwd's time). So the walks prefetch the
-# entry LIST_PREFETCH entries ahead: its Splat (PREFETCH_ENTRY) and, in the backward, its gradient slot too
-# (PREFETCH_ENTRY_GRAD).
-LIST_PREFETCH = 4
+# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the gradient slot of the
+# entry LIST_PREFETCH ahead (PREFETCH_GRAD_OF_ENTRY: its Splat, holding the Gaussian id, is in cache by then).
+LIST_PREFETCH = 3
 PREFETCH_ENTRY = r"""
 #if !defined(__CUDA_ARCH__)
     if (k >= k_lo && k < k_hi) {
-        const long long j = lists.data[k];
-        const char* sp = (const char*)(splats.data + j);
+        const char* sp = (const char*)(splats.data + lists.data[k]);
         __builtin_prefetch(sp, 0, 3);
         __builtin_prefetch(sp + sizeof(splats.data[0]) - 1, 0, 3);
-        GRAD_PREFETCH
     }
 #endif
     return 0;
 """
-PREFETCH_ENTRY_GRAD = PREFETCH_ENTRY.replace("GRAD_PREFETCH", r"""const char* gp = (const char*)(grad.data + grad_offset + j);
+PREFETCH_GRAD_OF_ENTRY = r"""
+#if !defined(__CUDA_ARCH__)
+    if (k >= k_lo && k < k_hi) {
+        const char* gp = (const char*)(grad.data + grad_offset + splats.data[lists.data[k]].gid);
         __builtin_prefetch(gp, 1, 3);
-        __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);""")
-PREFETCH_ENTRY = PREFETCH_ENTRY.replace("GRAD_PREFETCH", "")
+        __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
+    }
+#endif
+    return 0;
+"""
 
 _LOCK = threading.Lock()
 _COMMON: dict = {}

@@ -173,7 +173,7 @@ def build(real) -> SimpleNamespace:
         k_end = tile_start[tile + 1]
         k = k_begin
         while k < k_end and n_done < n_pixels:
-            prefetch_entry(lists, splats, k + LIST_PREFETCH, k_begin, k_end)
+            prefetch_entry(lists, splats, k + 2 * LIST_PREFETCH, k_begin, k_end)
             sp = splats[lists[k]]
             r = sp.radius
             v = sp.uv[1]
