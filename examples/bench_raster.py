@@ -132,45 +132,73 @@ def _stage_ms(scene, cam, repeats, clock="wall", **kw) -> dict:
     return {k: round(1e3 * v / repeats, 2) for k, v in acc.items() if k != "_clock"}
 
 
-def _critical_path_ms(prepare, timed, repeats: int) -> tuple[float, float]:
-    """Median critical path of ``timed(prepare())`` with two threads, in per-thread CPU time: the main thread's own
-    work outside the parallel sections plus, for each parallel section, its slowest job (``time.thread_time``).
-    On two free cores this is what the wall time would be; unlike the wall time it does not grow when another
-    job holds a core. Returns (critical path, serial main-thread part) in ms."""
+def _run_queue_wait_s() -> float:
+    """Seconds this thread has spent runnable but waiting for a core (``/proc/thread-self/schedstat``; 0 where the
+    kernel does not provide it)."""
+    try:
+        with open("/proc/thread-self/schedstat") as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def _critical_path(prepare, timed, repeats: int) -> dict:
+    """Where the wall time of ``timed(prepare())`` with two threads goes (medians over ``repeats``, in ms).
+
+    * ``critical``: the critical path in per-thread CPU time, the main thread's own work outside the parallel
+      sections plus, for each parallel section, its slowest job (``time.thread_time``). On two free cores this is
+      what the wall time would be; unlike the wall time it does not grow when another job holds a core.
+    * ``serial``: the main thread's CPU time outside the parallel sections (Python between launches, torch).
+    * ``wall``: the wall time of the same calls.
+    * ``waited``: run-queue waits on that path (time a thread was runnable but had no core: other processes), the
+      main thread's outside the sections plus each section's slowest job's.
+    * ``handoff``: per section, its wall time beyond its slowest job's (thread-pool start and join).
+    * ``imbalance``: per section, the slowest job's CPU time minus the fastest's.
+    * ``other``: wall − critical − waited − handoff (blocked on the GIL, page faults' I/O, timer granularity).
+    """
     import kernels.raster as kr
 
     orig = kr._run_parallel
-    sections: list[list[float]] = []
+    sections: list[tuple[list, float, float]] = []  # (per job (CPU, wall, wait), wall, main thread's wait)
 
     def timed_sections(jobs):
-        times = [0.0] * len(jobs)
+        stats = [None] * len(jobs)
 
         def wrap(i, job):
             def run():
-                t = time.thread_time()
+                t, w, q = time.thread_time(), time.perf_counter(), _run_queue_wait_s()
                 job()
-                times[i] = time.thread_time() - t
+                stats[i] = (time.thread_time() - t, time.perf_counter() - w, _run_queue_wait_s() - q)
             return run
 
+        w0, q0 = time.perf_counter(), _run_queue_wait_s()
         orig([wrap(i, j) for i, j in enumerate(jobs)])
-        sections.append(times)
+        sections.append((stats, time.perf_counter() - w0, _run_queue_wait_s() - q0))
 
     timed(prepare())  # warm-up
-    paths, serial = [], []
+    rows = []
     kr._run_parallel = timed_sections
     try:
         for _ in range(repeats):
             arg = prepare()
             sections.clear()
-            t0 = time.thread_time()
+            t0, w0, q0 = time.thread_time(), time.perf_counter(), _run_queue_wait_s()
             timed(arg)
-            main = time.thread_time() - t0
-            own = sum(t[0] for t in sections)  # the first job of each section runs on this thread
-            serial.append(main - own)
-            paths.append(main - own + sum(max(t) for t in sections))
+            main, wall, main_wait = time.thread_time() - t0, time.perf_counter() - w0, _run_queue_wait_s() - q0
+            own = sum(st[0][0] for st, _, _ in sections)  # the first job of each section runs on this thread
+            in_sections_wait = sum(q for _, _, q in sections)
+            slowest = [max(st, key=lambda x: x[0]) for st, _, _ in sections]
+            critical = main - own + sum(x[0] for x in slowest)
+            waited = (main_wait - in_sections_wait) + sum(x[2] for x in slowest)
+            handoff = sum(sw - max(x[1] for x in st) for st, sw, _ in sections)
+            imbalance = sum(max(x[0] for x in st) - min(x[0] for x in st) for st, _, _ in sections)
+            rows.append(dict(critical=critical, serial=main - own, wall=wall, waited=waited, handoff=handoff,
+                             imbalance=imbalance, other=wall - critical - waited - handoff))
     finally:
         kr._run_parallel = orig
-    return 1e3 * statistics.median(paths), 1e3 * statistics.median(serial)
+    out = {k: round(1e3 * statistics.median(r[k] for r in rows), 2) for k in rows[0]}
+    out["sections"] = len(sections)
+    return out
 
 
 def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
@@ -202,7 +230,9 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["thread_speedup_forward"] = round(fwd1 / fwd2, 3)
     res["blends_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
     res["blends_per_cpu_s"] = stats["alpha_evaluations"] / (fwd1_cpu * 1e-3)
-    crit, serial = _critical_path_ms(lambda: None, lambda _: wamwarp.render(scene, cam, threads=2), repeats)
+    cp = _critical_path(lambda: None, lambda _: wamwarp.render(scene, cam, threads=2), repeats)
+    crit, serial = cp["critical"], cp["serial"]
+    res["forward_wall_budget_ms"] = cp
     res["forward_critical_path_ms"] = round(crit, 2)
     res["forward_serial_main_thread_ms"] = round(serial, 2)
     res["forward_1thread_thread_cpu_ms"] = round(
@@ -248,7 +278,9 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
         o = wamwarp.render(leaves, cam, threads=threads)
         return (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
 
-    bcrit, bserial = _critical_path_ms(lambda: graph(2), lambda loss: loss.backward(), repeats)
+    bcp = _critical_path(lambda: graph(2), lambda loss: loss.backward(), repeats)
+    bcrit, bserial = bcp["critical"], bcp["serial"]
+    res["backward_wall_budget_ms"] = bcp
     res["backward_serial_main_thread_ms"] = round(bserial, 2)
     b1 = _thread_cpu_ms(lambda: graph(1), lambda loss: loss.backward(), repeats)
     res["backward_critical_path_ms"] = round(bcrit, 2)
@@ -292,16 +324,34 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     return res
 
 
-def bench_training_loop(scene, cam, iterations: int) -> dict:
+# torch.optim.Adam on CPU: the default is the per-tensor loop of separate elementwise ops (one pass over memory
+# per op); foreach batches them across tensors; fused is one pass per tensor (CPU support since torch 2.4).
+ADAM_VARIANTS = {"for-loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
+
+
+def _adam_variants_ms(leaves: dict, steps: int = 10) -> dict:
+    """Median wall / CPU ms of one Adam step over ``leaves`` (with their current gradients) in each variant."""
+    out = {}
+    for name, kw in ADAM_VARIANTS.items():
+        params = [v.detach().clone().requires_grad_(True) for v in leaves.values()]
+        for p, v in zip(params, leaves.values()):
+            p.grad = v.grad.clone()
+        opt = torch.optim.Adam(params, lr=1e-3, **kw)
+        out[name] = [round(x, 2) for x in _median_wall_cpu_ms(opt.step, steps)]
+    return out
+
+
+def bench_training_loop(scene, cam, iterations: int, adam: str = "fused") -> dict:
     """A training-shaped loop: ``iterations`` × (render, L1 + alpha loss against a fixed target, backward, Adam
-    step) on all Gaussian parameters. The target is the scene rendered with its colours jittered, so the
+    step) on all Gaussian parameters, with torch's Adam in the ``adam`` variant of :data:`ADAM_VARIANTS` (the
+    loop's Adam steps are also timed in every variant, on the loop's last gradients). The target is the scene rendered with its colours jittered, so the
     Gaussians stay near where they are (the per-iteration work stays that of the scene). Wall and CPU time per
     iteration and per part, α evaluations at the start and the end, and the Warp arrays allocated during the
     loop (the array pool should allocate none after the first two iterations)."""
     from kernels.raster import POOL
 
     leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
-    opt = torch.optim.Adam(list(leaves.values()), lr=1e-3)
+    opt = torch.optim.Adam(list(leaves.values()), lr=1e-3, **ADAM_VARIANTS[adam])
     g = torch.Generator().manual_seed(3)
     jittered = dict(scene, sh=scene["sh"] + 0.1 * torch.randn(scene["sh"].shape, generator=g))
     with torch.no_grad():
@@ -334,7 +384,7 @@ def bench_training_loop(scene, cam, iterations: int) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     history = [step() for _ in range(iterations)]
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {"iterations": iterations, "ms_per_iteration": round(1e3 * wall / iterations, 2),
+    return {"iterations": iterations, "adam": adam, "adam_step_ms_by_variant": _adam_variants_ms(leaves), "ms_per_iteration": round(1e3 * wall / iterations, 2),
             "cpu_ms_per_iteration": round(1e3 * cpu / iterations, 2),
             "parts_ms_per_iteration_wall_cpu": {k: [round(1e3 * x / iterations, 2) for x in v]
                                                  for k, v in parts.items()},
@@ -378,6 +428,37 @@ def bench_twin(scene, cam, chunk_elements: float, time_limit_s: float) -> dict:
     return best or {}
 
 
+def _bars(a: dict, b: dict, loop: dict | None) -> list[dict]:
+    """The issue's bars, each with its figures (wall time, which needs a quiet machine, and the load-independent
+    1-thread CPU time and 2-thread critical path) and whether each figure meets it."""
+    bars = [{"bar": "a: forward >= 3x the plain per-tile kernel",
+             "figures": {"wall": a["speedup_vs_plain_full_forward"], "1-thread CPU": a["speedup_vs_plain_full_forward_cpu"]},
+             "at_least": 3.0}]
+    for key, r in (("a", a), ("b", b)):
+        bars.append({"bar": f"{key}: (forward + backward) / forward <= 2",
+                     "figures": {"wall": r["fwd_plus_bwd_over_fwd"], "1-thread CPU": r["fwd_plus_bwd_over_fwd_cpu"],
+                                 "critical path": r["fwd_plus_bwd_over_fwd_critical_path"]},
+                     "at_most": 2.0})
+        bars.append({"bar": f"{key}: 2-thread speed-up >= 1.7, forward and backward",
+                     "figures": {"forward wall": r["thread_speedup_forward"],
+                                 "backward wall": r["thread_speedup_backward"],
+                                 "forward critical path": r["thread_speedup_forward_cpu"],
+                                 "backward critical path": r["thread_speedup_backward_cpu"]},
+                     "at_least": 1.7})
+    bars.append({"bar": "a: blends/s >= 3e8 on two cores",
+                 "figures": {"wall": a["blends_per_s"], "critical path": a["blends_per_s_critical_path"]},
+                 "at_least": 3e8})
+    if loop is not None:
+        bars.append({"bar": "a: training loop allocates no Warp array per iteration",
+                     "figures": {"arrays allocated": loop["pool_arrays_allocated_in_loop"]}, "at_most": 0})
+    for bar in bars:
+        if "at_least" in bar:
+            bar["met"] = {k: v >= bar["at_least"] for k, v in bar["figures"].items()}
+        else:
+            bar["met"] = {k: v <= bar["at_most"] for k, v in bar["figures"].items()}
+    return bars
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, help="write the results here")
@@ -419,6 +500,12 @@ def main(argv=None):
               f"×{r['thread_speedup_backward']:.2f}); thread-CPU: 1 thread {r['backward_1thread_thread_cpu_ms']:.1f} "
               f"ms, 2-thread critical path {r['backward_critical_path_ms']:.1f} ms "
               f"(serial {r['backward_serial_main_thread_ms']:.1f} ms; ×{r['thread_speedup_backward_cpu']:.2f})")
+        for part in ("forward", "backward"):
+            wb = r[part + "_wall_budget_ms"]
+            print(f"     {part} wall budget, 2 threads: wall {wb['wall']:.1f} ms = critical path {wb['critical']:.1f} "
+                  f"+ waiting for a core (other processes) {wb['waited']:.1f} + pool hand-off {wb['handoff']:.1f} "
+                  f"+ other {wb['other']:.1f} (GIL, faults); inside the critical path: serial {wb['serial']:.1f}, "
+                  f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections")
         print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
               f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
@@ -441,6 +528,8 @@ def main(argv=None):
                   f"{loop['loss_first']} → {loop['loss_last']}, α evaluations {loop['alpha_evaluations_first']} → "
                   f"{loop['alpha_evaluations_last']}")
             print(f"     per iteration [wall, CPU] ms: {loop['parts_ms_per_iteration_wall_cpu']}")
+            print(f"     Adam step [wall, CPU] ms by torch variant (the loop uses {loop['adam']!r}): "
+                  f"{loop['adam_step_ms_by_variant']}")
     twin = bench_twin(*scene_a, args.twin_chunk, 60.0)
     result["twin"] = twin
     if twin:
@@ -448,20 +537,15 @@ def main(argv=None):
               f"twin {twin['twin_forward_ms']} ms, kernel {twin['kernel_forward_ms']} ms, ×{twin['speedup']} "
               f"(max |Δrgb| {twin['max_abs_rgb_error']:.2g})")
     a, b = result["scenes"]["a"], result["scenes"]["b"]
-    # the issue's bars, in the load-independent measures (1-thread CPU time and 2-thread critical paths)
-    result["bars"] = {
-        "a: forward >= 3x plain per-tile kernel (1-thread CPU)": a["speedup_vs_plain_full_forward_cpu"] >= 3.0,
-        "a: fwd+bwd <= 2x fwd (critical path)": a["fwd_plus_bwd_over_fwd_critical_path"] <= 2.0,
-        "b: fwd+bwd <= 2x fwd (critical path)": b["fwd_plus_bwd_over_fwd_critical_path"] <= 2.0,
-        "a: 2-thread speed-up >= 1.7 forward and backward": min(a["thread_speedup_forward_cpu"],
-                                                                a["thread_speedup_backward_cpu"]) >= 1.7,
-        "b: 2-thread speed-up >= 1.7 forward and backward": min(b["thread_speedup_forward_cpu"],
-                                                                b["thread_speedup_backward_cpu"]) >= 1.7,
-        "a: blends/s >= 3e8 on two cores (critical path)": a["blends_per_s_critical_path"] >= 3e8,
-    }
+    result["bars"] = _bars(a, b, result.get("training_loop_a"))
     result["machine"]["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]
-    for bar, ok in result["bars"].items():
-        print(f"bar {'met    ' if ok else 'NOT met'}  {bar}")
+    for bar in result["bars"]:
+        figures = " | ".join(f"{k} {v:.3g}" for k, v in bar["figures"].items())
+        met = [k for k, ok in bar["met"].items() if ok]
+        missed = [k for k, ok in bar["met"].items() if not ok]
+        verdict = ("met on all" if not missed else "NOT met on all" if not met
+                   else f"met on {', '.join(met)}; NOT met on {', '.join(missed)}")
+        print(f"bar {bar['bar']}: {figures} -> {verdict}")
     print("load average start/end:", result["machine"]["load_avg_at_start"], result["machine"]["load_avg_at_end"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))

@@ -3,11 +3,18 @@ bit-identical (or within a tolerance) to the code before it.
 
     python examples/raster_fingerprint.py save before.pt          # on the old code
     python examples/raster_fingerprint.py compare before.pt [--tol 1e-6]   # on the new code
+    python examples/raster_fingerprint.py accuracy [--json out.json]       # float32 against float64, same code
 
 Scenes: the test suite's random scenes (float32 and float64, 1 and 2 threads, scatter and radix binning, with
 attribution and a pose gradient) and the two benchmark scenes of ``bench_raster.py`` (100k Gaussians at 621×188,
 300k at 1242×375). Compared: rgb, alpha, depth, depth_sum, attribution and the gradients of every input.
 ``--tol`` is relative to each array's largest magnitude (at least 1); 0 asks for bit-identical arrays.
+
+``accuracy`` renders the two benchmark scenes in float32 and in float64 (same kernels, same Gaussians) and prints
+how far the float32 images and gradients are from the float64 ones: the pixels off by more than 1e-6, the mean
+and the largest error. A change to the float32 arithmetic (an exp, an order of sums) cannot be bit-identical at
+the few pixels whose stop decision (T ≤ 1e-4) sits within rounding of the threshold; these figures, run before
+and after such a change, show whether it moved the image away from the exact one.
 """
 
 import argparse
@@ -80,19 +87,55 @@ def compare(before: dict, after: dict, tol: float) -> int:
             ok = torch.equal(x, y) if tol == 0 else diff <= tol * max(1.0, x.abs().max().item())
             if not ok:
                 bad += 1
-                print(f"differs: {case}.{name}: max |Δ| {diff:.3g} (max |x| {x.abs().max().item():.3g})")
+                limit = tol * max(1.0, x.abs().max().item())
+                over = int(((x - y).abs() > limit).sum()) if x.numel() else 0
+                print(f"differs: {case}.{name}: max |Δ| {diff:.3g} (max |x| {x.abs().max().item():.3g}); "
+                      f"{over} of {x.numel()} elements beyond {limit:.3g}")
     print(f"{sum(len(a) for a in before.values())} arrays compared, {bad} differ "
           f"({'bit-identical required' if tol == 0 else f'relative tolerance {tol:g}'})")
     return bad
 
 
+def accuracy() -> dict:
+    """float32 against float64 on the benchmark scenes: per image, the pixels off by more than 1e-6 (largest
+    channel), the mean and max |Δ|; per gradient, the max |Δ| relative to the float64 array's largest magnitude."""
+    bench = _module(HERE / "bench_raster.py", "_bench_raster")
+    out = {}
+    for key, n, w, h in (("a", 100_000, 621, 188), ("b", 300_000, 1242, 375)):
+        scene, cam, _ = bench.build_scene(n, w, h)
+        f32 = render_and_grads(scene, cam)
+        f64 = render_and_grads({k: v.double() for k, v in scene.items()}, cam)
+        res = {}
+        for name in ("rgb", "alpha", "depth_sum"):
+            err = (f32[name].double() - f64[name]).abs().reshape(h * w, -1).amax(1)
+            res[name] = {"pixels_over_1e-6": int((err > 1e-6).sum()), "mean_abs": float(err.mean()),
+                         "max_abs": float(err.max())}
+        for name in [k for k in f32 if k.startswith("grad_")]:
+            scale = max(f64[name].abs().max().item(), 1e-30)
+            res[name] = {"max_rel": (f32[name].double() - f64[name]).abs().max().item() / scale}
+        out[f"bench_{key}"] = res
+        for name, r in res.items():
+            print(f"bench_{key} {name}: " + ", ".join(f"{k} {v:.3g}" for k, v in r.items()))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=("save", "compare"))
-    ap.add_argument("path", type=Path)
+    ap.add_argument("mode", choices=("save", "compare", "accuracy"))
+    ap.add_argument("path", type=Path, nargs="?", help="fingerprint file (save, compare)")
+    ap.add_argument("--json", type=Path, help="accuracy: write the figures here")
     ap.add_argument("--tol", type=float, default=0.0)
     ap.add_argument("--quick", action="store_true", help="test scenes only (no benchmark scenes)")
     args = ap.parse_args(argv)
+    if args.mode == "accuracy":
+        res = accuracy()
+        if args.json:
+            import json
+
+            args.json.write_text(json.dumps(res, indent=2))
+        return 0
+    if args.path is None:
+        ap.error(f"{args.mode}: the fingerprint file is required")
     fp = fingerprint(not args.quick)
     if args.mode == "save":
         torch.save(fp, args.path)
