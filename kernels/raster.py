@@ -64,7 +64,7 @@ from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT
 __all__ = [
     "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0",
     "get_kernels", "RasterPlan", "rasterize_forward", "rasterize_backward", "Rasterize",
-    "plain_composite_forward", "ArrayPool", "POOL",
+    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS",
 ]
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -173,6 +173,44 @@ class ArrayPool:
 
 
 POOL = ArrayPool()
+
+
+class TensorPool:
+    """Memory for the gradient tensors the backward returns, reused once nothing references it any more.
+
+    Autograd hands a fresh gradient tensor to the leaf's ``.grad`` and a training loop drops it again
+    (``zero_grad(set_to_none=True)``); each new one is fresh memory, and its pages fault in when project_bwd
+    first writes them (the [N, 16, 3] SH gradient is above glibc's 32 MB mmap limit on scene (b): ~15 ms of
+    faults per backward). ``take(name, shape, dtype, device)`` returns a new tensor on a kept storage whose only
+    reference is this pool's (``torch._C._storage_Use_Count``), so a gradient the caller still holds (or
+    accumulates into) is never handed out twice; otherwise a fresh storage (kept, up to ``keep`` per key).
+    The returned tensor is a plain tensor of its own, so autograd still takes it as ``.grad`` without a copy.
+    """
+
+    def __init__(self, keep: int = 2):
+        self._free: dict = {}
+        self._lock = threading.Lock()
+        self._keep = keep
+
+    def take(self, name: str, shape, dtype: torch.dtype, device) -> torch.Tensor:
+        shape = tuple(int(d) for d in shape)
+        key = (name, shape, dtype, str(device))
+        with self._lock:
+            kept = self._free.setdefault(key, [])
+            storage = next((st for st in kept if torch._C._storage_Use_Count(st._cdata) == 1), None)
+            if storage is None:
+                storage = torch.empty(shape, dtype=dtype, device=device).untyped_storage()
+                if len(kept) < self._keep:
+                    kept.append(storage)
+        stride = torch.empty(shape, dtype=dtype, device="meta").stride()
+        return torch.empty(0, dtype=dtype, device=device).set_(storage, 0, shape, stride)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+
+
+GRADIENTS = TensorPool()
 
 
 class SavedForward(SimpleNamespace):
@@ -507,7 +545,7 @@ def rasterize_backward(
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     # project_bwd writes every entry (zeros for culled Gaussians and unused SH coefficients): no memset here
     # (contiguous, so that the Warp views below write into these very tensors)
-    grads = {k: torch.empty(x.shape, dtype=x.dtype, device=x.device) for k, x in
+    grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
     slices = nthreads

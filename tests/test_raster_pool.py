@@ -1,10 +1,11 @@
 """The rasterizer's array pool: a training-shaped loop allocates no Warp arrays after its first iterations, and
-a render's arrays stay its own while its output is alive (an older render's backward is unaffected by newer ones)."""
+a render's arrays stay its own while its output is alive (an older render's backward is unaffected by newer ones);
+the backward's gradient tensors reuse only memory nobody holds."""
 
 import torch
 
 import wamwarp
-from kernels.raster import POOL
+from kernels.raster import GRADIENTS, POOL
 
 from test_raster import PARAMS, make_scene
 
@@ -51,3 +52,44 @@ def test_older_render_keeps_its_arrays():
     assert torch.equal(out_a.rgb, rgb_a)
     for k in PARAMS:
         assert torch.equal(leaves_a[k].grad, want[k]), k
+
+
+def test_gradient_memory_reused_only_when_released():
+    """The backward's gradient tensors reuse memory the caller has dropped, never memory it still holds: a kept
+    .grad accumulates the next backward's gradients, and a gradient saved aside keeps its values through later
+    backwards (each backward uses another loss, so an aliased buffer would show)."""
+    GRADIENTS.clear()
+    scene, cam = make_scene(700, 73, sh_degree=1)
+    gen = torch.Generator().manual_seed(1)
+    weights = [torch.randn(cam.height, cam.width, 3, generator=gen) for _ in range(3)]
+    leaves = _leaves(scene)
+
+    def backward(w, target=leaves):
+        (wamwarp.render(target, cam).rgb * w).sum().backward()
+
+    want = []
+    for w in weights:  # each loss's gradients alone, on leaves of their own
+        other = _leaves(scene)
+        backward(w, other)
+        want.append({k: v.grad.clone() for k, v in other.items()})
+        del other
+    GRADIENTS.clear()
+    backward(weights[0])
+    first_ptr = leaves["sh"].grad.data_ptr()
+    backward(weights[1])  # .grad kept: the new gradients must not be written into it
+    for k in PARAMS:
+        torch.testing.assert_close(leaves[k].grad, want[0][k] + want[1][k], rtol=1e-5, atol=1e-6)
+    saved = leaves["sh"].grad  # held by the caller
+    saved_values = saved.clone()
+    for v in leaves.values():
+        v.grad = None
+    backward(weights[2])
+    assert torch.equal(saved, saved_values)
+    for k in PARAMS:
+        assert torch.equal(leaves[k].grad, want[2][k]), k
+    del saved
+    for v in leaves.values():
+        v.grad = None
+    backward(weights[0])  # nothing holds the first gradients' memory now: it is handed out again (no fresh pages)
+    assert leaves["sh"].grad.data_ptr() == first_ptr
+    assert torch.equal(leaves["sh"].grad, want[0]["sh"])
