@@ -98,7 +98,8 @@ def compare(before: dict, after: dict, tol: float) -> int:
 
 def accuracy() -> dict:
     """float32 against float64 on the benchmark scenes: per image, the pixels off by more than 1e-6 (largest
-    channel), the mean and max |Δ|; per gradient, the max |Δ| relative to the float64 array's largest magnitude."""
+    channel), the mean and max |Δ|; per gradient, the max |Δ| relative to the float64 array's largest magnitude
+    (large for single Gaussians at a stop flip, and for the pose and background, sums of random-signed terms)."""
     bench = _module(HERE / "bench_raster.py", "_bench_raster")
     out = {}
     for key, n, w, h in (("a", 100_000, 621, 188), ("b", 300_000, 1242, 375)):
@@ -115,7 +116,8 @@ def accuracy() -> dict:
             res[name] = {"max_rel": (f32[name].double() - f64[name]).abs().max().item() / scale}
         out[f"bench_{key}"] = res
         for name, r in res.items():
-            print(f"bench_{key} {name}: " + ", ".join(f"{k} {v:.3g}" for k, v in r.items()))
+            print(f"bench_{key} {name}: " + ", ".join(f"{k} {v}" if isinstance(v, int) else f"{k} {v:.3g}"
+                                                     for k, v in r.items()))
     return out
 
 
