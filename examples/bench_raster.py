@@ -155,6 +155,8 @@ def _critical_path(prepare, timed, repeats: int) -> dict:
     * ``handoff``: per section, its wall time beyond its slowest job's (thread-pool start and join).
     * ``imbalance``: per section, the slowest job's CPU time minus the fastest's.
     * ``other``: wall − critical − waited − handoff (blocked on the GIL, page faults' I/O, timer granularity).
+    * ``other_threads_cpu``: CPU time of the process's other threads during the call (torch's intra-op pool:
+      its OpenMP threads spin for a while after each parallel torch op, taking a core from ours).
     """
     import kernels.raster as kr
 
@@ -182,9 +184,10 @@ def _critical_path(prepare, timed, repeats: int) -> dict:
         for _ in range(repeats):
             arg = prepare()
             sections.clear()
-            t0, w0, q0 = time.thread_time(), time.perf_counter(), _run_queue_wait_s()
+            t0, w0, q0, p0 = time.thread_time(), time.perf_counter(), _run_queue_wait_s(), time.process_time()
             timed(arg)
             main, wall, main_wait = time.thread_time() - t0, time.perf_counter() - w0, _run_queue_wait_s() - q0
+            process = time.process_time() - p0
             own = sum(st[0][0] for st, _, _ in sections)  # the first job of each section runs on this thread
             in_sections_wait = sum(q for _, _, q in sections)
             slowest = [max(st, key=lambda x: x[0]) for st, _, _ in sections]
@@ -192,11 +195,18 @@ def _critical_path(prepare, timed, repeats: int) -> dict:
             waited = (main_wait - in_sections_wait) + sum(x[2] for x in slowest)
             handoff = sum(sw - max(x[1] for x in st) for st, sw, _ in sections)
             imbalance = sum(max(x[0] for x in st) - min(x[0] for x in st) for st, _, _ in sections)
+            ours = main + sum(x[0] for st, _, _ in sections for x in st[1:])
             rows.append(dict(critical=critical, serial=main - own, wall=wall, waited=waited, handoff=handoff,
-                             imbalance=imbalance, other=wall - critical - waited - handoff))
+                             imbalance=imbalance, other=wall - critical - waited - handoff,
+                             other_threads_cpu=process - ours,
+                             per_section=[(max(x[0] for x in st), min(x[0] for x in st)) for st, _, _ in sections]))
     finally:
         kr._run_parallel = orig
-    out = {k: round(1e3 * statistics.median(r[k] for r in rows), 2) for k in rows[0]}
+    out = {k: round(1e3 * statistics.median(r[k] for r in rows), 2) for k in rows[0] if k != "per_section"}
+    # per parallel section, in call order: median (slowest, fastest) job CPU ms
+    out["sections_slowest_fastest"] = [
+        [round(1e3 * statistics.median(r["per_section"][i][j] for r in rows), 2) for j in (0, 1)]
+        for i in range(min(len(r["per_section"]) for r in rows))]
     out["sections"] = len(sections)
     return out
 
@@ -505,7 +515,8 @@ def main(argv=None):
             print(f"     {part} wall budget, 2 threads: wall {wb['wall']:.1f} ms = critical path {wb['critical']:.1f} "
                   f"+ waiting for a core (other processes) {wb['waited']:.1f} + pool hand-off {wb['handoff']:.1f} "
                   f"+ other {wb['other']:.1f} (GIL, faults); inside the critical path: serial {wb['serial']:.1f}, "
-                  f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections")
+                  f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections; CPU of the process's "
+                  f"other threads (torch's pool) {wb['other_threads_cpu']:.1f}")
         print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
               f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
