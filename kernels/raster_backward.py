@@ -8,7 +8,7 @@ import warp as wp
 
 from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
 
-__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
@@ -103,6 +103,60 @@ EXP_LANE
 """
 
 
+# The per-tile set-up of composite_bwd, one tile row of 16 pixels at a time (the lane loops vectorise): each
+# pixel's stop index (and the per-row bound past which no entry blends into the row), its output gradients,
+# with ∂L/∂depth chained into ∂L/∂depth_sum and ∂L/∂alpha, and the seven SoA planes. The same operations, one
+# per statement, as the scalar Warp code it replaces (bit-identical). Returns the last entry any pixel blended.
+TILE_SETUP_BWD_SNIPPET = r"""
+    int k_end = k_begin - 1;
+    for (int ry = 0; ry < 16; ++ry) {
+        int* st = stop_tile.data + pix_base + ry * 16;
+        for (int l = 0; l < 16; ++l) st[l] = -1;  // pixels outside the image: no entry is live there
+        int row_bound = k_begin;
+        if (ry < ny) {
+            const long long row = (long long)(y0 + ry) * width + x0;
+            REAL* p0 = state.data + state_base + ry * 16;
+            const int* sr = stop.data + row;
+            const REAL* tr = trans_final.data + row;
+            const REAL* vrgb = (const REAL*)v_rgb.data + 3 * row;
+            for (int l = 0; l < nx; ++l) {
+                const int sk_raw = sr[l];
+                const int sk = sk_raw < k_stop ? sk_raw : k_stop;
+                row_bound = row_bound > sk ? row_bound : sk;
+                k_end = k_end > sk - 1 ? k_end : sk - 1;
+                st[l] = sk_raw;
+                const REAL tf = tr[l];
+                REAL vr0 = (REAL)0, vr1 = (REAL)0, vr2 = (REAL)0, va = (REAL)0, vds = (REAL)0;
+                if (grad_flags & 1) { vr0 = vrgb[3 * l]; vr1 = vrgb[3 * l + 1]; vr2 = vrgb[3 * l + 2]; }
+                if (grad_flags & 2) va = v_alpha.data[row + l];
+                if (grad_flags & 4) vds = v_depth_sum.data[row + l];
+                if (grad_flags & 8) {  // depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
+                    const REAL vdn = v_depth.data[row + l];
+                    const REAL al_px = (REAL)1 - tf;
+                    const REAL denom = al_px > (REAL)1.0e-10 ? al_px : (REAL)1.0e-10;
+                    const REAL q = vdn / denom;
+                    vds = vds + q;
+                    const REAL num = vdn * depth_sum.data[row + l];
+                    const REAL den2 = denom * denom;
+                    const REAL q2 = num / den2;
+                    va = al_px >= (REAL)1.0e-10 ? va - q2 : va;
+                }
+                const REAL bg_dot = bg0 * vr0 + bg1 * vr1 + bg2 * vr2;
+                const REAL diff = va - bg_dot;
+                p0[l] = vr0;
+                p0[l + 256] = vr1;
+                p0[l + 512] = vr2;
+                p0[l + 768] = vds;
+                p0[l + 1024] = tf;
+                p0[l + 1280] = (REAL)0;
+                p0[l + 1536] = tf * diff;
+            }
+        }
+        row_stop.data[row_base + ry] = row_bound;
+    }
+    return k_end;
+"""
+
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
@@ -134,6 +188,17 @@ def build(real) -> SimpleNamespace:
                            grad: wp.array(dtype=vec10), grad_index: int) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
         (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        ...
+
+    @wp.func_native(TILE_SETUP_BWD_SNIPPET.replace("REAL", ctype))
+    def tile_setup_bwd(stop: wp.array(dtype=wp.int32), trans_final: wp.array(dtype=real), v_rgb: wp.array(dtype=vec3),
+                       v_alpha: wp.array(dtype=real), v_depth_sum: wp.array(dtype=real), v_depth: wp.array(dtype=real),
+                       depth_sum: wp.array(dtype=real), grad_flags: int, bg0: real, bg1: real, bg2: real,
+                       state: wp.array(dtype=real), state_base: int, stop_tile: wp.array(dtype=wp.int32),
+                       pix_base: int, row_stop: wp.array(dtype=wp.int32), row_base: int, k_begin: int, k_stop: int,
+                       x0: int, y0: int, nx: int, ny: int, width: int) -> int:
+        """Set up one tile's backward state (see TILE_SETUP_BWD_SNIPPET); returns the last list entry any of its
+        pixels blended (k_begin − 1 if none)."""
         ...
 
     @wp.func_native(PREFETCH_ENTRY)
@@ -188,47 +253,13 @@ def build(real) -> SimpleNamespace:
         y_end = wp.min(y_begin + TILE_SIZE, height)
         k_begin = tile_start[tile]
         k_stop = tile_start[tile + 1]
-        k_end = k_begin - 1  # last list entry any pixel of the tile blended
         state_base = tile * (7 * PLANE)
         pix_base = tile * PLANE
         row_base = tile * TILE_SIZE
-        for ry_i in range(TILE_SIZE):
-            row_stop[row_base + ry_i] = k_begin
-            for rx_i in range(TILE_SIZE):
-                stop_tile[pix_base + ry_i * TILE_SIZE + rx_i] = -1
-        for py in range(y_begin, y_end):
-            for px in range(x_begin, x_end):
-                idx = py * width + px
-                sk = wp.min(stop[idx], k_stop)
-                row_stop[row_base + py - y_begin] = wp.max(row_stop[row_base + py - y_begin], sk)
-                k_end = wp.max(k_end, sk - 1)
-                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
-                stop_tile[pix_base + (py - y_begin) * TILE_SIZE + px - x_begin] = stop[idx]
-                tf = trans_final[idx]
-                # absent output gradients are zero (flags), so none is materialised as a dense zero image
-                vr = vec3(real(0.0), real(0.0), real(0.0))
-                if grad_flags & 1 != 0:
-                    vr = v_rgb[idx]
-                va = real(0.0)
-                if grad_flags & 2 != 0:
-                    va = v_alpha[idx]
-                vds = real(0.0)
-                if grad_flags & 4 != 0:
-                    vds = v_depth_sum[idx]
-                if grad_flags & 8 != 0:  # depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
-                    vdn = v_depth[idx]
-                    al_px = real(1.0) - tf
-                    denom = wp.max(al_px, real(1.0e-10))
-                    vds = vds + vdn / denom
-                    if al_px >= real(1.0e-10):
-                        va = va - vdn * depth_sum[idx] / (denom * denom)
-                state[si] = vr[0]
-                state[si + PLANE] = vr[1]
-                state[si + 2 * PLANE] = vr[2]
-                state[si + 3 * PLANE] = vds
-                state[si + 4 * PLANE] = tf
-                state[si + 5 * PLANE] = real(0.0)
-                state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
+        k_end = tile_setup_bwd(stop, trans_final, v_rgb, v_alpha, v_depth_sum, v_depth, depth_sum, grad_flags,
+                               background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
+                               row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
+                               y_end - y_begin, width)  # last list entry any pixel of the tile blended
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
             prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
