@@ -203,6 +203,8 @@ def _critical_path(prepare, timed, repeats: int) -> dict:
     finally:
         kr._run_parallel = orig
     out = {k: round(1e3 * statistics.median(r[k] for r in rows), 2) for k in rows[0] if k != "per_section"}
+    out["critical_min"] = round(1e3 * min(r["critical"] for r in rows), 2)  # the estimate for the bars (see
+    # _thread_cpu_ms: load only adds CPU time); the others are medians, a consistent decomposition of the wall
     # per parallel section, in call order: median (slowest, fastest) job CPU ms
     out["sections_slowest_fastest"] = [
         [round(1e3 * statistics.median(r["per_section"][i][j] for r in rows), 2) for j in (0, 1)]
@@ -212,7 +214,9 @@ def _critical_path(prepare, timed, repeats: int) -> dict:
 
 
 def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
-    """Median per-thread CPU milliseconds of ``timed(prepare())`` run on one thread (``threads=1`` renders)."""
+    """Per-thread CPU milliseconds of ``timed(prepare())`` run on one thread (``threads=1`` renders): the fastest of
+    ``repeats`` runs. Other processes on the cores only add to a thread's CPU time (evicted caches, shared memory
+    bandwidth), never take from it, so the minimum is the estimate that holds on a loaded machine."""
     timed(prepare())
     out = []
     for _ in range(repeats):
@@ -220,7 +224,7 @@ def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
         t0 = time.thread_time()
         timed(arg)
         out.append(time.thread_time() - t0)
-    return 1e3 * statistics.median(out)
+    return 1e3 * min(out)
 
 
 def bench_scene(name, scene, cam, repeats: int) -> dict:
@@ -241,7 +245,7 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["blends_per_s"] = stats["alpha_evaluations"] / (fwd2 * 1e-3)
     res["blends_per_cpu_s"] = stats["alpha_evaluations"] / (fwd1_cpu * 1e-3)
     cp = _critical_path(lambda: None, lambda _: wamwarp.render(scene, cam, threads=2), repeats)
-    crit, serial = cp["critical"], cp["serial"]
+    crit, serial = cp["critical_min"], cp["serial"]
     res["forward_wall_budget_ms"] = cp
     res["forward_critical_path_ms"] = round(crit, 2)
     res["forward_serial_main_thread_ms"] = round(serial, 2)
@@ -289,7 +293,7 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
         return (o.rgb * w_rgb).sum() + (o.alpha * w_alpha).sum() + 1e-2 * o.depth.sum()
 
     bcp = _critical_path(lambda: graph(2), lambda loss: loss.backward(), repeats)
-    bcrit, bserial = bcp["critical"], bcp["serial"]
+    bcrit, bserial = bcp["critical_min"], bcp["serial"]
     res["backward_wall_budget_ms"] = bcp
     res["backward_serial_main_thread_ms"] = round(bserial, 2)
     b1 = _thread_cpu_ms(lambda: graph(1), lambda loss: loss.backward(), repeats)
@@ -493,7 +497,7 @@ def main(argv=None):
     for key, n, w, h in specs:
         scene, cam, source = build_scene(n, w, h)
         result["source"] = source
-        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(2, args.repeats // 2))
+        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(3, args.repeats // 2))
         result["scenes"][key] = r
         print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms wall / {r['forward_cpu_ms']:.1f} ms CPU "
               f"({r['forward_cores_used']:.2f} cores used); 1 thread {r['forward_1thread_ms']:.1f} ms "
@@ -502,7 +506,7 @@ def main(argv=None):
               f"{r['blends_per_s']:.3g} blends/s wall (2 threads), "
               f"{r['blends_per_cpu_s']:.3g} per CPU-second (1 thread)")
         print(f"     2-thread critical path (per-thread CPU: serial main-thread work + slowest job of each parallel "
-              f"section) {r['forward_critical_path_ms']:.1f} ms (serial {r['forward_serial_main_thread_ms']:.1f} ms): "
+              f"section; fastest run) {r['forward_critical_path_ms']:.1f} ms (serial {r['forward_serial_main_thread_ms']:.1f} ms): "
               f"{r['blends_per_s_critical_path']:.3g} blends/s on two free cores")
         print(f"     1-thread forward {r['forward_1thread_thread_cpu_ms']:.1f} ms thread-CPU: 2-thread speed-up over "
               f"the critical path ×{r['thread_speedup_forward_cpu']:.2f}")
@@ -512,7 +516,7 @@ def main(argv=None):
               f"(serial {r['backward_serial_main_thread_ms']:.1f} ms; ×{r['thread_speedup_backward_cpu']:.2f})")
         for part in ("forward", "backward"):
             wb = r[part + "_wall_budget_ms"]
-            print(f"     {part} wall budget, 2 threads: wall {wb['wall']:.1f} ms = critical path {wb['critical']:.1f} "
+            print(f"     {part} wall budget, 2 threads (medians): wall {wb['wall']:.1f} ms = critical path {wb['critical']:.1f} "
                   f"+ waiting for a core (other processes) {wb['waited']:.1f} + pool hand-off {wb['handoff']:.1f} "
                   f"+ other {wb['other']:.1f} (GIL, faults); inside the critical path: serial {wb['serial']:.1f}, "
                   f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections; CPU of the process's "
