@@ -283,6 +283,13 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
         backward_once(2, acc)
     res["backward_stages_ms"] = {k: round(1e3 * v / repeats, 2) for k, v in acc.items()
                                  if k in ("composite_bwd", "project_bwd")}
+    runs = []
+    for _ in range(repeats):  # 1-thread CPU per backward stage, fastest run (as the other CPU figures)
+        acc = {"_clock": "cpu"}
+        backward_once(1, acc)
+        runs.append(acc)
+    res["backward_stages_cpu_ms_1thread"] = {k: round(1e3 * min(r[k] for r in runs), 2)
+                                             for k in ("composite_bwd", "project_bwd")}
     res["thread_speedup_backward"] = round(res["backward_1thread_ms"] / res["backward_ms"], 3)
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
 
@@ -527,7 +534,8 @@ def main(argv=None):
         print(f"     forward stages, CPU, 1 thread:           {r['forward_stages_cpu_ms_1thread']}")
         print(f"     forward stages, wall, 2 threads, radix:   {r['forward_stages_ms_radix']} "
               f"(forward {r['forward_radix_ms']} ms)")
-        print(f"     backward stages, wall: {r['backward_stages_ms']}")
+        print(f"     backward stages, wall, 2 threads: {r['backward_stages_ms']}; CPU, 1 thread: "
+              f"{r['backward_stages_cpu_ms_1thread']}")
         print(f"     compositing vs plain per-tile kernel: {r['our_composite_ms']} vs {r['plain_composite_ms']} ms "
               f"wall (×{r['speedup_vs_plain_composite']:.2f}); 1-thread CPU {r['our_composite_cpu_ms_1thread']} vs "
               f"{r['plain_composite_cpu_ms_1thread']} ms (×{r['speedup_vs_plain_composite_cpu']:.2f}); "
