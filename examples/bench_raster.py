@@ -488,8 +488,11 @@ def main(argv=None):
     ap.add_argument("--train-iterations", type=int, default=100, help="iterations of the training-shaped loop")
     ap.add_argument("--twin-chunk", type=float, default=2e7,
                     help="N·pixels the dense twin evaluates at once (memory: ~60 bytes per element)")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="torch's intra-op threads (default 1: the rasterizer runs its own two threads, and torch's "
+                         "OpenMP workers spin after each parallel op, taking a core from them; see the wall budget)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.torch_threads)
 
     load = os.getloadavg()
     result = {"machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
