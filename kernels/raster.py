@@ -24,7 +24,7 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``project_bwd`` per Gaussian, :mod:`kernels.raster_backward`), written by hand: Warp's generated adjoint is
    not trustworthy through the dynamic, early-terminating compositing loop (and Warp's adjoints are disabled
    for these modules). Each (Gaussian, tile) pair keeps its gradient sums per SIMD lane and adds them once,
-   into the launching thread's own buffer at the Gaussian's splat slot: no atomics, no shared cache lines.
+   into the launching thread's own buffer at the Gaussian's index: no atomics, no shared cache lines.
 
 Warp arrays come from :data:`POOL` (an :class:`ArrayPool`): a training loop allocates none per iteration.
 
@@ -64,7 +64,7 @@ from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT
 __all__ = [
     "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0",
     "get_kernels", "RasterPlan", "rasterize_forward", "rasterize_backward", "Rasterize",
-    "plain_composite_forward", "ArrayPool", "POOL",
+    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS",
 ]
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -173,6 +173,44 @@ class ArrayPool:
 
 
 POOL = ArrayPool()
+
+
+class TensorPool:
+    """Memory for the gradient tensors the backward returns, reused once nothing references it any more.
+
+    Autograd hands a fresh gradient tensor to the leaf's ``.grad`` and a training loop drops it again
+    (``zero_grad(set_to_none=True)``); each new one is fresh memory, and its pages fault in when project_bwd
+    first writes them (the [N, 16, 3] SH gradient is above glibc's 32 MB mmap limit on scene (b): ~15 ms of
+    faults per backward). ``take(name, shape, dtype, device)`` returns a new tensor on a kept storage whose only
+    reference is this pool's (``torch._C._storage_Use_Count``), so a gradient the caller still holds (or
+    accumulates into) is never handed out twice; otherwise a fresh storage (kept, up to ``keep`` per key).
+    The returned tensor is a plain tensor of its own, so autograd still takes it as ``.grad`` without a copy.
+    """
+
+    def __init__(self, keep: int = 2):
+        self._free: dict = {}
+        self._lock = threading.Lock()
+        self._keep = keep
+
+    def take(self, name: str, shape, dtype: torch.dtype, device) -> torch.Tensor:
+        shape = tuple(int(d) for d in shape)
+        key = (name, shape, dtype, str(device))
+        with self._lock:
+            kept = self._free.setdefault(key, [])
+            storage = next((st for st in kept if torch._C._storage_Use_Count(st._cdata) == 1), None)
+            if storage is None:
+                storage = torch.empty(shape, dtype=dtype, device=device).untyped_storage()
+                if len(kept) < self._keep:
+                    kept.append(storage)
+        stride = torch.empty(shape, dtype=dtype, device="meta").stride()
+        return torch.empty(0, dtype=dtype, device=device).set_(storage, 0, shape, stride)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._free.clear()
+
+
+GRADIENTS = TensorPool()
 
 
 class SavedForward(SimpleNamespace):
@@ -383,14 +421,13 @@ def rasterize_forward(
     w_slot = _wp(slot.to(torch.int32)) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
-    rank = take(keep, "rank", n_alloc, wp.int32)
 
     def pack():
         if n:
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b,
                                             inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
-                                                    b, splats, rect_sorted, rank],
+                                                    b, splats, rect_sorted],
                                             device=dev))
                 for b, e in _split(n, nthreads)
             ])
@@ -464,7 +501,7 @@ def rasterize_forward(
     timer.lap("composite")
     POOL.give(tmp)
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
-                          tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, rank=rank, n=n,
+                          tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
@@ -508,7 +545,7 @@ def rasterize_backward(
     rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     # project_bwd writes every entry (zeros for culled Gaussians and unused SH coefficients): no memset here
     # (contiguous, so that the Warp views below write into these very tensors)
-    grads = {k: torch.empty(x.shape, dtype=x.dtype, device=x.device) for k, x in
+    grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
     slices = nthreads
@@ -550,7 +587,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, saved.rank, grad2d, slices, int(pose_grad)]
+              W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
     _run_parallel([

@@ -6,9 +6,9 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, TILE_SIZE, common, stage_module
+from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
 
-__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
@@ -103,6 +103,60 @@ EXP_LANE
 """
 
 
+# The per-tile set-up of composite_bwd, one tile row of 16 pixels at a time (the lane loops vectorise): each
+# pixel's stop index (and the per-row bound past which no entry blends into the row), its output gradients,
+# with ∂L/∂depth chained into ∂L/∂depth_sum and ∂L/∂alpha, and the seven SoA planes. The same operations, one
+# per statement, as the scalar Warp code it replaces (bit-identical). Returns the last entry any pixel blended.
+TILE_SETUP_BWD_SNIPPET = r"""
+    int k_end = k_begin - 1;
+    for (int ry = 0; ry < 16; ++ry) {
+        int* st = stop_tile.data + pix_base + ry * 16;
+        for (int l = 0; l < 16; ++l) st[l] = -1;  // pixels outside the image: no entry is live there
+        int row_bound = k_begin;
+        if (ry < ny) {
+            const long long row = (long long)(y0 + ry) * width + x0;
+            REAL* p0 = state.data + state_base + ry * 16;
+            const int* sr = stop.data + row;
+            const REAL* tr = trans_final.data + row;
+            const REAL* vrgb = (const REAL*)v_rgb.data + 3 * row;
+            for (int l = 0; l < nx; ++l) {
+                const int sk_raw = sr[l];
+                const int sk = sk_raw < k_stop ? sk_raw : k_stop;
+                row_bound = row_bound > sk ? row_bound : sk;
+                k_end = k_end > sk - 1 ? k_end : sk - 1;
+                st[l] = sk_raw;
+                const REAL tf = tr[l];
+                REAL vr0 = (REAL)0, vr1 = (REAL)0, vr2 = (REAL)0, va = (REAL)0, vds = (REAL)0;
+                if (grad_flags & 1) { vr0 = vrgb[3 * l]; vr1 = vrgb[3 * l + 1]; vr2 = vrgb[3 * l + 2]; }
+                if (grad_flags & 2) va = v_alpha.data[row + l];
+                if (grad_flags & 4) vds = v_depth_sum.data[row + l];
+                if (grad_flags & 8) {  // depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
+                    const REAL vdn = v_depth.data[row + l];
+                    const REAL al_px = (REAL)1 - tf;
+                    const REAL denom = al_px > (REAL)1.0e-10 ? al_px : (REAL)1.0e-10;
+                    const REAL q = vdn / denom;
+                    vds = vds + q;
+                    const REAL num = vdn * depth_sum.data[row + l];
+                    const REAL den2 = denom * denom;
+                    const REAL q2 = num / den2;
+                    va = al_px >= (REAL)1.0e-10 ? va - q2 : va;
+                }
+                const REAL bg_dot = bg0 * vr0 + bg1 * vr1 + bg2 * vr2;
+                const REAL diff = va - bg_dot;
+                p0[l] = vr0;
+                p0[l + 256] = vr1;
+                p0[l + 512] = vr2;
+                p0[l + 768] = vds;
+                p0[l + 1024] = tf;
+                p0[l + 1280] = (REAL)0;
+                p0[l + 1536] = tf * diff;
+            }
+        }
+        row_stop.data[row_base + ry] = row_bound;
+    }
+    return k_end;
+"""
+
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
@@ -116,11 +170,11 @@ def build(real) -> SimpleNamespace:
     Splat = C.Splat
     c_half = C.c_half
     c_alpha_max = C.c_alpha_max
-    c_eps2d = C.c_eps2d
     c_row_margin = C.c_row_margin
     sh_basis = C.sh_basis
-    sh_color_raw = C.sh_color_raw
-    quat_to_rotation = C.quat_to_rotation
+    covariance_world = C.covariance_world
+    ewa_project = C.ewa_project
+    scale_columns = C.scale_columns
 
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE
@@ -134,6 +188,30 @@ def build(real) -> SimpleNamespace:
                            grad: wp.array(dtype=vec10), grad_index: int) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
         (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        ...
+
+    @wp.func_native(TILE_SETUP_BWD_SNIPPET.replace("REAL", ctype))
+    def tile_setup_bwd(stop: wp.array(dtype=wp.int32), trans_final: wp.array(dtype=real), v_rgb: wp.array(dtype=vec3),
+                       v_alpha: wp.array(dtype=real), v_depth_sum: wp.array(dtype=real), v_depth: wp.array(dtype=real),
+                       depth_sum: wp.array(dtype=real), grad_flags: int, bg0: real, bg1: real, bg2: real,
+                       state: wp.array(dtype=real), state_base: int, stop_tile: wp.array(dtype=wp.int32),
+                       pix_base: int, row_stop: wp.array(dtype=wp.int32), row_base: int, k_begin: int, k_stop: int,
+                       x0: int, y0: int, nx: int, ny: int, width: int) -> int:
+        """Set up one tile's backward state (see TILE_SETUP_BWD_SNIPPET); returns the last list entry any of its
+        pixels blended (k_begin − 1 if none)."""
+        ...
+
+    @wp.func_native(PREFETCH_ENTRY)
+    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
+                       k_hi: int) -> int:
+        """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
+        ...
+
+    @wp.func_native(PREFETCH_GRAD_OF_ENTRY)
+    def prefetch_grad_of_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
+                               grad: wp.array(dtype=vec10), grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch grad[grad_offset + gid] of list entry k's Gaussian when k_lo ≤ k < k_hi (its Splat should be
+        in cache already; CPU only; changes no value). Returns 0."""
         ...
 
     @wp.kernel(module=module_c)
@@ -156,15 +234,15 @@ def build(real) -> SimpleNamespace:
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
-        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by splat slot: (u, v, conic a, b, c, opacity, rgb, depth)
+        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
         background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
-        into this thread's own buffer, at the Gaussian's splat slot (depth rank: a tile's walk moves through it in
-        order), so there are no atomics and no cache line shared between threads.
+        into this thread's own buffer, at the Gaussian's index (project_bwd then reads the buffers in order; the walk
+        prefetches the slot a few entries ahead), so there are no atomics and no cache line shared between threads.
         """
         tile = tile_offset + tile_stride * wp.tid()
         ty = tile / tiles_x
@@ -175,49 +253,17 @@ def build(real) -> SimpleNamespace:
         y_end = wp.min(y_begin + TILE_SIZE, height)
         k_begin = tile_start[tile]
         k_stop = tile_start[tile + 1]
-        k_end = k_begin - 1  # last list entry any pixel of the tile blended
         state_base = tile * (7 * PLANE)
         pix_base = tile * PLANE
         row_base = tile * TILE_SIZE
-        for ry_i in range(TILE_SIZE):
-            row_stop[row_base + ry_i] = k_begin
-            for rx_i in range(TILE_SIZE):
-                stop_tile[pix_base + ry_i * TILE_SIZE + rx_i] = -1
-        for py in range(y_begin, y_end):
-            for px in range(x_begin, x_end):
-                idx = py * width + px
-                sk = wp.min(stop[idx], k_stop)
-                row_stop[row_base + py - y_begin] = wp.max(row_stop[row_base + py - y_begin], sk)
-                k_end = wp.max(k_end, sk - 1)
-                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
-                stop_tile[pix_base + (py - y_begin) * TILE_SIZE + px - x_begin] = stop[idx]
-                tf = trans_final[idx]
-                # absent output gradients are zero (flags), so none is materialised as a dense zero image
-                vr = vec3(real(0.0), real(0.0), real(0.0))
-                if grad_flags & 1 != 0:
-                    vr = v_rgb[idx]
-                va = real(0.0)
-                if grad_flags & 2 != 0:
-                    va = v_alpha[idx]
-                vds = real(0.0)
-                if grad_flags & 4 != 0:
-                    vds = v_depth_sum[idx]
-                if grad_flags & 8 != 0:  # depth = depth_sum / max(alpha, 1e-10), alpha = 1 − T
-                    vdn = v_depth[idx]
-                    al_px = real(1.0) - tf
-                    denom = wp.max(al_px, real(1.0e-10))
-                    vds = vds + vdn / denom
-                    if al_px >= real(1.0e-10):
-                        va = va - vdn * depth_sum[idx] / (denom * denom)
-                state[si] = vr[0]
-                state[si + PLANE] = vr[1]
-                state[si + 2 * PLANE] = vr[2]
-                state[si + 3 * PLANE] = vds
-                state[si + 4 * PLANE] = tf
-                state[si + 5 * PLANE] = real(0.0)
-                state[si + 6 * PLANE] = tf * (va - wp.dot(background, vr))
+        k_end = tile_setup_bwd(stop, trans_final, v_rgb, v_alpha, v_depth_sum, v_depth, depth_sum, grad_flags,
+                               background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
+                               row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
+                               y_end - y_begin, width)  # last list entry any pixel of the tile blended
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
+            prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
             j = lists[k]
             sp = splats[j]
             r = sp.radius
@@ -230,7 +276,7 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + j)
+                                   c_alpha_max, grad2d, grad_offset + sp.gid)
 
     @wp.kernel(module=module)
     def project_bwd(
@@ -239,7 +285,7 @@ def build(real) -> SimpleNamespace:
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
-        rank: wp.array(dtype=wp.int32),  # [N] splat slot of each Gaussian
+        color: wp.array(dtype=vec3),  # [N] forward clamped SH colour (its zeros are the clamp's)
         grad2d: wp.array(dtype=vec10),  # [slices·N]
         slices: int,
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
@@ -266,10 +312,9 @@ def build(real) -> SimpleNamespace:
                 v_sh[i, k, 1] = real(0.0)
                 v_sh[i, k, 2] = real(0.0)
             return
-        j = rank[i]  # the Gaussian's splat slot (depth rank on the scatter path): where composite_bwd summed it
-        gr = grad2d[j]
+        gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
         for s in range(1, slices):
-            gr = gr + grad2d[s * radius.shape[0] + j]
+            gr = gr + grad2d[s * radius.shape[0] + i]
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]
@@ -291,10 +336,11 @@ def build(real) -> SimpleNamespace:
         dvec = m - campos
         dn = wp.max(wp.length(dvec), real(1.0e-12))
         d = dvec / dn
-        raw = sh_color_raw(sh, i, sh_count, d)
+        # colour = max(raw, 0): the forward's clamped colour is > 0 exactly where raw > 0 (no SH re-evaluation)
+        col_fwd = color[i]
         v_raw = vec3(real(0.0), real(0.0), real(0.0))
         for ch in range(3):
-            if raw[ch] > real(0.0):
+            if col_fwd[ch] > real(0.0):
                 v_raw[ch] = v_col[ch]
         v_d = vec3(real(0.0), real(0.0), real(0.0))
         for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
@@ -314,29 +360,10 @@ def build(real) -> SimpleNamespace:
         qn2 = wp.dot(q, q)
         qnorm = wp.sqrt(qn2)
         qn = q / qnorm
-        rg = quat_to_rotation(qn)
-        sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
-        mm = rg * wp.diag(sc)
-        cov_w = mm * wp.transpose(mm)
+        rg, sc, mm, cov_w = covariance_world(qn, ls)
         cov_c = rot_cw * cov_w * wp.transpose(rot_cw)
+        a, b, c, j0, j1, x_free, y_free, tx, ty = ewa_project(pc, cov_c, fx, fy, cx, cy, width, height)
         rz = real(1.0) / z
-        tan_x = c_half * real(width) / fx
-        tan_y = c_half * real(height) / fy
-        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
-        lim_x_neg = cx / fx + real(0.3) * tan_x
-        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
-        lim_y_neg = cy / fy + real(0.3) * tan_y
-        xr = pc[0] * rz
-        yr = pc[1] * rz
-        x_free = xr >= -lim_x_neg and xr <= lim_x_pos
-        y_free = yr >= -lim_y_neg and yr <= lim_y_pos
-        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, xr))
-        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, yr))
-        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
-        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
-        a = wp.dot(j0, cov_c * j0) + c_eps2d
-        b = wp.dot(j0, cov_c * j1)
-        c = wp.dot(j1, cov_c * j1) + c_eps2d
         det = a * c - b * b
         ia = c / det
         ib = -b / det
@@ -355,11 +382,10 @@ def build(real) -> SimpleNamespace:
 
         # -- Σc = R Σ Rᵀ
         v_cov_w = wp.transpose(rot_cw) * v_cov_c * rot_cw
-        v_rot = v_cov_c * rot_cw * wp.transpose(cov_w) + wp.transpose(v_cov_c) * rot_cw * cov_w
 
         # -- Σ = M Mᵀ, M = R(q) diag(s)
         v_mm = (v_cov_w + wp.transpose(v_cov_w)) * mm
-        v_rg = v_mm * wp.diag(sc)
+        v_rg = scale_columns(v_mm, sc)
         v_ls = vec3(real(0.0), real(0.0), real(0.0))
         for col_j in range(3):
             acc = real(0.0)
@@ -405,7 +431,8 @@ def build(real) -> SimpleNamespace:
         # -- p = R μ + t
         v_m = v_m + wp.transpose(rot_cw) * v_pc
         v_means[i] = v_m
-        if pose_grad != 0:
+        if pose_grad != 0:  # Σc = R Σ Rᵀ, p = R μ + t (only with a pose gradient: four 3×3 products saved)
+            v_rot = v_cov_c * rot_cw * wp.transpose(cov_w) + wp.transpose(v_cov_c) * rot_cw * cov_w
             v_rot_cw[i] = v_rot + wp.outer(v_pc, m)
             v_trans_cw[i] = v_pc
             v_campos[i] = -v_dvec

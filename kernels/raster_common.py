@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -63,6 +63,34 @@ EXP_LANE = r"""
         }
 """
 
+# C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte
+# Splat per entry, at depth ranks scattered over the whole array, and the backward also adds into the thread's
+# gradient buffer at the entry's Gaussian: each entry's loads missed the caches, and the long per-entry SIMD
+# body leaves the core no room to overlap them (a third of composite_bwd's time). So the walks prefetch the
+# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the gradient slot of the
+# entry LIST_PREFETCH ahead (PREFETCH_GRAD_OF_ENTRY: its Splat, holding the Gaussian id, is in cache by then).
+LIST_PREFETCH = 3
+PREFETCH_ENTRY = r"""
+#if !defined(__CUDA_ARCH__)
+    if (k >= k_lo && k < k_hi) {
+        const char* sp = (const char*)(splats.data + lists.data[k]);
+        __builtin_prefetch(sp, 0, 3);
+        __builtin_prefetch(sp + sizeof(splats.data[0]) - 1, 0, 3);
+    }
+#endif
+    return 0;
+"""
+PREFETCH_GRAD_OF_ENTRY = r"""
+#if !defined(__CUDA_ARCH__)
+    if (k >= k_lo && k < k_hi) {
+        const char* gp = (const char*)(grad.data + grad_offset + splats.data[lists.data[k]].gid);
+        __builtin_prefetch(gp, 1, 3);
+        __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
+    }
+#endif
+    return 0;
+"""
+
 _LOCK = threading.Lock()
 _COMMON: dict = {}
 
@@ -101,6 +129,7 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
 
     c_half = real(0.5)
     c_row_margin = real(ROW_MARGIN)
+    c_eps2d = real(COV2D_EPS)
 
     # ------------------------------------------------------------------ SH, rotation, view direction
     @wp.func
@@ -216,6 +245,51 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         )
 
     @wp.func
+    def scale_columns(m: mat33, s: vec3):
+        """m · diag(s), as nine products (the same values as the matrix product, whose zero terms the compiler
+        may not drop without fast-math)."""
+        return mat33(m[0, 0] * s[0], m[0, 1] * s[1], m[0, 2] * s[2],
+                     m[1, 0] * s[0], m[1, 1] * s[1], m[1, 2] * s[2],
+                     m[2, 0] * s[0], m[2, 1] * s[1], m[2, 2] * s[2])
+
+    @wp.func
+    def covariance_world(q_unit: vec4, log_scale: vec3):
+        """3D covariance Σ = M Mᵀ, M = R(q) diag(exp(log_scale)), of a unit (w, x, y, z) quaternion.
+        Returns (R(q), scales, M, Σ): the backward chains through each of them."""
+        rg = quat_to_rotation(q_unit)
+        sc = vec3(wp.exp(log_scale[0]), wp.exp(log_scale[1]), wp.exp(log_scale[2]))
+        mm = scale_columns(rg, sc)
+        return rg, sc, mm, mm * wp.transpose(mm)
+
+    @wp.func
+    def ewa_project(pc: vec3, cov_c: mat33, fx: real, fy: real, cx: real, cy: real, width: int, height: int):
+        """EWA projection of a camera-space covariance ``cov_c`` at camera point ``pc`` (z > 0): the rows j0, j1 of
+        the Jacobian, with x/z and y/z clamped to 1.3× the field of view (gsplat), and the dilated 2D covariance
+        (a, b, c) = (j0ᵀΣj0 + 0.3, j0ᵀΣj1, j1ᵀΣj1 + 0.3) in pixels². Also returns, for the backward, whether x/z
+        and y/z lie inside the clamp (x_free, y_free) and the clamped tx = z·clamp(x/z), ty = z·clamp(y/z).
+        One function for project_fwd and project_bwd, so both see the same numbers."""
+        z = pc[2]
+        rz = real(1.0) / z
+        tan_x = c_half * real(width) / fx
+        tan_y = c_half * real(height) / fy
+        lim_x_pos = (real(width) - cx) / fx + real(0.3) * tan_x
+        lim_x_neg = cx / fx + real(0.3) * tan_x
+        lim_y_pos = (real(height) - cy) / fy + real(0.3) * tan_y
+        lim_y_neg = cy / fy + real(0.3) * tan_y
+        xr = pc[0] * rz
+        yr = pc[1] * rz
+        x_free = xr >= -lim_x_neg and xr <= lim_x_pos
+        y_free = yr >= -lim_y_neg and yr <= lim_y_pos
+        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, xr))
+        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, yr))
+        j0 = vec3(fx * rz, real(0.0), -fx * tx * rz * rz)
+        j1 = vec3(real(0.0), fy * rz, -fy * ty * rz * rz)
+        a = wp.dot(j0, cov_c * j0) + c_eps2d
+        b = wp.dot(j0, cov_c * j1)
+        c = wp.dot(j1, cov_c * j1) + c_eps2d
+        return a, b, c, j0, j1, x_free, y_free, tx, ty
+
+    @wp.func
     def view_dir(m: vec3, campos: vec3):
         """Unit direction camera centre → Gaussian (zero vector when they coincide)."""
         d = m - campos
@@ -244,6 +318,7 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
     return SimpleNamespace(
         real=real, vec2=vec2, vec3=vec3, vec4=vec4, vec5=vec5, vec8=vec8, vec10=vec10, mat33=mat33, vec16i=vec16i,
         c_half=c_half, c_alpha_min=real(ALPHA_MIN), c_alpha_max=real(ALPHA_MAX), c_t_min=real(T_MIN),
-        c_eps2d=real(COV2D_EPS), c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
+        c_eps2d=c_eps2d, c_extent=real(SIGMA_EXTENT), c_row_margin=c_row_margin,
         sh_basis=sh_basis, sh_color_raw=sh_color_raw, quat_to_rotation=quat_to_rotation, view_dir=view_dir,
+        covariance_world=covariance_world, ewa_project=ewa_project, scale_columns=scale_columns,
         Splat=Splat)
