@@ -1,6 +1,6 @@
 """Time one world-model step on N object splats (default 50 000) against the rigid step, in the same run.
 
-    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init]
+    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--profile]
 
 The scene holds one car (60 % of the splats), one cyclist and one pedestrian; the splats are random points on
 box surfaces of the objects' sizes. Prints the per-stage wall times of W (graph, layers, decoder, kernels are
@@ -63,6 +63,7 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--ckpt", default="default", help="checkpoint, 'default' (shipped; init if none) or 'init'")
+    p.add_argument("--profile", action="store_true", help="also print torch's profile of one W step (top ops)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     model = None if args.ckpt == "init" else (load_default_world_model() if args.ckpt == "default"
@@ -82,6 +83,12 @@ def main() -> int:
             w_eng.step(state, actions, 3)
             tw.append(time.perf_counter() - t0); cw.append(time.process_time() - c0)
             t0 = time.perf_counter(); r_eng.step(state, actions, 3); tr.append(time.perf_counter() - t0)
+        if args.profile:
+            from torch.profiler import ProfilerActivity, profile
+
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                w_eng.step(state, actions, 3)
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
     n_params = sum(q.numel() for q in model.parameters())
     print(f"W ({label}, {n_params} parameters) on {args.splats} object splats (3 objects), torch threads "
           f"{args.threads}: best {min(tw):.3f} s, median {np.median(tw):.3f} s per step; rigid step best "

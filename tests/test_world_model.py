@@ -224,3 +224,45 @@ def test_engine_default_uses_a_shipped_checkpoint_when_present(tmp_path, monkeyp
     assert Engine(world_model=None).world_model is None
     with pytest.raises(ValueError, match="world_model"):
         Engine(world_model="rigid")
+
+
+def test_colour_transport_through_the_edge_kernel_equals_the_per_edge_mlp():
+    # λ = 0, β = 0.4·tanh(1) → r̂gb = rgb + β (rgb~ − rgb) (clamps inactive for these colours): rgb~ must be the
+    # softmax over the kNN edges of MLP_T([φ_i; φ_j; d_ij]) = out(silu(W_dst φ_i + W_src φ_j + w_d d_ij)) applied
+    # to the source colours
+    import torch.nn.functional as F
+
+    from kernels.transport import appearance_transport
+
+    m = _model(randomise_heads=False)
+    with torch.no_grad():
+        for lin in (m.transport_dst, m.transport_src, m.transport_dist, m.transport_out):
+            lin.weight.normal_(0, 0.5)
+        head = m.appearance_head[-1]
+        head.bias[3] = 1.0  # β
+    b = _batch()
+    b.sh_dc = b.sh_dc * 0.2  # colours well inside (0, 1)
+    out = m(b)
+    feats = {}
+    m.layers[-1].register_forward_hook(lambda mod, inp, res: feats.update(phi=res[0]))
+    m(b)
+    n = b.means.shape[0]
+    obj = b.splat_object.long()
+    from wamwarp.models.world_model import object_centers
+    y = b.means - object_centers(b.means, obj, 3)[obj]
+    seeds = farthest_point_seeds(y, obj, b.n_parts)
+    n_parts = b.n_parts.long()
+    part_object = torch.arange(3).repeat_interleave(n_parts)
+    graph = build_typed_graph(y, obj, part_object, torch.cumsum(n_parts, 0) - n_parts, n_parts, 16)
+    ke = graph.knn_edges
+    dst, src = graph.dst[:ke], graph.src[:ke]
+    phi = feats["phi"][:n]
+    dist = torch.linalg.vector_norm(y[src] - y[dst], dim=-1, keepdim=True)
+    lg = m.transport_out(F.silu(m.transport_dst(phi)[dst] + m.transport_src(phi)[src] + m.transport_dist(dist)))
+    rgb = (0.28209479177387814 * b.sh_dc + 0.5).clamp(0, 1)
+    rgb_t, _ = appearance_transport(graph.offsets[:n + 1], lg, src, rgb)
+    beta = 0.5 * math.tanh(1.0)
+    want = rgb + beta * (rgb_t - rgb)
+    got = 0.5 + 0.28209479177387814 * out.sh_dc
+    assert seeds.numel() == 9 and float((rgb_t - rgb).detach().abs().max()) > 1e-3  # the transport does something
+    assert torch.allclose(got, want, atol=1e-10)

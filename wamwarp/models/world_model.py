@@ -31,11 +31,12 @@ it per edge), hidden widths are 32 for the per-edge MLPs (attention, transport: 
 the twist decoder reads its vector inputs in a per-part frame built from V_k by Gram–Schmidt and maps its
 output back, so W stays SE(3)-equivariant with the componentwise 0.2·tanh bound of the paper.
 
-The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`kernels.knn_attention.segment_attention`
-(every attention aggregation, per-edge values, gradients into logits, values and weights),
+The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`kernels.edge_attention.edge_attention`
+(each layer's fused per-edge invariants, attention MLP, segment softmax and aggregation; gradients into V, the
+node projections, the MLP weights and through the weights w),
 :func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
-:func:`kernels.transport.transport_splats` (mean/rotation update) and
-:func:`kernels.transport.appearance_transport`. torch does the MLPs.
+:func:`kernels.transport.transport_splats` (mean/rotation update); the colour transport T_ij runs through
+the edge kernel too (distance-only logits, the colour as the value). torch does the per-node MLPs.
 """
 
 from __future__ import annotations
@@ -53,9 +54,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from kernels.blend import MAX_PARTS, blend_part_twists
-from kernels.knn_attention import segment_attention
+from kernels.edge_attention import edge_attention
 from kernels.knn_graph import knn_graph
-from kernels.transport import appearance_transport, transport_splats
+from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
 __all__ = ["WorldModel", "WorldModelConfig", "ObjectBatch", "WorldOutput", "parts_for_category",
@@ -293,11 +294,6 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
                       seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0, part_edge_range=(e0, e1))
 
 
-def _normalized_dot(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """⟨a, b⟩_n = a·b / (|a||b| + eps) over the last axis."""
-    return (a * b).sum(-1) / (torch.linalg.vector_norm(a, dim=-1) * torch.linalg.vector_norm(b, dim=-1) + eps)
-
-
 class SwiGLU(nn.Module):
     def __init__(self, dim_in: int, hidden: int, dim_out: int):
         super().__init__()
@@ -339,16 +335,11 @@ class TypedTensorLayer(nn.Module):
 
     def forward(self, phi, V, q, iota, graph: TypedGraph):
         """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota [Nn, 3] → (phi', V', weights [E, M])."""
-        dst, src = graph.dst, graph.src
-        delta = q[src] - q[dst]  # [E, 3]
-        d = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
-        Vi, Vj = V[dst], V[src]  # [E, C, 3]
-        inv = torch.cat([d, _normalized_dot(Vi, Vj), _normalized_dot(Vi, delta[:, None, :]),
-                         _normalized_dot(Vj, delta[:, None, :])], 1)  # [E, 10]
-        hidden = self.attn_dst(phi)[dst] + self.attn_src(phi)[src] + self.attn_edge(inv)
-        logits = self.attn_out(F.silu(hidden))  # [E, M]
-        values = torch.cat([delta, Vj.reshape(-1, Vj.shape[1] * 3), inv], 1)  # [E, 3 + 3C + 10]
-        out, weights = segment_attention(graph.offsets, logits, values)  # out [S, M, 22]
+        # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
+        # kernel (kernels.edge_attention), nothing of size [E, width] materialised
+        out, weights = edge_attention(graph.offsets, graph.dst, graph.src, q, V, self.attn_dst(phi),
+                                      self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
+                                      self.attn_out.bias)  # out [S, M, 22], weights [E, M]
         c = V.shape[1]
         out_delta = out[:, :, :3]  # [S, M, 3]
         out_v = out[:, :, 3:3 + 3 * c].reshape(out.shape[0], self.heads, c, 3)
@@ -493,10 +484,15 @@ class WorldModel(nn.Module):
         phi_s = phi[:n]
         ke = graph.knn_edges
         dst, src = graph.dst[:ke], graph.src[:ke]
-        dist = torch.linalg.vector_norm(y[src] - y[dst], dim=-1, keepdim=True)
-        t_logits = self.transport_out(F.silu(self.transport_dst(phi_s)[dst] + self.transport_src(phi_s)[src]
-                                             + self.transport_dist(dist)))
-        rgb_tilde, _ = appearance_transport(graph.offsets[:n + 1], t_logits, src, rgb)
+        # T_ij = softmax_j MLP_T([φ_i; φ_j; d_ij]) and rgb~_i = Σ_j T_ij rgb_j through the fused edge kernel: its
+        # invariant weights are zero but for d_ij (column 0), and the colour rides as vector channel 0, whose
+        # aggregate is the kernel's value block 3:6 — the same function as the per-edge MLP, nothing [E, 32]
+        ah = self.transport_dst.out_features
+        we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
+        colour = torch.stack([rgb, torch.zeros_like(rgb), torch.zeros_like(rgb)], 1)  # [N, 3, 3]
+        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y, colour, self.transport_dst(phi_s),
+                                  self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias)
+        rgb_tilde = t_out[:, 0, 3:6]
         raw = self.appearance_head(phi_s)
         bnd = APPEARANCE_BOUNDS
         lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])

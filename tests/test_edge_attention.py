@@ -1,0 +1,73 @@
+"""The fused edge-attention kernel of the world model's layers against its torch twin: forward, gradients of
+every input, an fp64 finite-difference check, empty segments, a softmax over a long (part ← splat) segment,
+bad input."""
+
+import pytest
+import torch
+
+from kernels.edge_attention import edge_attention, edge_attention_reference
+
+
+def _graph(n_nodes=7, hidden=5, heads=3, dtype=torch.float64, device="cpu", seed=0, long_segment=False):
+    g = torch.Generator().manual_seed(seed)
+    dst, src, off = [], [], [0]
+    for i in range(n_nodes):
+        for j in range(n_nodes):
+            if j != i and (long_segment and i == 0 or torch.rand(1, generator=g) < 0.5):
+                dst.append(i)
+                src.append(j)
+        off.append(len(dst))
+    off.append(len(dst))  # an empty segment (a node without edges of this type)
+    r = lambda *s: (torch.randn(*s, generator=g, dtype=dtype) * 1.5).to(device)  # noqa: E731
+    xs = [r(n_nodes, 3), r(n_nodes, 3, 3), r(n_nodes, hidden), r(n_nodes, hidden), r(hidden, 10), r(heads, hidden),
+          r(heads)]
+    ints = [torch.tensor(x, device=device) for x in (off, dst, src)]
+    return ints, [x.requires_grad_() for x in xs]
+
+
+def test_forward_and_every_gradient_match_the_twin(device):
+    (off, dst, src), xs = _graph(device=device)
+    out, w = edge_attention(off, dst, src, *xs)
+    ref, wr = edge_attention_reference(off, dst, src, *xs)
+    assert out.shape == (8, 3, 22) and w.shape == (len(dst), 3) and out.device == xs[0].device
+    assert torch.allclose(out, ref, atol=1e-12) and torch.allclose(w, wr, atol=1e-12)
+    assert torch.all(out[-1] == 0)  # the empty segment
+    seg = torch.repeat_interleave(torch.arange(8, device=device), (off[1:] - off[:-1]).long())
+    sums = torch.zeros(8, 3, dtype=w.dtype, device=device).index_add(0, seg, w)
+    assert torch.allclose(sums[:-1], torch.ones_like(sums[:-1]))  # Σ_j w_ij = 1 per segment and head
+    g = torch.Generator().manual_seed(1)
+    go = torch.randn(out.shape, generator=g, dtype=out.dtype).to(device)
+    gw = torch.randn(w.shape, generator=g, dtype=w.dtype).to(device)
+    ga = torch.autograd.grad((out * go).sum() + (w * gw).sum(), xs)
+    gb = torch.autograd.grad((ref * go).sum() + (wr * gw).sum(), xs)
+    for name, a, b in zip(("q", "V", "pd", "ps", "we", "wo", "bo"), ga, gb):
+        assert torch.allclose(a, b, atol=1e-10), name
+
+
+def test_fp64_finite_difference_gradcheck():
+    (off, dst, src), xs = _graph(n_nodes=5, hidden=4, heads=2, seed=3)
+    assert torch.autograd.gradcheck(lambda *x: edge_attention(off, dst, src, *x), tuple(xs), eps=1e-6, atol=1e-6)
+
+
+def test_long_segment_float32_is_stable():
+    # one node attends to all others with large logits (the online softmax rescales): float32 stays finite
+    (off, dst, src), xs = _graph(n_nodes=60, hidden=8, heads=4, dtype=torch.float32, seed=5, long_segment=True)
+    xs = [x.detach() * 20 for x in xs]
+    out, w = edge_attention(off, dst, src, *xs)
+    ref, wr = edge_attention_reference(off, dst, src, *xs)
+    assert torch.isfinite(out).all() and torch.allclose(w, wr, atol=1e-5, rtol=1e-4)
+    assert torch.allclose(out, ref, atol=1e-3, rtol=1e-4)
+
+
+def test_bad_input():
+    (off, dst, src), xs = _graph()
+    with pytest.raises(ValueError, match="offsets"):
+        edge_attention(off + 1, dst, src, *xs)
+    with pytest.raises(ValueError, match="dst/src"):
+        edge_attention(off, dst, src + 100, *xs)
+    with pytest.raises(ValueError, match="we: expected shape"):
+        edge_attention(off, dst, src, *xs[:4], xs[4][:, :9], *xs[5:])
+    with pytest.raises(ValueError, match="V: contains NaN"):
+        edge_attention(off, dst, src, xs[0], xs[1] * float("nan"), *xs[2:])
+    with pytest.raises(TypeError, match="pd: expected"):
+        edge_attention(off, dst, src, xs[0], xs[1], xs[2].float(), *xs[3:])
