@@ -129,3 +129,31 @@ def test_cli_bad_input(tmp_path):
     (tmp_path / "d").mkdir()
     assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
                  "--horizons", "0"]) == 2
+
+
+def test_splat_loss_weights_each_object_equally():
+    from training.train_world import charbonnier_w, splat_loss
+
+    # object 0: 3 splats off by 1 m; object 1: 1 splat exact → mean over objects (1·3 + 0)/2 per splat-sum
+    pred = torch.tensor([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [0, 0, 0]], dtype=torch.float64)
+    dest = torch.zeros(4, 3, dtype=torch.float64)
+    conf = torch.tensor([1.0, 1.0, 0.5, 1.0], dtype=torch.float64)
+    obj = torch.tensor([0, 0, 0, 1])
+    rho = charbonnier_w(pred - dest)
+    want = 0.5 * ((conf[:3] * rho[:3]).sum() / conf[:3].sum() + rho[3])
+    assert torch.allclose(splat_loss(pred, dest, conf, obj), want)
+    # all correspondences pooled (the appendix's formula) would weigh object 0 three times as much
+    pooled = (conf * rho).sum() / conf.sum()
+    assert not torch.allclose(splat_loss(pred, dest, conf, obj), pooled)
+    # an object with no confident correspondence does not count
+    conf0 = torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+    assert torch.allclose(splat_loss(pred, dest, conf0, obj), rho[:3].mean())
+
+
+def test_wheel_splats_follow_the_hub_not_the_spin():
+    from training.world_data import SequenceData, symmetric_target_part
+
+    seq = SequenceData("0000", Path("."), None, np.zeros((0, 1, 1, 2)), {}, {},
+                       {3: ["frame", "wheel_front", "wheel_rear", "leg_left", "leg_right"], 4: ["torso", "leg_left"]})
+    assert [symmetric_target_part(seq, 3, k) for k in range(5)] == [0, 0, 0, 3, 4]
+    assert [symmetric_target_part(seq, 4, k) for k in range(2)] == [0, 1]

@@ -9,7 +9,8 @@ One example = one observed prefix (sequence, frame t) with its horizons h ∈ ``
 * L_photo: mean absolute RGB error (÷3) over the ground-truth object-mask pixels at t+h, the full state
   (static bank + W's objects) rendered at the true camera of t+h;
 * L_miss: mean over the same pixels of 1 − the rendered alpha attribution of the pixel's object;
-* L_splat: confidence-weighted ρ_W(x̂_j − x_j − f_j) over every object splat (exact part correspondences);
+* L_splat: confidence-weighted ρ_W(x̂_j − x_j − f_j) over every object splat (exact part correspondences),
+  each object's correspondences weighted to the same total (:func:`splat_loss`);
 * L_center: object-confidence-weighted ρ_W(mean_j(x̂_j − x_j) − t_a) per object;
 * L_anchor: Σ ||θ − θ₀||² over the geometry parameters (all but the appearance branch);
 * ρ_W(z) = Σ_d sqrt(z_d² + ε²), ε = 1e-6 (the paper's stabiliser).
@@ -42,7 +43,7 @@ import torch
 
 from wamwarp.errors import UsageError
 
-__all__ = ["add_arguments", "run", "prefix_loss", "charbonnier_w", "LOSS_WEIGHTS"]
+__all__ = ["add_arguments", "run", "prefix_loss", "splat_loss", "charbonnier_w", "LOSS_WEIGHTS"]
 
 LOSS_WEIGHTS = {"photo": 1.0, "miss": 0.2, "splat": 0.5, "center": 0.5, "anchor": 0.05}
 EPS = 1e-6
@@ -65,6 +66,9 @@ def add_arguments(p) -> None:
     p.add_argument("--max-prefixes", type=int, default=None, help="use only the first N prefixes (smoke runs)")
     p.add_argument("--stop-after", type=int, default=None, metavar="STEPS",
                    help="stop (resumably, at the end of the epoch that reaches it) after this many optimiser steps")
+    p.add_argument("--geometry-only", action="store_true",
+                   help="train on L_splat, L_center and L_anchor only: no rendering, so no L_photo/L_miss, and the "
+                        "appearance branch keeps its identity initialisation (a CPU-budget mode)")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
 
 
@@ -83,14 +87,31 @@ def charbonnier_w(z: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(z * z + EPS * EPS).sum(-1)
 
 
-def prefix_loss(model, prefix, *, engine=None) -> tuple[torch.Tensor, dict]:
-    """L_W of one prefix (module docstring); returns the loss and its terms (floats)."""
+def splat_loss(pred: torch.Tensor, dest: torch.Tensor, conf: torch.Tensor, splat_object: torch.Tensor) -> torch.Tensor:
+    """L_splat with the correspondences of each object weighted to the same total: the mean over objects of
+    Σ_{j∈o} q_j ρ_W(x̂_j − x_j − f_j) / Σ_{j∈o} q_j. (The appendix's Eq. flow-loss-exact normalises over all
+    correspondences together; with one correspondence per splat a car's thousands of splats then drown the
+    handful of articulated objects — docs/world_model.md, "Deviations".) pred/dest ``[N, 3]`` m, conf ``[N]``,
+    splat_object ``[N]`` object index."""
+    n_obj = int(splat_object.max()) + 1 if splat_object.numel() else 0
+    num = torch.zeros(n_obj, dtype=pred.dtype).index_add(0, splat_object, conf * charbonnier_w(pred - dest))
+    den = torch.zeros(n_obj, dtype=pred.dtype).index_add(0, splat_object, conf)
+    has = den > 0
+    if not bool(has.any()):
+        return pred.sum() * 0
+    return (num[has] / den[has]).mean()
+
+
+def prefix_loss(model, prefix, *, engine=None, photometric: bool = True) -> tuple[torch.Tensor, dict]:
+    """L_W of one prefix (module docstring); returns the loss and its terms (floats). ``photometric=False``
+    leaves out L_photo and L_miss (no rendering)."""
     from wamwarp import Engine
 
     engine = engine or Engine(world_model=model)
     state = prefix.state
     bg = torch.tensor(state.meta.get("background", [0, 0, 0]), dtype=torch.float32)
     ids = [o.id for o in state.objects]
+    obj_index = torch.from_numpy(state.splat_object_index()).long()
     total = torch.zeros(())
     terms = {k: 0.0 for k in ("photo", "miss", "splat", "center")}
     for tg in prefix.targets:
@@ -99,7 +120,7 @@ def prefix_loss(model, prefix, *, engine=None) -> tuple[torch.Tensor, dict]:
         src = state.dynamic.torch()["means"]
         dest = torch.as_tensor(tg.dest, dtype=torch.float32)
         q = torch.as_tensor(tg.conf, dtype=torch.float32)
-        l_splat = (q * charbonnier_w(pred - dest)).sum() / q.sum().clamp(min=1e-12)
+        l_splat = splat_loss(pred, dest, q, obj_index)
         disp = pred - src
         centre_terms, weights = [], []
         for o in state.objects:
@@ -109,6 +130,12 @@ def prefix_loss(model, prefix, *, engine=None) -> tuple[torch.Tensor, dict]:
             weights.append(o.confidence)
         w = torch.tensor(weights, dtype=torch.float32)
         l_center = (w * torch.stack(centre_terms)).sum() / w.sum().clamp(min=1e-12)
+        lw = LOSS_WEIGHTS
+        if not photometric:
+            total = total + lw["splat"] * l_splat + lw["center"] * l_center
+            for name, v in (("splat", l_splat), ("center", l_center)):
+                terms[name] += float(v.detach()) / len(prefix.targets)
+            continue
         cam = state.camera_at(tg.world_from_cam)
         img = engine.render(nxt, cam, background=bg, attribution_ids=ids, threads=1)
         inst = torch.from_numpy(tg.instance)
@@ -128,7 +155,6 @@ def prefix_loss(model, prefix, *, engine=None) -> tuple[torch.Tensor, dict]:
             l_miss = miss_sum / n_pix
         else:
             l_photo = l_miss = torch.zeros(())
-        lw = LOSS_WEIGHTS
         total = total + lw["photo"] * l_photo + lw["miss"] * l_miss + lw["splat"] * l_splat + lw["center"] * l_center
         for name, v in (("photo", l_photo), ("miss", l_miss), ("splat", l_splat), ("center", l_center)):
             terms[name] += float(v.detach()) / len(prefix.targets)
@@ -144,7 +170,8 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
            "prefixes": [(p.sid, p.t, p.state.dynamic.count) for p in prefixes], "epochs": args.epochs,
            "batch": args.batch_size, "lr": args.lr, "clip": args.clip, "horizons": args.horizons,
            "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
-           "seed": args.seed, "world_size": world_size}
+           "seed": args.seed, "world_size": world_size,
+           **({"geometry_only": True} if getattr(args, "geometry_only", False) else {})}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -264,7 +291,7 @@ def run(args) -> int:
             for i in mine:
                 # dropout masks depend on (seed, step, example) only: reproducible on resume, same for any N ranks
                 torch.manual_seed(args.seed * 1_000_003 + step * 1009 + int(i))
-                loss, terms = prefix_loss(model, prefixes[i], engine=engine)
+                loss, terms = prefix_loss(model, prefixes[i], engine=engine, photometric=not args.geometry_only)
                 (loss / len(batch)).backward()
                 local = local + float(loss.detach())
                 for k, v in terms.items():
@@ -315,7 +342,7 @@ def run(args) -> int:
         info = {"training": {"epochs_done": len(log["epochs"]), "complete": done, "prefixes": len(prefixes),
                              "lr": args.lr, "batch_size": args.batch_size, "clip": args.clip, "horizons": horizons,
                              "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
-                             "seed": args.seed, "world_size": world,
+                             "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()

@@ -11,6 +11,10 @@ example holds (paper appendix "Training Objectives"):
   motion t → t+1 reproduces the exact optical flow (``flow_gt``) at the splat's pixel best, and is carried by
   that part's exact motion ``T_p(t+h)·T_p(t)⁻¹``; vehicles move with their body. ``q_j = 1`` where the flow
   match is unambiguous (best part ≥ 0.25 px better than the second, or a single-part object), else 0.5;
+* **wheels** (parts named ``wheel*``: rotationally symmetric tyres with a 4-fold spoke cross) are supervised
+  modulo their spin: their splats are carried by the hub's motion, which is the frame's (part 0; the axle is
+  fixed in it). The spin (4–5 rad in 0.3 s) is invisible in the images, aliased by the spokes' symmetry and far
+  outside W's 0.2·tanh twist bound, so a spin-following target would only teach W an unobservable quantity;
 * the target image ``I_{t+h}``, the camera pose at ``t+h`` and the object masks ``M^{(o)}_{t+h}``.
 
 Only objects with ≥ 2 splats are kept in the state (W needs 2).
@@ -27,7 +31,8 @@ import numpy as np
 
 from wamwarp.errors import UsageError
 
-__all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action"]
+__all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action",
+           "symmetric_target_part"]
 
 
 def category_group(category: str) -> str:
@@ -47,6 +52,7 @@ class SequenceData:
     flow: np.ndarray  # [F−1, H, W, 2] pixels
     parts: dict  # track id → world_from_part [F, P, 4, 4]
     categories: dict  # track id → category
+    part_names: dict | None = None  # track id → names of its parts (synth_meta), e.g. "frame", "wheel_front"
 
     @property
     def frames(self) -> int:
@@ -87,7 +93,8 @@ def load_sequences(root, *, frames: int | None = None) -> list[SequenceData]:
                 raise UsageError(f"--data: {exc}") from None
         parts = {int(o["track_id"]): poses[f"world_from_part_{o['track_id']}"][:n_frames] for o in meta["objects"]}
         cats = {int(o["track_id"]): o["category"] for o in meta["objects"]}
-        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats))
+        names = {int(o["track_id"]): list(o.get("part_names", [])) for o in meta["objects"]}
+        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats, names))
     return out
 
 
@@ -151,6 +158,13 @@ def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray
     return out
 
 
+def symmetric_target_part(seq: SequenceData, track_id: int, part: int) -> int:
+    """The part whose motion carries splats labelled ``part``: a wheel's hub moves with the frame (part 0), so
+    wheel splats get the frame's motion (the correspondence modulo the unobservable spin); others their own."""
+    names = (seq.part_names or {}).get(track_id) or []
+    return 0 if part < len(names) and names[part].startswith("wheel") else part
+
+
 def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2,
                 max_object_splats: int | None = None) -> Prefix:
     """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped.
@@ -192,7 +206,8 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
             label, q = labels[o.id]
             P = seq.parts[o.id]
             for p in np.unique(label):
-                M = P[t + h, p] @ np.linalg.inv(P[t, p])
+                q_part = symmetric_target_part(seq, o.id, int(p))
+                M = P[t + h, q_part] @ np.linalg.inv(P[t, q_part])
                 rows = np.arange(sl.start, sl.stop)[label == p]
                 dest[rows] = means[rows] @ M[:3, :3].T + M[:3, 3]
             conf[sl] = q
