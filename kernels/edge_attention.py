@@ -39,52 +39,85 @@ __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIAN
 
 N_INVARIANTS = 10
 N_VALUES = 3 + 9 + N_INVARIANTS
-MAX_HEADS = 8
+MAX_HEADS = 4
+HIDDEN = 32
+"""The kernel's hidden width; a narrower MLP is zero-padded to it (padded units contribute silu(0)·0 = 0)."""
 EPS_DOT = 1e-6
 
 
 @wp.func
-def _node_vec(a: wp.array2d(dtype=Any), n: int, c: int):
+def _vec(a: wp.array2d(dtype=Any), n: int, c: int):
+    """Row ``n``'s 3-vector at columns 3c … 3c + 2."""
     return wp.vector(a[n, 3 * c], a[n, 3 * c + 1], a[n, 3 * c + 2])
 
 
 @wp.func
-def _safe_unit(a: Any, na: Any):
+def _unit(a: Any, na: Any):
+    """a / |a| (0 for a zero vector, as torch's norm gradient)."""
     if na > type(na)(0.0):
         return a / na
     return a * type(na)(0.0)
 
 
 @wp.func
-def _ndot(a: Any, b: Any):
-    """⟨a, b⟩_n."""
-    return wp.dot(a, b) / (wp.length(a) * wp.length(b) + type(a[0])(EPS_DOT))
+def _nd(a: Any, b: Any, na: Any, nb: Any):
+    """⟨a, b⟩_n with the norms given."""
+    return wp.dot(a, b) / (na * nb + type(na)(EPS_DOT))
 
 
 @wp.func
-def _edge_values(q: wp.array2d(dtype=Any), V: wp.array2d(dtype=Any), i: int, j: int):
-    """[Δ (3); V_j (9); inv (10)] of the edge i ← j as one 22-vector."""
-    delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
-    z = delta[0] * type(delta[0])(0.0)
-    out = wp.vector(z, length=22)
+def _nd_grad(a: Any, b: Any, na: Any, nb: Any, g: Any):
+    """(∂/∂a, ∂/∂b) of g·⟨a, b⟩_n."""
+    den = na * nb + type(na)(EPS_DOT)
+    c = wp.dot(a, b) / (den * den)
+    return g * (b / den - (c * nb) * _unit(a, na)), g * (a / den - (c * na) * _unit(b, nb))
+
+
+@wp.func
+def _head_vec(a: wp.array2d(dtype=Any), k: int):
+    """Column ``k`` of a [4, H] array as a 4-vector (the heads)."""
+    return wp.vector(a[0, k], a[1, k], a[2, k], a[3, k])
+
+
+@wp.func
+def _values_dot(g: wp.array3d(dtype=Any), s: int, m: int, delta: Any, vj0: Any, vj1: Any, vj2: Any,
+                x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
+    """⟨g[s, m, :], [Δ; V_j; inv]⟩."""
+    r = wp.dot(delta, wp.vector(g[s, m, 0], g[s, m, 1], g[s, m, 2]))
+    r = r + wp.dot(vj0, wp.vector(g[s, m, 3], g[s, m, 4], g[s, m, 5]))
+    r = r + wp.dot(vj1, wp.vector(g[s, m, 6], g[s, m, 7], g[s, m, 8]))
+    r = r + wp.dot(vj2, wp.vector(g[s, m, 9], g[s, m, 10], g[s, m, 11]))
+    r = r + g[s, m, 12] * x0 + g[s, m, 13] * x1 + g[s, m, 14] * x2 + g[s, m, 15] * x3 + g[s, m, 16] * x4
+    return r + g[s, m, 17] * x5 + g[s, m, 18] * x6 + g[s, m, 19] * x7 + g[s, m, 20] * x8 + g[s, m, 21] * x9
+
+
+@wp.func
+def _accumulate(out: wp.array3d(dtype=Any), s: int, m: int, w: Any, delta: Any, vj0: Any, vj1: Any, vj2: Any,
+                x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
+    """out[s, m, :] += w · [Δ; V_j; inv]."""
     for d in range(3):
-        out[d] = delta[d]
-    for c in range(3):
-        for d in range(3):
-            out[3 + 3 * c + d] = V[j, 3 * c + d]
-    out[12] = wp.length(delta)
-    for c in range(3):
-        vi = _node_vec(V, i, c)
-        vj = _node_vec(V, j, c)
-        out[13 + c] = _ndot(vi, vj)
-        out[16 + c] = _ndot(vi, delta)
-        out[19 + c] = _ndot(vj, delta)
-    return out
+        out[s, m, d] = out[s, m, d] + w * delta[d]
+        out[s, m, 3 + d] = out[s, m, 3 + d] + w * vj0[d]
+        out[s, m, 6 + d] = out[s, m, 6 + d] + w * vj1[d]
+        out[s, m, 9 + d] = out[s, m, 9 + d] + w * vj2[d]
+    out[s, m, 12] = out[s, m, 12] + w * x0
+    out[s, m, 13] = out[s, m, 13] + w * x1
+    out[s, m, 14] = out[s, m, 14] + w * x2
+    out[s, m, 15] = out[s, m, 15] + w * x3
+    out[s, m, 16] = out[s, m, 16] + w * x4
+    out[s, m, 17] = out[s, m, 17] + w * x5
+    out[s, m, 18] = out[s, m, 18] + w * x6
+    out[s, m, 19] = out[s, m, 19] + w * x7
+    out[s, m, 20] = out[s, m, 20] + w * x8
+    out[s, m, 21] = out[s, m, 21] + w * x9
 
 
 @wp.func
-def _silu(x: Any):
-    return x / (type(x)(1.0) + wp.exp(-x))
+def _hidden(pd: wp.array2d(dtype=Any), ps: wp.array2d(dtype=Any), we: wp.array2d(dtype=Any), i: int, j: int,
+            k: int, x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
+    """hidden unit k of edge i ← j: pd_ik + ps_jk + Σ_c We_kc inv_c."""
+    h = pd[i, k] + ps[j, k] + we[k, 0] * x0 + we[k, 1] * x1 + we[k, 2] * x2 + we[k, 3] * x3 + we[k, 4] * x4
+    return h + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 + we[k, 8] * x8 + we[k, 9] * x9
 
 
 @wp.kernel
@@ -94,75 +127,77 @@ def _forward_kernel(
     src: wp.array(dtype=wp.int32),  # [E] node j
     q: wp.array2d(dtype=Any),  # [Nn, 3]
     V: wp.array2d(dtype=Any),  # [Nn, 9]
-    pd: wp.array2d(dtype=Any),  # [Nn, H]
-    ps: wp.array2d(dtype=Any),  # [Nn, H]
-    we: wp.array2d(dtype=Any),  # [H, 10]
-    wo: wp.array2d(dtype=Any),  # [M, H]
-    bo: wp.array(dtype=Any),  # [M]
-    weights: wp.array2d(dtype=Any),  # [E, M] out
-    out: wp.array3d(dtype=Any),  # [S, M, 22] out
+    vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
+    pd: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
+    ps: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
+    we: wp.array(dtype=Any),  # [1] HIDDEN × 10 matrix
+    wo: wp.array(dtype=Any),  # [HIDDEN] 4-vectors: column k of Wo (heads padded to 4)
+    bo: wp.array(dtype=Any),  # [4]
+    acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
+    weights: wp.array2d(dtype=Any),  # [E, 4] out
+    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (zero on entry)
 ):
     s = wp.tid()
     e0 = offsets[s]
     e1 = offsets[s + 1]
-    hh = we.shape[0]
-    mm = wo.shape[0]
-    z = bo[0] * type(bo[0])(0.0)
-    for m in range(mm):
-        for c in range(22):
-            out[s, m, c] = z
-    if e1 == e0:
-        return
+    W = we[0]
+    acc = acc0[0]  # Σ_e exp(l_em − mx_m) value_e, one row per head
+    one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
+    zero4 = wp.vector(one - one, one - one, one - one, one - one)
+    mx = zero4
+    total = zero4
     # one pass over the edges with an online softmax per head: out accumulates exp(l − running max)·value and
-    # is rescaled when the max rises; the logits are kept in `weights` and normalised in a second, cheap pass
-    mx = wp.vector(z, length=8)
-    total = wp.vector(z, length=8)
+    # is rescaled when the max rises; the logits wait in `weights` for a second, cheap normalising pass
     for e in range(e0, e1):
         i = dst[e]
         j = src[e]
-        v = _edge_values(q, V, i, j)
-        lg = wp.vector(z, length=8)
-        for m in range(mm):
-            lg[m] = bo[m]
-        for k in range(hh):
-            h = pd[i, k] + ps[j, k]
-            for c in range(10):
-                h = h + we[k, c] * v[12 + c]
-            a = _silu(h)
-            for m in range(mm):
-                lg[m] = lg[m] + wo[m, k] * a
-        for m in range(mm):
+        delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
+        dn = wp.length(delta)
+        vi0 = _vec(V, i, 0)
+        vi1 = _vec(V, i, 1)
+        vi2 = _vec(V, i, 2)
+        vj0 = _vec(V, j, 0)
+        vj1 = _vec(V, j, 1)
+        vj2 = _vec(V, j, 2)
+        x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
+        x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
+        x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
+        x4 = _nd(vi0, delta, vn[i, 0], dn)
+        x5 = _nd(vi1, delta, vn[i, 1], dn)
+        x6 = _nd(vi2, delta, vn[i, 2], dn)
+        x7 = _nd(vj0, delta, vn[j, 0], dn)
+        x8 = _nd(vj1, delta, vn[j, 1], dn)
+        x9 = _nd(vj2, delta, vn[j, 2], dn)
+        hid = pd[i] + ps[j] + W @ wp.vector(dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+        lg = wp.vector(bo[0], bo[1], bo[2], bo[3])
+        for k in range(HIDDEN):
+            h = hid[k]
+            lg = lg + (h / (one + wp.exp(-h))) * wo[k]
+        if e == e0:
+            mx = lg
+        raised = int(0)
+        scale = wp.vector(one, one, one, one)
+        for m in range(4):
             weights[e, m] = lg[m]
-            if e == e0:
+            if lg[m] > mx[m]:
+                scale[m] = wp.exp(mx[m] - lg[m])
                 mx[m] = lg[m]
-            elif lg[m] > mx[m]:
-                scale = wp.exp(mx[m] - lg[m])
-                total[m] = total[m] * scale
-                for c in range(22):
-                    out[s, m, c] = out[s, m, c] * scale
-                mx[m] = lg[m]
-            w = wp.exp(lg[m] - mx[m])
-            total[m] = total[m] + w
+                raised = 1
+        if raised == 1:
+            total = wp.cw_mul(total, scale)
+            acc = wp.diag(scale) @ acc
+        p = wp.vector(wp.exp(lg[0] - mx[0]), wp.exp(lg[1] - mx[1]), wp.exp(lg[2] - mx[2]), wp.exp(lg[3] - mx[3]))
+        total = total + p
+        value = wp.vector(delta[0], delta[1], delta[2], vj0[0], vj0[1], vj0[2], vj1[0], vj1[1], vj1[2],
+                          vj2[0], vj2[1], vj2[2], dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+        acc = acc + wp.outer(p, value)
+    if e1 > e0:
+        for m in range(4):
+            inv_total = one / total[m]
             for c in range(22):
-                out[s, m, c] = out[s, m, c] + w * v[c]
-    for m in range(mm):
-        for c in range(22):
-            out[s, m, c] = out[s, m, c] / total[m]
-    for e in range(e0, e1):
-        for m in range(mm):
-            weights[e, m] = wp.exp(weights[e, m] - mx[m]) / total[m]
-
-
-@wp.func
-def _ndot_grad(a: Any, b: Any, g: Any):
-    """(∂/∂a, ∂/∂b) of g·⟨a, b⟩_n."""
-    na = wp.length(a)
-    nb = wp.length(b)
-    den = na * nb + type(na)(EPS_DOT)
-    ab = wp.dot(a, b)
-    ga = g * (b / den - (ab * nb / (den * den)) * _safe_unit(a, na))
-    gb = g * (a / den - (ab * na / (den * den)) * _safe_unit(b, nb))
-    return ga, gb
+                out[s, m, c] = acc[m, c] * inv_total
+            for e in range(e0, e1):
+                weights[e, m] = wp.exp(weights[e, m] - mx[m]) * inv_total
 
 
 @wp.kernel
@@ -172,13 +207,14 @@ def _backward_kernel(
     src: wp.array(dtype=wp.int32),
     q: wp.array2d(dtype=Any),
     V: wp.array2d(dtype=Any),
+    vn: wp.array2d(dtype=Any),
     pd: wp.array2d(dtype=Any),
     ps: wp.array2d(dtype=Any),
     we: wp.array2d(dtype=Any),
     wo: wp.array2d(dtype=Any),
-    weights: wp.array2d(dtype=Any),  # [E, M] normalised (saved)
-    g_out: wp.array3d(dtype=Any),  # [S, M, 22]
-    g_w: wp.array2d(dtype=Any),  # [E, M]
+    weights: wp.array2d(dtype=Any),  # [E, 4] normalised (saved)
+    g_out: wp.array3d(dtype=Any),  # [S, 4, 22]
+    g_w: wp.array2d(dtype=Any),  # [E, 4]
     g_q: wp.array2d(dtype=Any),  # out (atomic)
     g_V: wp.array2d(dtype=Any),
     g_pd: wp.array2d(dtype=Any),
@@ -190,113 +226,164 @@ def _backward_kernel(
     s = wp.tid()
     e0 = offsets[s]
     e1 = offsets[s + 1]
-    if e1 == e0:
-        return
     hh = we.shape[0]
-    mm = wo.shape[0]
-    z = weights[e0, 0] * type(weights[e0, 0])(0.0)
-    # Σ_e w_em G_em per head
-    mean_g = wp.vector(z, length=8)
-    for e in range(e0, e1):
-        v = _edge_values(q, V, dst[e], src[e])
-        for m in range(mm):
-            g = g_w[e, m]
-            for c in range(22):
-                g = g + g_out[s, m, c] * v[c]
-            mean_g[m] = mean_g[m] + weights[e, m] * g
-    for e in range(e0, e1):
-        i = dst[e]
-        j = src[e]
-        v = _edge_values(q, V, i, j)
-        g_logit = wp.vector(z, length=8)
-        gv = wp.vector(z, length=22)
-        for m in range(mm):
-            w = weights[e, m]
-            g = g_w[e, m]
-            for c in range(22):
-                g = g + g_out[s, m, c] * v[c]
-                gv[c] = gv[c] + w * g_out[s, m, c]
-            g_logit[m] = w * (g - mean_g[m])
-            wp.atomic_add(g_bo, m, g_logit[m])
-        # through the attention MLP (hidden recomputed)
-        for k in range(hh):
-            h = pd[i, k] + ps[j, k]
-            for c in range(10):
-                h = h + we[k, c] * v[12 + c]
-            sig = type(h)(1.0) / (type(h)(1.0) + wp.exp(-h))
-            a = h * sig
-            ga = z
-            for m in range(mm):
-                ga = ga + wo[m, k] * g_logit[m]
-                wp.atomic_add(g_wo, m, k, g_logit[m] * a)
-            gh = ga * sig * (type(h)(1.0) + h * (type(h)(1.0) - sig))
-            wp.atomic_add(g_pd, i, k, gh)
-            wp.atomic_add(g_ps, j, k, gh)
-            for c in range(10):
-                wp.atomic_add(g_we, k, c, gh * v[12 + c])
-                gv[12 + c] = gv[12 + c] + we[k, c] * gh
-        # through the values and invariants to Δ, V_i, V_j
-        delta = wp.vector(v[0], v[1], v[2])
-        g_delta = wp.vector(gv[0], gv[1], gv[2]) + gv[12] * _safe_unit(delta, v[12])
-        for c in range(3):
-            vi = _node_vec(V, i, c)
-            vj = _node_vec(V, j, c)
-            gi, gj = _ndot_grad(vi, vj, gv[13 + c])
-            gi2, gd2 = _ndot_grad(vi, delta, gv[16 + c])
-            gj3, gd3 = _ndot_grad(vj, delta, gv[19 + c])
-            gi = gi + gi2
-            gj = gj + gj3 + wp.vector(gv[3 + 3 * c], gv[4 + 3 * c], gv[5 + 3 * c])
-            g_delta = g_delta + gd2 + gd3
+    one = wo[0, 0] * type(wo[0, 0])(0.0) + type(wo[0, 0])(1.0)
+    zero = one - one
+    # pass A: Σ_e w_em G_em per head, G_em = ⟨g_out[s, m], value_e⟩ + g_w[e, m]
+    mean_g = wp.vector(zero, zero, zero, zero)
+    for pass_b in range(2):
+        for e in range(e0, e1):
+            i = dst[e]
+            j = src[e]
+            delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
+            dn = wp.length(delta)
+            vi0 = _vec(V, i, 0)
+            vi1 = _vec(V, i, 1)
+            vi2 = _vec(V, i, 2)
+            vj0 = _vec(V, j, 0)
+            vj1 = _vec(V, j, 1)
+            vj2 = _vec(V, j, 2)
+            x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
+            x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
+            x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
+            x4 = _nd(vi0, delta, vn[i, 0], dn)
+            x5 = _nd(vi1, delta, vn[i, 1], dn)
+            x6 = _nd(vi2, delta, vn[i, 2], dn)
+            x7 = _nd(vj0, delta, vn[j, 0], dn)
+            x8 = _nd(vj1, delta, vn[j, 1], dn)
+            x9 = _nd(vj2, delta, vn[j, 2], dn)
+            if pass_b == 0:
+                for m in range(4):
+                    g = g_w[e, m] + _values_dot(g_out, s, m, delta, vj0, vj1, vj2, dn, x1, x2, x3, x4, x5, x6, x7,
+                                                x8, x9)
+                    mean_g[m] = mean_g[m] + weights[e, m] * g
+                continue
+            # pass B: the logits' gradient and the values' gradient g_v = Σ_m w_em g_out[s, m]
+            gl = wp.vector(zero, zero, zero, zero)
+            g_delta = wp.vector(zero, zero, zero)
+            g_vj0 = g_delta
+            g_vj1 = g_delta
+            g_vj2 = g_delta
+            gx = wp.vector(zero, length=10)
+            for m in range(4):
+                w = weights[e, m]
+                g = g_w[e, m] + _values_dot(g_out, s, m, delta, vj0, vj1, vj2, dn, x1, x2, x3, x4, x5, x6, x7, x8,
+                                            x9)
+                gl[m] = w * (g - mean_g[m])
+                g_delta = g_delta + w * _vec(g_out[s], m, 0)
+                g_vj0 = g_vj0 + w * _vec(g_out[s], m, 1)
+                g_vj1 = g_vj1 + w * _vec(g_out[s], m, 2)
+                g_vj2 = g_vj2 + w * _vec(g_out[s], m, 3)
+                for c in range(10):
+                    gx[c] = gx[c] + w * g_out[s, m, 12 + c]
+                wp.atomic_add(g_bo, m, gl[m])
+            # through the attention MLP (hidden units recomputed)
+            for k in range(hh):
+                h = _hidden(pd, ps, we, i, j, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+                sig = one / (one + wp.exp(-h))
+                a = h * sig
+                for m in range(4):
+                    wp.atomic_add(g_wo, m, k, gl[m] * a)
+                gh = wp.dot(_head_vec(wo, k), gl) * sig * (one + h * (one - sig))
+                wp.atomic_add(g_pd, i, k, gh)
+                wp.atomic_add(g_ps, j, k, gh)
+                wp.atomic_add(g_we, k, 0, gh * dn)
+                wp.atomic_add(g_we, k, 1, gh * x1)
+                wp.atomic_add(g_we, k, 2, gh * x2)
+                wp.atomic_add(g_we, k, 3, gh * x3)
+                wp.atomic_add(g_we, k, 4, gh * x4)
+                wp.atomic_add(g_we, k, 5, gh * x5)
+                wp.atomic_add(g_we, k, 6, gh * x6)
+                wp.atomic_add(g_we, k, 7, gh * x7)
+                wp.atomic_add(g_we, k, 8, gh * x8)
+                wp.atomic_add(g_we, k, 9, gh * x9)
+                for c in range(10):
+                    gx[c] = gx[c] + we[k, c] * gh
+            # through the invariants to Δ, V_i, V_j
+            g_delta = g_delta + gx[0] * _unit(delta, dn)
+            gi0, gj0 = _nd_grad(vi0, vj0, vn[i, 0], vn[j, 0], gx[1])
+            gi1, gj1 = _nd_grad(vi1, vj1, vn[i, 1], vn[j, 1], gx[2])
+            gi2, gj2 = _nd_grad(vi2, vj2, vn[i, 2], vn[j, 2], gx[3])
+            a0, d0 = _nd_grad(vi0, delta, vn[i, 0], dn, gx[4])
+            a1, d1 = _nd_grad(vi1, delta, vn[i, 1], dn, gx[5])
+            a2, d2 = _nd_grad(vi2, delta, vn[i, 2], dn, gx[6])
+            b0, f0 = _nd_grad(vj0, delta, vn[j, 0], dn, gx[7])
+            b1, f1 = _nd_grad(vj1, delta, vn[j, 1], dn, gx[8])
+            b2, f2 = _nd_grad(vj2, delta, vn[j, 2], dn, gx[9])
+            g_delta = g_delta + d0 + d1 + d2 + f0 + f1 + f2
+            gi0 = gi0 + a0
+            gi1 = gi1 + a1
+            gi2 = gi2 + a2
+            gj0 = gj0 + b0 + g_vj0
+            gj1 = gj1 + b1 + g_vj1
+            gj2 = gj2 + b2 + g_vj2
             for d in range(3):
-                wp.atomic_add(g_V, i, 3 * c + d, gi[d])
-                wp.atomic_add(g_V, j, 3 * c + d, gj[d])
-        for d in range(3):
-            wp.atomic_add(g_q, j, d, g_delta[d])
-            wp.atomic_add(g_q, i, d, -g_delta[d])
+                wp.atomic_add(g_V, i, d, gi0[d])
+                wp.atomic_add(g_V, i, 3 + d, gi1[d])
+                wp.atomic_add(g_V, i, 6 + d, gi2[d])
+                wp.atomic_add(g_V, j, d, gj0[d])
+                wp.atomic_add(g_V, j, 3 + d, gj1[d])
+                wp.atomic_add(g_V, j, 6 + d, gj2[d])
+                wp.atomic_add(g_q, j, d, g_delta[d])
+                wp.atomic_add(g_q, i, d, -g_delta[d])
 
 
+_TYPES = {}  # scalar → (HIDDEN-vector, HIDDEN × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
 for _s in (wp.float32, wp.float64):
+    _vh = wp.types.vector(HIDDEN, dtype=_s)
+    _mh = wp.types.matrix(shape=(HIDDEN, N_INVARIANTS), dtype=_s)
+    _v4 = wp.types.vector(4, dtype=_s)
+    _m422 = wp.types.matrix(shape=(4, N_VALUES), dtype=_s)
+    _TYPES[_s] = (_vh, _mh, _v4, _m422)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "pd": _a2, "ps": _a2,
-                                  "we": _a2, "wo": _a2, "bo": _a1, "weights": _a2, "out": _a3})
-    wp.overload(_backward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "pd": _a2, "ps": _a2,
-                                   "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2, "g_q": _a2,
-                                   "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2, "g_bo": _a1})
+    wp.overload(_forward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2,
+                                  "pd": wp.array(dtype=_vh), "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh),
+                                  "wo": wp.array(dtype=_v4), "bo": _a1, "acc0": wp.array(dtype=_m422),
+                                  "weights": _a2, "out": _a3})
+    wp.overload(_backward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
+                                   "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
+                                   "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
+                                   "g_bo": _a1})
 
 
-def _wp(t):
-    return wp.from_torch(t.contiguous(), requires_grad=False)
+def _wp(t, dtype=None):
+    return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
 
 
 class _EdgeAttention(torch.autograd.Function):
+    """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4]."""
+
     @staticmethod
     def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo):
-        s, e, m = offsets.shape[0] - 1, dst.shape[0], wo.shape[0]
+        s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
-        weights = torch.zeros(e, m, dtype=q.dtype, device=q.device)
-        out = torch.zeros(s, m, N_VALUES, dtype=q.dtype, device=q.device)
+        vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
+        weights = torch.zeros(e, 4, dtype=q.dtype, device=q.device)
+        out = torch.zeros(s, 4, N_VALUES, dtype=q.dtype, device=q.device)
         if s and e:
+            vh, mh, v4, m422 = _TYPES[wp.float64 if q.dtype == torch.float64 else wp.float32]
+            acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
             wp.launch(_forward_kernel, dim=s,
-                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(pd), _wp(ps), _wp(we), _wp(wo),
-                              _wp(bo)],
+                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
+                              _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422)],
                       outputs=[_wp(weights), _wp(out)], device=device)
-        ctx.save_for_backward(offsets, dst, src, q, V, pd, ps, we, wo, weights)
+        ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
         return out, weights
 
     @staticmethod
     def backward(ctx, g_out, g_w):
-        offsets, dst, src, q, V, pd, ps, we, wo, weights = ctx.saved_tensors
+        offsets, dst, src, q, V, vn, pd, ps, we, wo, weights = ctx.saved_tensors
         device = _warp.device_of(q)
-        grads = [torch.zeros_like(x) for x in (q, V, pd, ps, we, wo)] + [torch.zeros(wo.shape[0], dtype=q.dtype,
+        grads = [torch.zeros_like(x) for x in (q, V, pd, ps, we, wo)] + [torch.zeros(4, dtype=q.dtype,
                                                                                       device=q.device)]
-        g_out = torch.zeros(offsets.shape[0] - 1, wo.shape[0], N_VALUES, dtype=q.dtype, device=q.device) \
+        g_out = torch.zeros(offsets.shape[0] - 1, 4, N_VALUES, dtype=q.dtype, device=q.device) \
             if g_out is None else g_out.contiguous()
         g_w = torch.zeros_like(weights) if g_w is None else g_w.contiguous()
         if offsets.shape[0] > 1 and dst.shape[0]:
             wp.launch(_backward_kernel, dim=offsets.shape[0] - 1,
-                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(pd), _wp(ps), _wp(we), _wp(wo),
-                              _wp(weights), _wp(g_out), _wp(g_w)],
+                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we),
+                              _wp(wo), _wp(weights), _wp(g_out), _wp(g_w)],
                       outputs=[_wp(g) for g in grads], device=device)
         return (None, None, None, *grads)
 
@@ -322,6 +409,8 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo) -> None:
             raise TypeError(f"{name}: expected {q.dtype} on {q.device}, got {x.dtype} on {x.device}")
     if q.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"q: need float32 or float64, got {q.dtype}")
+    if not 1 <= hidden <= HIDDEN:
+        raise ValueError(f"we: the attention MLP's hidden width must be 1…{HIDDEN}, got {hidden}")
     if not 1 <= wo.shape[0] <= MAX_HEADS:
         raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
     for name, x in (("q", q), ("V", V), ("pd", pd), ("ps", ps)):
@@ -344,8 +433,19 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     V9 = V.reshape(V.shape[0], -1)
     _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo)
     i32 = lambda x: x.to(torch.int32).contiguous()  # noqa: E731
-    return _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(), pd.contiguous(),
-                                ps.contiguous(), we.contiguous(), wo.contiguous(), bo.contiguous())
+    m = wo.shape[0]
+    pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
+    wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
+    bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
+    hpad = HIDDEN - we.shape[0]
+    if hpad:
+        pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
+        we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
+        wo4 = torch.nn.functional.pad(wo4, (0, hpad))
+    out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
+                                        pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
+                                        bo4.contiguous())
+    return (out[:, :m], weights[:, :m]) if pad else (out, weights)
 
 
 def _normalized_dot(a, b, eps: float = EPS_DOT):

@@ -4,8 +4,12 @@ One *prefix* = a sequence and an observed frame ``t``; its state ``s_t`` is the 
 (:func:`wamwarp.lift.lift_ground_truth_state`: exact depth, instances and poses). For each horizon ``h`` the
 example holds (paper appendix "Training Objectives"):
 
-* **teacher actions** from the objects' box trajectories (as the policy's teacher): translation = box-centre
-  displacement ``c_{t+h} − c_t``, yaw = heading change, roll = pitch = 0 (``wamwarp.se3`` action convention);
+* **teacher actions** in the engine's convention (a transform about the object centre c = the mean of its
+  active splats, ``wamwarp.engine``): translation = the displacement of c under the body's exact motion
+  (part 0: car body, pedestrian torso, bicycle frame), ``T_0(t+h)·T_0(t)⁻¹·c − c``; yaw = heading change;
+  roll = pitch = 0. (The box-centre displacement, the policy's teacher, is the same for a body that does not
+  turn; for a turning one it moves c by (R − I)(c − c_box) less than the body does, an error rigid transport
+  and W would both inherit — on the held-out seeds it was 0.046 m of the vehicles' 0.046 m rigid EPE at h = 3);
 * **3D correspondences** ``x_j → x_j + f_j`` for every object splat with confidence ``q_j``: each splat of an
   articulated object is assigned to the rigid part (``synth_meta/SSSS_poses.npz``, ``world_from_part``) whose
   motion t → t+1 reproduces the exact optical flow (``flow_gt``) at the splat's pixel best, and is carried by
@@ -172,7 +176,8 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
     ``max_object_splats`` keeps a random subset (seeded by sequence, t and object) of each larger object's
     splats — a training-time economy: the vehicles' thousands of splats cost most of the CPU time."""
     from wamwarp.gaussians import GaussianState
-    from wamwarp.lift import _yaw_about_vertical, box_center, lift_ground_truth_state
+    from wamwarp.engine import _object_pivots
+    from wamwarp.lift import _yaw_about_vertical, lift_ground_truth_state
 
     if t < 1 or t + max(horizons) >= seq.frames:
         raise ValueError(f"t: frame {t} with horizons {tuple(horizons)} does not fit the {seq.frames} frames")
@@ -193,9 +198,10 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
         state = state.evolve(dynamic=dyn, objects=tuple(objs),
                              trajectories={o.id: state.trajectories[o.id] for o in keep})
     labels = _part_labels(seq, state, t)
+    pivots = _object_pivots(state)  # [n_objects, 3] float64, exactly the engine's rotation centres
+    obj_k = {o.id: k for k, o in enumerate(state.objects)}
     f = seq.folder
     means = state.dynamic.means.numpy().astype(np.float64)
-    by_id = {o.track_id: o for o in f.objects}
     targets = []
     for h in horizons:
         dest = means.copy()
@@ -211,9 +217,11 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
                 rows = np.arange(sl.start, sl.stop)[label == p]
                 dest[rows] = means[rows] @ M[:3, :3].T + M[:3, 3]
             conf[sl] = q
-            fo = by_id[o.id]
             Wt, Wh = P[t, 0], P[t + h, 0]
-            centres = np.stack([box_center(Wt, fo.dims[0]), box_center(Wh, fo.dims[0])])
+            # the engine's pivot c (mean of the active splats) carried by the body's exact motion
+            body = Wh @ np.linalg.inv(Wt)
+            c = pivots[obj_k[o.id]]
+            centres = np.stack([c, body[:3, :3] @ c + body[:3, 3]])
             heads = np.array([_yaw_about_vertical(Wt[:3, :3]), _yaw_about_vertical(Wh[:3, :3])])
             actions[o.id] = teacher_action(centres, heads)
         targets.append(Target(h=h, actions=actions, dest=dest, conf=conf, image=f.rgb[t + h],
