@@ -16,7 +16,7 @@ from helpers_scene import random_scene
 def test_zero_actions_are_the_identity_and_the_input_is_untouched():
     s = random_scene()
     before = {k: v.copy() for k, v in s.dynamic.numpy().items()}
-    out = Engine().step(s, {o.id: np.zeros(6) for o in s.objects} | {EGO: np.zeros(6)}, 1)
+    out = Engine(world_model=None).step(s, {o.id: np.zeros(6) for o in s.objects} | {EGO: np.zeros(6)}, 1)
     assert np.array_equal(out.dynamic.means.numpy(), before["means"])
     assert np.array_equal(out.dynamic.rotations.numpy(), before["rotations"])
     assert np.array_equal(out.world_from_cam, s.world_from_cam)
@@ -30,7 +30,7 @@ def test_known_rigid_action_moves_every_splat_exactly_and_static_is_shared():
     static_before = s.static.numpy()
     a = np.array([1.0, -0.2, 2.0, 0.05, -0.03, 0.4])
     moved = s.objects[1]
-    out = Engine().step(s, {moved.id: a}, 3)
+    out = Engine(world_model=None).step(s, {moved.id: a}, 3)
     M = se3.action_to_matrix(a)
     c = s.trajectories[moved.id].last_center
     sl = slice(moved.splat_start, moved.splat_start + moved.splat_count)
@@ -59,14 +59,14 @@ def test_known_rigid_action_moves_every_splat_exactly_and_static_is_shared():
 def test_ego_action_moves_the_camera_by_the_relative_motion():
     s = random_scene()
     a = np.array([0.1, 0.0, 1.5, 0.0, 0.0, 0.1])
-    out = Engine().step(s, {EGO: a}, 2)
+    out = Engine(world_model=None).step(s, {EGO: a}, 2)
     assert np.allclose(out.world_from_cam, s.world_from_cam @ se3.action_to_matrix(a), atol=1e-12)
     assert out.ego.frames[-1] == 7 and out.camera_at().width == 64
 
 
 def test_splats_stay_active_at_the_new_frame():
     s = random_scene()
-    out = Engine().step(s, {}, 4)
+    out = Engine(world_model=None).step(s, {}, 4)
     assert out.dynamic.active_mask(out.frame).all()
     assert np.all(out.dynamic.t_ref.numpy() == out.frame)
 
@@ -74,19 +74,19 @@ def test_splats_stay_active_at_the_new_frame():
 @pytest.mark.parametrize("h", [0, -1, float("nan"), "x", None])
 def test_bad_horizon(h):
     with pytest.raises(ValueError, match="h: the horizon"):
-        Engine().step(random_scene(), {}, h)
+        Engine(world_model=None).step(random_scene(), {}, h)
 
 
 def test_bad_actions():
     s = random_scene()
     with pytest.raises(ValueError, match="unknown actor 99"):
-        Engine().step(s, {99: np.zeros(6)}, 1)
+        Engine(world_model=None).step(s, {99: np.zeros(6)}, 1)
     with pytest.raises(ValueError, match="unknown actor 'car'"):
-        Engine().step(s, {"car": np.zeros(6)}, 1)
+        Engine(world_model=None).step(s, {"car": np.zeros(6)}, 1)
     with pytest.raises(ValueError, match=r"expected shape \(6,\)"):
-        Engine().step(s, {10: np.zeros(3)}, 1)
+        Engine(world_model=None).step(s, {10: np.zeros(3)}, 1)
     with pytest.raises(ValueError, match="NaN"):
-        Engine().step(s, {EGO: np.array([0, 0, np.nan, 0, 0, 0])}, 1)
+        Engine(world_model=None).step(s, {EGO: np.array([0, 0, np.nan, 0, 0, 0])}, 1)
 
 
 def test_state_consistency_checks():
@@ -104,7 +104,7 @@ def test_state_consistency_checks():
 
 def test_empty_scene_steps():
     s = random_scene(n_objects=0, n_static=0)
-    out = Engine().step(s, {EGO: np.array([0, 0, 1.0, 0, 0, 0])}, 1)
+    out = Engine(world_model=None).step(s, {EGO: np.array([0, 0, 1.0, 0, 0, 0])}, 1)
     assert out.dynamic.count == 0 and out.world_from_cam[2, 3] == pytest.approx(s.world_from_cam[2, 3] + 1)
 
 
@@ -193,7 +193,7 @@ class _RigidAsWorldModel:
 def test_world_model_hook_reproduces_rigid_transport_and_applies_appearance():
     s = random_scene()
     a = {10: np.array([0.5, 0, 1.0, 0, 0, 0.2]), 12: np.array([0, 0.1, -0.5, 0.02, 0, -0.1])}
-    rigid = Engine().step(s, a, 2)
+    rigid = Engine(world_model=None).step(s, a, 2)
     wm = Engine(world_model=_RigidAsWorldModel()).step(s, a, 2)
     assert np.allclose(wm.dynamic.means.numpy(), rigid.dynamic.means.numpy(), atol=1e-5)
     assert np.allclose(wm.dynamic.rotations.numpy(), rigid.dynamic.rotations.numpy(), atol=1e-6)

@@ -227,7 +227,7 @@ def test_engine_default_uses_a_shipped_checkpoint_when_present(tmp_path, monkeyp
 
 
 def test_colour_transport_through_the_edge_kernel_equals_the_per_edge_mlp():
-    # λ = 0, β = 0.4·tanh(1) → r̂gb = rgb + β (rgb~ − rgb) (clamps inactive for these colours): rgb~ must be the
+    # λ = 0, β = 0.5·tanh(1) → r̂gb = rgb + β (rgb~ − rgb) (clamps inactive for these colours): rgb~ must be the
     # softmax over the kNN edges of MLP_T([φ_i; φ_j; d_ij]) = out(silu(W_dst φ_i + W_src φ_j + w_d d_ij)) applied
     # to the source colours
     import torch.nn.functional as F
