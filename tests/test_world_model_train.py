@@ -129,6 +129,8 @@ def test_cli_bad_input(tmp_path):
     (tmp_path / "d").mkdir()
     assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
                  "--horizons", "0"]) == 2
+    assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
+                 "--anchor-weight", "-1"]) == 2
 
 
 def test_splat_loss_weights_each_object_equally():
@@ -157,3 +159,34 @@ def test_wheel_splats_follow_the_hub_not_the_spin():
                        {3: ["frame", "wheel_front", "wheel_rear", "leg_left", "leg_right"], 4: ["torso", "leg_left"]})
     assert [symmetric_target_part(seq, 3, k) for k in range(5)] == [0, 0, 0, 3, 4]
     assert [symmetric_target_part(seq, 4, k) for k in range(2)] == [0, 1]
+
+
+def test_teacher_action_moves_rigid_bodies_exactly_and_geometry_only_loss(synth_dir):
+    from training.train_world import LOSS_WEIGHTS, prefix_loss
+    from training.world_data import category_group, load_sequences, make_prefix
+    from wamwarp import Engine
+
+    seq = load_sequences(synth_dir)[0]
+    vid = next(k for k, c in seq.categories.items() if c == "Car" and k in seq.parts)
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    turn = np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])  # yaw about the world's vertical y axis
+    seq.parts[vid] = seq.parts[vid].copy()
+    seq.parts[vid][3, 0, :3, :3] = turn @ seq.parts[vid][3, 0, :3, :3]  # the car turns 0.3 rad from t = 1 to 3
+    pre = make_prefix(seq, 1, (2,), stride=4)
+    tg = pre.targets[0]
+    assert abs(tg.actions[vid][5]) > 0.2
+    moved = Engine(world_model=None).step(pre.state, tg.actions, 2).dynamic.means.numpy().astype(np.float64)
+    vehicles = [o for o in pre.state.objects if category_group(o.category) == "vehicle"]
+    assert vehicles
+    for o in vehicles:  # the teacher is the centre's motion under the body's: rigid transport is exact
+        sl = slice(o.splat_start, o.splat_start + o.splat_count)
+        assert np.abs(moved[sl] - tg.dest[sl]).max() < 1e-4
+    assert any(np.abs(tg.dest - pre.state.dynamic.means.numpy()).max(1) > 0.05)  # things do move
+    torch.manual_seed(0)
+    model = WorldModel()
+    loss, terms = prefix_loss(model, pre, photometric=False)
+    assert terms["photo"] == 0 and terms["miss"] == 0
+    assert abs(float(loss.detach()) - LOSS_WEIGHTS["splat"] * terms["splat"] - LOSS_WEIGHTS["center"] * terms["center"]) < 1e-6
+    loss.backward()
+    assert model.twist_mlp[-1].weight.grad.abs().max() > 0
+    assert model.appearance_head[-1].weight.grad is None or model.appearance_head[-1].weight.grad.abs().max() == 0

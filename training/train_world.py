@@ -66,6 +66,8 @@ def add_arguments(p) -> None:
     p.add_argument("--max-prefixes", type=int, default=None, help="use only the first N prefixes (smoke runs)")
     p.add_argument("--stop-after", type=int, default=None, metavar="STEPS",
                    help="stop (resumably, at the end of the epoch that reaches it) after this many optimiser steps")
+    p.add_argument("--anchor-weight", type=float, default=LOSS_WEIGHTS["anchor"],
+                   help="weight of L_anchor = Σ ||θ − θ₀||² over the geometry parameters (paper: 0.05)")
     p.add_argument("--geometry-only", action="store_true",
                    help="train on L_splat, L_center and L_anchor only: no rendering, so no L_photo/L_miss, and the "
                         "appearance branch keeps its identity initialisation (a CPU-budget mode)")
@@ -171,7 +173,9 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
            "batch": args.batch_size, "lr": args.lr, "clip": args.clip, "horizons": args.horizons,
            "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
            "seed": args.seed, "world_size": world_size,
-           **({"geometry_only": True} if getattr(args, "geometry_only", False) else {})}
+           **({"geometry_only": True} if getattr(args, "geometry_only", False) else {}),
+           **({"anchor_weight": args.anchor_weight} if getattr(args, "anchor_weight", 0.05) != LOSS_WEIGHTS["anchor"]
+              else {})}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -237,6 +241,8 @@ def run(args) -> int:
     for name in ("epochs", "batch_size", "stride", "every"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')}: must be ≥ 1, got {getattr(args, name)}")
+    if not (args.anchor_weight >= 0 and math.isfinite(args.anchor_weight)):
+        raise UsageError(f"--anchor-weight: must be a finite number ≥ 0, got {args.anchor_weight}")
     if not (args.lr > 0 and math.isfinite(args.lr)) or not args.clip > 0:
         raise UsageError(f"--lr/--clip: must be > 0, got {args.lr}, {args.clip}")
     if args.batch_size % world:
@@ -297,7 +303,7 @@ def run(args) -> int:
                 for k, v in terms.items():
                     sums[k] += v
             if rank == 0:  # the anchor once per step (every rank holds the same weights)
-                a = LOSS_WEIGHTS["anchor"] * _anchor(model, anchor)
+                a = args.anchor_weight * _anchor(model, anchor)
                 a.backward()
                 sums["anchor"] += float(a.detach())
             if world > 1:
@@ -343,6 +349,7 @@ def run(args) -> int:
                              "lr": args.lr, "batch_size": args.batch_size, "clip": args.clip, "horizons": horizons,
                              "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
                              "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
+                             "anchor_weight": args.anchor_weight,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()
