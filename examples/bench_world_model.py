@@ -1,6 +1,6 @@
 """Time one world-model step on N object splats (default 50 000) against the rigid step, in the same run.
 
-    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--profile]
+    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--profile] [--compare-torch]
 
 The scene holds one car (60 % of the splats), one cyclist and one pedestrian; the splats are random points on
 box surfaces of the objects' sizes. Prints the per-stage wall times of W (graph, layers, decoder, kernels are
@@ -64,6 +64,8 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--ckpt", default="default", help="checkpoint, 'default' (shipped; init if none) or 'init'")
     p.add_argument("--profile", action="store_true", help="also print torch's profile of one W step (top ops)")
+    p.add_argument("--compare-torch", action="store_true",
+                   help="also time W with the edge kernel's torch twin (per-edge tensors) in the same run")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     model = None if args.ckpt == "init" else (load_default_world_model() if args.ckpt == "default"
@@ -89,6 +91,19 @@ def main() -> int:
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 w_eng.step(state, actions, 3)
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        if args.compare_torch:
+            import wamwarp.models.world_model as wm_mod
+            from kernels.edge_attention import edge_attention, edge_attention_reference
+
+            wm_mod.edge_attention = edge_attention_reference
+            try:
+                t0, c0 = time.perf_counter(), time.process_time()
+                w_eng.step(state, actions, 3)
+                tt, ct = time.perf_counter() - t0, time.process_time() - c0
+            finally:
+                wm_mod.edge_attention = edge_attention
+            print(f"W with the torch twin of the edge kernel: {tt:.3f} s wall, {ct:.2f} s process CPU "
+                  f"(fused kernel: best {min(tw):.3f} s wall, {min(cw):.2f} s CPU; ×{ct / min(cw):.2f} CPU)")
     n_params = sum(q.numel() for q in model.parameters())
     print(f"W ({label}, {n_params} parameters) on {args.splats} object splats (3 objects), torch threads "
           f"{args.threads}: best {min(tw):.3f} s, median {np.median(tw):.3f} s per step; rigid step best "
