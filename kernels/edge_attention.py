@@ -22,6 +22,11 @@ instead of storing them, with
     ∂⟨a,b⟩_n/∂a = b / D − (a·b) |b| â / D²,   D = |a||b| + 1e-6,   ∂d/∂Δ = Δ̂
 
 and atomic accumulation into the node tensors (q, V, pd, ps) and the shared weights (We, Wo, bo).
+
+Layout for speed on the CPU (one thread per segment, so per-edge work is scalar code): the forward reads
+We as one fixed-size 32 × 10 matrix and pd/ps rows as 32-vectors (a narrower MLP is zero-padded to 32: padded
+units contribute silu(0)·0), runs 4 heads (fewer are padded and dropped), keeps the 4 × 22 accumulator in a
+local matrix, and takes the channel norms |V_c| once per node. About 1 µs of CPU per edge forward here.
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
@@ -89,27 +94,6 @@ def _values_dot(g: wp.array3d(dtype=Any), s: int, m: int, delta: Any, vj0: Any, 
     r = r + wp.dot(vj2, wp.vector(g[s, m, 9], g[s, m, 10], g[s, m, 11]))
     r = r + g[s, m, 12] * x0 + g[s, m, 13] * x1 + g[s, m, 14] * x2 + g[s, m, 15] * x3 + g[s, m, 16] * x4
     return r + g[s, m, 17] * x5 + g[s, m, 18] * x6 + g[s, m, 19] * x7 + g[s, m, 20] * x8 + g[s, m, 21] * x9
-
-
-@wp.func
-def _accumulate(out: wp.array3d(dtype=Any), s: int, m: int, w: Any, delta: Any, vj0: Any, vj1: Any, vj2: Any,
-                x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
-    """out[s, m, :] += w · [Δ; V_j; inv]."""
-    for d in range(3):
-        out[s, m, d] = out[s, m, d] + w * delta[d]
-        out[s, m, 3 + d] = out[s, m, 3 + d] + w * vj0[d]
-        out[s, m, 6 + d] = out[s, m, 6 + d] + w * vj1[d]
-        out[s, m, 9 + d] = out[s, m, 9 + d] + w * vj2[d]
-    out[s, m, 12] = out[s, m, 12] + w * x0
-    out[s, m, 13] = out[s, m, 13] + w * x1
-    out[s, m, 14] = out[s, m, 14] + w * x2
-    out[s, m, 15] = out[s, m, 15] + w * x3
-    out[s, m, 16] = out[s, m, 16] + w * x4
-    out[s, m, 17] = out[s, m, 17] + w * x5
-    out[s, m, 18] = out[s, m, 18] + w * x6
-    out[s, m, 19] = out[s, m, 19] + w * x7
-    out[s, m, 20] = out[s, m, 20] + w * x8
-    out[s, m, 21] = out[s, m, 21] + w * x9
 
 
 @wp.func
