@@ -4,13 +4,21 @@ One *prefix* = a sequence and an observed frame ``t``; its state ``s_t`` is the 
 (:func:`wamwarp.lift.lift_ground_truth_state`: exact depth, instances and poses). For each horizon ``h`` the
 example holds (paper appendix "Training Objectives"):
 
-* **teacher actions** from the objects' box trajectories (as the policy's teacher): translation = box-centre
-  displacement ``c_{t+h} − c_t``, yaw = heading change, roll = pitch = 0 (``wamwarp.se3`` action convention);
+* **teacher actions** in the engine's convention (a transform about the object centre c = the mean of its
+  active splats, ``wamwarp.engine``): translation = the displacement of c under the body's exact motion
+  (part 0: car body, pedestrian torso, bicycle frame), ``T_0(t+h)·T_0(t)⁻¹·c − c``; yaw = heading change;
+  roll = pitch = 0. (The box-centre displacement, the policy's teacher, is the same for a body that does not
+  turn; for a turning one it moves c by (R − I)(c − c_box) less than the body does, an error rigid transport
+  and W would both inherit — on the held-out seeds it was 0.046 m of the vehicles' 0.046 m rigid EPE at h = 3);
 * **3D correspondences** ``x_j → x_j + f_j`` for every object splat with confidence ``q_j``: each splat of an
   articulated object is assigned to the rigid part (``synth_meta/SSSS_poses.npz``, ``world_from_part``) whose
   motion t → t+1 reproduces the exact optical flow (``flow_gt``) at the splat's pixel best, and is carried by
   that part's exact motion ``T_p(t+h)·T_p(t)⁻¹``; vehicles move with their body. ``q_j = 1`` where the flow
   match is unambiguous (best part ≥ 0.25 px better than the second, or a single-part object), else 0.5;
+* **wheels** (parts named ``wheel*``: rotationally symmetric tyres with a 4-fold spoke cross) are supervised
+  modulo their spin: their splats are carried by the hub's motion, which is the frame's (part 0; the axle is
+  fixed in it). The spin (4–5 rad in 0.3 s) is invisible in the images, aliased by the spokes' symmetry and far
+  outside W's 0.2·tanh twist bound, so a spin-following target would only teach W an unobservable quantity;
 * the target image ``I_{t+h}``, the camera pose at ``t+h`` and the object masks ``M^{(o)}_{t+h}``.
 
 Only objects with ≥ 2 splats are kept in the state (W needs 2).
@@ -27,7 +35,8 @@ import numpy as np
 
 from wamwarp.errors import UsageError
 
-__all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action"]
+__all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action",
+           "symmetric_target_part"]
 
 
 def category_group(category: str) -> str:
@@ -47,6 +56,7 @@ class SequenceData:
     flow: np.ndarray  # [F−1, H, W, 2] pixels
     parts: dict  # track id → world_from_part [F, P, 4, 4]
     categories: dict  # track id → category
+    part_names: dict | None = None  # track id → names of its parts (synth_meta), e.g. "frame", "wheel_front"
 
     @property
     def frames(self) -> int:
@@ -87,7 +97,8 @@ def load_sequences(root, *, frames: int | None = None) -> list[SequenceData]:
                 raise UsageError(f"--data: {exc}") from None
         parts = {int(o["track_id"]): poses[f"world_from_part_{o['track_id']}"][:n_frames] for o in meta["objects"]}
         cats = {int(o["track_id"]): o["category"] for o in meta["objects"]}
-        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats))
+        names = {int(o["track_id"]): list(o.get("part_names", [])) for o in meta["objects"]}
+        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats, names))
     return out
 
 
@@ -151,6 +162,13 @@ def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray
     return out
 
 
+def symmetric_target_part(seq: SequenceData, track_id: int, part: int) -> int:
+    """The part whose motion carries splats labelled ``part``: a wheel's hub moves with the frame (part 0), so
+    wheel splats get the frame's motion (the correspondence modulo the unobservable spin); others their own."""
+    names = (seq.part_names or {}).get(track_id) or []
+    return 0 if part < len(names) and names[part].startswith("wheel") else part
+
+
 def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2,
                 max_object_splats: int | None = None) -> Prefix:
     """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped.
@@ -158,7 +176,8 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
     ``max_object_splats`` keeps a random subset (seeded by sequence, t and object) of each larger object's
     splats — a training-time economy: the vehicles' thousands of splats cost most of the CPU time."""
     from wamwarp.gaussians import GaussianState
-    from wamwarp.lift import _yaw_about_vertical, box_center, lift_ground_truth_state
+    from wamwarp.engine import _object_pivots
+    from wamwarp.lift import _yaw_about_vertical, lift_ground_truth_state
 
     if t < 1 or t + max(horizons) >= seq.frames:
         raise ValueError(f"t: frame {t} with horizons {tuple(horizons)} does not fit the {seq.frames} frames")
@@ -179,9 +198,10 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
         state = state.evolve(dynamic=dyn, objects=tuple(objs),
                              trajectories={o.id: state.trajectories[o.id] for o in keep})
     labels = _part_labels(seq, state, t)
+    pivots = _object_pivots(state)  # [n_objects, 3] float64, exactly the engine's rotation centres
+    obj_k = {o.id: k for k, o in enumerate(state.objects)}
     f = seq.folder
     means = state.dynamic.means.numpy().astype(np.float64)
-    by_id = {o.track_id: o for o in f.objects}
     targets = []
     for h in horizons:
         dest = means.copy()
@@ -192,13 +212,16 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
             label, q = labels[o.id]
             P = seq.parts[o.id]
             for p in np.unique(label):
-                M = P[t + h, p] @ np.linalg.inv(P[t, p])
+                q_part = symmetric_target_part(seq, o.id, int(p))
+                M = P[t + h, q_part] @ np.linalg.inv(P[t, q_part])
                 rows = np.arange(sl.start, sl.stop)[label == p]
                 dest[rows] = means[rows] @ M[:3, :3].T + M[:3, 3]
             conf[sl] = q
-            fo = by_id[o.id]
             Wt, Wh = P[t, 0], P[t + h, 0]
-            centres = np.stack([box_center(Wt, fo.dims[0]), box_center(Wh, fo.dims[0])])
+            # the engine's pivot c (mean of the active splats) carried by the body's exact motion
+            body = Wh @ np.linalg.inv(Wt)
+            c = pivots[obj_k[o.id]]
+            centres = np.stack([c, body[:3, :3] @ c + body[:3, 3]])
             heads = np.array([_yaw_about_vertical(Wt[:3, :3]), _yaw_about_vertical(Wh[:3, :3])])
             actions[o.id] = teacher_action(centres, heads)
         targets.append(Target(h=h, actions=actions, dest=dest, conf=conf, image=f.rgb[t + h],

@@ -1,0 +1,459 @@
+"""Fused typed-graph edge attention of the world model (paper Eqs. edge-geometry, typed-attention, vector-update).
+
+One Warp thread per CSR segment (a destination node and one incoming edge type) does, for each edge
+``e = (i ← j)`` of the segment, everything the layer needs per edge — without materialising any ``[E, width]``
+tensor (the torch formulation builds a dozen of them: gathered vectors, invariants, the 32-wide hidden layer,
+the value rows)::
+
+    Δ = q_j − q_i,  d = |Δ|,  ⟨a, b⟩_n = a·b / (|a||b| + 1e-6)
+    inv_e = [d; ⟨V_i,c, V_j,c⟩_n (c = 0..2); ⟨V_i,c, Δ⟩_n; ⟨V_j,c, Δ⟩_n]                      (10 invariants)
+    hidden_e = pd_i + ps_j + We · inv_e      (pd = W_dst φ + b, ps = W_src φ: per-node halves of MLP_attn's
+                                              first layer, computed once per node in torch)
+    logits_em = Wo · silu(hidden_e) + bo     (M heads)
+    w_em = softmax over the segment's edges of logits_em
+    out[s, m] = Σ_e w_em · [Δ; V_j (9); inv_e]                                              (22 values)
+
+Outputs: ``out [S, M, 22]`` and the normalised weights ``w [E, M]`` (the world model's w_ik), both
+differentiable. The backward is written by hand (runtime loop bounds): it recomputes the per-edge quantities
+instead of storing them, with
+
+    G_em = ⟨g_out[s, m], value_e⟩ + g_w[e, m],   g_logit_em = w_em (G_em − Σ_e' w_e'm G_e'm)
+    g_value_e = Σ_m w_em g_out[s, m],   g_hidden = silu'(hidden) ⊙ Woᵀ g_logit
+    ∂⟨a,b⟩_n/∂a = b / D − (a·b) |b| â / D²,   D = |a||b| + 1e-6,   ∂d/∂Δ = Δ̂
+
+and atomic accumulation into the node tensors (q, V, pd, ps) and the shared weights (We, Wo, bo).
+
+Layout for speed on the CPU (one thread per segment, so per-edge work is scalar code): the forward reads
+We as one fixed-size 32 × 10 matrix and pd/ps rows as 32-vectors (a narrower MLP is zero-padded to 32: padded
+units contribute silu(0)·0), runs 4 heads (fewer are padded and dropped), keeps the 4 × 22 accumulator in a
+local matrix, and takes the channel norms |V_c| once per node. About 1 µs of CPU per edge forward here.
+:func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
+generic over float32/float64.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import warp as wp
+
+from wamwarp import _warp
+
+__all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS"]
+
+N_INVARIANTS = 10
+N_VALUES = 3 + 9 + N_INVARIANTS
+MAX_HEADS = 4
+HIDDEN = 32
+"""The kernel's hidden width; a narrower MLP is zero-padded to it (padded units contribute silu(0)·0 = 0)."""
+EPS_DOT = 1e-6
+
+
+@wp.func
+def _vec(a: wp.array2d(dtype=Any), n: int, c: int):
+    """Row ``n``'s 3-vector at columns 3c … 3c + 2."""
+    return wp.vector(a[n, 3 * c], a[n, 3 * c + 1], a[n, 3 * c + 2])
+
+
+@wp.func
+def _unit(a: Any, na: Any):
+    """a / |a| (0 for a zero vector, as torch's norm gradient)."""
+    if na > type(na)(0.0):
+        return a / na
+    return a * type(na)(0.0)
+
+
+@wp.func
+def _nd(a: Any, b: Any, na: Any, nb: Any):
+    """⟨a, b⟩_n with the norms given."""
+    return wp.dot(a, b) / (na * nb + type(na)(EPS_DOT))
+
+
+@wp.func
+def _nd_grad(a: Any, b: Any, na: Any, nb: Any, g: Any):
+    """(∂/∂a, ∂/∂b) of g·⟨a, b⟩_n."""
+    den = na * nb + type(na)(EPS_DOT)
+    c = wp.dot(a, b) / (den * den)
+    return g * (b / den - (c * nb) * _unit(a, na)), g * (a / den - (c * na) * _unit(b, nb))
+
+
+@wp.func
+def _head_vec(a: wp.array2d(dtype=Any), k: int):
+    """Column ``k`` of a [4, H] array as a 4-vector (the heads)."""
+    return wp.vector(a[0, k], a[1, k], a[2, k], a[3, k])
+
+
+@wp.func
+def _values_dot(g: wp.array3d(dtype=Any), s: int, m: int, delta: Any, vj0: Any, vj1: Any, vj2: Any,
+                x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
+    """⟨g[s, m, :], [Δ; V_j; inv]⟩."""
+    r = wp.dot(delta, wp.vector(g[s, m, 0], g[s, m, 1], g[s, m, 2]))
+    r = r + wp.dot(vj0, wp.vector(g[s, m, 3], g[s, m, 4], g[s, m, 5]))
+    r = r + wp.dot(vj1, wp.vector(g[s, m, 6], g[s, m, 7], g[s, m, 8]))
+    r = r + wp.dot(vj2, wp.vector(g[s, m, 9], g[s, m, 10], g[s, m, 11]))
+    r = r + g[s, m, 12] * x0 + g[s, m, 13] * x1 + g[s, m, 14] * x2 + g[s, m, 15] * x3 + g[s, m, 16] * x4
+    return r + g[s, m, 17] * x5 + g[s, m, 18] * x6 + g[s, m, 19] * x7 + g[s, m, 20] * x8 + g[s, m, 21] * x9
+
+
+@wp.func
+def _hidden(pd: wp.array2d(dtype=Any), ps: wp.array2d(dtype=Any), we: wp.array2d(dtype=Any), i: int, j: int,
+            k: int, x0: Any, x1: Any, x2: Any, x3: Any, x4: Any, x5: Any, x6: Any, x7: Any, x8: Any, x9: Any):
+    """hidden unit k of edge i ← j: pd_ik + ps_jk + Σ_c We_kc inv_c."""
+    h = pd[i, k] + ps[j, k] + we[k, 0] * x0 + we[k, 1] * x1 + we[k, 2] * x2 + we[k, 3] * x3 + we[k, 4] * x4
+    return h + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 + we[k, 8] * x8 + we[k, 9] * x9
+
+
+@wp.kernel
+def _forward_kernel(
+    offsets: wp.array(dtype=wp.int32),  # [S + 1]
+    dst: wp.array(dtype=wp.int32),  # [E] node i
+    src: wp.array(dtype=wp.int32),  # [E] node j
+    q: wp.array2d(dtype=Any),  # [Nn, 3]
+    V: wp.array2d(dtype=Any),  # [Nn, 9]
+    vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
+    pd: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
+    ps: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
+    we: wp.array(dtype=Any),  # [1] HIDDEN × 10 matrix
+    wo: wp.array(dtype=Any),  # [HIDDEN] 4-vectors: column k of Wo (heads padded to 4)
+    bo: wp.array(dtype=Any),  # [4]
+    acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
+    weights: wp.array2d(dtype=Any),  # [E, 4] out
+    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (zero on entry)
+):
+    s = wp.tid()
+    e0 = offsets[s]
+    e1 = offsets[s + 1]
+    W = we[0]
+    acc = acc0[0]  # Σ_e exp(l_em − mx_m) value_e, one row per head
+    one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
+    zero4 = wp.vector(one - one, one - one, one - one, one - one)
+    mx = zero4
+    total = zero4
+    # one pass over the edges with an online softmax per head: out accumulates exp(l − running max)·value and
+    # is rescaled when the max rises; the logits wait in `weights` for a second, cheap normalising pass
+    for e in range(e0, e1):
+        i = dst[e]
+        j = src[e]
+        delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
+        dn = wp.length(delta)
+        vi0 = _vec(V, i, 0)
+        vi1 = _vec(V, i, 1)
+        vi2 = _vec(V, i, 2)
+        vj0 = _vec(V, j, 0)
+        vj1 = _vec(V, j, 1)
+        vj2 = _vec(V, j, 2)
+        x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
+        x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
+        x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
+        x4 = _nd(vi0, delta, vn[i, 0], dn)
+        x5 = _nd(vi1, delta, vn[i, 1], dn)
+        x6 = _nd(vi2, delta, vn[i, 2], dn)
+        x7 = _nd(vj0, delta, vn[j, 0], dn)
+        x8 = _nd(vj1, delta, vn[j, 1], dn)
+        x9 = _nd(vj2, delta, vn[j, 2], dn)
+        hid = pd[i] + ps[j] + W @ wp.vector(dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+        lg = wp.vector(bo[0], bo[1], bo[2], bo[3])
+        for k in range(HIDDEN):
+            h = hid[k]
+            lg = lg + (h / (one + wp.exp(-h))) * wo[k]
+        if e == e0:
+            mx = lg
+        raised = int(0)
+        scale = wp.vector(one, one, one, one)
+        for m in range(4):
+            weights[e, m] = lg[m]
+            if lg[m] > mx[m]:
+                scale[m] = wp.exp(mx[m] - lg[m])
+                mx[m] = lg[m]
+                raised = 1
+        if raised == 1:
+            total = wp.cw_mul(total, scale)
+            acc = wp.diag(scale) @ acc
+        p = wp.vector(wp.exp(lg[0] - mx[0]), wp.exp(lg[1] - mx[1]), wp.exp(lg[2] - mx[2]), wp.exp(lg[3] - mx[3]))
+        total = total + p
+        value = wp.vector(delta[0], delta[1], delta[2], vj0[0], vj0[1], vj0[2], vj1[0], vj1[1], vj1[2],
+                          vj2[0], vj2[1], vj2[2], dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+        acc = acc + wp.outer(p, value)
+    if e1 > e0:
+        for m in range(4):
+            inv_total = one / total[m]
+            for c in range(22):
+                out[s, m, c] = acc[m, c] * inv_total
+            for e in range(e0, e1):
+                weights[e, m] = wp.exp(weights[e, m] - mx[m]) * inv_total
+
+
+@wp.kernel
+def _backward_kernel(
+    offsets: wp.array(dtype=wp.int32),
+    dst: wp.array(dtype=wp.int32),
+    src: wp.array(dtype=wp.int32),
+    q: wp.array2d(dtype=Any),
+    V: wp.array2d(dtype=Any),
+    vn: wp.array2d(dtype=Any),
+    pd: wp.array2d(dtype=Any),
+    ps: wp.array2d(dtype=Any),
+    we: wp.array2d(dtype=Any),
+    wo: wp.array2d(dtype=Any),
+    weights: wp.array2d(dtype=Any),  # [E, 4] normalised (saved)
+    g_out: wp.array3d(dtype=Any),  # [S, 4, 22]
+    g_w: wp.array2d(dtype=Any),  # [E, 4]
+    g_q: wp.array2d(dtype=Any),  # out (atomic)
+    g_V: wp.array2d(dtype=Any),
+    g_pd: wp.array2d(dtype=Any),
+    g_ps: wp.array2d(dtype=Any),
+    g_we: wp.array2d(dtype=Any),
+    g_wo: wp.array2d(dtype=Any),
+    g_bo: wp.array(dtype=Any),
+):
+    s = wp.tid()
+    e0 = offsets[s]
+    e1 = offsets[s + 1]
+    hh = we.shape[0]
+    one = wo[0, 0] * type(wo[0, 0])(0.0) + type(wo[0, 0])(1.0)
+    zero = one - one
+    # pass A: Σ_e w_em G_em per head, G_em = ⟨g_out[s, m], value_e⟩ + g_w[e, m]
+    mean_g = wp.vector(zero, zero, zero, zero)
+    for pass_b in range(2):
+        for e in range(e0, e1):
+            i = dst[e]
+            j = src[e]
+            delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
+            dn = wp.length(delta)
+            vi0 = _vec(V, i, 0)
+            vi1 = _vec(V, i, 1)
+            vi2 = _vec(V, i, 2)
+            vj0 = _vec(V, j, 0)
+            vj1 = _vec(V, j, 1)
+            vj2 = _vec(V, j, 2)
+            x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
+            x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
+            x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
+            x4 = _nd(vi0, delta, vn[i, 0], dn)
+            x5 = _nd(vi1, delta, vn[i, 1], dn)
+            x6 = _nd(vi2, delta, vn[i, 2], dn)
+            x7 = _nd(vj0, delta, vn[j, 0], dn)
+            x8 = _nd(vj1, delta, vn[j, 1], dn)
+            x9 = _nd(vj2, delta, vn[j, 2], dn)
+            if pass_b == 0:
+                for m in range(4):
+                    g = g_w[e, m] + _values_dot(g_out, s, m, delta, vj0, vj1, vj2, dn, x1, x2, x3, x4, x5, x6, x7,
+                                                x8, x9)
+                    mean_g[m] = mean_g[m] + weights[e, m] * g
+                continue
+            # pass B: the logits' gradient and the values' gradient g_v = Σ_m w_em g_out[s, m]
+            gl = wp.vector(zero, zero, zero, zero)
+            g_delta = wp.vector(zero, zero, zero)
+            g_vj0 = g_delta
+            g_vj1 = g_delta
+            g_vj2 = g_delta
+            gx = wp.vector(zero, length=10)
+            for m in range(4):
+                w = weights[e, m]
+                g = g_w[e, m] + _values_dot(g_out, s, m, delta, vj0, vj1, vj2, dn, x1, x2, x3, x4, x5, x6, x7, x8,
+                                            x9)
+                gl[m] = w * (g - mean_g[m])
+                g_delta = g_delta + w * _vec(g_out[s], m, 0)
+                g_vj0 = g_vj0 + w * _vec(g_out[s], m, 1)
+                g_vj1 = g_vj1 + w * _vec(g_out[s], m, 2)
+                g_vj2 = g_vj2 + w * _vec(g_out[s], m, 3)
+                for c in range(10):
+                    gx[c] = gx[c] + w * g_out[s, m, 12 + c]
+                wp.atomic_add(g_bo, m, gl[m])
+            # through the attention MLP (hidden units recomputed)
+            for k in range(hh):
+                h = _hidden(pd, ps, we, i, j, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
+                sig = one / (one + wp.exp(-h))
+                a = h * sig
+                for m in range(4):
+                    wp.atomic_add(g_wo, m, k, gl[m] * a)
+                gh = wp.dot(_head_vec(wo, k), gl) * sig * (one + h * (one - sig))
+                wp.atomic_add(g_pd, i, k, gh)
+                wp.atomic_add(g_ps, j, k, gh)
+                wp.atomic_add(g_we, k, 0, gh * dn)
+                wp.atomic_add(g_we, k, 1, gh * x1)
+                wp.atomic_add(g_we, k, 2, gh * x2)
+                wp.atomic_add(g_we, k, 3, gh * x3)
+                wp.atomic_add(g_we, k, 4, gh * x4)
+                wp.atomic_add(g_we, k, 5, gh * x5)
+                wp.atomic_add(g_we, k, 6, gh * x6)
+                wp.atomic_add(g_we, k, 7, gh * x7)
+                wp.atomic_add(g_we, k, 8, gh * x8)
+                wp.atomic_add(g_we, k, 9, gh * x9)
+                for c in range(10):
+                    gx[c] = gx[c] + we[k, c] * gh
+            # through the invariants to Δ, V_i, V_j
+            g_delta = g_delta + gx[0] * _unit(delta, dn)
+            gi0, gj0 = _nd_grad(vi0, vj0, vn[i, 0], vn[j, 0], gx[1])
+            gi1, gj1 = _nd_grad(vi1, vj1, vn[i, 1], vn[j, 1], gx[2])
+            gi2, gj2 = _nd_grad(vi2, vj2, vn[i, 2], vn[j, 2], gx[3])
+            a0, d0 = _nd_grad(vi0, delta, vn[i, 0], dn, gx[4])
+            a1, d1 = _nd_grad(vi1, delta, vn[i, 1], dn, gx[5])
+            a2, d2 = _nd_grad(vi2, delta, vn[i, 2], dn, gx[6])
+            b0, f0 = _nd_grad(vj0, delta, vn[j, 0], dn, gx[7])
+            b1, f1 = _nd_grad(vj1, delta, vn[j, 1], dn, gx[8])
+            b2, f2 = _nd_grad(vj2, delta, vn[j, 2], dn, gx[9])
+            g_delta = g_delta + d0 + d1 + d2 + f0 + f1 + f2
+            gi0 = gi0 + a0
+            gi1 = gi1 + a1
+            gi2 = gi2 + a2
+            gj0 = gj0 + b0 + g_vj0
+            gj1 = gj1 + b1 + g_vj1
+            gj2 = gj2 + b2 + g_vj2
+            for d in range(3):
+                wp.atomic_add(g_V, i, d, gi0[d])
+                wp.atomic_add(g_V, i, 3 + d, gi1[d])
+                wp.atomic_add(g_V, i, 6 + d, gi2[d])
+                wp.atomic_add(g_V, j, d, gj0[d])
+                wp.atomic_add(g_V, j, 3 + d, gj1[d])
+                wp.atomic_add(g_V, j, 6 + d, gj2[d])
+                wp.atomic_add(g_q, j, d, g_delta[d])
+                wp.atomic_add(g_q, i, d, -g_delta[d])
+
+
+_TYPES = {}  # scalar → (HIDDEN-vector, HIDDEN × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
+for _s in (wp.float32, wp.float64):
+    _vh = wp.types.vector(HIDDEN, dtype=_s)
+    _mh = wp.types.matrix(shape=(HIDDEN, N_INVARIANTS), dtype=_s)
+    _v4 = wp.types.vector(4, dtype=_s)
+    _m422 = wp.types.matrix(shape=(4, N_VALUES), dtype=_s)
+    _TYPES[_s] = (_vh, _mh, _v4, _m422)
+    _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
+    _i = wp.array(dtype=wp.int32)
+    wp.overload(_forward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2,
+                                  "pd": wp.array(dtype=_vh), "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh),
+                                  "wo": wp.array(dtype=_v4), "bo": _a1, "acc0": wp.array(dtype=_m422),
+                                  "weights": _a2, "out": _a3})
+    wp.overload(_backward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
+                                   "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
+                                   "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
+                                   "g_bo": _a1})
+
+
+def _wp(t, dtype=None):
+    return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
+
+
+class _EdgeAttention(torch.autograd.Function):
+    """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4]."""
+
+    @staticmethod
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo):
+        s, e = offsets.shape[0] - 1, dst.shape[0]
+        device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
+        vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
+        weights = torch.zeros(e, 4, dtype=q.dtype, device=q.device)
+        out = torch.zeros(s, 4, N_VALUES, dtype=q.dtype, device=q.device)
+        if s and e:
+            vh, mh, v4, m422 = _TYPES[wp.float64 if q.dtype == torch.float64 else wp.float32]
+            acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
+            wp.launch(_forward_kernel, dim=s,
+                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
+                              _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422)],
+                      outputs=[_wp(weights), _wp(out)], device=device)
+        ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
+        return out, weights
+
+    @staticmethod
+    def backward(ctx, g_out, g_w):
+        offsets, dst, src, q, V, vn, pd, ps, we, wo, weights = ctx.saved_tensors
+        device = _warp.device_of(q)
+        grads = [torch.zeros_like(x) for x in (q, V, pd, ps, we, wo)] + [torch.zeros(4, dtype=q.dtype,
+                                                                                      device=q.device)]
+        g_out = torch.zeros(offsets.shape[0] - 1, 4, N_VALUES, dtype=q.dtype, device=q.device) \
+            if g_out is None else g_out.contiguous()
+        g_w = torch.zeros_like(weights) if g_w is None else g_w.contiguous()
+        if offsets.shape[0] > 1 and dst.shape[0]:
+            wp.launch(_backward_kernel, dim=offsets.shape[0] - 1,
+                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we),
+                              _wp(wo), _wp(weights), _wp(g_out), _wp(g_w)],
+                      outputs=[_wp(g) for g in grads], device=device)
+        return (None, None, None, *grads)
+
+
+def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo) -> None:
+    e = dst.shape[0]
+    nn_ = q.shape[0]
+    if offsets.dim() != 1 or offsets.shape[0] < 1 or int(offsets[0]) != 0 or int(offsets[-1]) != e:
+        raise ValueError(f"offsets: expected [S + 1] rising from 0 to the {e} edges, got {list(offsets.shape)}")
+    if bool((offsets[1:] < offsets[:-1]).any()):
+        raise ValueError("offsets: must be non-decreasing")
+    if src.shape != dst.shape or dst.dim() != 1:
+        raise ValueError(f"dst/src: expected two [E] index vectors, got {list(dst.shape)}, {list(src.shape)}")
+    if e and (int(torch.minimum(dst, src).min()) < 0 or int(torch.maximum(dst, src).max()) >= nn_):
+        raise ValueError(f"dst/src: node indices must lie in [0, {nn_})")
+    hidden = we.shape[0]
+    for name, x, shape in (("q", q, (nn_, 3)), ("V", V, (nn_, 9)), ("pd", pd, (nn_, hidden)),
+                           ("ps", ps, (nn_, hidden)), ("we", we, (hidden, N_INVARIANTS)),
+                           ("wo", wo, (wo.shape[0], hidden)), ("bo", bo, (wo.shape[0],))):
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
+        if x.dtype != q.dtype or x.device != q.device:
+            raise TypeError(f"{name}: expected {q.dtype} on {q.device}, got {x.dtype} on {x.device}")
+    if q.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"q: need float32 or float64, got {q.dtype}")
+    if not 1 <= hidden <= HIDDEN:
+        raise ValueError(f"we: the attention MLP's hidden width must be 1…{HIDDEN}, got {hidden}")
+    if not 1 <= wo.shape[0] <= MAX_HEADS:
+        raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
+    for name, x in (("q", q), ("V", V), ("pd", pd), ("ps", ps)):
+        if not torch.isfinite(x.detach()).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+
+
+def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, q: torch.Tensor, V: torch.Tensor,
+                   pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
+                   bo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fused per-edge attention of one layer (module docstring).
+
+    Args:
+        offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment);
+        q ``[Nn, 3]`` node positions (m); V ``[Nn, 3, 3]`` or ``[Nn, 9]`` vector channels; pd, ps ``[Nn, H]``;
+        we ``[H, 10]``; wo ``[M, H]``; bo ``[M]``.
+
+    Returns ``(out [S, M, 22], weights [E, M])``, differentiable in q, V, pd, ps, we, wo and bo.
+    """
+    V9 = V.reshape(V.shape[0], -1)
+    _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo)
+    i32 = lambda x: x.to(torch.int32).contiguous()  # noqa: E731
+    m = wo.shape[0]
+    pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
+    wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
+    bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
+    hpad = HIDDEN - we.shape[0]
+    if hpad:
+        pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
+        we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
+        wo4 = torch.nn.functional.pad(wo4, (0, hpad))
+    out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
+                                        pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
+                                        bo4.contiguous())
+    return (out[:, :m], weights[:, :m]) if pad else (out, weights)
+
+
+def _normalized_dot(a, b, eps: float = EPS_DOT):
+    return (a * b).sum(-1) / (torch.linalg.vector_norm(a, dim=-1) * torch.linalg.vector_norm(b, dim=-1) + eps)
+
+
+def edge_invariants(q, V, dst, src):
+    """Torch: ``(delta [E, 3], inv [E, 10])`` of the edges (the layer's Eq. edge-geometry)."""
+    delta = q[src] - q[dst]
+    d = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+    Vi, Vj = V[dst], V[src]
+    inv = torch.cat([d, _normalized_dot(Vi, Vj), _normalized_dot(Vi, delta[:, None, :]),
+                     _normalized_dot(Vj, delta[:, None, :])], 1)
+    return delta, inv
+
+
+def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo):
+    """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors)."""
+    from kernels.knn_attention import segment_attention_reference
+
+    V3 = V.reshape(V.shape[0], 3, 3)
+    dst, src = dst.long(), src.long()
+    delta, inv = edge_invariants(q, V3, dst, src)
+    hidden = pd[dst] + ps[src] + inv @ we.T
+    logits = torch.nn.functional.silu(hidden) @ wo.T + bo
+    values = torch.cat([delta, V3[src].reshape(-1, 9), inv], 1)
+    return segment_attention_reference(offsets.long(), logits, values)
