@@ -173,7 +173,20 @@ def test_static_ablation_puts_everything_in_the_bank(tiny):
     for t in seq.frames:
         rec.add_frame(t)
     st = rec.state()
-    assert st.dynamic.count == 0 and not st.objects and st.static.count == rec.count
+    alive = rec._alive_static(seq.frames[-1])
+    assert bool((rec.owner < 0).all()) and st.dynamic.count == 0 and not st.objects
+    assert st.static.count == int(alive.sum()) and st.static.active_mask(seq.frames[-1]).all()
+    # lifespans from visibility: without objects the moving car's splats are cut where a later frame's depth
+    # sees through them; every cut splat was lifted from the car, none of the static background was cut
+    ended = torch.nonzero(torch.isfinite(rec.life[:, 1])).flatten()
+    assert ended.numel() > 20
+    for b in rec.born[ended].unique().tolist():
+        rows = ended[rec.born[ended] == b]
+        uv, _ = seq.camera(b).project(rec.p["means"].detach()[rows].numpy())
+        ids = seq.masks(b).ids[np.clip(uv[:, 1].astype(int), 0, seq.size[1] - 1),
+                               np.clip(uv[:, 0].astype(int), 0, seq.size[0] - 1)]
+        assert (ids == TRACK).mean() > 0.9, (b, (ids == TRACK).mean())
+    assert not torch.isfinite(rec.life[rec.born == 0, 0]).any()  # nothing lifted at the first frame starts late
 
 
 def test_save_load_is_exact(fitted, tmp_path):

@@ -61,7 +61,7 @@ def add_arguments(p) -> None:
     p.add_argument("--cues", default="auto", choices=("auto", "exact", "estimated"),
                    help="synthetic data: exact ground-truth cues or estimated ones (default auto = exact there)")
     p.add_argument("--lpips-weights", type=Path, help="LPIPS AlexNet weights file (see wamwarp.metrics.LPIPS)")
-    p.add_argument("--stride", type=int, default=2, help="one initial Gaussian per stride×stride pixels (default 2)")
+    p.add_argument("--stride", type=int, default=1, help="one initial Gaussian per stride×stride pixels (default 1)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
 

@@ -71,11 +71,11 @@ class ReconstructionConfig:
         threads: rasterizer CPU threads; torch_threads: torch's intra-op threads during refine (the loss).
     """
 
-    stride: int = 2
-    scale_factor: float = 0.45
-    init_opacity: float = 0.8
+    stride: int = 1
+    scale_factor: float = 0.3
+    init_opacity: float = 0.9
     far_depth: float = 300.0
-    sh_degree: int = 2
+    sh_degree: int = 1
     sh_ramp: int = 250
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
@@ -96,7 +96,10 @@ class ReconstructionConfig:
     max_gaussians: int = 200_000
     objects: bool = True
     min_object_pixels: int = 150
-    covered_colour_error: float = 0.1
+    covered_colour_error: float = 1.0
+    camera_refine: bool = False
+    object_align: bool = False
+    carve_margin: float = 0.15
     newest_share: float = 0.5
     seed: int = 0
     threads: int = 2
@@ -224,6 +227,13 @@ class Reconstructor:
         self.frames: list[int] = []
         self.objects: dict[int, _Object] = {}
         self.owner = torch.zeros(0, dtype=torch.int64)
+        # per row: the frame it was lifted from and its lifespan [lo, hi] in frames (static rows: ends where a
+        # frame's measured depth shows it in free space, see _carve_free_space; objects: (−inf, inf))
+        self.born = torch.zeros(0, dtype=torch.int64)
+        self.life = torch.zeros(0, 2, dtype=torch.float32)
+        self._adding = -1
+        self._deck: list[int] = []  # frames left in the current sampling round (_sample_frame)
+        self.camera_poses: dict[int, np.ndarray] = {}  # frame -> refined world_from_cam (camera_refine)
         self.p = self._empty_params()
         self.background = torch.zeros(3, dtype=torch.float32, requires_grad=True)
         self._background_set = False
@@ -258,11 +268,28 @@ class Reconstructor:
     def count(self) -> int:
         return int(self.owner.shape[0])
 
-    def _set_rows(self, new: dict, owner: torch.Tensor, index: torch.Tensor) -> None:
+    def _set_rows(self, new: dict, owner: torch.Tensor, index: torch.Tensor,
+                  meta_index: torch.Tensor | None = None) -> None:
+        """Replace the rows: ``index [M]`` old row of each new row (−1 = new: zero Adam state);
+        ``meta_index`` where birth frame and lifespan come from (default ``index``; −1 = lifted now at
+        frame ``self._adding`` with an unbounded lifespan; a split/clone child inherits its parent's)."""
+        meta_index = index if meta_index is None else meta_index
+        ok = meta_index >= 0
+        born = torch.full((len(meta_index),), self._adding, dtype=torch.int64)
+        life = torch.tensor([-math.inf, math.inf]).repeat(len(meta_index), 1)
+        born[ok], life[ok] = self.born[meta_index[ok]], self.life[meta_index[ok]]
         self.p = {k: v.detach().contiguous().requires_grad_(True) for k, v in new.items()}
-        self.owner = owner
+        self.owner, self.born, self.life = owner, born, life
         self.adam.remap(self.p, index)
         self.strategy.reset(self.count)
+
+    def _alive_rows(self, t: int) -> torch.Tensor:
+        """Boolean [N]: rows whose own lifespan (from visibility) contains frame ``t``."""
+        return (self.life[:, 0] <= t) & (self.life[:, 1] >= t)
+
+    def _alive_static(self, t: int) -> torch.Tensor:
+        """Boolean [N]: static-bank rows (static + far field) whose lifespan contains frame ``t``."""
+        return (self.owner < 0) & (self.life[:, 0] <= t) & (self.life[:, 1] >= t)
 
     def _append(self, rows: dict, owner: int) -> None:
         n = rows["means"].shape[0]
@@ -311,19 +338,58 @@ class Reconstructor:
             if p in old:
                 self.pose_adam.state[p] = old[p]
 
+    # ---------------------------------------------------------------- cameras
+    def camera(self, t: int) -> Camera:
+        """The camera of frame ``t``: the sequence's, with the refined pose once ``camera_refine`` set one."""
+        cam = self.seq.camera(t)
+        pose = self.camera_poses.get(int(t))
+        if pose is None:
+            return cam
+        return Camera(K=cam.K, width=cam.width, height=cam.height, world_from_cam=pose)
+
+    def _lifted_static(self, t: int):
+        """World points ``[N, 3]`` and pixel centres ``[N, 2]`` of frame ``t``'s measured depth (the target cue)
+        outside every object mask."""
+        dt = self.seq.target_depth(t)
+        ids = self.seq.masks(t).ids if self.config.objects else np.full(dt.depth.shape, -1)
+        vs, us = np.nonzero(dt.valid & (ids < 0))
+        uv = np.stack([us + 0.5, vs + 0.5], -1).astype(np.float64)
+        return self.camera(t).unproject(uv, dt.depth[vs, us]), uv
+
+    def _refine_camera(self, t: int) -> dict:
+        """Camera pose refinement: frame ``t``'s pose = the previous frame's refined pose moved by the
+        sequence's relative motion, then aligned photometrically (:func:`~.align.refine_camera`) with the
+        previous frame's depth-lifted static points; kept when the robust colour loss went down."""
+        from .align import refine_camera
+
+        prev = self.frames[-1]
+        rel = _inv(self.seq.world_from_cam(prev)) @ self.seq.world_from_cam(t)
+        init = self.camera(prev).world_from_cam @ rel
+        cam0 = self.seq.camera(t)
+        cam = Camera(K=cam0.K, width=cam0.width, height=cam0.height, world_from_cam=init)
+        X, uv = self._lifted_static(prev)
+        if len(X) < 100:
+            self.camera_poses[t] = init
+            return {"kept": False}
+        pose, info = refine_camera(X, None, self.seq.image(t), cam, source_image=self.seq.image(prev),
+                                   source_uv=uv)
+        info["kept"] = info["loss"] < info["loss_init"]
+        self.camera_poses[t] = pose if info["kept"] else init
+        return info
+
     # ---------------------------------------------------------------- rendering the model at a frame
     def _assemble(self, t: int, *, objects: bool = True):
         """Tensors to render frame ``t``: static + far rows, and each object alive at ``t`` moved to its pose.
         Returns (dict of render tensors, row index [M] into the parameters)."""
         owner = self.owner
-        parts_idx = [torch.nonzero(owner < 0).flatten()]
+        parts_idx = [torch.nonzero(self._alive_static(t)).flatten()]
         means = [self.p["means"][parts_idx[0]]]
         quats = [self.p["quats"][parts_idx[0]]]
         if objects:
             for obj in self.objects.values():
                 if not obj.alive(t):
                     continue
-                idx = torch.nonzero(owner == obj.index).flatten()
+                idx = torch.nonzero((owner == obj.index) & self._alive_rows(t)).flatten()
                 if idx.numel() == 0:
                     continue
                 T = self._pose_tensor(obj, t)
@@ -341,7 +407,7 @@ class Reconstructor:
     def render_frame(self, t: int, *, grad: bool = False, objects: bool | None = None):
         """Render the model at frame ``t`` (evaluation size) → (RenderOutput, assembled tensors, row index)."""
         objects = self.config.objects if objects is None else objects
-        cam = self.seq.camera(t)
+        cam = self.camera(t)
         with torch.set_grad_enabled(grad):
             g, index = self._assemble(t, objects=objects)
             if index.numel() == 0:
@@ -368,7 +434,9 @@ class Reconstructor:
         tc = time.perf_counter()
         self.timings["cues"] += tc - t0
         H, W = img.shape[:2]
-        cam = seq.camera(t)
+        if c.camera_refine and self.frames:
+            self._refine_camera(t)
+        cam = self.camera(t)
         if not self._background_set:
             sky = img[~dm.valid]
             bg = np.median(sky, 0) if len(sky) > 100 else np.median(img.reshape(-1, 3), 0)
@@ -381,6 +449,9 @@ class Reconstructor:
             # masks too small to become objects are static scenery here (else their pixels would spawn nothing)
             tracked = [o.track_id for o in self.objects.values() if t in o.observed]
             ids = np.where(np.isin(ids, tracked), ids, -1)
+        self._adding = t
+        if self.count:  # lifespans of the existing static rows end where frame t sees free space
+            self._end_lifespans(t)
         # what the current model already explains
         covered = np.zeros((H, W), bool)
         if self.count:
@@ -439,11 +510,74 @@ class Reconstructor:
                 col = rgbb[sel]
             self._append(self._new_rows(local, col, c.scale_factor * fp), obj.index)
             added["objects"] += len(local)
+        self._start_lifespans(t)
         self.frames.append(t)
         if c.objects and self.frames.index(t) > 0:
             self._store_flow_correspondences(self.frames[-2], t)
         self.timings["init"] += time.perf_counter() - tc
         return added
+
+    def _free_space(self, t: int, rows: torch.Tensor) -> torch.Tensor:
+        """Boolean over ``rows``: Gaussians frame ``t``'s measured depth (the sparse target cue: lidar where
+        present) shows to be in free space (an object's at its pose at ``t``) — the centre projects onto a pixel whose 3×3 neighbourhood
+        holds returns, all farther than its camera depth / (1 − carve_margin)."""
+        import cv2
+
+        dt = self.seq.target_depth(t)
+        if rows.numel() == 0 or not dt.valid.any():
+            return torch.zeros(rows.numel(), dtype=torch.bool)
+        # nearest return around each pixel (conservative at depth edges; no return = unknown)
+        near = cv2.erode(np.where(dt.valid, dt.depth, np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+        cam = self.camera(t)
+        uv, z = cam.project(self._world_means(rows, t))
+        H, W = near.shape
+        with np.errstate(invalid="ignore"):
+            u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+            inside = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        k = np.nonzero(inside)[0]
+        zt = near[v[k].astype(np.int64), u[k].astype(np.int64)]
+        free = np.zeros(len(z), bool)
+        free[k] = np.isfinite(zt) & (z[k] < (1 - self.config.carve_margin) * zt)
+        return torch.as_tensor(free)
+
+    def _world_means(self, rows: torch.Tensor, t: int) -> np.ndarray:
+        """World positions ``[len(rows), 3]`` of parameter ``rows`` at frame ``t`` (object rows at their pose;
+        NaN for rows of an object not alive at ``t``)."""
+        out = self.p["means"].detach()[rows].numpy().astype(np.float64)
+        own = self.owner[rows].numpy()
+        for obj in self.objects.values():
+            k = own == obj.index
+            if k.any() and obj.alive(t):
+                T = self.object_pose(obj, t)
+                out[k] = out[k] @ T[:3, :3].T + T[:3, 3]
+            elif k.any():
+                out[k] = np.nan
+        return out
+
+    def _end_lifespans(self, t: int) -> int:
+        """Lifespans from visibility, forward: a static Gaussian lifted before ``t`` that frame ``t``'s measured
+        depth shows in free space (:meth:`_free_space`) no longer exists at ``t``: its lifespan ends at t − 1.
+        This handles what moves without a mask (an unsegmented car) and points that depth or pose errors put
+        in front of a surface a later frame sees. Returns the number of lifespans cut."""
+        if self.config.carve_margin <= 0:
+            return 0
+        old = torch.nonzero((self.owner != FAR) & (self.born < t)).flatten()
+        rows = old[self._free_space(t, old)]
+        self.life[rows, 1] = torch.clamp(self.life[rows, 1], max=float(t - 1))
+        return int(rows.numel())
+
+    def _start_lifespans(self, t: int) -> int:
+        """Lifespans from visibility, backward: a static Gaussian lifted at ``t`` that an earlier frame ``t0``'s
+        measured depth shows in free space did not exist then: its lifespan starts after the latest such t0."""
+        if self.config.carve_margin <= 0:
+            return 0
+        new = torch.nonzero((self.owner != FAR) & (self.born == t)).flatten()
+        cut = torch.zeros(self.count, dtype=torch.bool)
+        for t0 in [f for f in self.frames if f < t]:
+            rows = new[self._free_space(t0, new)]
+            self.life[rows, 0] = torch.clamp(self.life[rows, 0], min=float(t0 + 1))
+            cut[rows] = True
+        return int(cut.sum())
 
     def _add_static(self, points, rgb, footprint, owner) -> int:
         if len(points) == 0:
@@ -459,7 +593,7 @@ class Reconstructor:
         """Register the instances seen at ``t`` and initialise their pose at ``t``."""
         m = self.seq.masks(t)
         dm = self.seq.depth(t)
-        cam = self.seq.camera(t)
+        cam = self.camera(t)
         for k, tid in enumerate(m.track_ids):
             tid = int(tid)
             sel = (ids == tid) & dm.valid
@@ -504,9 +638,30 @@ class Reconstructor:
         if shift is None:
             last_c = self._object_centre_world(obj, prev, base)
             shift = centre - last_c
-        out = base.copy()
-        out[:3, 3] += shift
-        return out
+        motion = _translation(shift)
+        if self.config.object_align:
+            motion = self._align_object(obj, prev, t, motion)
+        return motion @ base
+
+    def _align_object(self, obj: _Object, prev: int, t: int, motion: np.ndarray) -> np.ndarray:
+        """The object's world motion ``prev → t`` refined photometrically from ``motion`` (:func:`~.align.align_points`):
+        its depth-lifted pixels at ``prev`` (mask eroded by one pixel, away from its outline) carried into
+        frame ``t``; kept when the robust colour loss went down."""
+        import cv2
+
+        from .align import align_points
+
+        dm = self.seq.depth(prev)
+        mask = (self.seq.masks(prev).ids == obj.track_id).astype(np.uint8)
+        mask = cv2.erode(mask, np.ones((3, 3), np.uint8)).astype(bool) & dm.valid
+        if mask.sum() < 50:
+            return motion
+        vs, us = np.nonzero(mask)
+        uv = np.stack([us + 0.5, vs + 0.5], -1).astype(np.float64)
+        X = self.camera(prev).unproject(uv, dm.depth[vs, us])
+        M, info = align_points(X, None, self.seq.image(t), self.camera(t), init=motion,
+                               source_image=self.seq.image(prev), source_uv=uv)
+        return M if info["loss"] < info["loss_init"] else motion
 
     def _object_centre_world(self, obj: _Object, t: int, pose: np.ndarray) -> np.ndarray:
         idx = torch.nonzero(self.owner == obj.index).flatten()
@@ -536,9 +691,14 @@ class Reconstructor:
 
     # ---------------------------------------------------------------- fitting
     def _sample_frame(self, newest: bool) -> int:
+        """The next frame to fit: frames are dealt from shuffled decks of all added frames, so over any
+        ``len(frames)`` iterations each frame is fitted once (random draws leave some frames with half as many
+        iterations in a short fit); in streaming, ``newest_share`` of the draws go to the newest frame."""
         if newest and len(self.frames) > 1 and self.rng.random() < self.config.newest_share:
             return self.frames[-1]
-        return int(self.frames[self.rng.integers(len(self.frames))])
+        if not self._deck or set(self._deck) - set(self.frames):
+            self._deck = [int(f) for f in self.rng.permutation(self.frames)]
+        return self._deck.pop()
 
     def refine(self, iterations: int, *, streaming: bool = False, time_budget_s: float | None = None,
                progress=None) -> dict:
@@ -580,7 +740,7 @@ class Reconstructor:
     def _iterate(self, t: int) -> float:
         c = self.config
         self.sh_active = min(c.sh_degree, self.iteration // c.sh_ramp)
-        cam = self.seq.camera(t)
+        cam = self.camera(t)
         target = torch.as_tensor(self.seq.image(t))
         out, g, index = self.render_frame(t, grad=True)
         if out is None:
@@ -635,11 +795,13 @@ class Reconstructor:
         rows = {k: [v.detach()[keep_idx]] for k, v in self.p.items()}
         owner = [self.owner[keep_idx]]
         index = [keep_idx]
+        parent = [keep_idx]
         if dec.clone.numel():
             for k, v in self.p.items():
                 rows[k].append(v.detach()[dec.clone])
             owner.append(self.owner[dec.clone])
             index.append(torch.full((dec.clone.numel(),), -1, dtype=torch.int64))
+            parent.append(dec.clone)
         if dec.split.numel():
             sp = dec.split
             q = self.p["quats"].detach()[sp]
@@ -653,7 +815,9 @@ class Reconstructor:
                     rows[k].append(self.p[k].detach()[sp])
                 owner.append(self.owner[sp])
                 index.append(torch.full((sp.numel(),), -1, dtype=torch.int64))
-        self._set_rows({k: torch.cat(v) for k, v in rows.items()}, torch.cat(owner), torch.cat(index))
+                parent.append(sp)
+        self._set_rows({k: torch.cat(v) for k, v in rows.items()}, torch.cat(owner), torch.cat(index),
+                       torch.cat(parent))
 
     # ---------------------------------------------------------------- export
     def gaussians_of(self, rows: torch.Tensor, *, world_from: np.ndarray | None = None, object_id: int = -1,
@@ -687,7 +851,8 @@ class Reconstructor:
     def state(self, t: int | None = None) -> SceneState:
         """The :class:`~wamwarp.scene.SceneState` at reconstructed frame ``t`` (default: the last added).
 
-        Static bank = static + far-field Gaussians (lifespan unbounded). Each object alive at ``t`` is a block of
+        Static bank = the static + far-field Gaussians alive at ``t``, each with its lifespan from visibility
+        (unbounded unless a frame's measured depth showed it in free space, :meth:`_end_lifespans`). Each object alive at ``t`` is a block of
         world-frame splats at its pose at ``t`` with lifespan = [first, last] observed frame, t_ref = t and
         per-splat twists from its motion (forward: t→t+1 extrapolated from t−1→t; backward: t→t−1).
         Trajectories: the object's centre (its splats' mean) at every observed frame ≤ t; headings unknown
@@ -697,12 +862,14 @@ class Reconstructor:
         t = self.frames[-1] if t is None else int(t)
         if t not in self.frames:
             raise UsageError(f"state: frame {t} was not reconstructed (frames: {self.frames})")
-        static = self.gaussians_of(torch.nonzero(self.owner < 0).flatten())
+        alive = torch.nonzero(self._alive_static(t)).flatten()
+        static = self.gaussians_of(alive)
+        static = static.replace(lifespan=self.life[alive].numpy())
         blocks, infos, trajs, start = [], [], {}, 0
         for obj in sorted(self.objects.values(), key=lambda o: o.track_id):
             if not (self.config.objects and obj.alive(t)):
                 continue
-            rows = torch.nonzero(self.owner == obj.index).flatten()
+            rows = torch.nonzero((self.owner == obj.index) & self._alive_rows(t)).flatten()
             if rows.numel() == 0:
                 continue
             T = self.object_pose(obj, t)
@@ -722,7 +889,7 @@ class Reconstructor:
                                                                   for f in seen]))
         dynamic = GaussianState.concat(blocks) if blocks else GaussianState.empty(sh_degree=self.config.sh_degree)
         ego_frames = [f for f in self.frames if f <= t]
-        ego = EgoTrajectory(np.array(ego_frames), np.stack([self.seq.world_from_cam(f) for f in ego_frames]))
+        ego = EgoTrajectory(np.array(ego_frames), np.stack([self.camera(f).world_from_cam for f in ego_frames]))
         meta = {"source": "reconstruction (wamwarp.reconstruction)", "providers": dict(self.seq.providers),
                 "background": self.background.detach().numpy().astype(float).tolist(),
                 "sequence": {"kind": self.seq.kind, "name": self.seq.name, "frames": list(self.frames),
@@ -734,7 +901,7 @@ class Reconstructor:
                 "flow_correspondences": [fc for fc in self.flow_correspondences if fc["t2"] <= t],
                 "config": asdict(self.config), "sh_degree": self.config.sh_degree}
         return SceneState(static=static, dynamic=dynamic, objects=infos, trajectories=trajs, ego=ego, frame=t,
-                          camera=self.seq.camera(t), meta=meta)
+                          camera=self.camera(t), meta=meta)
 
     def _splat_twists(self, obj: _Object, t: int, rows: torch.Tensor, T: np.ndarray):
         """Per-splat twists (ρ, ω) per frame in the Gaussian-centred world-aligned frame of
@@ -772,6 +939,8 @@ def checkpoint_data(rec: Reconstructor) -> tuple[dict, dict]:
     tensors.update({f"m_{k}": v.contiguous() for k, v in rec.adam.m.items()})
     tensors.update({f"v_{k}": v.contiguous() for k, v in rec.adam.v.items()})
     tensors["owner"] = rec.owner.contiguous()
+    tensors["born"] = rec.born.contiguous()
+    tensors["life"] = rec.life.contiguous()
     tensors["background"] = rec.background.detach().contiguous()
     deltas = []
     for k, (key, d) in enumerate(rec.pose_delta.items()):
@@ -788,7 +957,8 @@ def checkpoint_data(rec: Reconstructor) -> tuple[dict, dict]:
            "deltas": deltas, "background_set": rec._background_set, "timings": rec.timings,
            "flows": [{"t": fc["t"], "t2": fc["t2"], "provider": fc["provider"]} for fc in rec.flow_correspondences],
            "rng": rec.rng.bit_generator.state, "torch_rng": rec.torch_gen.get_state().tolist(),
-           "history": rec.history}
+           "history": rec.history, "camera_poses": {str(t): p.tolist() for t, p in rec.camera_poses.items()},
+           "deck": list(rec._deck)}
     return tensors, doc
 
 
@@ -801,6 +971,8 @@ def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstr
         rec.adam.v = {k: tensors[f"v_{k}"].clone() for k in _PARAMS}
         rec.adam.t = int(doc["adam_t"])
         rec.owner = tensors["owner"].clone()
+        rec.born = tensors["born"].clone()
+        rec.life = tensors["life"].clone()
         with torch.no_grad():
             rec.background.copy_(tensors["background"])
         rec._background_set = bool(doc["background_set"])
@@ -824,6 +996,8 @@ def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstr
         rec.rng.bit_generator.state = doc["rng"]
         rec.torch_gen.set_state(torch.tensor(doc["torch_rng"], dtype=torch.uint8))
         rec.history = list(doc.get("history", []))
+        rec.camera_poses = {int(t): np.array(p) for t, p in doc["camera_poses"].items()}
+        rec._deck = [int(f) for f in doc["deck"]]
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise UsageError(f"checkpoint: incomplete or corrupt ({exc})") from None
     rec.strategy.reset(rec.count)
