@@ -18,6 +18,7 @@ import numpy as np
 
 from wamwarp._io import atomic_write_text
 from wamwarp.data.kitti import KittiRaw, KittiTracking
+from wamwarp.reconstruction.sequence import in_pixel_convention
 from wamwarp.perception.depth import LidarDepth
 from wamwarp.perception.ego import LidarICP, relative_motion
 from wamwarp.perception.flow import DisFlow
@@ -142,7 +143,9 @@ def tracking_part(root: Path, out: Path, report: dict) -> None:
 # ============================================================================ raw drive
 def raw_part(root: Path, out: Path, report: dict, last_frame_lifting: int = 15) -> None:
     raw = KittiRaw(root)
-    drive = raw.drive(raw.drive_ids()[0])
+    # the one pixel-centre conversion (KITTI integer centres → the rasterizer's integer + ½) before any
+    # provider projects, lifts or renders with the calibration
+    drive = in_pixel_convention(raw.drive(raw.drive_ids()[0]))
     N = drive.frame_count
     K = drive.calib.K2
     costs: dict[str, list] = {}

@@ -326,3 +326,77 @@ def test_reconstruct_command_outputs_resume_and_refusals(tiny, tmp_path, capsys)
     assert "frames" in capsys.readouterr().err
     assert main(base[:5] + ["--frames", "0-1", "--size", "0x10", "--out", str(tmp_path / "o3")]) == 2
     assert "--size" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------ initialisation, alignment
+def test_per_pixel_initialisation_renders_the_first_frame(tiny):
+    """One Gaussian per pixel with σ = 0.3 footprint and opacity 0.9 renders the frame it was lifted from well
+    before any iteration; wider or fainter Gaussians (or one per 2×2 block) blur or leak through."""
+    from wamwarp.reconstruction import ReconstructionConfig, Reconstructor, open_sequence
+
+    seq = open_sequence(tiny / "training", sequence="0000", frames=(0, 3))
+
+    def init_psnr(**kw):
+        rec = Reconstructor(seq, ReconstructionConfig(threads=1, **kw))
+        rec.add_frame(0)
+        return psnr(rec.render_frame(0)[0].rgb.detach().clamp(0, 1).numpy(), seq.image(0))
+
+    default = init_psnr()
+    assert default > 27.0, default
+    assert default > init_psnr(scale_factor=0.6) + 3.0
+    assert default > init_psnr(init_opacity=0.5) + 3.0
+    assert default > init_psnr(stride=2) + 3.0
+
+
+def test_frame_sampling_deals_every_frame_once_per_round(fitted):
+    rec = fitted[0]
+    rec._deck = []
+    draws = [rec._sample_frame(False) for _ in range(3 * len(rec.frames))]
+    for k in range(3):
+        assert sorted(draws[k * len(rec.frames):(k + 1) * len(rec.frames)]) == sorted(rec.frames)
+
+
+def test_photometric_alignment_moves_toward_the_true_motion(tiny):
+    """The box moves +2 m in x between frames 1 and 2: started at 1.8 m, the alignment finds 2 m; a camera
+    shifted 15 cm comes back toward its true pose; the robust loss goes down in both."""
+    from wamwarp.reconstruction import open_sequence
+    from wamwarp.reconstruction.align import align_points, refine_camera
+
+    seq = open_sequence(tiny / "training", sequence="0000", frames=(0, 3))
+    d1, m1 = seq.depth(1), seq.masks(1).ids == TRACK
+    vs, us = np.nonzero(m1 & d1.valid)
+    uv = np.stack([us + 0.5, vs + 0.5], -1)
+    X = seq.camera(1).unproject(uv, d1.depth[vs, us])
+    init = np.eye(4)
+    init[0, 3] = 1.8
+    M, info = align_points(X, None, seq.image(2), seq.camera(2), init=init, source_image=seq.image(1), source_uv=uv)
+    moved = (X @ M[:3, :3].T + M[:3, 3] - X).mean(0)
+    assert abs(moved[0] - 2.0) < 0.05 and info["loss"] < 0.2 * info["loss_init"], (moved, info)
+
+    d0, ids0 = seq.depth(0), seq.masks(0).ids
+    vs, us = np.nonzero(d0.valid & (ids0 < 0))
+    uv = np.stack([us + 0.5, vs + 0.5], -1)
+    X = seq.camera(0).unproject(uv, d0.depth[vs, us])
+    true = seq.camera(1)
+    wrong = true.world_from_cam.copy()
+    wrong[:3, 3] += [0.1, -0.05, 0.1]
+    cam = Camera(K=true.K, width=true.width, height=true.height, world_from_cam=wrong)
+    pose, info = refine_camera(X, None, seq.image(1), cam, source_image=seq.image(0), source_uv=uv)
+    before = np.linalg.norm(wrong[:3, 3] - true.world_from_cam[:3, 3])
+    after = np.linalg.norm(pose[:3, 3] - true.world_from_cam[:3, 3])
+    assert after < 0.75 * before and info["loss"] < info["loss_init"], (before, after, info)
+
+
+@needs_raw
+def test_in_pixel_convention_shifts_a_reader_once():
+    """The helper the examples use: the reader's calibration with centres moved by +½, at the native size."""
+    from wamwarp.data.kitti import KittiRaw
+    from wamwarp.reconstruction.sequence import in_pixel_convention
+
+    drive = KittiRaw(RAW).drive(DRIVE)
+    view = in_pixel_convention(drive)
+    assert view.size == (1242, 375)
+    assert np.allclose(view.calib.K2[:2, 2], drive.calib.K2[:2, 2] + 0.5)
+    assert np.allclose(view.calib.K2[[0, 1], [0, 1]], drive.calib.K2[[0, 1], [0, 1]])
+    half = in_pixel_convention(drive, (621, 188))
+    assert np.allclose(half.calib.K2[0, 2], (drive.calib.K2[0, 2] + 0.5) * 0.5)

@@ -29,7 +29,8 @@ import numpy as np
 from ..camera import Camera
 from ..errors import UsageError
 
-__all__ = ["ObservedSequence", "EvalView", "open_sequence", "pixel_centre_calib", "KITTI_TO_PIXEL_CENTRE"]
+__all__ = ["ObservedSequence", "EvalView", "open_sequence", "pixel_centre_calib", "in_pixel_convention",
+           "KITTI_TO_PIXEL_CENTRE"]
 
 KITTI_TO_PIXEL_CENTRE = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
 """Maps KITTI/OpenCV pixel coordinates (centres at integers) to the project's (centres at integer + ½)."""
@@ -88,6 +89,13 @@ class EvalView:
                 img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
             self._images[key] = np.ascontiguousarray(np.clip(img, 0, 1), dtype=np.float32)
         return self._images[key]
+
+
+def in_pixel_convention(base, size: tuple[int, int] | None = None) -> EvalView:
+    """A KITTI reader's sequence (raw drive, tracking or odometry) as the perception providers and the
+    rasterizer want it: calibration in the project's pixel convention (centres at integer + ½), at ``size``
+    (default the images' own). Hand this, not the reader, to anything that projects, lifts or renders."""
+    return EvalView(base, size or _native_size(base), shift=True)
 
 
 def _native_size(base) -> tuple[int, int]:
