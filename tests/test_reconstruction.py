@@ -400,3 +400,33 @@ def test_in_pixel_convention_shifts_a_reader_once():
     assert np.allclose(view.calib.K2[[0, 1], [0, 1]], drive.calib.K2[[0, 1], [0, 1]])
     half = in_pixel_convention(drive, (621, 188))
     assert np.allclose(half.calib.K2[0, 2], (drive.calib.K2[0, 2] + 0.5) * 0.5)
+
+
+def test_interrupt_inside_add_frame_resumes_from_the_last_complete_frame(tiny, tmp_path, monkeypatch):
+    """Ctrl-C while frame 2 is half added (its objects registered, nothing lifted) must not checkpoint that
+    half state: --resume re-adds frame 2 from the checkpoint of frame 1 and finishes."""
+    import json
+
+    from wamwarp.cli import main
+    from wamwarp.reconstruction.reconstructor import Reconstructor
+
+    real = Reconstructor.add_frame
+
+    def interrupted(self, t):
+        if t == 2:
+            self._observe_objects(t, self.seq.masks(t).ids)  # state mutated, then the interrupt
+            raise KeyboardInterrupt
+        return real(self, t)
+
+    out = tmp_path / "out"
+    args = ["reconstruct", "--data", str(tiny / "training"), "--sequence", "0000", "--frames", "0-3",
+            "--out", str(out), "--iterations", "4", "--no-rrd"]
+    monkeypatch.setattr(Reconstructor, "add_frame", interrupted)
+    assert main(args) == 130
+    ck = json.loads((out / "checkpoint" / "checkpoint.json").read_text())
+    assert ck["progress"]["frames_added"] == 2 and ck["reconstructor"]["frames"] == [0, 1]
+    assert all("2" not in o["observed"] for o in ck["reconstructor"]["objects"])
+    monkeypatch.setattr(Reconstructor, "add_frame", real)
+    assert main(args + ["--resume"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert [r["frame"] for r in m["frames"]] == [0, 1, 2, 3] and m["objects"][str(TRACK)]["lifespan"] == [1, 2]

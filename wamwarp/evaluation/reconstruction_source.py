@@ -63,7 +63,7 @@ class ReconstructionSource:
         return self.seq.image(t)
 
     def camera_pose(self, t: int) -> np.ndarray:
-        return self.seq.world_from_cam(t)
+        return self.rec.camera(t).world_from_cam  # the refined pose where camera_refine set one
 
     def depth(self, t: int) -> np.ndarray:
         return np.asarray(self.seq.depth(t).depth, np.float32)

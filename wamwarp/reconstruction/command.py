@@ -267,12 +267,15 @@ def run(args) -> int:
         progress["iterations"] += r["iterations"]
         return r["iterations"]
 
+    adding = [False]  # inside add_frame (an interrupt there leaves a half-added frame)
     try:
         if args.streaming:
             per = total // len(seq.frames)
             for t in seq.frames[progress["frames_added"]:]:
                 ts = time.perf_counter()
+                adding[0] = True
                 rec.add_frame(t)
+                adding[0] = False
                 fit(per, True)
                 from ..metrics import psnr
 
@@ -283,8 +286,11 @@ def run(args) -> int:
                 _save_checkpoint(rec, ck, job, progress)
         else:
             for t in seq.frames[progress["frames_added"]:]:
+                adding[0] = True
                 rec.add_frame(t)
+                adding[0] = False
                 progress["frames_added"] += 1
+                _save_checkpoint(rec, ck, job, progress)  # initialisation is minutes: resume it frame by frame
             timings["init"] = rec.timings["init"]
             _save_checkpoint(rec, ck, job, progress)
             fit_start = time.perf_counter()  # the budget is for fitting; initialisation is not counted
@@ -296,7 +302,11 @@ def run(args) -> int:
                 _save_checkpoint(rec, ck, job, progress)
     except KeyboardInterrupt:
         bar.close()
-        _save_checkpoint(rec, ck, job, progress)
+        if not adding[0]:  # a frame half added is no state to resume from: keep the last complete checkpoint
+            _save_checkpoint(rec, ck, job, progress)
+        if not (ck / "checkpoint.json").is_file():
+            print("\nreconstruct: interrupted before the first frame was added; nothing to resume", file=sys.stderr)
+            return 130
         print(f"\nreconstruct: interrupted; checkpoint kept in {ck} (--resume continues)", file=sys.stderr)
         return 130
     bar.close()
