@@ -286,6 +286,8 @@ def test_bad_input_is_refused_before_work(tiny, tmp_path):
         open_sequence(root, frames=(0, 1))
     with pytest.raises(UsageError, match="stride"):
         ReconstructionConfig(stride=0).validate()
+    with pytest.raises(UsageError, match="carve_margin"):
+        ReconstructionConfig(carve_margin=1.0).validate()
     seq = open_sequence(root, sequence="0000", frames=(0, 1))
     rec = Reconstructor(seq)
     with pytest.raises(UsageError, match="add a frame"):

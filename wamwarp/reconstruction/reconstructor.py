@@ -67,6 +67,12 @@ class ReconstructionConfig:
         covered_colour_error: a new frame's pixel counts as explained by the model (spawns no Gaussian) when
             the render's alpha ≥ 0.6, its depth is within 10 % and its mean colour error ≤ this.
         newest_share: share of iterations on the newest frame in streaming refinement.
+        carve_margin: lifespans from visibility — a Gaussian is in free space at a frame whose measured depth
+            at its pixel exceeds its depth / (1 − carve_margin) (0 = off).
+        camera_refine: align each new frame's camera photometrically with the previous frame's lidar points
+            (measured: no gain at initialisation; off).
+        object_align: refine each object's frame-to-frame motion photometrically (measured: +0.1 dB at
+            initialisation for +175 s; off).
         seed: frame sampling and split sampling.
         threads: rasterizer CPU threads; torch_threads: torch's intra-op threads during refine (the loss).
     """
@@ -111,7 +117,8 @@ class ReconstructionConfig:
                   ("sh_degree", self.sh_degree in (0, 1, 2, 3)), ("sh_ramp", self.sh_ramp >= 1),
                   ("ssim_lambda", 0 <= self.ssim_lambda <= 1), ("depth_weight", self.depth_weight >= 0),
                   ("max_gaussians", self.max_gaussians >= 1), ("newest_share", 0 <= self.newest_share <= 1),
-                  ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1)]
+                  ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1),
+                  ("carve_margin", 0 <= self.carve_margin < 1)]
         for name, ok in checks:
             if not ok:
                 raise UsageError(f"ReconstructionConfig.{name}: out of range ({getattr(self, name)!r})")
@@ -228,7 +235,7 @@ class Reconstructor:
         self.objects: dict[int, _Object] = {}
         self.owner = torch.zeros(0, dtype=torch.int64)
         # per row: the frame it was lifted from and its lifespan [lo, hi] in frames (static rows: ends where a
-        # frame's measured depth shows it in free space, see _carve_free_space; objects: (−inf, inf))
+        # frame's measured depth shows it in free space, see _end_lifespans / _start_lifespans; far field unbounded)
         self.born = torch.zeros(0, dtype=torch.int64)
         self.life = torch.zeros(0, 2, dtype=torch.float32)
         self._adding = -1
