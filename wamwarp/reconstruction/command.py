@@ -152,7 +152,7 @@ def _mean_std(values) -> dict:
 
 def evaluate(rec, *, out: Path | None = None, lpips=None) -> dict:
     """Render every reconstructed frame and score it (per frame and mean ± std); write renders when ``out``."""
-    from ..metrics import psnr, ssim
+    from ..evaluation.scoring import score_prediction  # the scores eval-future reports, the same way
 
     rows, renders = [], {}
     for t in rec.frames:
@@ -160,15 +160,17 @@ def evaluate(rec, *, out: Path | None = None, lpips=None) -> dict:
         img = res.rgb.detach().clamp(0, 1).numpy().astype(np.float64)
         gt = rec.seq.image(t).astype(np.float64)
         dyn = rec.seq.masks(t).ids >= 0
-        row = {"frame": t, "psnr": psnr(img, gt), "ssim": ssim(img, gt),
-               "lpips": float(lpips(img, gt)) if lpips is not None else "unavailable",
-               "dyn_pixels": int(dyn.sum()), "dyn_psnr": psnr(img, gt, mask=dyn) if dyn.any() else None}
+        sc = score_prediction(img, gt, dyn, lpips)
+        row = {"frame": t, "psnr": sc["psnr"], "ssim": sc["ssim"],
+               "lpips": sc["lpips"] if lpips is not None else "unavailable", "dyn_pixels": int(dyn.sum()),
+               "dyn_psnr": sc["dyn_psnr"], "dyn_lpips": sc["dyn_lpips"] if lpips is not None else "unavailable"}
         rows.append(row)
         renders[t] = img
         if out is not None:
             _png(out / "renders" / f"frame_{t:06d}.png", img)
-    summary = {k: _mean_std([r[k] for r in rows]) for k in ("psnr", "ssim", "dyn_psnr")}
-    summary["lpips"] = (_mean_std([r["lpips"] for r in rows]) if lpips is not None else "unavailable")
+    summary = {k: _mean_std([r[k] for r in rows if r[k] is not None]) for k in ("psnr", "ssim", "dyn_psnr")}
+    for k in ("lpips", "dyn_lpips"):
+        summary[k] = (_mean_std([r[k] for r in rows if r[k] is not None]) if lpips is not None else "unavailable")
     return {"frames": rows, "summary": summary, "renders": renders}
 
 
@@ -236,11 +238,13 @@ def run(args) -> int:
                         cues=args.cues)
     args.iterations_total = args.iterations if args.iterations is not None else 150 * len(seq.frames)
     job = _job(args, config, frames, seq.size)
-    lpips = None
-    if args.lpips_weights is not None:
-        from ..metrics import LPIPS
+    from ..lpips import lpips_status
+    from ..metrics import LPIPS
 
-        lpips = LPIPS(args.lpips_weights)
+    lpips_ok, lpips_info = lpips_status("alex", args.lpips_weights)  # the package's weights unless a file is named
+    if args.lpips_weights is not None and not lpips_ok:  # a file the user named must work, not be skipped
+        raise UsageError(f"--lpips-weights: {lpips_info}")
+    lpips = LPIPS(args.lpips_weights) if lpips_ok else None
     print(f"reconstruct: {seq} providers {seq.providers}", file=sys.stderr, flush=True)
     for t in seq.frames:  # cues up front (motion segmentation tracks over the range)
         seq.depth(t), seq.masks(t)
