@@ -310,6 +310,9 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
     seq = open_sequence(synth_folder, sequence="0000", frames=(0, 4), cues="exact")
     src = ReconstructionSource(seq, iterations=1)
     assert src.config.lr_pose_t > 0 and "pose refinement on" in src.name
+    # streamed for prediction, not the batch fit's per-pixel init (docstring of streaming_config: measured)
+    assert (src.config.stride, src.config.scale_factor, src.config.init_opacity,
+            src.config.covered_colour_error) == (2, 0.45, 0.8, 0.1)
     for t in (0, 1):
         src.observe(t)
     state = src.state(1)

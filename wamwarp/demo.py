@@ -301,13 +301,13 @@ def _reconstruction_source(job: _Job, seq, truth, prog: _Progress):
 
     A generated sequence is first written as a ``wamwarp synth`` folder (under ``--out``/input) so that the
     reconstruction reads it through the same data layer as any other; a ``--data`` folder is read in place."""
-    from .evaluation.reconstruction_source import ReconstructionSource, reconstruction_available
+    from .evaluation.reconstruction_source import ReconstructionSource, reconstruction_available, streaming_config
     from .evaluation.sources import ScoredAgainstTruth
 
     if not reconstruction_available():
         raise UsageError("--state reconstruction: wamwarp.reconstruction is not in this checkout (use --state "
                          "ground-truth)")
-    from .reconstruction import ReconstructionConfig, open_sequence
+    from .reconstruction import open_sequence
 
     args = job.args
     if args.data is None:
@@ -320,7 +320,7 @@ def _reconstruction_source(job: _Job, seq, truth, prog: _Progress):
     seq_obs = open_sequence(root, sequence=sid, frames=(0, job.frames_needed - 1), cues=args.cues,
                             causal_masks=True)  # frame t's masks never read a later frame
     rec = ReconstructionSource(seq_obs, iterations=args.iterations,
-                               config=ReconstructionConfig(stride=max(2, args.stride)))
+                               config=streaming_config(stride=max(2, args.stride)))
     return ScoredAgainstTruth(rec, truth)
 
 

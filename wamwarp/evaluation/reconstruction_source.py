@@ -26,7 +26,24 @@ import numpy as np
 from .._io import atomic_write_bytes, atomic_write_json
 from ..errors import UsageError
 
-__all__ = ["ReconstructionSource", "open_reconstruction_source", "reconstruction_available"]
+__all__ = ["ReconstructionSource", "open_reconstruction_source", "reconstruction_available", "streaming_config"]
+
+
+def streaming_config(**overrides):
+    """The reconstruction settings of a state streamed for prediction (a few tens of iterations per point).
+
+    The batch defaults (one Gaussian per pixel, σ 0.3 footprint, opacity 0.9, no colour test for "already
+    covered") suit a fit of ~1500 iterations; streamed with 60 iterations per point they leave the newest frame
+    poorly explained. Measured (raw drive, 621×188, `eval-future --horizons 1 --iterations 60`, points 7 / 11):
+    render of the state at t 19.4 / 19.7 dB with the batch defaults, 21.9 / 22.0 with the colour test (0.1)
+    back, **24.4 / 23.0** with it and the earlier initialisation (stride 2, σ 0.45 footprint, opacity 0.8), which
+    also halves the seconds per point (~230 k → ~60–110 k static Gaussians); h = 1 PSNR 17.5 / 18.9 / 20.6 dB at
+    t = 7 (copy-last 18.6)."""
+    from ..reconstruction import ReconstructionConfig
+
+    settings = dict(stride=2, scale_factor=0.45, init_opacity=0.8, covered_colour_error=0.1)
+    settings.update(overrides)
+    return ReconstructionConfig(**settings)
 
 
 def reconstruction_available() -> bool:
@@ -40,16 +57,16 @@ class ReconstructionSource:
         seq: from :func:`wamwarp.reconstruction.open_sequence`.
         iterations: refinement iterations run before each exported state (warm start).
         frame_iterations: refinement iterations after each added frame.
-        config: a :class:`~wamwarp.reconstruction.ReconstructionConfig` (default: its defaults).
+        config: a :class:`~wamwarp.reconstruction.ReconstructionConfig` (default: :func:`streaming_config`).
     """
 
     def __init__(self, seq, *, iterations: int = 20, frame_iterations: int = 0, config=None):
-        from ..reconstruction import ReconstructionConfig, Reconstructor
+        from ..reconstruction import Reconstructor
 
         if iterations < 0 or frame_iterations < 0:
             raise UsageError(f"iterations: must be ≥ 0, got {iterations} / {frame_iterations}")
         self.seq = seq
-        self.rec = Reconstructor(seq, config or ReconstructionConfig())
+        self.rec = Reconstructor(seq, config or streaming_config())
         self.config = self.rec.config
         self.iterations, self.frame_iterations = int(iterations), int(frame_iterations)
         self.frames = tuple(seq.frames)
