@@ -179,7 +179,7 @@ def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=
         warnings.simplefilter("always")
         # causal: the masks of an observed frame never read a later one (the prediction at t sees frames ≤ t only)
         seq = open_sequence(root, drive=drive, sequence=sequence, frames=frames, size=size, causal_masks=True)
-    src = ReconstructionSource(seq, iterations=20 if iterations is None else iterations,
+    src = ReconstructionSource(seq, iterations=150 if iterations is None else iterations,
                                frame_iterations=frame_iterations)
     src.warnings = [str(w.message) for w in caught]
     return src
