@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._cli_args import add_sequence_arguments, parse_frames
 from .._io import atomic_write_json, check_writable_dir
 from ..errors import UsageError
 from .pipeline import METHODS, UNDERLAYS, FuturePipeline
@@ -43,13 +44,7 @@ __all__ = ["add_arguments", "run", "prediction_points", "evaluate_point", "Predi
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", type=Path, required=True, help="KITTI root (raw date folder, odometry root, or a "
-                                                             "`wamwarp synth` folder)")
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--drive", help="raw drive name, e.g. 2011_09_26_drive_sfnd_sync")
-    which.add_argument("--sequence", help="odometry / tracking / synthetic sequence id, e.g. 91 or 0000")
-    p.add_argument("--frames", required=True, help="frame range A-B (inclusive, the sequence's numbers)")
-    p.add_argument("--size", help="evaluation size WxH (default: the sequence's)")
+    add_sequence_arguments(p)
     p.add_argument("--horizons", default="1,3", help="comma-separated horizons in frames (default 1,3)")
     p.add_argument("--stride", type=int, default=4, help="frames between prediction points (default 4)")
     p.add_argument("--warmup", type=int, default=8, help="frames observed before the first prediction (default 8)")
@@ -72,16 +67,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- parsing
-def _parse_frames(text: str) -> tuple[int, int]:
-    try:
-        a, b = (int(x) for x in text.split("-"))
-    except ValueError:
-        raise UsageError(f"--frames: expected A-B like 0-47, got {text!r}") from None
-    if a < 0 or b < a:
-        raise UsageError(f"--frames: need 0 ≤ A ≤ B, got {text!r}")
-    return a, b
-
-
 def prediction_points(frames: tuple[int, int], *, warmup: int, stride: int, horizons) -> list[int]:
     """Frames t that are prediction points: t = A + K − 1, then every S-th frame while t + min(h) ≤ B.
 
@@ -342,7 +327,7 @@ def run(args) -> int:
     from ..demo import _parse_horizons, _parse_size
 
     horizons = _parse_horizons(args.horizons)
-    frames = _parse_frames(args.frames)
+    frames = parse_frames(args.frames)
     size = _parse_size(args.size) if args.size else None
     points = prediction_points(frames, warmup=args.warmup, stride=args.stride, horizons=horizons)
     if args.iterations is not None and args.iterations < 0:

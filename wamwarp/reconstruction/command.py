@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._cli_args import add_sequence_arguments, parse_frames
 from .._io import atomic_write_bytes, atomic_write_json, check_writable_dir
 from ..errors import UsageError
 
@@ -43,13 +44,7 @@ _CHECKPOINT_EVERY = 300
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--data", required=True, type=Path, help="KITTI raw date folder, tracking folder (or wamwarp "
-                                                             "synth output), or odometry folder")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--drive", help="KITTI raw drive folder name, e.g. 2011_09_26_drive_0001_sync")
-    src.add_argument("--sequence", help="tracking / synth sequence (0000) or odometry sequence (91)")
-    p.add_argument("--frames", required=True, help="inclusive frame range A-B in the data's numbering")
-    p.add_argument("--size", help="evaluation size WxH (default: the images' own)")
+    add_sequence_arguments(p)
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--iterations", type=int, help="fitting iterations in total (default 150 per frame)")
     p.add_argument("--time-budget", type=float, metavar="MIN",
@@ -63,16 +58,6 @@ def add_arguments(p) -> None:
     p.add_argument("--lpips-weights", type=Path, help="LPIPS AlexNet weights file (see wamwarp.metrics.LPIPS)")
     p.add_argument("--stride", type=int, default=1, help="one initial Gaussian per stride×stride pixels (default 1)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
-
-
-def _parse_frames(text: str) -> tuple[int, int]:
-    try:
-        a, b = (int(x) for x in str(text).split("-"))
-    except ValueError:
-        raise UsageError(f"--frames: expected A-B like 0-9, got {text!r}") from None
-    if a < 0 or b < a:
-        raise UsageError(f"--frames: need 0 ≤ A ≤ B, got {text!r}")
-    return a, b
 
 
 def _parse_size(text: str | None):
@@ -215,7 +200,7 @@ def run(args) -> int:
 
     t_all = time.perf_counter()
     # ---- every check before long work
-    frames = _parse_frames(args.frames)
+    frames = parse_frames(args.frames)
     size = _parse_size(args.size)
     if args.iterations is not None and args.iterations < 0:
         raise UsageError(f"--iterations: must be ≥ 0, got {args.iterations}")
