@@ -365,6 +365,23 @@ def test_frame_sampling_deals_every_frame_once_per_round(fitted):
         assert sorted(draws[k * len(rec.frames):(k + 1) * len(rec.frames)]) == sorted(rec.frames)
 
 
+def test_streaming_draws_come_from_the_recent_window(fitted):
+    """``recent_frames = 2``: streaming refinement fits only the newest two frames (the newest at its share, the
+    other deals from the window); the batch fit (streaming off) still deals every frame."""
+    rec = fitted[0]
+    old = rec.config.recent_frames
+    try:
+        rec.config.recent_frames = 2
+        rec._deck = []
+        draws = [rec._sample_frame(True) for _ in range(40)]
+        assert set(draws) == set(rec.frames[-2:]), draws
+        rec._deck = []
+        assert set(rec._sample_frame(False) for _ in range(40)) == set(rec.frames)
+    finally:
+        rec.config.recent_frames = old
+        rec._deck = []
+
+
 def test_photometric_alignment_moves_toward_the_true_motion(tiny):
     """The box moves +2 m in x between frames 1 and 2: started at 1.8 m, the alignment finds 2 m; a camera
     shifted 15 cm comes back toward its true pose; the robust loss goes down in both."""
@@ -439,3 +456,62 @@ def test_interrupt_inside_add_frame_resumes_from_the_last_complete_frame(tiny, t
     assert main(args + ["--resume"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert [r["frame"] for r in m["frames"]] == [0, 1, 2, 3] and m["objects"][str(TRACK)]["lifespan"] == [1, 2]
+
+
+def _perturbed_scene(root: Path) -> Path:
+    """The tiny scene with frame 2's pose off by (0.12, −0.05, 0) m and frame 1 recorded 20 % darker."""
+    import cv2
+
+    tr = write_scene(root) / "training"
+    lines = (tr / "poses/0000.txt").read_text().splitlines()
+    P = np.array(lines[2].split(), float).reshape(3, 4)
+    P[:2, 3] += (0.12, -0.05)
+    lines[2] = " ".join(f"{x:.9e}" for x in P.reshape(-1))
+    (tr / "poses/0000.txt").write_text("\n".join(lines) + "\n")
+    img = cv2.imread(str(tr / "image_02/0000/000001.png")).astype(np.float64)
+    cv2.imwrite(str(tr / "image_02/0000/000001.png"), np.clip(img * 0.8, 0, 255).round().astype(np.uint8))
+    return tr
+
+
+def test_camera_and_exposure_fit_absorb_a_wrong_pose_and_a_darker_frame(tmp_path):
+    """A wrong pose at frame 2 and a darker frame 1: the camera correction (through the rasterizer's pose
+    gradient) and the per-frame gain/bias each recover their frame's PSNR; the first frame is the gauge (no
+    parameters); the corrections survive a checkpoint round trip."""
+    from wamwarp.reconstruction import ReconstructionConfig, Reconstructor, open_sequence
+    from wamwarp.reconstruction.reconstructor import checkpoint_data, restore_checkpoint
+
+    tr = _perturbed_scene(tmp_path)
+
+    def fit(**kw):
+        seq = open_sequence(tr, sequence="0000", frames=(0, 3))
+        rec = Reconstructor(seq, ReconstructionConfig(min_object_pixels=20, sh_ramp=40, densify_start=30,
+                                                      densify_every=30, threads=1, lr_camera_t=3e-3,
+                                                      lr_camera_r=6e-4, **kw))
+        for t in seq.frames:
+            rec.add_frame(t)
+        rec.refine(200)
+        return rec, [psnr(rec.render_frame(t)[0].rgb.detach().clamp(0, 1).numpy(), seq.image(t))
+                     for t in seq.frames]
+
+    _, plain = fit()
+    rec, both = fit(camera_fit=True, exposure_fit=True)
+    assert both[2] > plain[2] + 2.0, (plain, both)  # the wrong pose
+    assert both[1] > plain[1] + 10.0, (plain, both)  # the darker frame
+    adj = rec.adjust.summary()
+    assert "0" not in adj and rec.adjust.gauge == 0
+    assert float(np.mean(adj["1"]["gain"])) < 0.92, adj
+    assert adj["2"]["camera_m"] > 2 * max(adj["1"]["camera_m"], adj["3"]["camera_m"]), adj
+    pose2 = rec.camera(2).world_from_cam
+    assert not np.allclose(pose2, rec.seq.world_from_cam(2))
+    # the state at frame 1 carries its exposure baked into the colours: it renders as render_frame(1) does
+    st = rec.state(1)
+    assert st.meta["exposure"]["frame"] == 1 and rec.state(0).meta["exposure"] is None
+    baked = render(st.gaussians(), st.camera, background=torch.tensor(st.meta["background"], dtype=torch.float32),
+                   sh_degree=rec.sh_active, threads=1).rgb.clamp(0, 1).numpy()
+    fitted_rgb = rec.render_frame(1)[0].rgb.detach().clamp(0, 1).numpy()
+    assert psnr(baked, fitted_rgb) > 40.0, psnr(baked, fitted_rgb)
+    assert psnr(baked, rec.seq.image(1)) > plain[1] + 10.0
+    tensors, doc = checkpoint_data(rec)
+    again = restore_checkpoint(Reconstructor(rec.seq, rec.config), tensors, doc)
+    np.testing.assert_array_equal(again.camera(2).world_from_cam, pose2)
+    np.testing.assert_array_equal(again.render_frame(1)[0].rgb.numpy(), rec.render_frame(1)[0].rgb.numpy())

@@ -56,6 +56,10 @@ def add_arguments(p) -> None:
     p.add_argument("--cues", default="auto", choices=("auto", "exact", "estimated"),
                    help="synthetic data: exact ground-truth cues or estimated ones (default auto = exact there)")
     p.add_argument("--lpips-weights", type=Path, help="LPIPS AlexNet weights file (see wamwarp.metrics.LPIPS)")
+    p.add_argument("--camera-fit", action="store_true",
+                   help="fit each frame's camera pose with the Gaussians (the first frame is the reference)")
+    p.add_argument("--exposure-fit", action="store_true",
+                   help="fit each frame's exposure (per-channel gain and bias; the first frame is the reference)")
     p.add_argument("--stride", type=int, default=1, help="one initial Gaussian per stride×stride pixels (default 1)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
@@ -177,7 +181,7 @@ def _write_rrd(rec, state, path: Path, renders: dict) -> None:
         r.log_gaussians("world/static", state.static, static=True)
         for t in rec.frames:
             r.set_time(t)
-            cam = rec.seq.camera(t)
+            cam = rec.camera(t)  # with the fitted correction (camera_fit)
             r.log_camera("world/cameras/observed", cam.K, cam.width, cam.height, cam.world_from_cam,
                          image=rec.seq.image(t))
             r.log_image("images/render", renders[t])
@@ -216,7 +220,8 @@ def run(args) -> int:
                          f"choose another --out")
     if args.resume and not (ck / "checkpoint.json").is_file():
         raise UsageError(f"--resume: no checkpoint in {ck}")
-    config = ReconstructionConfig(objects=not args.static, stride=args.stride).validate()
+    config = ReconstructionConfig(objects=not args.static, stride=args.stride, camera_fit=args.camera_fit,
+                                  exposure_fit=args.exposure_fit).validate()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     seq = open_sequence(args.data, drive=args.drive, sequence=args.sequence, frames=frames, size=size,
@@ -319,6 +324,7 @@ def run(args) -> int:
                                                                                   for o in state.objects}},
                "objects": {str(k): {"category": o.category, "lifespan": [o.first, o.last]}
                            for k, o in rec.objects.items() if o.observed},
+               "frame_adjust": rec.adjust.summary() if rec.adjust.active else None,
                "streaming": progress["streaming"] if args.streaming else None,
                "seconds_per_frame": (float(np.mean([s["seconds"] for s in progress["streaming"]]))
                                      if args.streaming and progress["streaming"] else None),

@@ -21,6 +21,7 @@ half of the samples go to the newest frame), with the SH degree ramp and the den
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -36,6 +37,7 @@ from ..rendering import render
 from ..scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory
 from ._dedup import has_neighbour
 from .losses import photometric_loss
+from .frame_adjust import FrameAdjustments
 from .strategy import DensifyPrune
 
 __all__ = ["ReconstructionConfig", "Reconstructor", "STATIC", "FAR"]
@@ -67,8 +69,13 @@ class ReconstructionConfig:
         covered_colour_error: a new frame's pixel counts as explained by the model (spawns no Gaussian) when
             the render's alpha ≥ 0.6, its depth is within 10 % and its mean colour error ≤ this.
         newest_share: share of iterations on the newest frame in streaming refinement.
+        recent_frames: streaming refinement deals the other draws from the newest ``recent_frames`` frames only
+            (0 = every added frame): a prediction from t looks at what the last frames saw.
         carve_margin: lifespans from visibility — a Gaussian is in free space at a frame whose measured depth
             at its pixel exceeds its depth / (1 − carve_margin) (0 = off).
+        camera_fit: fit each frame's camera pose with the Gaussians (every frame but the first, through the
+            rasterizer's pose gradient; :mod:`.frame_adjust`); lr_camera_t, lr_camera_r: its steps (m, rad).
+        exposure_fit: fit each frame's per-channel gain and bias (every frame but the first); lr_exposure.
         camera_refine: align each new frame's camera photometrically with the previous frame's lidar points
             (measured: no gain at initialisation; off).
         object_align: refine each object's frame-to-frame motion photometrically (measured: +0.1 dB at
@@ -103,10 +110,16 @@ class ReconstructionConfig:
     objects: bool = True
     min_object_pixels: int = 150
     covered_colour_error: float = 1.0
+    camera_fit: bool = False
+    lr_camera_t: float = 1e-3
+    lr_camera_r: float = 2e-4
+    exposure_fit: bool = False
+    lr_exposure: float = 5e-3
     camera_refine: bool = False
     object_align: bool = False
     carve_margin: float = 0.15
     newest_share: float = 0.5
+    recent_frames: int = 0
     seed: int = 0
     threads: int = 2
     torch_threads: int = 1
@@ -117,13 +130,14 @@ class ReconstructionConfig:
                   ("sh_degree", self.sh_degree in (0, 1, 2, 3)), ("sh_ramp", self.sh_ramp >= 1),
                   ("ssim_lambda", 0 <= self.ssim_lambda <= 1), ("depth_weight", self.depth_weight >= 0),
                   ("max_gaussians", self.max_gaussians >= 1), ("newest_share", 0 <= self.newest_share <= 1),
+                  ("recent_frames", self.recent_frames >= 0),
                   ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1),
                   ("carve_margin", 0 <= self.carve_margin < 1)]
         for name, ok in checks:
             if not ok:
                 raise UsageError(f"ReconstructionConfig.{name}: out of range ({getattr(self, name)!r})")
         for name in ("lr_means", "lr_sh0", "lr_shN", "lr_opacity", "lr_scales", "lr_quats", "lr_pose_t",
-                     "lr_pose_r", "lr_background", "lr_means_final"):
+                     "lr_pose_r", "lr_background", "lr_means_final", "lr_camera_t", "lr_camera_r", "lr_exposure"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise UsageError(f"ReconstructionConfig.{name}: learning rates must be finite and ≥ 0, got {v}")
@@ -254,6 +268,9 @@ class Reconstructor:
         self.adam = _RowAdam(self.p, self._lrs())
         self.pose_adam: torch.optim.Optimizer | None = None
         self._pose_scale = torch.tensor([self.config.lr_pose_t] * 3 + [self.config.lr_pose_r] * 3)
+        self.adjust = FrameAdjustments(camera=self.config.camera_fit, exposure=self.config.exposure_fit,
+                                       lr_t=self.config.lr_camera_t, lr_r=self.config.lr_camera_r,
+                                       lr_exposure=self.config.lr_exposure)
         self.flow_correspondences: list = []
         self.timings: dict[str, float] = {"init": 0.0, "fit": 0.0, "cues": 0.0}
         self.history: list[dict] = []
@@ -346,12 +363,18 @@ class Reconstructor:
                 self.pose_adam.state[p] = old[p]
 
     # ---------------------------------------------------------------- cameras
-    def camera(self, t: int) -> Camera:
-        """The camera of frame ``t``: the sequence's, with the refined pose once ``camera_refine`` set one."""
-        cam = self.seq.camera(t)
+    def _base_pose(self, t: int) -> np.ndarray:
+        """world_from_cam of frame ``t`` before the fitted correction: ``camera_refine``'s pose or the sequence's."""
         pose = self.camera_poses.get(int(t))
-        if pose is None:
+        return self.seq.world_from_cam(t) if pose is None else pose
+
+    def camera(self, t: int) -> Camera:
+        """The camera of frame ``t``: the sequence's, with the refined pose once ``camera_refine`` set one and
+        the fitted correction once ``camera_fit`` has one."""
+        cam = self.seq.camera(t)
+        if int(t) not in self.camera_poses and int(t) not in self.adjust.delta:
             return cam
+        pose = self.adjust.pose(t, self._base_pose(t))
         return Camera(K=cam.K, width=cam.width, height=cam.height, world_from_cam=pose)
 
     def _lifted_static(self, t: int):
@@ -412,14 +435,21 @@ class Reconstructor:
         return g, index
 
     def render_frame(self, t: int, *, grad: bool = False, objects: bool | None = None):
-        """Render the model at frame ``t`` (evaluation size) → (RenderOutput, assembled tensors, row index)."""
+        """Render the model at frame ``t`` (evaluation size) → (RenderOutput, assembled tensors, row index).
+
+        At an observed frame the fitted exposure is applied to ``rgb``; with ``grad`` the fitted camera
+        correction is differentiable too."""
         objects = self.config.objects if objects is None else objects
         cam = self.camera(t)
         with torch.set_grad_enabled(grad):
             g, index = self._assemble(t, objects=objects)
             if index.numel() == 0:
                 return None, g, index
-            out = render(g, cam, background=self.background, sh_degree=self.sh_active, threads=self.config.threads)
+            pose = self.adjust.pose_tensor(t, self._base_pose(t)) if grad else None
+            out = render(g, cam, background=self.background, sh_degree=self.sh_active, threads=self.config.threads,
+                         world_from_cam=pose)
+            if int(t) in self.adjust.colour:
+                out = dataclasses.replace(out, rgb=self.adjust.apply_exposure(t, out.rgb))
         return out, g, index
 
     # ---------------------------------------------------------------- adding a frame
@@ -435,6 +465,7 @@ class Reconstructor:
             raise UsageError(f"add_frame: frames are added in increasing order; {t} after {self.frames[-1]}")
         t0 = time.perf_counter()
         seq, c = self.seq, self.config
+        self.adjust.add_frame(t)
         img = seq.image(t)
         dm = seq.depth(t)
         ids = seq.masks(t).ids if c.objects else np.full(img.shape[:2], -1, np.int32)
@@ -703,8 +734,9 @@ class Reconstructor:
         iterations in a short fit); in streaming, ``newest_share`` of the draws go to the newest frame."""
         if newest and len(self.frames) > 1 and self.rng.random() < self.config.newest_share:
             return self.frames[-1]
-        if not self._deck or set(self._deck) - set(self.frames):
-            self._deck = [int(f) for f in self.rng.permutation(self.frames)]
+        window = self.frames[-self.config.recent_frames:] if newest and self.config.recent_frames else self.frames
+        if not self._deck or set(self._deck) - set(window):
+            self._deck = [int(f) for f in self.rng.permutation(window)]
         return self._deck.pop()
 
     def refine(self, iterations: int, *, streaming: bool = False, time_budget_s: float | None = None,
@@ -762,6 +794,7 @@ class Reconstructor:
             if bool(m.any()):
                 loss = loss + c.depth_weight * ((out.depth[m] - zt[m]).abs() / zt[m]).mean()
         self.adam.zero_grad()
+        self.adjust.zero_grad(t)
         if self.pose_adam is not None:
             self.pose_adam.zero_grad(set_to_none=True)
         self.background.grad = None
@@ -774,6 +807,7 @@ class Reconstructor:
                 self.background.clamp_(0, 1)
             if self.pose_adam is not None:
                 self.pose_adam.step()
+        self.adjust.step(t)
         # densification statistics: screen-space gradient ≈ |∂L/∂μ_world| · z / f (per pixel), × W/2 to
         # express it per NDC unit as 3DGS's threshold is
         if c.densify and g["means"].grad is not None:
@@ -828,8 +862,13 @@ class Reconstructor:
 
     # ---------------------------------------------------------------- export
     def gaussians_of(self, rows: torch.Tensor, *, world_from: np.ndarray | None = None, object_id: int = -1,
-                     lifespan=(-np.inf, np.inf), t_ref: float = 0.0, twist_fwd=None, twist_bwd=None) -> GaussianState:
-        """The Gaussians of parameter ``rows`` as a GaussianState (moved by ``world_from`` [4, 4] if given)."""
+                     lifespan=(-np.inf, np.inf), t_ref: float = 0.0, twist_fwd=None, twist_bwd=None,
+                     exposure=None) -> GaussianState:
+        """The Gaussians of parameter ``rows`` as a GaussianState (moved by ``world_from`` [4, 4] if given).
+
+        ``exposure = (gain [3], bias [3])`` bakes a frame's fitted exposure into the colours: every SH
+        coefficient × gain and the DC term shifted so that the colour c becomes gain · c + bias (exact for the
+        composite where alpha = 1, with the background mapped the same way)."""
         p = {k: v.detach()[rows].numpy() for k, v in self.p.items()}
         means, quats = p["means"].astype(np.float64), p["quats"].astype(np.float64)
         if world_from is not None:
@@ -840,6 +879,10 @@ class Reconstructor:
                                       torch.as_tensor(quats)).numpy()
         n = len(means)
         sh = np.concatenate([p["sh0"], p["shN"]], 1)
+        if exposure is not None:
+            gain, bias = (np.asarray(x, np.float64) for x in exposure)
+            sh = sh * gain.astype(np.float32)
+            sh[:, 0] += ((0.5 * (gain - 1.0) + bias) / SH_C0).astype(np.float32)
         life = np.tile(np.array(lifespan, np.float32), (n, 1))
         kw = {}
         if twist_fwd is not None:
@@ -870,7 +913,8 @@ class Reconstructor:
         if t not in self.frames:
             raise UsageError(f"state: frame {t} was not reconstructed (frames: {self.frames})")
         alive = torch.nonzero(self._alive_static(t)).flatten()
-        static = self.gaussians_of(alive)
+        exposure = self.adjust.exposure_of(t)  # the state at t renders as frame t's camera recorded it
+        static = self.gaussians_of(alive, exposure=exposure)
         static = static.replace(lifespan=self.life[alive].numpy())
         blocks, infos, trajs, start = [], [], {}, 0
         for obj in sorted(self.objects.values(), key=lambda o: o.track_id):
@@ -882,7 +926,8 @@ class Reconstructor:
             T = self.object_pose(obj, t)
             fwd, bwd = self._splat_twists(obj, t, rows, T)
             g = self.gaussians_of(rows, world_from=T, object_id=obj.track_id,
-                                  lifespan=(obj.first, obj.last), t_ref=float(t), twist_fwd=fwd, twist_bwd=bwd)
+                                  lifespan=(obj.first, obj.last), t_ref=float(t), twist_fwd=fwd, twist_bwd=bwd,
+                                  exposure=exposure)
             blocks.append(g)
             conf = float(np.mean(obj.scores)) if obj.scores else 1.0
             infos.append(ObjectInfo(obj.track_id, obj.category, float(np.clip(conf, 0, 1)), start, g.count))
@@ -898,7 +943,9 @@ class Reconstructor:
         ego_frames = [f for f in self.frames if f <= t]
         ego = EgoTrajectory(np.array(ego_frames), np.stack([self.camera(f).world_from_cam for f in ego_frames]))
         meta = {"source": "reconstruction (wamwarp.reconstruction)", "providers": dict(self.seq.providers),
-                "background": self.background.detach().numpy().astype(float).tolist(),
+                "background": self._background_at(exposure),
+                "exposure": None if exposure is None else {"frame": t, "gain": exposure[0].tolist(),
+                                                           "bias": exposure[1].tolist()},
                 "sequence": {"kind": self.seq.kind, "name": self.seq.name, "frames": list(self.frames),
                              "size": list(self.seq.size)},
                 "lifespans": {str(o.track_id): [o.first, o.last] for o in self.objects.values() if o.observed},
@@ -909,6 +956,12 @@ class Reconstructor:
                 "config": asdict(self.config), "sh_degree": self.config.sh_degree}
         return SceneState(static=static, dynamic=dynamic, objects=infos, trajectories=trajs, ego=ego, frame=t,
                           camera=self.camera(t), meta=meta)
+
+    def _background_at(self, exposure) -> list:
+        bg = self.background.detach().numpy().astype(np.float64)
+        if exposure is not None:
+            bg = np.clip(exposure[0] * bg + exposure[1], 0.0, 1.0)
+        return bg.tolist()
 
     def _splat_twists(self, obj: _Object, t: int, rows: torch.Tensor, T: np.ndarray):
         """Per-splat twists (ρ, ω) per frame in the Gaussian-centred world-aligned frame of
@@ -966,6 +1019,8 @@ def checkpoint_data(rec: Reconstructor) -> tuple[dict, dict]:
            "rng": rec.rng.bit_generator.state, "torch_rng": rec.torch_gen.get_state().tolist(),
            "history": rec.history, "camera_poses": {str(t): p.tolist() for t, p in rec.camera_poses.items()},
            "deck": list(rec._deck)}
+    adj_tensors, doc["frame_adjust"] = rec.adjust.state_tensors()
+    tensors.update({f"adjust_{k}": v for k, v in adj_tensors.items()})
     return tensors, doc
 
 
@@ -985,6 +1040,7 @@ def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstr
         rec._background_set = bool(doc["background_set"])
         rec.frames = [int(f) for f in doc["frames"]]
         rec.iteration = int(doc["iteration"])
+        rec.sh_active = min(rec.config.sh_degree, rec.iteration // rec.config.sh_ramp)  # renders as before the save
         rec.objects = {}
         for o in doc["objects"]:
             rec.objects[int(o["track_id"])] = _Object(
@@ -1005,6 +1061,8 @@ def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstr
         rec.history = list(doc.get("history", []))
         rec.camera_poses = {int(t): np.array(p) for t, p in doc["camera_poses"].items()}
         rec._deck = [int(f) for f in doc["deck"]]
+        rec.adjust.load({k[len("adjust_"):]: v for k, v in tensors.items() if k.startswith("adjust_")},
+                        doc.get("frame_adjust", {}))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise UsageError(f"checkpoint: incomplete or corrupt ({exc})") from None
     rec.strategy.reset(rec.count)
