@@ -312,7 +312,7 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
     assert src.config.lr_pose_t > 0 and "pose refinement on" in src.name
     # streamed for prediction, not the batch fit's per-pixel init (docstring of streaming_config: measured)
     assert (src.config.stride, src.config.scale_factor, src.config.init_opacity,
-            src.config.covered_colour_error) == (2, 0.45, 0.8, 0.1)
+            src.config.covered_colour_error, src.config.recent_frames) == (2, 0.45, 0.8, 0.1, 4)
     for t in (0, 1):
         src.observe(t)
     state = src.state(1)

@@ -515,3 +515,62 @@ def test_camera_and_exposure_fit_absorb_a_wrong_pose_and_a_darker_frame(tmp_path
     again = restore_checkpoint(Reconstructor(rec.seq, rec.config), tensors, doc)
     np.testing.assert_array_equal(again.camera(2).world_from_cam, pose2)
     np.testing.assert_array_equal(again.render_frame(1)[0].rgb.numpy(), rec.render_frame(1)[0].rgb.numpy())
+
+
+def _look(z_shift: float, x_shift: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    T[:3, 3] = (x_shift, 0.0, z_shift)
+    return T
+
+
+def test_flow_triangulation_recovers_depth_and_leaves_the_sky_out():
+    """Two cameras 1 m apart (with a yaw): exact flow of a wall at 5–40 m triangulates to its depth; points at
+    infinity (pure rotation flow) fall under the parallax floor; a match off its epipolar line is refused."""
+    from wamwarp.reconstruction.flow_depth import triangulate_flow_depth
+
+    K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
+    H, W = 60, 80
+    Ta, Tb = _look(0.0), _look(1.0, 0.3, 0.05)
+    v, u = np.mgrid[0:H, 0:W]
+    z = 5.0 + 35.0 * u / W  # a slanted wall
+    pc = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+    far = v < 10  # these rows look at infinity instead
+    pc[far] = pc[far] / z[far][:, None] * 1e9
+    world = pc.reshape(-1, 3) @ Ta[:3, :3].T + Ta[:3, 3]
+    Tbi = np.linalg.inv(Tb)
+    qb = world @ Tbi[:3, :3].T + Tbi[:3, 3]
+    ub = K[0, 0] * qb[:, 0] / qb[:, 2] + K[0, 2]
+    vb = K[1, 1] * qb[:, 1] / qb[:, 2] + K[1, 2]
+    flow = (np.stack([ub, vb], -1).reshape(H, W, 2) - np.stack([u + 0.5, v + 0.5], -1)).astype(np.float32)
+    valid = np.ones((H, W), bool)
+    d = triangulate_flow_depth(flow, valid, K, Ta, Tb, min_parallax_deg=0.3)
+    near = ~far & (d > 0)
+    assert near.sum() > 0.75 * (~far).sum()  # the rest: near the focus of expansion, under 0.3° of parallax
+    np.testing.assert_allclose(d[near], z[near], rtol=2e-3)
+    assert (d[far] == 0).all()
+    bad = flow.copy()
+    bad[..., 1] += 5.0  # 5 px off the epipolar line (the motion is mostly along z and x)
+    assert (triangulate_flow_depth(bad, valid, K, Ta, Tb, min_parallax_deg=0.3)[~far] > 0).mean() < 0.2
+    with pytest.raises(ValueError, match="flow"):
+        triangulate_flow_depth(flow[:, :-1], valid, K, Ta, Tb)
+
+
+@needs_raw
+def test_flow_triangulation_agrees_with_the_lidar_on_the_raw_drive():
+    """DIS flow + the ICP poses, triangulated where the Velodyne does measure: the median relative error
+    against the lidar is small, so the depth it gives above the lidar's field of view can be trusted."""
+    from wamwarp.reconstruction import open_sequence
+    from wamwarp.reconstruction.flow_depth import triangulate_flow_depth
+
+    seq = open_sequence(RAW, drive=DRIVE, frames=(0, 5), size=(621, 188))
+    lidar = seq.target_depth(0)
+    ff = seq.flow(0, 5)
+    ids = seq.masks(0).ids
+    d = triangulate_flow_depth(ff.flow, ff.valid & lidar.valid & (ids < 0), seq.K, seq.world_from_cam(0),
+                               seq.world_from_cam(5), min_parallax_deg=0.3)
+    m = d > 0
+    assert m.sum() > 3000, m.sum()
+    ratio = d[m] / lidar.depth[m]  # measured: median 0.96, median |ratio − 1| 0.11 (1.1 m of baseline)
+    assert 0.9 < np.median(ratio) < 1.1 and np.median(np.abs(ratio - 1)) < 0.15, np.percentile(ratio, [25, 50, 75])

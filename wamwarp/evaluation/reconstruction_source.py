@@ -38,10 +38,16 @@ def streaming_config(**overrides):
     render of the state at t 19.4 / 19.7 dB with the batch defaults, 21.9 / 22.0 with the colour test (0.1)
     back, **24.4 / 23.0** with it and the earlier initialisation (stride 2, σ 0.45 footprint, opacity 0.8), which
     also halves the seconds per point (~230 k → ~60–110 k static Gaussians); h = 1 PSNR 17.5 / 18.9 / 20.6 dB at
-    t = 7 (copy-last 18.6)."""
+    t = 7 (copy-last 18.6).
+
+    The refinement fits the newest 4 frames only (``recent_frames``; half of the draws on the newest): a
+    prediction from t looks where the last frames looked. Measured (raw drive, points 7 / 19 / 31, 150 iterations
+    per point, gain over copy-last at h = 1 / h = 3): every frame +1.17 / +1.69 dB (state at t 26.1 dB), the newest
+    8 +2.36 / +2.23 (29.2 dB), the newest 4 **+2.82 / +2.36** (31.2 dB); a per-frame exposure fit on top of the
+    newest 8: level (+2.35 / +2.23)."""
     from ..reconstruction import ReconstructionConfig
 
-    settings = dict(stride=2, scale_factor=0.45, init_opacity=0.8, covered_colour_error=0.1)
+    settings = dict(stride=2, scale_factor=0.45, init_opacity=0.8, covered_colour_error=0.1, recent_frames=4)
     settings.update(overrides)
     return ReconstructionConfig(**settings)
 

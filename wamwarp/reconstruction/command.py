@@ -56,8 +56,9 @@ def add_arguments(p) -> None:
     p.add_argument("--cues", default="auto", choices=("auto", "exact", "estimated"),
                    help="synthetic data: exact ground-truth cues or estimated ones (default auto = exact there)")
     p.add_argument("--lpips-weights", type=Path, help="LPIPS AlexNet weights file (see wamwarp.metrics.LPIPS)")
-    p.add_argument("--camera-fit", action="store_true",
-                   help="fit each frame's camera pose with the Gaussians (the first frame is the reference)")
+    p.add_argument("--no-camera-fit", action="store_true",
+                   help="keep the provider's camera poses (default: fit each frame's pose with the Gaussians, the "
+                        "first frame being the reference)")
     p.add_argument("--exposure-fit", action="store_true",
                    help="fit each frame's exposure (per-channel gain and bias; the first frame is the reference)")
     p.add_argument("--stride", type=int, default=1, help="one initial Gaussian per stride×stride pixels (default 1)")
@@ -220,8 +221,10 @@ def run(args) -> int:
                          f"choose another --out")
     if args.resume and not (ck / "checkpoint.json").is_file():
         raise UsageError(f"--resume: no checkpoint in {ck}")
-    config = ReconstructionConfig(objects=not args.static, stride=args.stride, camera_fit=args.camera_fit,
-                                  exposure_fit=args.exposure_fit).validate()
+    # the batch fit knows every frame of the range: flow depth may triangulate against a later one
+    config = ReconstructionConfig(objects=not args.static, stride=args.stride, camera_fit=not args.no_camera_fit,
+                                  exposure_fit=args.exposure_fit,
+                                  flow_depth="previous" if args.streaming else "neighbour").validate()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     seq = open_sequence(args.data, drive=args.drive, sequence=args.sequence, frames=frames, size=size,

@@ -73,6 +73,11 @@ class ReconstructionConfig:
             (0 = every added frame): a prediction from t looks at what the last frames saw.
         carve_margin: lifespans from visibility — a Gaussian is in free space at a frame whose measured depth
             at its pixel exceeds its depth / (1 − carve_margin) (0 = off).
+        flow_depth: where the depth cue has none, triangulate depth from the flow to another frame and the
+            ego motion (:mod:`.flow_depth`): ``"previous"`` (the previous added frame; causal, the first frame
+            gets none), ``"neighbour"`` (any frame of the sequence, before or after: the batch fit) or
+            ``"off"``; what stays without depth is far field. flow_depth_parallax: minimum parallax (degrees);
+            flow_depth_span: the other frame is the one of widest baseline within this many frames.
         camera_fit: fit each frame's camera pose with the Gaussians (every frame but the first, through the
             rasterizer's pose gradient; :mod:`.frame_adjust`); lr_camera_t, lr_camera_r: its steps (m, rad).
         exposure_fit: fit each frame's per-channel gain and bias (every frame but the first); lr_exposure.
@@ -110,6 +115,9 @@ class ReconstructionConfig:
     objects: bool = True
     min_object_pixels: int = 150
     covered_colour_error: float = 1.0
+    flow_depth: str = "previous"
+    flow_depth_parallax: float = 0.3
+    flow_depth_span: int = 5
     camera_fit: bool = False
     lr_camera_t: float = 1e-3
     lr_camera_r: float = 2e-4
@@ -132,7 +140,10 @@ class ReconstructionConfig:
                   ("max_gaussians", self.max_gaussians >= 1), ("newest_share", 0 <= self.newest_share <= 1),
                   ("recent_frames", self.recent_frames >= 0),
                   ("threads", self.threads >= 1), ("torch_threads", self.torch_threads >= 1), ("min_object_pixels", self.min_object_pixels >= 1),
-                  ("carve_margin", 0 <= self.carve_margin < 1)]
+                  ("carve_margin", 0 <= self.carve_margin < 1),
+                  ("flow_depth", self.flow_depth in ("previous", "neighbour", "off")),
+                  ("flow_depth_parallax", self.flow_depth_parallax > 0),
+                  ("flow_depth_span", self.flow_depth_span >= 1)]
         for name, ok in checks:
             if not ok:
                 raise UsageError(f"ReconstructionConfig.{name}: out of range ({getattr(self, name)!r})")
@@ -272,6 +283,7 @@ class Reconstructor:
                                        lr_t=self.config.lr_camera_t, lr_r=self.config.lr_camera_r,
                                        lr_exposure=self.config.lr_exposure)
         self.flow_correspondences: list = []
+        self.flow_depth_pixels: dict[int, int] = {}  # frame -> pixels given depth by flow triangulation
         self.timings: dict[str, float] = {"init": 0.0, "fit": 0.0, "cues": 0.0}
         self.history: list[dict] = []
         self._schedule = None  # (start iteration, length) of the means learning-rate decay
@@ -467,8 +479,8 @@ class Reconstructor:
         seq, c = self.seq, self.config
         self.adjust.add_frame(t)
         img = seq.image(t)
-        dm = seq.depth(t)
         ids = seq.masks(t).ids if c.objects else np.full(img.shape[:2], -1, np.int32)
+        dm = self._depth_with_flow(t, seq.depth(t), ids)
         tc = time.perf_counter()
         self.timings["cues"] += tc - t0
         H, W = img.shape[:2]
@@ -554,6 +566,57 @@ class Reconstructor:
             self._store_flow_correspondences(self.frames[-2], t)
         self.timings["init"] += time.perf_counter() - tc
         return added
+
+    def _depth_with_flow(self, t: int, dm, ids: np.ndarray):
+        """Frame ``t``'s depth cue with the pixels it leaves empty (outside the object masks) filled by
+        triangulating the flow to another frame (``flow_depth``); → a DepthMap (the cue itself when off or when
+        no frame pair has flow both ways)."""
+        from ..perception.cues import DepthMap
+        from .flow_depth import triangulate_flow_depth
+
+        c = self.config
+        if c.flow_depth == "off" or dm.valid.all():
+            return dm
+        pair = self._flow_depth_pair(t)
+        if pair is None:
+            return dm
+        other, flow, valid = pair
+        want = valid & ~dm.valid & (ids < 0)
+        z = triangulate_flow_depth(flow, want, self.seq.K, self._base_pose(t), self._base_pose(other),
+                                   min_parallax_deg=c.flow_depth_parallax, max_depth=0.5 * c.far_depth)
+        filled = z > 0
+        self.flow_depth_pixels[int(t)] = int(filled.sum())
+        if not filled.any():
+            return dm
+        return DepthMap(depth=np.where(dm.valid, dm.depth, z).astype(np.float32), valid=dm.valid | filled,
+                        provider=f"{dm.provider} + flow triangulation", dense=dm.dense, seconds=dm.seconds)
+
+    def _flow_depth_pair(self, t: int):
+        """The frame to triangulate frame ``t``'s empty pixels against: of the frames within ``flow_depth_span``
+        (``"previous"``: added ones, before t; ``"neighbour"``: the sequence's, before or after), the one farthest
+        from t's camera (the widest baseline). → ``(frame, flow t → frame [H, W, 2], valid
+        [H, W])`` or ``None`` (no candidate, or a flow provider without that pair)."""
+        c = self.config
+        if c.flow_depth == "neighbour":  # the batch fit: every frame of the sequence is known
+            cands = [f for f in self.seq.frames if f != t and abs(f - t) <= c.flow_depth_span]
+        else:  # causal: frames already added
+            cands = [f for f in self.frames if t - c.flow_depth_span <= f < t]
+        if not cands:
+            return None
+        here = self._base_pose(t)[:3, 3]
+        other = max(cands, key=lambda f: float(np.linalg.norm(self.seq.world_from_cam(f)[:3, 3] - here)))
+        try:
+            if other < t:
+                ff = self.seq.flow(other, t)
+                if ff.backward is None:
+                    return None
+                from ..perception.flow import consistency_mask
+
+                return other, ff.backward, consistency_mask(ff.backward, ff.flow)
+            ff = self.seq.flow(t, other)
+            return other, ff.flow, ff.valid
+        except (ValueError, KeyError, OSError):  # e.g. exact flow exists for consecutive frames only
+            return None
 
     def _free_space(self, t: int, rows: torch.Tensor) -> torch.Tensor:
         """Boolean over ``rows``: Gaussians frame ``t``'s measured depth (the sparse target cue: lidar where
