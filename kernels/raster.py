@@ -291,7 +291,13 @@ def _wp(t: torch.Tensor, dtype=None):
 
 class _Timer:
     """Accumulates per-stage times into ``plan.timings`` (wall clock; process CPU time when the dict holds
-    ``"_clock": "cpu"``, which is what to compare on a loaded machine)."""
+    ``"_clock": "cpu"``, which is what to compare on a loaded machine).
+
+    ``lap(name)``: the time since the last lap, under ``name`` (a whole parallel section and the serial work
+    before it). ``step(name, fn)``: runs ``fn`` inside a parallel job and records the step under ``name``:
+    with the wall clock the slowest job's wall time of that step (what the step adds to its section when the
+    jobs run side by side), with the CPU clock the sum over the jobs of their thread CPU times (a step's CPU
+    time, whatever else its section fuses). Steps are added in at the next ``lap``."""
 
     def __init__(self, plan: RasterPlan):
         self.out = plan.timings
@@ -300,8 +306,24 @@ class _Timer:
         if self.out is not None:
             import time
 
-            self.clock = time.process_time if self.out.get("_clock") == "cpu" else time.perf_counter
+            self.cpu = self.out.get("_clock") == "cpu"
+            self.clock = time.process_time if self.cpu else time.perf_counter
+            self.step_clock = time.thread_time if self.cpu else time.perf_counter
+            self.steps: dict = {}
+            self.lock = threading.Lock()
             self.t = self.clock()
+
+    def step(self, name: str, fn) -> None:
+        if self.out is None:
+            fn()
+            return
+        t = self.step_clock()
+        fn()
+        if self.device.is_cuda:
+            wp.synchronize_device(self.device)
+        dt = self.step_clock() - t
+        with self.lock:
+            self.steps[name] = self.steps.get(name, 0.0) + dt if self.cpu else max(self.steps.get(name, 0.0), dt)
 
     def lap(self, name: str) -> None:
         if self.out is not None:
@@ -309,6 +331,9 @@ class _Timer:
                 wp.synchronize_device(self.device)
             t = self.clock()
             self.out[name] = self.out.get(name, 0.0) + (t - self.t)
+            for key, dt in self.steps.items():
+                self.out[key] = self.out.get(key, 0.0) + dt
+            self.steps.clear()
             self.t = t
 
 
@@ -366,14 +391,36 @@ def rasterize_forward(
     opacity = take(keep, "opacity", n_alloc, real)
     color = take(keep, "color", n_alloc, K.vec3)
     depth = take(keep, "depth", n_alloc, real)
-    radius = take(keep, "radius", n_alloc, real, zero=True)
+    radius = take(keep, "radius", n_alloc, real)  # project_fwd writes every entry of these
     rect = take(tmp, "rect", n_alloc, wp.vec4i)
-    g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32, zero=True)
+    g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32)
     depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
-    order = take(keep, "order", 2 * n_alloc, wp.int32)
+    # sort values (scatter path: the runs' ids, merged into `sorted_order`); on the radix path the identity,
+    # kept for the backward's saved state
+    order = take(tmp if plan.binning == "scatter" else keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
     bad = take(tmp, "bad", 2, wp.int32, zero=True)
 
+    scatter = plan.binning == "scatter"
+    if not scatter and plan.binning != "radix":
+        raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
+    # One Gaussian range per job. On the scatter path the depth sort runs on the halves [0, m) and [m, N) (one
+    # run with one thread), each sorted in place (project_fwd lays the keys out for that), and merge_pack merges
+    # them stably while packing: the order of one stable sort of all N keys. With two threads the job that
+    # projects a half sorts it right away, so the sort needs no section of its own.
+    ranges = _split(n, nthreads) if n else []
+    sort_runs = _split(n, min(nthreads, 2)) if n else []
+    m = sort_runs[0][1] if scatter and n else n
+    R = len(ranges)
+    tile_counts = take(tmp, "tile_counts", max(R, 1) * (T + 1), wp.int32)  # one set per job, no shared writes
+    tile_start = take(keep, "tile_start", T + 1, wp.int32)
+
+    def sort_run(b, e):
+        lo = b if b < m else b + m  # where the run's keys were written
+        timer.step("depth_sort", lambda: wp.utils.radix_sort_pairs(depth_key[lo:lo + 2 * (e - b)],
+                                                                   order[lo:lo + 2 * (e - b)], e - b))
+
+    sort_in_jobs = scatter and ranges == sort_runs
     if n:
         w_means, w_quats, w_scales = _wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3)
         w_logits, w_sh = _wp(opacity_logits), _wp(sh, K.vec3)
@@ -381,10 +428,22 @@ def rasterize_forward(
                   real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy), W, H, real(plan.near), real(plan.far),
                   plan.tiles_x, plan.tiles_y, float(4.0e9 / plan.far)]
         outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad]
-        _run_parallel([
-            (lambda b=b, e=e: _launch(K.project_fwd, dim=e - b, inputs=common + [b], outputs=outs, device=dev))
-            for b, e in _split(n, nthreads)
-        ])
+
+        def project_job(r, b, e):
+            counts = tile_counts[r * (T + 1):(r + 1) * (T + 1)]
+            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m], outputs=outs,
+                                                  device=dev))
+
+            def count():
+                counts.zero_()
+                _launch(K.bin_count, dim=e - b, inputs=[rect, plan.tiles_x, b, counts], device=dev)
+            timer.step("bin_count", count)
+            if sort_in_jobs:
+                sort_run(b, e)
+
+        _run_parallel([(lambda r=r, b=b, e=e: project_job(r, b, e)) for r, (b, e) in enumerate(ranges)])
+        if scatter and not sort_in_jobs:  # more than two threads: the halves straddle the projection ranges
+            _run_parallel([(lambda b=b, e=e: sort_run(b, e)) for b, e in sort_runs])
         flags = bad.numpy()
         if flags[0]:
             i = int(flags[0]) - 1
@@ -392,66 +451,32 @@ def rasterize_forward(
                              f"or sh of Gaussian {i}")
         if flags[1]:
             raise ValueError(f"rotations: zero quaternion at Gaussian {int(flags[1]) - 1}")
-    timer.lap("project")
+        _launch(K.tile_scan, dim=1, inputs=[tile_counts, R, T, tile_start], device=dev)
+        total = int(tile_start[T:].numpy()[0])
+    else:
+        tile_start.zero_()
+        total = 0
+    timer.lap("project+count+sort" if scatter else "project+count")
 
-    # -- binning
-    tile_counts = take(tmp, "tile_counts", T + 1, wp.int32, zero=True)
-    tile_start = take(keep, "tile_start", T + 1, wp.int32)
-    row_bands = _split(plan.tiles_y, nthreads)
-    # On the CPU scatter path the depth sort does not depend on the counts: it runs on one thread while the
-    # other counts every tile row (one count launch reads all N rectangles either way).
-    sort_with_count = bool(n) and plan.binning == "scatter" and nthreads > 1
-    if sort_with_count:
-        _run_parallel([
-            lambda: _launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, 0, plan.tiles_y, 0, tile_counts],
-                              device=dev),
-            lambda: wp.utils.radix_sort_pairs(depth_key, order, n),
-        ])
-    elif n:
-        _run_parallel([
-            (lambda rb=rb, re=re: _launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, rb, re, 0, tile_counts],
-                                            device=dev))
-            for rb, re in row_bands
-        ])
-    wp.utils.array_scan(tile_counts, tile_start, inclusive=False)
-    total = int(tile_start[T:].numpy()[0])
-    timer.lap("bin_count")
-    # -- pack the projected Gaussians in list order (depth order on the scatter path, where the sort is done by
-    # now: the scatter then reads the rectangles in that order)
+    # -- pack the projected Gaussians in list order (depth order on the scatter path)
     w_slot = _wp(slot.to(torch.int32)) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
-
-    def pack():
-        if n:
-            _run_parallel([
-                (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b,
-                                            inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
-                                                    b, splats, rect_sorted],
-                                            device=dev))
-                for b, e in _split(n, nthreads)
-            ])
-        timer.lap("pack")
-
     lists_len = max(total, 1)
-    if plan.binning == "scatter":
+    pack_inputs = [mean2d, conic, opacity, color, depth, radius, w_slot, rect]
+    if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
-        if total:
-            if not sort_with_count:
-                wp.utils.radix_sort_pairs(depth_key, order, n)
-            timer.lap("depth_sort")
-        pack()
-        if total:
-            cursor = take(tmp, "cursor", T + 1, wp.int32)
-            wp.copy(cursor, tile_start)
+        if n:
+            sorted_order = take(keep, "sorted_order", n_alloc, wp.int32)
             _run_parallel([
-                (lambda rb=rb, re=re: _launch(K.bin_scatter, dim=1,
-                                                inputs=[rect_sorted, n, plan.tiles_x, rb, re, cursor, lists],
-                                                device=dev))
-                for rb, re in row_bands
+                (lambda b=b, e=e: timer.step("pack", lambda: _launch(
+                    K.merge_pack, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e] + pack_inputs,
+                    outputs=[splats, rect_sorted, sorted_order], device=dev)))
+                for b, e in ranges
             ])
-        timer.lap("scatter")
-    elif plan.binning == "radix":
+            order = sorted_order
+        timer.lap("merge+pack")
+    else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
         values = take(keep, "values", 2 * lists_len, wp.int32)
         if total:
@@ -461,18 +486,22 @@ def rasterize_forward(
                 (lambda b=b, e=e: _launch(K.emit_keys, dim=e - b,
                                             inputs=[rect, offsets, depth_key_q, plan.tiles_x, b, keys, values],
                                             device=dev))
-                for b, e in _split(n, nthreads)
+                for b, e in ranges
             ])
             timer.lap("emit_keys")
             wp.utils.radix_sort_pairs(keys, values, total)
         lists = values
         timer.lap("radix_sort")
-        pack()
-    else:
-        raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
+        if n:  # order is the identity here: splat slot = Gaussian id
+            _run_parallel([
+                (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b, inputs=[order] + pack_inputs + [b],
+                                            outputs=[splats, rect_sorted], device=dev))
+                for b, e in ranges
+            ])
+        timer.lap("pack")
 
-
-    # -- compositing
+    # -- compositing: interleaved tiles (tile t on job t mod jobs); on the scatter path each job first scatters
+    # the lists of its own tiles (stable, in depth order), so no barrier separates the scatter from compositing
     rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
     alpha = torch.empty((H, W), dtype=dtype, device=tdev)
     depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -482,6 +511,7 @@ def rasterize_forward(
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
     row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
+    cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
     depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -489,16 +519,21 @@ def rasterize_forward(
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))
     args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
-    jobs = []
-    for j in range(min(nthreads, T)):
-        count = (T - j + nthreads - 1) // nthreads
-        jobs.append(lambda j=j, count=count: _launch(
-            K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
+    jobs_n = min(nthreads, T)
+
+    def composite_job(j):
+        if cursor is not None:
+            timer.step("scatter", lambda: _launch(
+                K.bin_scatter, dim=1, inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists],
+                device=dev))
+        timer.step("composite", lambda: _launch(
+            K.composite_fwd, dim=(T - j + jobs_n - 1) // jobs_n, inputs=args_head + [j, jobs_n, bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live],
             device=dev))
-    _run_parallel(jobs)
-    timer.lap("composite")
+
+    _run_parallel([(lambda j=j: composite_job(j)) for j in range(jobs_n)])
+    timer.lap("scatter+composite" if scatter else "composite")
     POOL.give(tmp)
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,

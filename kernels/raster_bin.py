@@ -1,5 +1,6 @@
-"""Stage 2 of the tile rasterizer: binning (per-tile counts, the stable depth-order scatter or the
-radix keys) and ``pack_splats``, which packs what compositing reads into one struct per Gaussian."""
+"""Stage 2 of the tile rasterizer: binning (per-tile counts and their scan, the stable depth-order scatter or
+the radix keys) and the packing of what compositing reads into one struct per Gaussian: ``merge_pack`` on the
+scatter path (merges the two depth-sorted runs and packs each Gaussian at its depth rank), ``pack_splats`` on the radix path."""
 
 from types import SimpleNamespace
 
@@ -19,19 +20,11 @@ def build(real) -> SimpleNamespace:
     vec3 = C.vec3
     Splat = C.Splat
 
-    @wp.kernel(module=module)
-    def pack_splats(
-        order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
-        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
-        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
-        slot: wp.array(dtype=wp.int32), rect: wp.array(dtype=wp.vec4i),
-        begin: int,
-        splats: wp.array(dtype=Splat),  # [N] out
-        rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
-    ):
-        j = wp.tid() + begin
-        g = order[j]
-        rect_sorted[j] = rect[g]
+    @wp.func
+    def pack_one(g: int, mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
+                 color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
+                 slot: wp.array(dtype=wp.int32)):
+        """The packed Splat of Gaussian g (only gid and radius = 0 for a culled one)."""
         sp = Splat()
         sp.gid = g
         sp.radius = radius[g]
@@ -47,7 +40,66 @@ def build(real) -> SimpleNamespace:
             sp.color = color[g]
             sp.depth = depth[g]
             sp.slot = slot[g]
-        splats[j] = sp
+        return sp
+
+    @wp.kernel(module=module)
+    def pack_splats(
+        order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (identity on the radix path)
+        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
+        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
+        slot: wp.array(dtype=wp.int32), rect: wp.array(dtype=wp.vec4i),
+        begin: int,
+        splats: wp.array(dtype=Splat),  # [N] out
+        rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order
+    ):
+        j = wp.tid() + begin
+        g = order[j]
+        rect_sorted[j] = rect[g]
+        splats[j] = pack_one(g, mean2d, conic, opacity, color, depth, radius, slot)
+
+    @wp.kernel(module=module)
+    def merge_pack(
+        keys: wp.array(dtype=wp.float32),  # [2N] depth keys: run A sorted in [0, n_a), run B in [b_at, b_at + n_b)
+        values: wp.array(dtype=wp.int32),  # [2N] Gaussian ids, laid out as keys
+        n_a: int,
+        b_at: int, n_b: int,
+        out_begin: int, out_end: int,  # the depth ranks this launch places and packs
+        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
+        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
+        slot: wp.array(dtype=wp.int32), rect: wp.array(dtype=wp.vec4i),
+        splats: wp.array(dtype=Splat),  # [N] out: slot p holds the Gaussian of depth rank p
+        rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter reads it in order)
+        order: wp.array(dtype=wp.int32),  # [N] out: Gaussian of each depth rank
+    ):
+        # dim 1: a stable merge of the two depth-sorted runs (A holds the lower Gaussian ids, so it goes first on
+        # equal keys: the order of one stable sort of all N keys), from output rank out_begin on. The start is
+        # found by a binary search along the merge path (how many of the first out_begin ranks come from A), so
+        # each launch writes its own contiguous range of ranks: no barrier before packing them, no cache line
+        # written by two threads. With n_b = 0 it packs run A's order.
+        lo = wp.max(0, out_begin - n_b)
+        hi = wp.min(out_begin, n_a)
+        while lo < hi:
+            mid = (lo + hi) / 2
+            if keys[mid] <= keys[b_at + out_begin - 1 - mid]:
+                lo = mid + 1
+            else:
+                hi = mid
+        i = lo
+        k = out_begin - lo
+        for p in range(out_begin, out_end):
+            take_a = i < n_a
+            if take_a and k < n_b:
+                take_a = keys[i] <= keys[b_at + k]
+            g = int(0)
+            if take_a:
+                g = values[i]
+                i += 1
+            else:
+                g = values[b_at + k]
+                k += 1
+            order[p] = g
+            rect_sorted[p] = rect[g]
+            splats[p] = pack_one(g, mean2d, conic, opacity, color, depth, radius, slot)
 
 
     # ------------------------------------------------------------------ binning
@@ -55,31 +107,52 @@ def build(real) -> SimpleNamespace:
     def bin_count(
         rect: wp.array(dtype=wp.vec4i),  # [N]
         tiles_x: int,
-        row_begin: int, row_end: int,  # tile rows owned by this launch
         begin: int,
-        tile_counts: wp.array(dtype=wp.int32),  # [T + 1] in/out
+        tile_counts: wp.array(dtype=wp.int32),  # [T + 1] in/out: this launch's own counts (no other writer)
     ):
         i = wp.tid() + begin
         rc = rect[i]
-        for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
+        for ty in range(rc[1], rc[3]):
             for tx in range(rc[0], rc[2]):
                 wp.atomic_add(tile_counts, ty * tiles_x + tx, 1)
+
+    @wp.kernel(module=module)
+    def tile_scan(
+        counts: wp.array(dtype=wp.int32),  # [R·(T + 1)] per-run tile counts (run s at s·(T + 1))
+        runs: int,
+        tile_count: int,  # T
+        tile_start: wp.array(dtype=wp.int32),  # [T + 1] out: exclusive scan of the summed counts; [T] = pairs
+    ):
+        # dim 1: T is a few hundred to a few thousand tiles
+        acc = int(0)
+        for t in range(tile_count):
+            tile_start[t] = acc
+            for s in range(runs):
+                acc += counts[s * (tile_count + 1) + t]
+        tile_start[tile_count] = acc
 
     @wp.kernel(module=module)
     def bin_scatter(
         rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles of the splat slots (depth order)
         count: int,
         tiles_x: int,
-        row_begin: int, row_end: int,  # tile rows owned by this launch
-        cursor: wp.array(dtype=wp.int32),  # [T + 1] in: tile starts; advanced
+        tile_count: int,
+        tile_offset: int, tile_stride: int,  # tiles owned by this launch: t ≡ tile_offset (mod tile_stride)
+        tile_start: wp.array(dtype=wp.int32),  # [T + 1]
+        cursor: wp.array(dtype=wp.int32),  # [T + 1] scratch: write position per tile (own tiles only)
         lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
     ):
-        # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per row band).
+        # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per tile set; the
+        # same tile set as the compositing launch that follows it on the same thread).
+        for t in range(tile_offset, tile_count, tile_stride):
+            cursor[t] = tile_start[t]
         for j in range(count):
             rc = rect[j]
-            for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
-                for tx in range(rc[0], rc[2]):
-                    t = ty * tiles_x + tx
+            for ty in range(rc[1], rc[3]):
+                row = ty * tiles_x
+                t0 = row + rc[0]
+                first = t0 + (tile_offset - t0 % tile_stride + tile_stride) % tile_stride
+                for t in range(first, row + rc[2], tile_stride):
                     lists[cursor[t]] = j  # splat slot j holds Gaussian g
                     cursor[t] = cursor[t] + 1
 
@@ -104,4 +177,5 @@ def build(real) -> SimpleNamespace:
                 k += 1
 
 
-    return SimpleNamespace(pack_splats=pack_splats, bin_count=bin_count, bin_scatter=bin_scatter, emit_keys=emit_keys)
+    return SimpleNamespace(pack_splats=pack_splats, merge_pack=merge_pack, bin_count=bin_count,
+                           tile_scan=tile_scan, bin_scatter=bin_scatter, emit_keys=emit_keys)

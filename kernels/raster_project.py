@@ -43,6 +43,7 @@ def build(real) -> SimpleNamespace:
         tiles_x: int, tiles_y: int,
         far_key_scale: wp.float64,  # 4e9 / far, for the quantised depth key of the radix path
         begin: int,  # first Gaussian of this launch (launch ranges split across threads)
+        key_split: int,  # m: the sort runs are Gaussians [0, m) and [m, N) (m = N: one run)
         mean2d: wp.array(dtype=vec2),  # [N] out: pixel coordinates
         conic: wp.array(dtype=vec3),  # [N] out: inverse 2D covariance (a, b, c)
         opacity: wp.array(dtype=real),  # [N] out
@@ -51,17 +52,21 @@ def build(real) -> SimpleNamespace:
         radius: wp.array(dtype=real),  # [N] out: box half-size in pixels, 0 = culled
         rect: wp.array(dtype=wp.vec4i),  # [N] out: tile rectangle (x0, y0, x1, y1), exclusive ends
         tile_count: wp.array(dtype=wp.int32),  # [N] out: tiles in the rectangle
-        depth_key: wp.array(dtype=wp.float32),  # [2N] out: sort key (first N)
-        order: wp.array(dtype=wp.int32),  # [2N] out: identity (sort values, first N)
+        depth_key: wp.array(dtype=wp.float32),  # [2N] out: sort keys, Gaussian i at i, or at i + m for i ≥ m:
+        # run [0, m) sorts in place in [0, 2m) and run [m, N) in [2m, 2N) (radix scratch in each second half)
+        order: wp.array(dtype=wp.int32),  # [2N] out: Gaussian ids (sort values), laid out as depth_key
         depth_key_q: wp.array(dtype=wp.int64),  # [N] out: quantised depth for radix keys
         bad: wp.array(dtype=wp.int32),  # [2] out: 1 + index of a non-finite input / zero quaternion
     ):
         i = wp.tid() + begin
+        key_at = i
+        if i >= key_split:
+            key_at = i + key_split
         tile_count[i] = 0
         radius[i] = real(0.0)
         rect[i] = wp.vec4i(0, 0, 0, 0)
-        depth_key[i] = wp.float32(_DEPTH_KEY_CULLED)
-        order[i] = i
+        depth_key[key_at] = wp.float32(_DEPTH_KEY_CULLED)
+        order[key_at] = i
         m = means[i]
         q = quats[i]
         ls = log_scales[i]
@@ -121,7 +126,7 @@ def build(real) -> SimpleNamespace:
         radius[i] = r
         rect[i] = wp.vec4i(x0, y0, x1, y1)
         tile_count[i] = (x1 - x0) * (y1 - y0)
-        depth_key[i] = wp.float32(z)
+        depth_key[key_at] = wp.float32(z)
         depth_key_q[i] = wp.int64(wp.float64(z) * far_key_scale)
 
 
