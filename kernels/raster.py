@@ -395,9 +395,9 @@ def rasterize_forward(
     rect = take(tmp, "rect", n_alloc, wp.vec4i)
     g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32)
     depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
-    # sort values (scatter path: the runs' ids, merged into `sorted_order`); on the radix path the identity,
-    # kept for the backward's saved state
-    order = take(tmp if plan.binning == "scatter" else keep, "order", 2 * n_alloc, wp.int32)
+    # sort values: Gaussian ids (depth-sorted in place with one thread; with two the sorted halves are merged
+    # into `sorted_order`; the identity on the radix path)
+    order = take(keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
     bad = take(tmp, "bad", 2, wp.int32, zero=True)
 
@@ -406,7 +406,7 @@ def rasterize_forward(
         raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
     # One Gaussian range per job. On the scatter path the depth sort runs on the halves [0, m) and [m, N) (one
     # run with one thread), each sorted in place (project_fwd lays the keys out for that), and merge_pack merges
-    # them stably while packing: the order of one stable sort of all N keys. With two threads the job that
+    # them stably (merge_runs): the order of one stable sort of all N keys. With two threads the job that
     # projects a half sorts it right away, so the sort needs no section of its own.
     ranges = _split(n, nthreads) if n else []
     sort_runs = _split(n, min(nthreads, 2)) if n else []
@@ -419,6 +419,8 @@ def rasterize_forward(
         lo = b if b < m else b + m  # where the run's keys were written
         timer.step("depth_sort", lambda: wp.utils.radix_sort_pairs(depth_key[lo:lo + 2 * (e - b)],
                                                                    order[lo:lo + 2 * (e - b)], e - b))
+        if len(sort_runs) == 2:  # merge_runs' sentinel after the run (in its radix scratch half)
+            depth_key[lo + e - b:lo + e - b + 1].fill_(float("inf"))
 
     sort_in_jobs = scatter and ranges == sort_runs
     if n:
@@ -466,15 +468,20 @@ def rasterize_forward(
     pack_inputs = [mean2d, conic, opacity, color, depth, radius, w_slot, rect]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
-        if n:
+        if len(sort_runs) == 2:
             sorted_order = take(keep, "sorted_order", n_alloc, wp.int32)
-            _run_parallel([
-                (lambda b=b, e=e: timer.step("pack", lambda: _launch(
-                    K.merge_pack, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e] + pack_inputs,
-                    outputs=[splats, rect_sorted, sorted_order], device=dev)))
-                for b, e in ranges
-            ])
+
+            def merge_and_pack(b, e):
+                timer.step("merge", lambda: _launch(K.merge_runs, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e],
+                                                    outputs=[sorted_order], device=dev))
+                timer.step("pack", lambda: _launch(K.pack_splats, dim=e - b, inputs=[sorted_order] + pack_inputs + [b],
+                                                   outputs=[splats, rect_sorted], device=dev))
+
+            _run_parallel([(lambda b=b, e=e: merge_and_pack(b, e)) for b, e in ranges])
             order = sorted_order
+        elif n:  # one run, sorted in place
+            timer.step("pack", lambda: _launch(K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0],
+                                               outputs=[splats, rect_sorted], device=dev))
         timer.lap("merge+pack")
     else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
