@@ -152,7 +152,10 @@ class ArrayPool:
         if arr is None:
             arr = wp.empty(count + count // 4, dtype=dtype, device=device)
         held.append((key, arr))
-        view = arr[:count]
+        view = getattr(arr, "_pool_view", None)  # the last view of this array (a view costs ~12 µs to make)
+        if view is None or view.shape[0] != count:
+            view = arr[:count]
+            arr._pool_view = view  # a cycle through view._ref, collected with the array
         if zero:
             view.zero_()
         return view
@@ -285,8 +288,29 @@ def _kernels_for(dtype: torch.dtype) -> SimpleNamespace:
     raise TypeError(f"render: float32 or float64 Gaussian tensors required, got {dtype}")
 
 
+_WP_VIEWS: dict = {}  # (address, shape, torch dtype, device, Warp dtype) -> non-owning Warp array
+_WP_VIEWS_MAX = 128
+
+
 def _wp(t: torch.Tensor, dtype=None):
-    return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
+    """A Warp array over the memory of the contiguous tensor ``t`` (``dtype`` folds trailing dimensions as in
+    ``wp.from_torch``), for the duration of a launch: the caller keeps ``t`` alive.
+
+    The arrays are cached by address, shape and types, and do not reference the tensor (so the gradient pool's
+    reference counts stay exact): a training loop passes the same parameter tensors every iteration, and
+    same-sized outputs mostly come back at the same addresses, so most calls skip ``wp.from_torch`` (~20 µs of
+    the serial main thread each, ~30 per forward + backward). An entry is valid for any tensor of that layout at
+    that address, whatever happened to the memory in between."""
+    t = t.contiguous()
+    key = (t.data_ptr(), t.shape, t.dtype, t.device, dtype)
+    a = _WP_VIEWS.get(key)
+    if a is None:
+        w = wp.from_torch(t, dtype=dtype, requires_grad=False)
+        a = wp.array(ptr=w.ptr, dtype=w.dtype, shape=w.shape, strides=w.strides, device=w.device)
+        if len(_WP_VIEWS) >= _WP_VIEWS_MAX:
+            _WP_VIEWS.pop(next(iter(_WP_VIEWS)))
+        _WP_VIEWS[key] = a
+    return a
 
 
 class _Timer:
@@ -399,7 +423,7 @@ def rasterize_forward(
     # into `sorted_order`; the identity on the radix path)
     order = take(keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
-    bad = take(tmp, "bad", 2, wp.int32, zero=True)
+    bad = take(tmp, "bad", 3, wp.int32, zero=True)  # [0], [1]: bad-input flags of project_fwd; [2]: pairs
 
     scatter = plan.binning == "scatter"
     if not scatter and plan.binning != "radix":
@@ -446,6 +470,7 @@ def rasterize_forward(
         _run_parallel([(lambda r=r, b=b, e=e: project_job(r, b, e)) for r, (b, e) in enumerate(ranges)])
         if scatter and not sort_in_jobs:  # more than two threads: the halves straddle the projection ranges
             _run_parallel([(lambda b=b, e=e: sort_run(b, e)) for b, e in sort_runs])
+        _launch(K.tile_scan, dim=1, inputs=[tile_counts, R, T, tile_start, bad, 2], device=dev)
         flags = bad.numpy()
         if flags[0]:
             i = int(flags[0]) - 1
@@ -453,8 +478,7 @@ def rasterize_forward(
                              f"or sh of Gaussian {i}")
         if flags[1]:
             raise ValueError(f"rotations: zero quaternion at Gaussian {int(flags[1]) - 1}")
-        _launch(K.tile_scan, dim=1, inputs=[tile_counts, R, T, tile_start], device=dev)
-        total = int(tile_start[T:].numpy()[0])
+        total = int(flags[2])
     else:
         tile_start.zero_()
         total = 0
@@ -480,8 +504,8 @@ def rasterize_forward(
             _run_parallel([(lambda b=b, e=e: merge_and_pack(b, e)) for b, e in ranges])
             order = sorted_order
         elif n:  # one run, sorted in place
-            timer.step("pack", lambda: _launch(K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0],
-                                               outputs=[splats, rect_sorted], device=dev))
+            _run_parallel([lambda: timer.step("pack", lambda: _launch(
+                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=[splats, rect_sorted], device=dev))])
         timer.lap("merge+pack")
     else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
@@ -544,7 +568,8 @@ def rasterize_forward(
     POOL.give(tmp)
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
-                          total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
+                          total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
+                          viewmat=viewmat, camera=(rot, trans, campos))
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -584,7 +609,10 @@ def rasterize_backward(
             z = means.new_zeros(3)
             grads.update(rot_cw=means.new_zeros(3, 3), trans_cw=z, campos=z.clone())
         return grads
-    rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
+    if getattr(saved, "viewmat", None) is viewmat:  # the forward's camera (the torch op passes the same array)
+        rot, trans_cw, campos = saved.camera
+    else:
+        rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     # project_bwd writes every entry (zeros for culled Gaussians and unused SH coefficients): no memset here
     # (contiguous, so that the Warp views below write into these very tensors)
     grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in

@@ -104,6 +104,8 @@ def build(real) -> SimpleNamespace:
         runs: int,
         tile_count: int,  # T
         tile_start: wp.array(dtype=wp.int32),  # [T + 1] out: exclusive scan of the summed counts; [T] = pairs
+        total: wp.array(dtype=wp.int32),  # out: total[total_at] = pairs (the host reads it with the input flags)
+        total_at: int,
     ):
         # dim 1: T is a few hundred to a few thousand tiles
         acc = int(0)
@@ -112,6 +114,7 @@ def build(real) -> SimpleNamespace:
             for s in range(runs):
                 acc += counts[s * (tile_count + 1) + t]
         tile_start[tile_count] = acc
+        total[total_at] = acc
 
     @wp.kernel(module=module)
     def bin_scatter(
