@@ -171,3 +171,81 @@ def test_absent_output_gradients_act_as_zeros():
         for a, b in zip(grads(False, which), grads(True, which)):
             assert torch.allclose(a, b, rtol=1e-6, atol=1e-9), which
         assert grads(False, which)[0].abs().max() > 0
+
+
+# ---------------------------------------------------------------------------------------------- binning stages
+def _merge_with_kernels(z: np.ndarray, m: int, out_splits: list[int]) -> np.ndarray:
+    """Sort keys z[:m] and z[m:] as the forward does (in place, radix scratch after each run, +inf sentinels)
+    and merge them with one merge_runs launch per output range [out_splits[i], out_splits[i + 1])."""
+    import warp as wp
+
+    from kernels.raster import get_kernels
+
+    K = get_kernels(wp.float32)
+    n = z.shape[0]
+    keys = np.zeros(2 * n, np.float32)
+    vals = np.zeros(2 * n, np.int32)
+    keys[:m], vals[:m] = z[:m], np.arange(m)
+    keys[2 * m:n + m], vals[2 * m:n + m] = z[m:], np.arange(m, n)
+    wk, wv = wp.array(keys, dtype=wp.float32, device="cpu"), wp.array(vals, dtype=wp.int32, device="cpu")
+    wp.utils.radix_sort_pairs(wk[:2 * m], wv[:2 * m], m)
+    wp.utils.radix_sort_pairs(wk[2 * m:], wv[2 * m:], n - m)
+    wk[m:m + 1].fill_(float("inf"))
+    wk[n + m:n + m + 1].fill_(float("inf"))
+    order = wp.full(n, -1, dtype=wp.int32, device="cpu")
+    for b, e in zip(out_splits[:-1], out_splits[1:]):
+        wp.launch(K.merge_runs, dim=1, inputs=[wk, wv, m, 2 * m, n - m, b, e, order], device="cpu")
+    return order.numpy()
+
+
+@pytest.mark.parametrize("n,m", [(1000, 500), (1001, 1), (1001, 1000), (37, 18)])
+def test_merge_of_sorted_halves_is_the_stable_sort(n, m):
+    """The two sorted halves merged along the merge path, in any split of the output ranks, give exactly the order
+    of one stable sort of all keys: ties (repeated depths, the culled key) keep the Gaussian order."""
+    rng = np.random.default_rng(n + m)
+    z = rng.uniform(0.1, 50, n).astype(np.float32)
+    tie = rng.random(n) < 0.5  # many ties within and across the halves, the culled key among them
+    z[tie] = rng.choice(np.float32([1.5, 2.0, 2.25, 7.0, 3.0e38]), int(tie.sum()))
+    want = np.argsort(z, kind="stable")
+    for splits in ([0, n], [0, n // 2, n], [0, 1, n // 3, n // 3, n - 1, n]):
+        assert np.array_equal(_merge_with_kernels(z, m, splits), want), splits
+
+
+def test_thread_counts_give_identical_lists_and_images():
+    """1, 2 and 3 threads (one sorted run; two halves sorted in the projection jobs; halves sorted in a section of
+    their own and merged in three ranges; each compositing job scattering its own interleaved tiles) give the same
+    depth order, the same per-tile lists, every (Gaussian, tile) pair once, and bit-identical images."""
+    import warp as wp
+
+    scene, cam = make_scene(3000, 81, kind="overlap", sh_degree=1, width=93, height=61)
+    outs = [wamwarp.render(scene, cam, threads=t) for t in (1, 2, 3)]
+    s0 = outs[0]._saved
+    n, total = s0.n, s0.total
+    order0 = wp.to_torch(s0.order)[:n]
+    lists0 = wp.to_torch(s0.lists)[:total]
+    start0 = wp.to_torch(s0.tile_start)
+    for out in outs[1:]:
+        s = out._saved
+        assert s.total == total
+        assert torch.equal(wp.to_torch(s.order)[:n], order0)
+        assert torch.equal(wp.to_torch(s.tile_start), start0)
+        assert torch.equal(wp.to_torch(s.lists)[:total], lists0)
+        for k in ("rgb", "alpha", "depth_sum", "depth"):
+            assert torch.equal(getattr(out, k), getattr(outs[0], k)), k
+    # the lists against the tile rectangles: each visible Gaussian in every tile of its rectangle, once, in depth
+    # order (ranks ascending within a tile)
+    tiles_x = (cam.width + 15) // 16
+    T = tiles_x * ((cam.height + 15) // 16)
+    rank_of = torch.empty(n, dtype=torch.long)
+    rank_of[order0.long()] = torch.arange(n)
+    ranks = lists0.long()
+    tile_of = torch.repeat_interleave(torch.arange(T), start0[1:].long() - start0[:-1].long())
+    assert all((ranks[start0[t]:start0[t + 1]].diff() > 0).all() for t in range(T))
+    pairs = set(zip(order0.long()[ranks].tolist(), tile_of.tolist()))
+    assert len(pairs) == total
+    proj = outs[0]._saved
+    u, v = wp.to_torch(proj.mean2d)[:n].reshape(n, 2).T
+    visible = (wp.to_torch(proj.radius)[:n] > 0).nonzero().flatten().tolist()
+    listed = {g for g, _ in pairs}
+    assert listed <= set(visible)
+    assert {g for g in visible if 0 <= u[g] < cam.width and 0 <= v[g] < cam.height} <= listed
