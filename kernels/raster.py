@@ -8,8 +8,9 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``J W Σ Wᵀ Jᵀ + 0.3·I``, conic, opacity ``σ(logit)``, colour ``Σ_k sh_k Y_k(d) + 0.5`` clamped at 0 with
    ``d`` the unit direction from the camera centre, the pixel box radius and its 16×16-tile rectangle.
 2. **binning**: per-tile counts (``bin_count``) over each Gaussian's tile rectangle (the α ≥ 1/255 ellipse's
-   bounding box ∩ its pixel box) and an exclusive scan give each tile its range; the per-tile lists, front to
-   back, come either from one depth sort of the N Gaussians followed by a stable scatter into the tiles
+   bounding box ∩ its pixel box) and an exclusive scan (``tile_scan``) give each tile its range; the per-tile
+   lists, front to back, come either from a stable depth sort of the N Gaussians (two halves sorted by the jobs
+   that projected them, merged stably by ``merge_runs``) followed by a stable scatter into the tiles
    (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix sort of int64
    ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
    ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
@@ -42,7 +43,8 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
   Gaussian centre, not normalised), ``attribution[k] = Σ_{i: slot_i = k} wᵢ`` with ``wᵢ = αᵢ Tᵢ``.
 
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
-disjoint index ranges (Gaussians) or interleaved tile sets from ``threads`` Python threads; the backward
+disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
+the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
 accumulates per-Gaussian 2D gradients into one buffer per thread (no races), summed in ``project_bwd``.
 """
 
@@ -531,8 +533,11 @@ def rasterize_forward(
             ])
         timer.lap("pack")
 
-    # -- compositing: interleaved tiles (tile t on job t mod jobs); on the scatter path each job first scatters
-    # the lists of its own tiles (stable, in depth order), so no barrier separates the scatter from compositing
+    # -- compositing: interleaved tile sets (tile t in set t mod jobs); on the scatter path each job first
+    # scatters the lists of its own set (stable, in depth order), so no barrier separates the scatter from
+    # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
+    # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
+    # the jobs end together even when one thread loses its core for a while
     rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
     alpha = torch.empty((H, W), dtype=dtype, device=tdev)
     depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -552,13 +557,18 @@ def rasterize_forward(
     args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
     jobs_n = min(nthreads, T)
 
+    # the compositing tile queue (TILE_TAKE): counters zero; each tile set ready once its lists are (the
+    # scatter marks its own set; without a scatter, every set is ready from the start)
+    queue = take(tmp, "tile_queue", 2 * jobs_n, wp.int32)
+    queue.assign(np.array([0] * jobs_n + [0 if cursor is not None else 1] * jobs_n, np.int32))
+
     def composite_job(j):
         if cursor is not None:
             timer.step("scatter", lambda: _launch(
-                K.bin_scatter, dim=1, inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists],
-                device=dev))
+                K.bin_scatter, dim=1,
+                inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists, queue], device=dev))
         timer.step("composite", lambda: _launch(
-            K.composite_fwd, dim=(T - j + jobs_n - 1) // jobs_n, inputs=args_head + [j, jobs_n, bg],
+            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live],
             device=dev))

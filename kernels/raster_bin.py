@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import TILE_SET_READY, TILE_SIZE, common, stage_module  # noqa: F401
 
 __all__ = ["build"]
 
@@ -116,6 +116,11 @@ def build(real) -> SimpleNamespace:
         tile_start[tile_count] = acc
         total[total_at] = acc
 
+    @wp.func_native(TILE_SET_READY)
+    def tile_set_ready(queue: wp.array(dtype=wp.int32), sets: int, p: int) -> int:
+        """Mark tile set p's lists complete for the compositing queue (a release store; see TILE_TAKE)."""
+        ...
+
     @wp.kernel(module=module)
     def bin_scatter(
         rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles of the splat slots (depth order)
@@ -126,6 +131,7 @@ def build(real) -> SimpleNamespace:
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
         cursor: wp.array(dtype=wp.int32),  # [T + 1] scratch: write position per tile (own tiles only)
         lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
+        queue: wp.array(dtype=wp.int32),  # [2·tile_stride] compositing tile queue: set tile_offset marked ready
     ):
         # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per tile set; the
         # same tile set as the compositing launch that follows it on the same thread).
@@ -140,6 +146,7 @@ def build(real) -> SimpleNamespace:
                 for t in range(first, row + rc[2], tile_stride):
                     lists[cursor[t]] = j  # splat slot j holds Gaussian g
                     cursor[t] = cursor[t] + 1
+        tile_set_ready(queue, tile_stride, tile_offset)
 
     @wp.kernel(module=module)
     def emit_keys(

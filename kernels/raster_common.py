@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -87,6 +87,37 @@ PREFETCH_GRAD_OF_ENTRY = r"""
         __builtin_prefetch(gp, 1, 3);
         __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
     }
+#endif
+    return 0;
+"""
+
+# C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
+# composites a tile changes no value). Tile set p is the tiles p, p + sets, p + 2·sets, ... (the tiles whose
+# lists job p scattered); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
+# lists are complete. TILE_TAKE hands out the next tile of the caller's own set, then of the others whose lists
+# are complete (a job that finishes early takes over the rest of a slower job's tiles); −1 when none is left.
+# Real atomics on the CPU too (Warp's CPU atomic_add is a plain add: CPU launches normally run one at a time).
+TILE_TAKE = r"""
+    for (int s = 0; s < sets; ++s) {
+        const int p = (own + s) % sets;
+        const int n_p = (tile_count - p + sets - 1) / sets;
+#if defined(__CUDA_ARCH__)
+        if (s > 0 && atomicAdd(queue.data + sets + p, 0) == 0) continue;
+        const int i = atomicAdd(queue.data + p, 1);
+#else
+        if (s > 0 && __atomic_load_n(queue.data + sets + p, __ATOMIC_ACQUIRE) == 0) continue;
+        const int i = __atomic_fetch_add(queue.data + p, 1, __ATOMIC_RELAXED);
+#endif
+        if (i < n_p) return p + sets * i;
+    }
+    return -1;
+"""
+TILE_SET_READY = r"""
+#if defined(__CUDA_ARCH__)
+    __threadfence();
+    atomicExch(queue.data + sets + p, 1);
+#else
+    __atomic_store_n(queue.data + sets + p, 1, __ATOMIC_RELEASE);
 #endif
     return 0;
 """

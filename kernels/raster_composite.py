@@ -5,7 +5,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, TILE_SIZE, common, stage_module
+from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, TILE_SIZE, TILE_TAKE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 
@@ -123,13 +123,21 @@ def build(real) -> SimpleNamespace:
         """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
         ...
 
+    @wp.func_native(TILE_TAKE)
+    def tile_take(queue: wp.array(dtype=wp.int32), own: int, sets: int, tile_count: int) -> int:
+        """The next tile to composite: of set ``own`` first, then of the sets whose lists are complete (see
+        TILE_TAKE); −1 when every tile is taken."""
+        ...
+
     @wp.kernel(module=module)
     def composite_fwd(
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
         lists: wp.array(dtype=wp.int32),  # [M]
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int,
-        tile_offset: int, tile_stride: int,  # this launch's tiles: offset + stride·tid
+        tile_set: int, tile_sets: int,  # this launch's own tile set (tiles ≡ tile_set mod tile_sets) and the count
+        queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
+        tile_count: int,
         background: vec3,
         rgb: wp.array(dtype=vec3),  # [H·W] out
         trans: wp.array(dtype=real),  # [H·W] out: final transmittance
@@ -143,7 +151,12 @@ def build(real) -> SimpleNamespace:
         state: wp.array(dtype=real),  # [T·5·256] scratch: running (r, g, b, depth_sum, T), tile-major SoA planes
         row_live: wp.array(dtype=wp.int32),  # [T·16] scratch: running pixels of each tile row
     ):
-        tile = tile_offset + tile_stride * wp.tid()
+        # launched with dim = tile_count by each job: every thread index takes one tile from the queue (its own
+        # set's first, then what is left of the others), so a job that runs ahead takes over the tail of the
+        # slower one's set; the indices left once the queue is empty return at once
+        tile = tile_take(queue, tile_set, tile_sets, tile_count)
+        if tile < 0:
+            return
         ty = tile / tiles_x
         tx = tile - ty * tiles_x
         x_begin = tx * TILE_SIZE

@@ -249,3 +249,35 @@ def test_thread_counts_give_identical_lists_and_images():
     listed = {g for g, _ in pairs}
     assert listed <= set(visible)
     assert {g for g in visible if 0 <= u[g] < cam.width and 0 <= v[g] < cam.height} <= listed
+
+
+@pytest.mark.parametrize("binning,order", [("radix", (0, 1)), ("scatter", (1, 0)), ("scatter", (0, 1))])
+def test_compositing_tile_queue_hands_out_every_tile_once(monkeypatch, binning, order):
+    """The forward's tile queue with the two jobs run one after the other: on the radix path every tile set is
+    ready at once, so the first job composites its own set and then all of the other's (taken over), and the
+    second finds nothing left; on the scatter path a job may take over only sets whose lists are complete (run
+    first, the job of set 1 must leave set 0, not yet scattered, alone). Every order gives the image of the
+    concurrent run, bit for bit (a tile taken by nobody would leave uninitialised pixels)."""
+    import kernels.raster as kr
+
+    scene, cam = make_scene(2500, 82, kind="overlap", sh_degree=1, width=90, height=50)
+    want = wamwarp.render(scene, cam, threads=2, binning=binning)
+    run = kr._run_parallel
+
+    def in_order(jobs):
+        if len(jobs) == 2 and order == (1, 0):
+            jobs = jobs[::-1]
+        for job in jobs:
+            run([job])
+
+    monkeypatch.setattr(kr, "_run_parallel", in_order)
+    got = wamwarp.render(scene, cam, threads=2, binning=binning)
+    for k in ("rgb", "alpha", "depth_sum", "depth"):
+        assert torch.equal(getattr(got, k), getattr(want, k)), k
+    assert torch.equal(_tile_stats(got), _tile_stats(want))
+
+
+def _tile_stats(out):
+    import warp as wp
+
+    return wp.to_torch(out._saved.tile_stats)
