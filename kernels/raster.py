@@ -292,6 +292,7 @@ def _kernels_for(dtype: torch.dtype) -> SimpleNamespace:
 
 _WP_VIEWS: dict = {}  # (address, shape, torch dtype, device, Warp dtype) -> non-owning Warp array
 _WP_VIEWS_MAX = 128
+_WP_VIEWS_LOCK = threading.Lock()
 
 
 def _wp(t: torch.Tensor, dtype=None):
@@ -309,9 +310,10 @@ def _wp(t: torch.Tensor, dtype=None):
     if a is None:
         w = wp.from_torch(t, dtype=dtype, requires_grad=False)
         a = wp.array(ptr=w.ptr, dtype=w.dtype, shape=w.shape, strides=w.strides, device=w.device)
-        if len(_WP_VIEWS) >= _WP_VIEWS_MAX:
-            _WP_VIEWS.pop(next(iter(_WP_VIEWS)))
-        _WP_VIEWS[key] = a
+        with _WP_VIEWS_LOCK:
+            if len(_WP_VIEWS) >= _WP_VIEWS_MAX:
+                _WP_VIEWS.pop(next(iter(_WP_VIEWS)))  # the oldest entry
+            _WP_VIEWS[key] = a
     return a
 
 
@@ -431,8 +433,8 @@ def rasterize_forward(
     if not scatter and plan.binning != "radix":
         raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
     # One Gaussian range per job. On the scatter path the depth sort runs on the halves [0, m) and [m, N) (one
-    # run with one thread), each sorted in place (project_fwd lays the keys out for that), and merge_pack merges
-    # them stably (merge_runs): the order of one stable sort of all N keys. With two threads the job that
+    # run with one thread), each sorted in place (project_fwd lays the keys out for that), and merge_runs merges
+    # them stably: the order of one stable sort of all N keys. With two threads the job that
     # projects a half sorts it right away, so the sort needs no section of its own.
     ranges = _split(n, nthreads) if n else []
     sort_runs = _split(n, min(nthreads, 2)) if n else []
