@@ -12,9 +12,17 @@ __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
-# ten gradient sums kept per lane and added into grad[grad_index] once at the end. SoA planes of 256 at
+# ten gradient sums kept per lane and added into grad[grad_index] once at the end. Without AVX-512 the lane
+# loop runs as two groups of 8 (one 256-bit register of float32 each; the same per-lane arithmetic, so the
+# same bits): on an AVX2 CPU the 16-lane loop was 3–6 % slower over the whole backward (paired, 20–30 pairs),
+# groups of 4 were 30 % slower. SoA planes of 256 at
 # base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
 COMPOSITE_PAIR_BWD_SNIPPET = r"""
+#if defined(__AVX512F__) || defined(__CUDA_ARCH__)
+#define LANE_GROUP 16
+#else
+#define LANE_GROUP 8
+#endif
     REAL acc_u[16], acc_v[16], acc_a[16], acc_b[16], acc_c[16], acc_o[16], acc_r[16], acc_g[16], acc_bl[16],
         acc_z[16], fa[16];
     for (int l = 0; l < 16; ++l) {
@@ -47,10 +55,11 @@ COMPOSITE_PAIR_BWD_SNIPPET = r"""
             live_any |= (inside & (k < sk[l])) ? 1 : 0;
         }
         if (!live_any) continue;
+        for (int h = 0; h < 16; h += LANE_GROUP) {
 #if !defined(__CUDA_ARCH__)
 #pragma clang loop vectorize(enable)
 #endif
-        for (int l = 0; l < 16; ++l) {
+        for (int l = h; l < h + LANE_GROUP; ++l) {
             const REAL dx = (REAL)(x0 + l) + (REAL)0.5 - u;
             const REAL p = (REAL)-0.5 * (a * dx * dx + cdy) - bdy * dx;
 EXP_LANE
@@ -83,6 +92,7 @@ EXP_LANE
             acc_u[l] += (a * dx + bdy) * v_pow;
             acc_v[l] += (b * dx + c * dy) * v_pow;
             live_any |= live ? 1 : 0;
+        }
         }
         touched |= live_any;
     }
