@@ -41,7 +41,12 @@ def load_base(rev: str, into: Path):
     common = into / "kernels_base" / "raster_common.py"
     common.write_text(common.read_text().replace('f"kernels.raster.{suffix}.{stage}"',
                                                  'f"kernels_base.raster.{suffix}.{stage}"'))
-    sys.path.insert(0, str(into))
+    package = into / "kernels_base"
+    spec = importlib.util.spec_from_file_location("kernels_base", package / "__init__.py",
+                                                  submodule_search_locations=[str(package)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["kernels_base"] = module  # the package's relative imports resolve through it
+    spec.loader.exec_module(module)
     return importlib.import_module("kernels_base.raster")
 
 
