@@ -8,8 +8,9 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``J W Σ Wᵀ Jᵀ + 0.3·I``, conic, opacity ``σ(logit)``, colour ``Σ_k sh_k Y_k(d) + 0.5`` clamped at 0 with
    ``d`` the unit direction from the camera centre, the pixel box radius and its 16×16-tile rectangle.
 2. **binning**: per-tile counts (``bin_count``) over each Gaussian's tile rectangle (the α ≥ 1/255 ellipse's
-   bounding box ∩ its pixel box) and an exclusive scan give each tile its range; the per-tile lists, front to
-   back, come either from one depth sort of the N Gaussians followed by a stable scatter into the tiles
+   bounding box ∩ its pixel box) and an exclusive scan (``tile_scan``) give each tile its range; the per-tile
+   lists, front to back, come either from a stable depth sort of the N Gaussians (two halves sorted by the jobs
+   that projected them, merged stably by ``merge_runs``) followed by a stable scatter into the tiles
    (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix sort of int64
    ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
    ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
@@ -42,7 +43,8 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
   Gaussian centre, not normalised), ``attribution[k] = Σ_{i: slot_i = k} wᵢ`` with ``wᵢ = αᵢ Tᵢ``.
 
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
-disjoint index ranges (Gaussians) or interleaved tile sets from ``threads`` Python threads; the backward
+disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
+the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
 accumulates per-Gaussian 2D gradients into one buffer per thread (no races), summed in ``project_bwd``.
 """
 
@@ -152,7 +154,10 @@ class ArrayPool:
         if arr is None:
             arr = wp.empty(count + count // 4, dtype=dtype, device=device)
         held.append((key, arr))
-        view = arr[:count]
+        view = getattr(arr, "_pool_view", None)  # the last view of this array (a view costs ~12 µs to make)
+        if view is None or view.shape[0] != count:
+            view = arr[:count]
+            arr._pool_view = view  # a cycle through view._ref, collected with the array
         if zero:
             view.zero_()
         return view
@@ -285,13 +290,42 @@ def _kernels_for(dtype: torch.dtype) -> SimpleNamespace:
     raise TypeError(f"render: float32 or float64 Gaussian tensors required, got {dtype}")
 
 
+_WP_VIEWS: dict = {}  # (address, shape, torch dtype, device, Warp dtype) -> non-owning Warp array
+_WP_VIEWS_MAX = 128
+_WP_VIEWS_LOCK = threading.Lock()
+
+
 def _wp(t: torch.Tensor, dtype=None):
-    return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
+    """A Warp array over the memory of the contiguous tensor ``t`` (``dtype`` folds trailing dimensions as in
+    ``wp.from_torch``), for the duration of a launch: the caller keeps ``t`` alive.
+
+    The arrays are cached by address, shape and types, and do not reference the tensor (so the gradient pool's
+    reference counts stay exact): a training loop passes the same parameter tensors every iteration, and
+    same-sized outputs mostly come back at the same addresses, so most calls skip ``wp.from_torch`` (~20 µs of
+    the serial main thread each, ~30 per forward + backward). An entry is valid for any tensor of that layout at
+    that address, whatever happened to the memory in between."""
+    t = t.contiguous()
+    key = (t.data_ptr(), t.shape, t.dtype, t.device, dtype)
+    a = _WP_VIEWS.get(key)
+    if a is None:
+        w = wp.from_torch(t, dtype=dtype, requires_grad=False)
+        a = wp.array(ptr=w.ptr, dtype=w.dtype, shape=w.shape, strides=w.strides, device=w.device)
+        with _WP_VIEWS_LOCK:
+            if len(_WP_VIEWS) >= _WP_VIEWS_MAX:
+                _WP_VIEWS.pop(next(iter(_WP_VIEWS)))  # the oldest entry
+            _WP_VIEWS[key] = a
+    return a
 
 
 class _Timer:
     """Accumulates per-stage times into ``plan.timings`` (wall clock; process CPU time when the dict holds
-    ``"_clock": "cpu"``, which is what to compare on a loaded machine)."""
+    ``"_clock": "cpu"``, which is what to compare on a loaded machine).
+
+    ``lap(name)``: the time since the last lap, under ``name`` (a whole parallel section and the serial work
+    before it). ``step(name, fn)``: runs ``fn`` inside a parallel job and records the step under ``name``:
+    with the wall clock the slowest job's wall time of that step (what the step adds to its section when the
+    jobs run side by side), with the CPU clock the sum over the jobs of their thread CPU times (a step's CPU
+    time, whatever else its section fuses). Steps are added in at the next ``lap``."""
 
     def __init__(self, plan: RasterPlan):
         self.out = plan.timings
@@ -300,8 +334,24 @@ class _Timer:
         if self.out is not None:
             import time
 
-            self.clock = time.process_time if self.out.get("_clock") == "cpu" else time.perf_counter
+            self.cpu = self.out.get("_clock") == "cpu"
+            self.clock = time.process_time if self.cpu else time.perf_counter
+            self.step_clock = time.thread_time if self.cpu else time.perf_counter
+            self.steps: dict = {}
+            self.lock = threading.Lock()
             self.t = self.clock()
+
+    def step(self, name: str, fn) -> None:
+        if self.out is None:
+            fn()
+            return
+        t = self.step_clock()
+        fn()
+        if self.device.is_cuda:
+            wp.synchronize_device(self.device)
+        dt = self.step_clock() - t
+        with self.lock:
+            self.steps[name] = self.steps.get(name, 0.0) + dt if self.cpu else max(self.steps.get(name, 0.0), dt)
 
     def lap(self, name: str) -> None:
         if self.out is not None:
@@ -309,6 +359,9 @@ class _Timer:
                 wp.synchronize_device(self.device)
             t = self.clock()
             self.out[name] = self.out.get(name, 0.0) + (t - self.t)
+            for key, dt in self.steps.items():
+                self.out[key] = self.out.get(key, 0.0) + dt
+            self.steps.clear()
             self.t = t
 
 
@@ -366,14 +419,38 @@ def rasterize_forward(
     opacity = take(keep, "opacity", n_alloc, real)
     color = take(keep, "color", n_alloc, K.vec3)
     depth = take(keep, "depth", n_alloc, real)
-    radius = take(keep, "radius", n_alloc, real, zero=True)
+    radius = take(keep, "radius", n_alloc, real)  # project_fwd writes every entry of these
     rect = take(tmp, "rect", n_alloc, wp.vec4i)
-    g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32, zero=True)
+    g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32)
     depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
+    # sort values: Gaussian ids (depth-sorted in place with one thread; with two the sorted halves are merged
+    # into `sorted_order`; the identity on the radix path)
     order = take(keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
-    bad = take(tmp, "bad", 2, wp.int32, zero=True)
+    bad = take(tmp, "bad", 3, wp.int32, zero=True)  # [0], [1]: bad-input flags of project_fwd; [2]: pairs
 
+    scatter = plan.binning == "scatter"
+    if not scatter and plan.binning != "radix":
+        raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
+    # One Gaussian range per job. On the scatter path the depth sort runs on the halves [0, m) and [m, N) (one
+    # run with one thread), each sorted in place (project_fwd lays the keys out for that), and merge_runs merges
+    # them stably: the order of one stable sort of all N keys. With two threads the job that
+    # projects a half sorts it right away, so the sort needs no section of its own.
+    ranges = _split(n, nthreads) if n else []
+    sort_runs = _split(n, min(nthreads, 2)) if n else []
+    m = sort_runs[0][1] if scatter and n else n
+    R = len(ranges)
+    tile_counts = take(tmp, "tile_counts", max(R, 1) * (T + 1), wp.int32)  # one set per job, no shared writes
+    tile_start = take(keep, "tile_start", T + 1, wp.int32)
+
+    def sort_run(b, e):
+        lo = b if b < m else b + m  # where the run's keys were written
+        timer.step("depth_sort", lambda: wp.utils.radix_sort_pairs(depth_key[lo:lo + 2 * (e - b)],
+                                                                   order[lo:lo + 2 * (e - b)], e - b))
+        if len(sort_runs) == 2:  # merge_runs' sentinel after the run (in its radix scratch half)
+            depth_key[lo + e - b:lo + e - b + 1].fill_(float("inf"))
+
+    sort_in_jobs = scatter and ranges == sort_runs
     if n:
         w_means, w_quats, w_scales = _wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3)
         w_logits, w_sh = _wp(opacity_logits), _wp(sh, K.vec3)
@@ -381,10 +458,23 @@ def rasterize_forward(
                   real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy), W, H, real(plan.near), real(plan.far),
                   plan.tiles_x, plan.tiles_y, float(4.0e9 / plan.far)]
         outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad]
-        _run_parallel([
-            (lambda b=b, e=e: _launch(K.project_fwd, dim=e - b, inputs=common + [b], outputs=outs, device=dev))
-            for b, e in _split(n, nthreads)
-        ])
+
+        def project_job(r, b, e):
+            counts = tile_counts[r * (T + 1):(r + 1) * (T + 1)]
+            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m], outputs=outs,
+                                                  device=dev))
+
+            def count():
+                counts.zero_()
+                _launch(K.bin_count, dim=e - b, inputs=[rect, plan.tiles_x, b, counts], device=dev)
+            timer.step("bin_count", count)
+            if sort_in_jobs:
+                sort_run(b, e)
+
+        _run_parallel([(lambda r=r, b=b, e=e: project_job(r, b, e)) for r, (b, e) in enumerate(ranges)])
+        if scatter and not sort_in_jobs:  # more than two threads: the halves straddle the projection ranges
+            _run_parallel([(lambda b=b, e=e: sort_run(b, e)) for b, e in sort_runs])
+        _launch(K.tile_scan, dim=1, inputs=[tile_counts, R, T, tile_start, bad, 2], device=dev)
         flags = bad.numpy()
         if flags[0]:
             i = int(flags[0]) - 1
@@ -392,66 +482,36 @@ def rasterize_forward(
                              f"or sh of Gaussian {i}")
         if flags[1]:
             raise ValueError(f"rotations: zero quaternion at Gaussian {int(flags[1]) - 1}")
-    timer.lap("project")
+        total = int(flags[2])
+    else:
+        tile_start.zero_()
+        total = 0
+    timer.lap("project+count+sort" if scatter else "project+count")
 
-    # -- binning
-    tile_counts = take(tmp, "tile_counts", T + 1, wp.int32, zero=True)
-    tile_start = take(keep, "tile_start", T + 1, wp.int32)
-    row_bands = _split(plan.tiles_y, nthreads)
-    # On the CPU scatter path the depth sort does not depend on the counts: it runs on one thread while the
-    # other counts every tile row (one count launch reads all N rectangles either way).
-    sort_with_count = bool(n) and plan.binning == "scatter" and nthreads > 1
-    if sort_with_count:
-        _run_parallel([
-            lambda: _launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, 0, plan.tiles_y, 0, tile_counts],
-                              device=dev),
-            lambda: wp.utils.radix_sort_pairs(depth_key, order, n),
-        ])
-    elif n:
-        _run_parallel([
-            (lambda rb=rb, re=re: _launch(K.bin_count, dim=n, inputs=[rect, plan.tiles_x, rb, re, 0, tile_counts],
-                                            device=dev))
-            for rb, re in row_bands
-        ])
-    wp.utils.array_scan(tile_counts, tile_start, inclusive=False)
-    total = int(tile_start[T:].numpy()[0])
-    timer.lap("bin_count")
-    # -- pack the projected Gaussians in list order (depth order on the scatter path, where the sort is done by
-    # now: the scatter then reads the rectangles in that order)
+    # -- pack the projected Gaussians in list order (depth order on the scatter path)
     w_slot = _wp(slot.to(torch.int32)) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
-
-    def pack():
-        if n:
-            _run_parallel([
-                (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b,
-                                            inputs=[order, mean2d, conic, opacity, color, depth, radius, w_slot, rect,
-                                                    b, splats, rect_sorted],
-                                            device=dev))
-                for b, e in _split(n, nthreads)
-            ])
-        timer.lap("pack")
-
     lists_len = max(total, 1)
-    if plan.binning == "scatter":
+    pack_inputs = [mean2d, conic, opacity, color, depth, radius, w_slot, rect]
+    if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
-        if total:
-            if not sort_with_count:
-                wp.utils.radix_sort_pairs(depth_key, order, n)
-            timer.lap("depth_sort")
-        pack()
-        if total:
-            cursor = take(tmp, "cursor", T + 1, wp.int32)
-            wp.copy(cursor, tile_start)
-            _run_parallel([
-                (lambda rb=rb, re=re: _launch(K.bin_scatter, dim=1,
-                                                inputs=[rect_sorted, n, plan.tiles_x, rb, re, cursor, lists],
-                                                device=dev))
-                for rb, re in row_bands
-            ])
-        timer.lap("scatter")
-    elif plan.binning == "radix":
+        if len(sort_runs) == 2:
+            sorted_order = take(keep, "sorted_order", n_alloc, wp.int32)
+
+            def merge_and_pack(b, e):
+                timer.step("merge", lambda: _launch(K.merge_runs, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e],
+                                                    outputs=[sorted_order], device=dev))
+                timer.step("pack", lambda: _launch(K.pack_splats, dim=e - b, inputs=[sorted_order] + pack_inputs + [b],
+                                                   outputs=[splats, rect_sorted], device=dev))
+
+            _run_parallel([(lambda b=b, e=e: merge_and_pack(b, e)) for b, e in ranges])
+            order = sorted_order
+        elif n:  # one run, sorted in place
+            _run_parallel([lambda: timer.step("pack", lambda: _launch(
+                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=[splats, rect_sorted], device=dev))])
+        timer.lap("merge+pack")
+    else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
         values = take(keep, "values", 2 * lists_len, wp.int32)
         if total:
@@ -461,18 +521,25 @@ def rasterize_forward(
                 (lambda b=b, e=e: _launch(K.emit_keys, dim=e - b,
                                             inputs=[rect, offsets, depth_key_q, plan.tiles_x, b, keys, values],
                                             device=dev))
-                for b, e in _split(n, nthreads)
+                for b, e in ranges
             ])
             timer.lap("emit_keys")
             wp.utils.radix_sort_pairs(keys, values, total)
         lists = values
         timer.lap("radix_sort")
-        pack()
-    else:
-        raise ValueError(f"binning: expected 'scatter' or 'radix', got {plan.binning!r}")
+        if n:  # order is the identity here: splat slot = Gaussian id
+            _run_parallel([
+                (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b, inputs=[order] + pack_inputs + [b],
+                                            outputs=[splats, rect_sorted], device=dev))
+                for b, e in ranges
+            ])
+        timer.lap("pack")
 
-
-    # -- compositing
+    # -- compositing: interleaved tile sets (tile t in set t mod jobs); on the scatter path each job first
+    # scatters the lists of its own set (stable, in depth order), so no barrier separates the scatter from
+    # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
+    # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
+    # the jobs end together even when one thread loses its core for a while
     rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
     alpha = torch.empty((H, W), dtype=dtype, device=tdev)
     depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -482,6 +549,7 @@ def rasterize_forward(
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
     row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
+    cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
     depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
@@ -489,20 +557,31 @@ def rasterize_forward(
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))
     args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
-    jobs = []
-    for j in range(min(nthreads, T)):
-        count = (T - j + nthreads - 1) // nthreads
-        jobs.append(lambda j=j, count=count: _launch(
-            K.composite_fwd, dim=count, inputs=args_head + [j, nthreads, bg],
+    jobs_n = min(nthreads, T)
+
+    # the compositing tile queue (TILE_TAKE): counters zero; each tile set ready once its lists are (the
+    # scatter marks its own set; without a scatter, every set is ready from the start)
+    queue = take(tmp, "tile_queue", 2 * jobs_n, wp.int32)
+    queue.assign(np.array([0] * jobs_n + [0 if cursor is not None else 1] * jobs_n, np.int32))
+
+    def composite_job(j):
+        if cursor is not None:
+            timer.step("scatter", lambda: _launch(
+                K.bin_scatter, dim=1,
+                inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists, queue], device=dev))
+        timer.step("composite", lambda: _launch(
+            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live],
             device=dev))
-    _run_parallel(jobs)
-    timer.lap("composite")
+
+    _run_parallel([(lambda j=j: composite_job(j)) for j in range(jobs_n)])
+    timer.lap("scatter+composite" if scatter else "composite")
     POOL.give(tmp)
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
-                          total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t)
+                          total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
+                          viewmat=viewmat, camera=(rot, trans, campos))
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -542,7 +621,10 @@ def rasterize_backward(
             z = means.new_zeros(3)
             grads.update(rot_cw=means.new_zeros(3, 3), trans_cw=z, campos=z.clone())
         return grads
-    rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
+    if getattr(saved, "viewmat", None) is viewmat:  # the forward's camera (the torch op passes the same array)
+        rot, trans_cw, campos = saved.camera
+    else:
+        rot, trans_cw, campos = _camera_args(K, viewmat[:3, :3], viewmat[:3, 3])
     # project_bwd writes every entry (zeros for culled Gaussians and unused SH coefficients): no memset here
     # (contiguous, so that the Warp views below write into these very tensors)
     grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in

@@ -1,11 +1,12 @@
-"""Stage 2 of the tile rasterizer: binning (per-tile counts, the stable depth-order scatter or the
-radix keys) and ``pack_splats``, which packs what compositing reads into one struct per Gaussian."""
+"""Stage 2 of the tile rasterizer: binning (per-tile counts and their scan, the stable depth-order scatter or
+the radix keys), ``merge_runs`` (the stable merge of the two depth-sorted halves on the scatter path) and
+``pack_splats``, which packs what compositing reads into one struct per Gaussian, in list order."""
 
 from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import TILE_SET_READY, TILE_SIZE, common, stage_module  # noqa: F401
 
 __all__ = ["build"]
 
@@ -49,39 +50,103 @@ def build(real) -> SimpleNamespace:
             sp.slot = slot[g]
         splats[j] = sp
 
+    @wp.kernel(module=module)
+    def merge_runs(
+        keys: wp.array(dtype=wp.float32),  # [2N] depth keys: run A sorted in [0, n_a), run B in [b_at, b_at + n_b),
+        # each followed by +inf
+        values: wp.array(dtype=wp.int32),  # [2N] Gaussian ids, laid out as keys
+        n_a: int,
+        b_at: int, n_b: int,
+        out_begin: int, out_end: int,  # the depth ranks this launch writes
+        order: wp.array(dtype=wp.int32),  # [N] out: Gaussian of each depth rank
+    ):
+        # dim 1: a stable merge of the two depth-sorted runs (A holds the lower Gaussian ids, so it goes first on
+        # equal keys: the order of one stable sort of all N keys), from output rank out_begin on. The start is
+        # found by a binary search along the merge path (how many of the first out_begin ranks come from A), so
+        # each launch writes its own contiguous range of ranks (no cache line written by two threads) and the
+        # same thread can pack that range right after (pack_splats), without a barrier. Each run is followed by
+        # a +inf sentinel key (keys[n_a], keys[b_at + n_b]; the keys are finite), so the walk needs no bounds
+        # tests and takes its side by a select, not a branch: ~0.5 ms for 50k ranks.
+        lo = wp.max(0, out_begin - n_b)
+        hi = wp.min(out_begin, n_a)
+        while lo < hi:
+            mid = (lo + hi) / 2
+            if keys[mid] <= keys[b_at + out_begin - 1 - mid]:
+                lo = mid + 1
+            else:
+                hi = mid
+        i = lo
+        k = b_at + out_begin - lo
+        for p in range(out_begin, out_end):
+            from_a = int(keys[i] <= keys[k])
+            order[p] = wp.where(from_a == 1, values[i], values[k])
+            i += from_a
+            k += 1 - from_a
+
 
     # ------------------------------------------------------------------ binning
     @wp.kernel(module=module)
     def bin_count(
         rect: wp.array(dtype=wp.vec4i),  # [N]
         tiles_x: int,
-        row_begin: int, row_end: int,  # tile rows owned by this launch
         begin: int,
-        tile_counts: wp.array(dtype=wp.int32),  # [T + 1] in/out
+        tile_counts: wp.array(dtype=wp.int32),  # [T + 1] in/out: this launch's own counts (no other writer)
     ):
         i = wp.tid() + begin
         rc = rect[i]
-        for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
+        for ty in range(rc[1], rc[3]):
             for tx in range(rc[0], rc[2]):
                 wp.atomic_add(tile_counts, ty * tiles_x + tx, 1)
+
+    @wp.kernel(module=module)
+    def tile_scan(
+        counts: wp.array(dtype=wp.int32),  # [R·(T + 1)] per-run tile counts (run s at s·(T + 1))
+        runs: int,
+        tile_count: int,  # T
+        tile_start: wp.array(dtype=wp.int32),  # [T + 1] out: exclusive scan of the summed counts; [T] = pairs
+        total: wp.array(dtype=wp.int32),  # out: total[total_at] = pairs (the host reads it with the input flags)
+        total_at: int,
+    ):
+        # dim 1: T is a few hundred to a few thousand tiles
+        acc = int(0)
+        for t in range(tile_count):
+            tile_start[t] = acc
+            for s in range(runs):
+                acc += counts[s * (tile_count + 1) + t]
+        tile_start[tile_count] = acc
+        total[total_at] = acc
+
+    @wp.func_native(TILE_SET_READY)
+    def tile_set_ready(queue: wp.array(dtype=wp.int32), sets: int, p: int) -> int:
+        """Mark tile set p's lists complete for the compositing queue (a release store; see TILE_TAKE)."""
+        ...
 
     @wp.kernel(module=module)
     def bin_scatter(
         rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles of the splat slots (depth order)
         count: int,
         tiles_x: int,
-        row_begin: int, row_end: int,  # tile rows owned by this launch
-        cursor: wp.array(dtype=wp.int32),  # [T + 1] in: tile starts; advanced
+        tile_count: int,
+        tile_offset: int, tile_stride: int,  # tiles owned by this launch: t ≡ tile_offset (mod tile_stride)
+        tile_start: wp.array(dtype=wp.int32),  # [T + 1]
+        cursor: wp.array(dtype=wp.int32),  # [T + 1] scratch: write position per tile (own tiles only)
         lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
+        queue: wp.array(dtype=wp.int32),  # [2·tile_stride] compositing tile queue: set tile_offset marked ready
     ):
-        # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per row band).
+        # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per tile set; the
+        # same tile set as the compositing launch that follows it on the same thread).
+        for t in range(tile_offset, tile_count, tile_stride):
+            cursor[t] = tile_start[t]
         for j in range(count):
             rc = rect[j]
-            for ty in range(wp.max(rc[1], row_begin), wp.min(rc[3], row_end)):
-                for tx in range(rc[0], rc[2]):
-                    t = ty * tiles_x + tx
+            for ty in range(rc[1], rc[3]):
+                row = ty * tiles_x
+                t0 = row + rc[0]
+                first = t0 + (tile_offset - t0 % tile_stride + tile_stride) % tile_stride
+                for t in range(first, row + rc[2], tile_stride):
                     lists[cursor[t]] = j  # splat slot j holds Gaussian g
                     cursor[t] = cursor[t] + 1
+        tile_set_ready(queue, tile_stride, tile_offset)
 
     @wp.kernel(module=module)
     def emit_keys(
@@ -104,4 +169,5 @@ def build(real) -> SimpleNamespace:
                 k += 1
 
 
-    return SimpleNamespace(pack_splats=pack_splats, bin_count=bin_count, bin_scatter=bin_scatter, emit_keys=emit_keys)
+    return SimpleNamespace(pack_splats=pack_splats, merge_runs=merge_runs, bin_count=bin_count,
+                           tile_scan=tile_scan, bin_scatter=bin_scatter, emit_keys=emit_keys)
