@@ -2,7 +2,11 @@
 
     wamwarp reconstruct --data ROOT (--drive NAME | --sequence ID) --frames A-B [--size WxH] --out DIR
                         [--iterations N] [--time-budget MIN] [--resume] [--static] [--streaming]
-                        [--cues auto|exact|estimated] [--lpips-weights FILE]
+                        [--cues auto|exact|estimated] [--lpips-weights FILE] [--no-camera-fit] [--exposure-fit]
+
+Each frame's camera pose is fitted with the Gaussians unless ``--no-camera-fit``; pixels without depth get one
+triangulated from the flow to the frame of widest baseline within 5 (any frame in batch mode, an earlier one in
+streaming mode).
 
 Writes under ``--out`` (every file atomically; ``metrics.json`` last):
 
