@@ -533,6 +533,7 @@ def test_flow_triangulation_recovers_depth_and_leaves_the_sky_out():
     K = np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]])
     H, W = 60, 80
     Ta, Tb = _look(0.0), _look(1.0, 0.3, 0.05)
+    cam_a, cam_b = (Camera(K=K, width=W, height=H, world_from_cam=T) for T in (Ta, Tb))
     v, u = np.mgrid[0:H, 0:W]
     z = 5.0 + 35.0 * u / W  # a slanted wall
     pc = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
@@ -545,16 +546,16 @@ def test_flow_triangulation_recovers_depth_and_leaves_the_sky_out():
     vb = K[1, 1] * qb[:, 1] / qb[:, 2] + K[1, 2]
     flow = (np.stack([ub, vb], -1).reshape(H, W, 2) - np.stack([u + 0.5, v + 0.5], -1)).astype(np.float32)
     valid = np.ones((H, W), bool)
-    d = triangulate_flow_depth(flow, valid, K, Ta, Tb, min_parallax_deg=0.3)
+    d = triangulate_flow_depth(flow, valid, cam_a, cam_b, min_parallax_deg=0.3)
     near = ~far & (d > 0)
     assert near.sum() > 0.75 * (~far).sum()  # the rest: near the focus of expansion, under 0.3° of parallax
     np.testing.assert_allclose(d[near], z[near], rtol=2e-3)
     assert (d[far] == 0).all()
     bad = flow.copy()
     bad[..., 1] += 5.0  # 5 px off the epipolar line (the motion is mostly along z and x)
-    assert (triangulate_flow_depth(bad, valid, K, Ta, Tb, min_parallax_deg=0.3)[~far] > 0).mean() < 0.2
+    assert (triangulate_flow_depth(bad, valid, cam_a, cam_b, min_parallax_deg=0.3)[~far] > 0).mean() < 0.2
     with pytest.raises(ValueError, match="flow"):
-        triangulate_flow_depth(flow[:, :-1], valid, K, Ta, Tb)
+        triangulate_flow_depth(flow[:, :-1], valid, cam_a, cam_b)
 
 
 @needs_raw
@@ -568,8 +569,8 @@ def test_flow_triangulation_agrees_with_the_lidar_on_the_raw_drive():
     lidar = seq.target_depth(0)
     ff = seq.flow(0, 5)
     ids = seq.masks(0).ids
-    d = triangulate_flow_depth(ff.flow, ff.valid & lidar.valid & (ids < 0), seq.K, seq.world_from_cam(0),
-                               seq.world_from_cam(5), min_parallax_deg=0.3)
+    d = triangulate_flow_depth(ff.flow, ff.valid & lidar.valid & (ids < 0), seq.camera(0), seq.camera(5),
+                               min_parallax_deg=0.3)
     m = d > 0
     assert m.sum() > 3000, m.sum()
     ratio = d[m] / lidar.depth[m]  # measured: median 0.96, median |ratio − 1| 0.11 (1.1 m of baseline)

@@ -15,23 +15,20 @@ import numpy as np
 __all__ = ["triangulate_flow_depth"]
 
 
-def _rays(uv: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
-    """World directions ``[N, 3]`` of pixels ``uv [N, 2]`` (project convention: centres at integer + ½),
-    scaled so that their camera z is 1 (a ray parameter is then the camera depth)."""
-    d = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], -1)
-    return d @ world_from_cam[:3, :3].T
+def _rays(cam, uv: np.ndarray) -> np.ndarray:
+    """World directions ``[N, 3]`` of pixels ``uv [N, 2]`` of ``cam``, scaled so that their camera z is 1 (a ray
+    parameter is then the camera depth)."""
+    return cam.unproject(uv, np.ones(len(uv))) - cam.world_from_cam[:3, 3]
 
 
-def triangulate_flow_depth(flow: np.ndarray, valid: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-                           world_from_cam_other: np.ndarray, *, min_parallax_deg: float = 0.5,
+def triangulate_flow_depth(flow: np.ndarray, valid: np.ndarray, cam, cam_other, *, min_parallax_deg: float = 0.5,
                            max_depth: float = 200.0, max_residual: float = 0.02) -> np.ndarray:
     """Depth of every pixel of frame a from its flow into frame b.
 
     Args:
         flow: ``[H, W, 2]`` pixels, pixel p of frame a lands at p + flow[p] in frame b.
         valid: ``[H, W] bool`` pixels to triangulate (e.g. forward–backward consistent and without depth).
-        K: ``[3, 3]`` intrinsics (both frames), project convention.
-        world_from_cam, world_from_cam_other: ``[4, 4]`` poses of frames a and b.
+        cam, cam_other: the :class:`~wamwarp.camera.Camera` of frames a and b (intrinsics and world_from_cam).
         min_parallax_deg: rays closer in angle than this are left out (sky, far field, a too-short baseline).
         max_depth: depths beyond this (m) are left out.
         max_residual: the two rays' closest distance over the depth (a relative miss) above which a match is
@@ -48,9 +45,8 @@ def triangulate_flow_depth(flow: np.ndarray, valid: np.ndarray, K: np.ndarray, w
         return out
     uv_a = np.stack([us + 0.5, vs + 0.5], -1).astype(np.float64)
     uv_b = uv_a + flow[vs, us].astype(np.float64)
-    a = _rays(uv_a, K, world_from_cam)
-    b = _rays(uv_b, K, world_from_cam_other)
-    w0 = world_from_cam[:3, 3] - world_from_cam_other[:3, 3]
+    a, b = _rays(cam, uv_a), _rays(cam_other, uv_b)
+    w0 = cam.world_from_cam[:3, 3] - cam_other.world_from_cam[:3, 3]
     A, B, C = (a * a).sum(1), (a * b).sum(1), (b * b).sum(1)
     D, E = a @ w0, b @ w0
     denom = A * C - B * B
@@ -60,7 +56,8 @@ def triangulate_flow_depth(flow: np.ndarray, valid: np.ndarray, K: np.ndarray, w
         cos = np.clip(B / np.sqrt(A * C), -1.0, 1.0)
         miss = np.linalg.norm(w0 + za[:, None] * a - zb[:, None] * b, axis=1)
     parallax = np.degrees(np.arccos(cos))
-    ok = np.isfinite(za) & np.isfinite(zb) & np.isfinite(miss) & (denom > 1e-12) & (za > 0) & (zb > 0) & (za <= max_depth) & (parallax >= min_parallax_deg)
+    ok = np.isfinite(za) & np.isfinite(zb) & np.isfinite(miss) & (denom > 1e-12)
+    ok &= (za > 0) & (zb > 0) & (za <= max_depth) & (parallax >= min_parallax_deg)
     ok &= miss <= max_residual * np.maximum(za, 1e-6) * np.sqrt(A)
     out[vs[ok], us[ok]] = za[ok]
     return out

@@ -32,7 +32,7 @@ import torch
 from .. import se3
 from ..camera import Camera
 from ..errors import UsageError
-from ..gaussians import SH_C0, GaussianState, rgb_to_sh_dc
+from ..gaussians import GaussianState, rgb_to_sh_dc
 from ..rendering import render
 from ..scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory
 from ._dedup import has_neighbour
@@ -582,7 +582,7 @@ class Reconstructor:
             return dm
         other, flow, valid = pair
         want = valid & ~dm.valid & (ids < 0)
-        z = triangulate_flow_depth(flow, want, self.seq.K, self._base_pose(t), self._base_pose(other),
+        z = triangulate_flow_depth(flow, want, self.camera(t), self.camera(other),
                                    min_parallax_deg=c.flow_depth_parallax, max_depth=0.5 * c.far_depth)
         filled = z > 0
         self.flow_depth_pixels[int(t)] = int(filled.sum())
@@ -603,8 +603,8 @@ class Reconstructor:
             cands = [f for f in self.frames if t - c.flow_depth_span <= f < t]
         if not cands:
             return None
-        here = self._base_pose(t)[:3, 3]
-        other = max(cands, key=lambda f: float(np.linalg.norm(self.seq.world_from_cam(f)[:3, 3] - here)))
+        here = self.camera(t).world_from_cam[:3, 3]
+        other = max(cands, key=lambda f: float(np.linalg.norm(self.camera(f).world_from_cam[:3, 3] - here)))
         try:
             if other < t:
                 ff = self.seq.flow(other, t)
@@ -615,7 +615,7 @@ class Reconstructor:
                 return other, ff.backward, consistency_mask(ff.backward, ff.flow)
             ff = self.seq.flow(t, other)
             return other, ff.flow, ff.valid
-        except (ValueError, KeyError, OSError):  # e.g. exact flow exists for consecutive frames only
+        except ValueError:  # exact flow exists for consecutive frames only
             return None
 
     def _free_space(self, t: int, rows: torch.Tensor) -> torch.Tensor:
@@ -832,6 +832,10 @@ class Reconstructor:
         self.timings["fit"] += time.perf_counter() - t_start
         return {"iterations": done, "loss": loss_v}
 
+    def _sh_degree_now(self) -> int:
+        """The SH degree of the ramp at the current iteration (one more every ``sh_ramp``)."""
+        return min(self.config.sh_degree, self.iteration // self.config.sh_ramp)
+
     def _means_lr(self) -> float:
         c = self.config
         start, length = self._schedule or (0, 1)
@@ -841,7 +845,7 @@ class Reconstructor:
 
     def _iterate(self, t: int) -> float:
         c = self.config
-        self.sh_active = min(c.sh_degree, self.iteration // c.sh_ramp)
+        self.sh_active = self._sh_degree_now()
         cam = self.camera(t)
         target = torch.as_tensor(self.seq.image(t))
         out, g, index = self.render_frame(t, grad=True)
@@ -945,7 +949,7 @@ class Reconstructor:
         if exposure is not None:
             gain, bias = (np.asarray(x, np.float64) for x in exposure)
             sh = sh * gain.astype(np.float32)
-            sh[:, 0] += ((0.5 * (gain - 1.0) + bias) / SH_C0).astype(np.float32)
+            sh[:, 0] += rgb_to_sh_dc(0.5 * gain + bias).astype(np.float32)  # colour 0.5 ↦ 0.5·gain + bias
         life = np.tile(np.array(lifespan, np.float32), (n, 1))
         kw = {}
         if twist_fwd is not None:
@@ -1103,7 +1107,7 @@ def restore_checkpoint(rec: Reconstructor, tensors: dict, doc: dict) -> Reconstr
         rec._background_set = bool(doc["background_set"])
         rec.frames = [int(f) for f in doc["frames"]]
         rec.iteration = int(doc["iteration"])
-        rec.sh_active = min(rec.config.sh_degree, rec.iteration // rec.config.sh_ramp)  # renders as before the save
+        rec.sh_active = rec._sh_degree_now()  # renders as before the save
         rec.objects = {}
         for o in doc["objects"]:
             rec.objects[int(o["track_id"])] = _Object(
