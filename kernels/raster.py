@@ -304,7 +304,8 @@ def _wp(t: torch.Tensor, dtype=None):
     same-sized outputs mostly come back at the same addresses, so most calls skip ``wp.from_torch`` (~20 µs of
     the serial main thread each, ~30 per forward + backward). An entry is valid for any tensor of that layout at
     that address, whatever happened to the memory in between."""
-    t = t.contiguous()
+    if not t.is_contiguous():  # a copy made here would die on return: give it an owning array instead
+        return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
     key = (t.data_ptr(), t.shape, t.dtype, t.device, dtype)
     a = _WP_VIEWS.get(key)
     if a is None:
@@ -489,7 +490,8 @@ def rasterize_forward(
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
-    w_slot = _wp(slot.to(torch.int32)) if n else None
+    slot = slot.to(torch.int32)  # held by this frame while the launches read it (_wp's view does not own it)
+    w_slot = _wp(slot) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
     lists_len = max(total, 1)

@@ -2,6 +2,7 @@
 a render's arrays stay its own while its output is alive (an older render's backward is unaffected by newer ones);
 the backward's gradient tensors reuse only memory nobody holds."""
 
+import numpy as np
 import torch
 
 import wamwarp
@@ -93,3 +94,17 @@ def test_gradient_memory_reused_only_when_released():
     backward(weights[0])  # nothing holds the first gradients' memory now: it is handed out again (no fresh pages)
     assert leaves["sh"].grad.data_ptr() == first_ptr
     assert torch.equal(leaves["sh"].grad, want[0]["sh"])
+
+
+def test_warp_view_of_a_non_contiguous_tensor_owns_its_copy():
+    """The cached Warp views do not own their memory; a non-contiguous input needs a copy, which must live as
+    long as the returned array (a non-owning view of it would read freed memory once the copy is collected)."""
+    import gc
+
+    from kernels.raster import _wp
+
+    src = torch.arange(12000, dtype=torch.float32).reshape(3000, 4).T  # non-contiguous
+    arr = _wp(src)
+    gc.collect()
+    _scratch = [torch.full((3000, 4), -1.0) for _ in range(8)]  # reuse whatever memory was freed
+    np.testing.assert_array_equal(arr.numpy(), src.contiguous().numpy())
