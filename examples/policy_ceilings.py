@@ -8,10 +8,15 @@ groups ego / all objects / moving objects, as ``wamwarp eval-policy``):
   camera-t frame; objects: the policy's canonical frame, fitted on moving objects). Fitted on the training
   sequences (0000–0012 without 0004, 0011), its strength chosen on the validation split, reported on validation and
   test. A causal predictor: what the history linearly holds.
+* **gated ridge** — all objects with two fits, one on moving and one on standing actors, picked per actor by the
+  causal moving flag (mean speed over the observed window ≥ 0.5 m/s): a piecewise-linear predictor.
+* **in-sample ridge on test** — the same regressions fitted on the test sequences themselves, strengths chosen on
+  them too: no predictor one could select honestly, but the most any (gated) linear predictor of these features
+  reaches on those pairs (with ~2,000 rows per kind and 36 features its optimism over a held-out fit is small).
 * **oracle floor** (h = 1) — c_{t+1} from a quadratic least-squares fit through t−4..t *and* t+2..t+5: it knows
   the future track but not the label jitter at t+1, so no causal predictor should beat it.
 
-Run from the repository root (about 1 minute on one core)::
+Run from the repository root (about 5 minutes on one core)::
 
     .venv/bin/python examples/policy_ceilings.py --data ../shared/data/kitti_tracking/training
 """
@@ -19,6 +24,7 @@ Run from the repository root (about 1 minute on one core)::
 from __future__ import annotations
 
 import argparse
+import itertools
 
 import numpy as np
 
@@ -83,7 +89,9 @@ def fit(rows, kind: str, lam: float) -> dict:
 
 
 def ratios(rows, weights: dict, groups) -> dict:
-    """{group: [ridge ADE / CV ADE at h for h in HORIZONS]} (ADE over k = 1..h)."""
+    """{group: [ridge ADE / CV ADE at h for h in HORIZONS]} (ADE over k = 1..h).
+
+    ``weights`` is one {k: [F, 3]} for every row, or a mapping {row group: {k: [F, 3]}} (the gated fit)."""
     out = {}
     for group in groups:
         members = {"all": ("moving", "standing")}.get(group, (group,))
@@ -92,11 +100,32 @@ def ratios(rows, weights: dict, groups) -> dict:
             err, cv = [], []
             for g, x, r in rows:
                 if g in members and all(k in r for k in range(1, h + 1)):
-                    err.append(np.mean([np.linalg.norm(x @ weights[k] - r[k]) for k in range(1, h + 1)]))
+                    w = weights.get(g, weights) if isinstance(weights.get(g), dict) else weights
+                    err.append(np.mean([np.linalg.norm(x @ w[k] - r[k]) for k in range(1, h + 1)]))
                     cv.append(np.mean([np.linalg.norm(r[k]) for k in range(1, h + 1)]))
             line.append(float(np.mean(err) / np.mean(cv)))
         out[group] = line
     return out
+
+
+def best_fit(fit_rows, select_rows, kinds, groups):
+    """Ridge per kind in ``kinds`` (one kind: its weights for every row; several: gated by the row's causal
+    group), strengths chosen by the mean ratio on ``select_rows``; returns (strengths, {group: line})."""
+    scored = []
+    for lams in itertools.product(LAMBDAS, repeat=len(kinds)):
+        fits = {kind: fit(fit_rows, kind, lam) for kind, lam in zip(kinds, lams)}
+        weights = fits[kinds[0]] if len(kinds) == 1 else fits
+        got = ratios(select_rows, weights, groups)
+        scored.append((float(np.mean([v for line in got.values() for v in line])), lams, weights))
+    _, lams, weights = min(scored, key=lambda s: s[0])
+    return lams, weights
+
+
+def report(title: str, lines) -> None:
+    print(title)
+    for split, group, lams, line in lines:
+        strengths = ", ".join(f"{lam:g}" for lam in lams)
+        print(f"  {split:4s} {group:7s} (λ {strengths}): " + " / ".join(f"{v:.3f}" for v in line))
 
 
 def oracle_pairs(seq, samples, acc: dict) -> None:
@@ -136,20 +165,20 @@ def main() -> None:
         data[sid] = (seq, samples, actor_rows(seq, samples, cfg.history))
     rows = {name: [r for sid in sids for r in data[sid][2]] for name, sids in
             (("train", TRAIN), ("val", VAL), ("test", TEST))}
-    best = {}
-    for kind, groups in (("ego", ("ego",)), ("moving", ("all", "moving"))):
-        scored = []
-        for lam in LAMBDAS:
-            w = fit(rows["train"], kind, lam)
-            scored.append((float(np.mean([v for line in ratios(rows["val"], w, groups).values() for v in line])),
-                           lam, w))
-        score, lam, w = min(scored, key=lambda s: s[0])
-        best[kind] = (lam, w, groups)
-    print("ridge / CV ADE at h = " + " / ".join(map(str, HORIZONS)) + " (strength chosen on validation)")
-    for split in ("val", "test"):
-        for kind, (lam, w, groups) in best.items():
+    held_out, in_sample = [], []
+    for kinds, groups in ((("ego",), ("ego",)), (("moving",), ("all", "moving")), (("moving", "standing"), ("all",))):
+        label = "gated" if len(kinds) > 1 else None
+        lams, w = best_fit(rows["train"], rows["val"], kinds, groups)
+        for split in ("val", "test"):
             for g, line in ratios(rows[split], w, groups).items():
-                print(f"  {split:4s} {g:7s} (λ {lam:g}): " + " / ".join(f"{v:.3f}" for v in line))
+                held_out.append((split, label or g, lams, line))
+        lams, w = best_fit(rows["test"], rows["test"], kinds, groups)
+        for g, line in ratios(rows["test"], w, groups).items():
+            in_sample.append(("test", label or g, lams, line))
+    report("ridge / CV ADE at h = " + " / ".join(map(str, HORIZONS)) + " (fitted on train, strength chosen on "
+           "validation; 'gated': all objects with one fit for moving and one for standing actors)", held_out)
+    report("in-sample ridge on test (fitted and its strength chosen on the test pairs themselves: a bound for "
+           "linear predictors of these features, not a predictor one could select)", in_sample)
     print("oracle floor at h = 1 (knows t+2..t+5, not the jitter at t+1): oracle / CV")
     for split, sids in (("val", VAL), ("test", TEST)):
         acc = {}
