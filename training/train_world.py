@@ -43,7 +43,7 @@ import torch
 
 from wamwarp.errors import UsageError
 
-__all__ = ["add_arguments", "run", "prefix_loss", "splat_loss", "charbonnier_w", "LOSS_WEIGHTS"]
+__all__ = ["add_arguments", "run", "prefix_loss", "splat_loss", "charbonnier_w", "localise_attention", "LOSS_WEIGHTS"]
 
 LOSS_WEIGHTS = {"photo": 1.0, "miss": 0.2, "splat": 0.5, "center": 0.5, "anchor": 0.05}
 EPS = 1e-6
@@ -71,6 +71,12 @@ def add_arguments(p) -> None:
     p.add_argument("--geometry-only", action="store_true",
                    help="train on L_splat, L_center and L_anchor only: no rendering, so no L_photo/L_miss, and the "
                         "appearance branch keeps its identity initialisation (a CPU-budget mode)")
+    p.add_argument("--local-attention", type=float, default=0.0, metavar="PER_M",
+                   help="initialise every layer's attention with a distance preference of PER_M logits per metre "
+                        "(0 = the plain random initialisation; see localise_attention)")
+    p.add_argument("--splat-eps", type=float, default=EPS, metavar="M",
+                   help="Charbonnier ε of L_splat in metres (paper 1e-6, ≈ L1; a few cm makes it quadratic for "
+                        "small errors: the conditional mean of a two-way ambiguous limb swing, see docs)")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
 
 
@@ -84,19 +90,20 @@ def _parse_horizons(text: str) -> tuple[int, ...]:
     return hs
 
 
-def charbonnier_w(z: torch.Tensor) -> torch.Tensor:
-    """ρ_W(z) = Σ_d sqrt(z_d² + ε²) over the last axis."""
-    return torch.sqrt(z * z + EPS * EPS).sum(-1)
+def charbonnier_w(z: torch.Tensor, eps: float = EPS) -> torch.Tensor:
+    """ρ_W(z) = Σ_d sqrt(z_d² + ε²) over the last axis (the paper's ε = 1e-6 unless given)."""
+    return torch.sqrt(z * z + eps * eps).sum(-1)
 
 
-def splat_loss(pred: torch.Tensor, dest: torch.Tensor, conf: torch.Tensor, splat_object: torch.Tensor) -> torch.Tensor:
+def splat_loss(pred: torch.Tensor, dest: torch.Tensor, conf: torch.Tensor, splat_object: torch.Tensor,
+               eps: float = EPS) -> torch.Tensor:
     """L_splat with the correspondences of each object weighted to the same total: the mean over objects of
     Σ_{j∈o} q_j ρ_W(x̂_j − x_j − f_j) / Σ_{j∈o} q_j. (The appendix's Eq. flow-loss-exact normalises over all
     correspondences together; with one correspondence per splat a car's thousands of splats then drown the
     handful of articulated objects — docs/world_model.md, "Deviations".) pred/dest ``[N, 3]`` m, conf ``[N]``,
-    splat_object ``[N]`` object index."""
+    splat_object ``[N]`` object index; ``eps`` the Charbonnier ε in metres (``--splat-eps``)."""
     n_obj = int(splat_object.max()) + 1 if splat_object.numel() else 0
-    num = torch.zeros(n_obj, dtype=pred.dtype).index_add(0, splat_object, conf * charbonnier_w(pred - dest))
+    num = torch.zeros(n_obj, dtype=pred.dtype).index_add(0, splat_object, conf * charbonnier_w(pred - dest, eps))
     den = torch.zeros(n_obj, dtype=pred.dtype).index_add(0, splat_object, conf)
     has = den > 0
     if not bool(has.any()):
@@ -104,9 +111,10 @@ def splat_loss(pred: torch.Tensor, dest: torch.Tensor, conf: torch.Tensor, splat
     return (num[has] / den[has]).mean()
 
 
-def prefix_loss(model, prefix, *, engine=None, photometric: bool = True) -> tuple[torch.Tensor, dict]:
+def prefix_loss(model, prefix, *, engine=None, photometric: bool = True, splat_eps: float = EPS
+                ) -> tuple[torch.Tensor, dict]:
     """L_W of one prefix (module docstring); returns the loss and its terms (floats). ``photometric=False``
-    leaves out L_photo and L_miss (no rendering)."""
+    leaves out L_photo and L_miss (no rendering); ``splat_eps`` is L_splat's Charbonnier ε (m)."""
     from wamwarp import Engine
 
     engine = engine or Engine(world_model=model)
@@ -122,7 +130,7 @@ def prefix_loss(model, prefix, *, engine=None, photometric: bool = True) -> tupl
         src = state.dynamic.torch()["means"]
         dest = torch.as_tensor(tg.dest, dtype=torch.float32)
         q = torch.as_tensor(tg.conf, dtype=torch.float32)
-        l_splat = splat_loss(pred, dest, q, obj_index)
+        l_splat = splat_loss(pred, dest, q, obj_index, splat_eps)
         disp = pred - src
         centre_terms, weights = [], []
         for o in state.objects:
@@ -161,6 +169,32 @@ def prefix_loss(model, prefix, *, engine=None, photometric: bool = True) -> tupl
         for name, v in (("photo", l_photo), ("miss", l_miss), ("splat", l_splat), ("center", l_center)):
             terms[name] += float(v.detach()) / len(prefix.targets)
     return total / len(prefix.targets), terms
+
+
+def localise_attention(model, per_metre: float, *, unit: int = 0, pre_scale: float = 20.0) -> None:
+    """Initialise each layer's edge attention to prefer near neighbours: logits += −per_metre·d_ij (approx.).
+
+    Why: with the random initialisation the splat←part attention is uniform (max w_ik 0.21 for K = 5, 0.35 for
+    K = 3, measured), so at the start every splat gets the *mean* of its object's part twists, and with the
+    zero-initialised decoder the gradient that would make w_ik local (∝ δ_k − mean δ) is exactly zero: W sits on
+    a saddle where it can only move whole objects, which it does not need to (rigid transport is exact for the
+    body). Part tokens likewise pool their whole object instead of their limb. This sets one hidden unit of
+    MLP_attn per layer to read only d_ij (``silu(pre_scale·d)``, monotone for d ≥ 0) and its output weight
+    to ``−per_metre / pre_scale`` on every head, so w_ik starts as a soft nearest-seed assignment. Only the
+    initial weights change (all of them stay trainable, the function class is the paper's; invariances hold).
+    """
+    if per_metre < 0 or not math.isfinite(per_metre):
+        raise UsageError(f"--local-attention: must be a finite number ≥ 0, got {per_metre}")
+    if per_metre == 0:
+        return
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.attn_dst.weight[unit].zero_()
+            layer.attn_dst.bias[unit] = 0.0
+            layer.attn_src.weight[unit].zero_()
+            layer.attn_edge.weight[unit].zero_()
+            layer.attn_edge.weight[unit, 0] = pre_scale  # column 0 of e_ij is d_ij (metres)
+            layer.attn_out.weight[:, unit] = -per_metre / pre_scale
 
 
 def _anchor(model, anchor: dict) -> torch.Tensor:
@@ -243,6 +277,8 @@ def run(args) -> int:
             raise UsageError(f"--{name.replace('_', '-')}: must be ≥ 1, got {getattr(args, name)}")
     if not (args.anchor_weight >= 0 and math.isfinite(args.anchor_weight)):
         raise UsageError(f"--anchor-weight: must be a finite number ≥ 0, got {args.anchor_weight}")
+    if not (args.splat_eps > 0 and math.isfinite(args.splat_eps)):
+        raise UsageError(f"--splat-eps: must be a finite number > 0, got {args.splat_eps}")
     if not (args.lr > 0 and math.isfinite(args.lr)) or not args.clip > 0:
         raise UsageError(f"--lr/--clip: must be > 0, got {args.lr}, {args.clip}")
     if args.batch_size % world:
@@ -266,6 +302,7 @@ def run(args) -> int:
 
     torch.manual_seed(args.seed)
     model = WorldModel()
+    localise_attention(model, args.local_attention)
     model.train()
     anchor = {n: p.detach().clone() for n, p in model.geometry_parameters()}
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -297,7 +334,8 @@ def run(args) -> int:
             for i in mine:
                 # dropout masks depend on (seed, step, example) only: reproducible on resume, same for any N ranks
                 torch.manual_seed(args.seed * 1_000_003 + step * 1009 + int(i))
-                loss, terms = prefix_loss(model, prefixes[i], engine=engine, photometric=not args.geometry_only)
+                loss, terms = prefix_loss(model, prefixes[i], engine=engine, photometric=not args.geometry_only,
+                                          splat_eps=args.splat_eps)
                 (loss / len(batch)).backward()
                 local = local + float(loss.detach())
                 for k, v in terms.items():
@@ -349,7 +387,8 @@ def run(args) -> int:
                              "lr": args.lr, "batch_size": args.batch_size, "clip": args.clip, "horizons": horizons,
                              "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
                              "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
-                             "anchor_weight": args.anchor_weight,
+                             "anchor_weight": args.anchor_weight, "local_attention": args.local_attention,
+                             "splat_eps": args.splat_eps,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()

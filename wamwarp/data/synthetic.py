@@ -870,6 +870,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="base seed (each sequence uses a seed derived from it and its id)")
     parser.add_argument("--first-id", type=int, default=0, help="id of the first sequence written (default 0)")
     parser.add_argument("--overwrite", action="store_true", help="allow writing into a non-empty folder")
+    for name in _ACTOR_FIELDS:
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, metavar="N",
+                            help=f"upper bound on {name.replace('_', ' ')} per sequence "
+                                 f"(default {getattr(SynthConfig, name)})")
+
+
+_ACTOR_FIELDS = ("vehicles", "parked", "cyclists", "pedestrians", "crossing_pedestrians")
+
+
+def _actor_counts(args) -> dict:
+    """The ``--vehicles`` … ``--crossing-pedestrians`` given on the command line (SynthConfig validates them)."""
+    return {name: getattr(args, name) for name in _ACTOR_FIELDS if getattr(args, name, None) is not None}
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -916,7 +928,8 @@ def run(args) -> int:
     try:
         for k in range(args.sequences):
             sid = args.first_id + k
-            cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, sid))
+            cfg = SynthConfig(frames=args.frames, width=w, height=h, seed=sequence_seed(args.seed, sid),
+                              **_actor_counts(args))
             bar.set_postfix_str(f"sequence {sid:04d} ({k + 1}/{args.sequences})")
             seq = generate_sequence(cfg, progress=lambda done, n: bar.update(1))
             write_sequence(seq, out, sid)
