@@ -3,6 +3,7 @@ weights on both ranks, equal to one process), resume with a fingerprint check, t
 
 import argparse
 import json
+import math
 import socket
 import subprocess
 import sys
@@ -190,3 +191,56 @@ def test_teacher_action_moves_rigid_bodies_exactly_and_geometry_only_loss(synth_
     loss.backward()
     assert model.twist_mlp[-1].weight.grad.abs().max() > 0
     assert model.appearance_head[-1].weight.grad is None or model.appearance_head[-1].weight.grad.abs().max() == 0
+
+
+def test_local_attention_init_makes_part_assignment_local_and_keeps_identity():
+    """At the plain random init w_ik is near uniform (the saddle the docs describe); localise_attention makes
+    each splat prefer its nearest part seed while the zero decoder still gives exactly the action."""
+    from training.train_world import localise_attention
+    from wamwarp import se3
+    from wamwarp.models.world_model import ObjectBatch
+
+    g = torch.Generator().manual_seed(3)
+    n = 120
+    means = torch.randn(n, 3, generator=g, dtype=torch.float64) * torch.tensor([0.2, 0.8, 0.15], dtype=torch.float64)
+    a = torch.tensor([[0.3, 0.0, 0.1, 0.0, 0.0, 0.05]], dtype=torch.float64)
+    M = se3.action_to_matrix(a)
+    bt = ObjectBatch(means=means, rotations=torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).expand(n, 4),
+                     log_scales=torch.full((n, 3), -3.0, dtype=torch.float64),
+                     opacity_logits=torch.zeros(n, dtype=torch.float64), sh_dc=torch.zeros(n, 3, dtype=torch.float64),
+                     splat_object=torch.zeros(n, dtype=torch.long), action_R=M[:, :3, :3], action_t=M[:, :3, 3],
+                     h=torch.tensor([3.0], dtype=torch.float64), n_parts=torch.tensor([5]))
+    sharp = []
+    for per_m in (0.0, 10.0):
+        torch.manual_seed(0)
+        m = WorldModel().double()
+        localise_attention(m, per_m)
+        m.eval()
+        with torch.no_grad():
+            out = m(bt)
+        w = out.part_weights[:, :5]
+        assert torch.allclose(w.sum(1), torch.ones(n, dtype=torch.float64))
+        d = torch.cdist(means - means.mean(0), out.part_seeds)  # [n, 5]
+        sharp.append(float(w.max(1).values.mean()))
+        if per_m:
+            # the heaviest part is the nearest seed for most splats
+            assert float((w.argmax(1) == d.argmin(1)).double().mean()) > 0.8
+        assert torch.allclose(out.trans, bt.action_t.expand(n, 3), atol=1e-12)  # identity residual at init
+    assert sharp[0] < 0.35 < 0.6 < sharp[1]
+    with pytest.raises(UsageError):
+        localise_attention(WorldModel(), -1.0)
+
+
+def test_splat_eps_and_one_horizon_options(synth_dir, tmp_path):
+    from training.train_world import charbonnier_w, run
+
+    z = torch.tensor([[0.01, 0.0, 0.0]], dtype=torch.float64)
+    # the paper's ε ≈ L1; a 0.1 m ε is quadratic for a 1 cm error
+    assert abs(float(charbonnier_w(z)) - (0.01 + 2e-6)) < 1e-9
+    assert abs(float(charbonnier_w(z, 0.1)) - (math.sqrt(0.01 ** 2 + 0.01) + 0.2)) < 1e-12
+    run(_args(synth_dir, tmp_path / "oh", geometry_only=True, one_horizon=True, splat_eps=0.1, local_attention=10))
+    log = json.loads((tmp_path / "oh" / "train_log.json").read_text())
+    assert log["training"]["one_horizon"] and log["training"]["splat_eps"] == 0.1
+    assert log["training"]["local_attention"] == 10
+    with pytest.raises(UsageError):
+        run(_args(synth_dir, tmp_path / "bad", splat_eps=0))

@@ -30,6 +30,7 @@ job's fingerprint for ``--resume``), ``train_log.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -77,6 +78,9 @@ def add_arguments(p) -> None:
     p.add_argument("--splat-eps", type=float, default=EPS, metavar="M",
                    help="Charbonnier ε of L_splat in metres (paper 1e-6, ≈ L1; a few cm makes it quadratic for "
                         "small errors: the conditional mean of a two-way ambiguous limb swing, see docs)")
+    p.add_argument("--one-horizon", action="store_true",
+                   help="each step, each prefix is trained on one of its --horizons drawn at random (seeded by step "
+                        "and example) instead of all of them: 1/len(horizons) of the CPU time per step")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
 
 
@@ -209,7 +213,10 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
            "seed": args.seed, "world_size": world_size,
            **({"geometry_only": True} if getattr(args, "geometry_only", False) else {}),
            **({"anchor_weight": args.anchor_weight} if getattr(args, "anchor_weight", 0.05) != LOSS_WEIGHTS["anchor"]
-              else {})}
+              else {}),
+           **({"local_attention": args.local_attention} if getattr(args, "local_attention", 0.0) else {}),
+           **({"splat_eps": args.splat_eps} if getattr(args, "splat_eps", EPS) != EPS else {}),
+           **({"one_horizon": True} if getattr(args, "one_horizon", False) else {})}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -334,7 +341,11 @@ def run(args) -> int:
             for i in mine:
                 # dropout masks depend on (seed, step, example) only: reproducible on resume, same for any N ranks
                 torch.manual_seed(args.seed * 1_000_003 + step * 1009 + int(i))
-                loss, terms = prefix_loss(model, prefixes[i], engine=engine, photometric=not args.geometry_only,
+                pf = prefixes[i]
+                if args.one_horizon:
+                    pick = np.random.default_rng([args.seed, step, int(i)]).integers(len(pf.targets))
+                    pf = dataclasses.replace(pf, targets=[pf.targets[pick]])
+                loss, terms = prefix_loss(model, pf, engine=engine, photometric=not args.geometry_only,
                                           splat_eps=args.splat_eps)
                 (loss / len(batch)).backward()
                 local = local + float(loss.detach())
@@ -388,7 +399,7 @@ def run(args) -> int:
                              "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
                              "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
                              "anchor_weight": args.anchor_weight, "local_attention": args.local_attention,
-                             "splat_eps": args.splat_eps,
+                             "splat_eps": args.splat_eps, "one_horizon": args.one_horizon,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()
