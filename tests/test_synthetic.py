@@ -236,6 +236,13 @@ def test_cli_same_seed_gives_byte_identical_files(tmp_path, capsys):
     dd = _tree_digest(tmp_path / "d")
     assert dd["training/image_02/0001/000002.png"] == da["training/image_02/0001/000002.png"]
     assert dd["training/label_02/0001.txt"] == da["training/label_02/0001.txt"]
+    # the actor options reach SynthConfig: no pedestrians, no cyclists → no such label rows
+    assert main(args[:-2] + ["--sequences", "1", "--pedestrians", "0", "--crossing-pedestrians", "0", "--cyclists",
+                             "0", "--out", str(tmp_path / "e")]) == 0
+    default = (tmp_path / "a" / "training" / "label_02" / "0000.txt").read_text()
+    assert "Pedestrian" in default or "Cyclist" in default
+    labels = (tmp_path / "e" / "training" / "label_02" / "0000.txt").read_text()
+    assert "Pedestrian" not in labels and "Cyclist" not in labels and "Car" in labels
     # a different seed gives a different scene
     assert main(["synth", "--frames", "3", "--size", "160x48", "--seed", "8", "--out", str(tmp_path / "c")]) == 0
     assert _tree_digest(tmp_path / "c")["training/image_02/0000/000000.png"] != da["training/image_02/0000/000000.png"]
@@ -253,6 +260,9 @@ def test_cli_bad_input(tmp_path, capsys):
     for size in ("0x10", "640", "axb", "100000x50"):
         assert main(["synth", "--out", str(tmp_path / "o"), "--size", size]) == 2
         assert "--size" in capsys.readouterr().err
+    for flag in ("--pedestrians", "--crossing-pedestrians", "--vehicles"):
+        assert main(["synth", "--out", str(tmp_path / "o"), flag, "-1"]) == 2
+        assert flag in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

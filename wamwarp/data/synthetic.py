@@ -914,6 +914,10 @@ def run(args) -> int:
         raise UsageError(f"--seed: must be ≥ 0, got {args.seed}")
     if args.first_id < 0 or args.first_id + args.sequences > 10000:
         raise UsageError("--first-id/--sequences: sequence ids must stay within 0…9999")
+    try:  # the actor counts (and every other field) are checked before anything is written
+        SynthConfig(frames=args.frames, width=w, height=h, seed=0, **_actor_counts(args)).validate()
+    except ValueError as exc:
+        raise UsageError(str(exc).replace("SynthConfig.", "--").replace("_", "-")) from None
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")
