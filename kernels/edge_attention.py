@@ -35,12 +35,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 import warp as wp
 
 from wamwarp import _warp
 
-__all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS"]
+__all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
 N_INVARIANTS = 10
 N_VALUES = 3 + 9 + N_INVARIANTS
@@ -106,6 +107,8 @@ def _hidden(pd: wp.array2d(dtype=Any), ps: wp.array2d(dtype=Any), we: wp.array2d
 
 @wp.kernel
 def _forward_kernel(
+    s_begin: int,  # first segment of this launch (a launch covers segments s_begin … s_begin + dim − 1)
+    keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
     offsets: wp.array(dtype=wp.int32),  # [S + 1]
     dst: wp.array(dtype=wp.int32),  # [E] node i
     src: wp.array(dtype=wp.int32),  # [E] node j
@@ -118,10 +121,10 @@ def _forward_kernel(
     wo: wp.array(dtype=Any),  # [HIDDEN] 4-vectors: column k of Wo (heads padded to 4)
     bo: wp.array(dtype=Any),  # [4]
     acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
-    weights: wp.array2d(dtype=Any),  # [E, 4] out
-    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (zero on entry)
+    weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
+    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (every entry written; an empty segment's are 0)
 ):
-    s = wp.tid()
+    s = s_begin + wp.tid()
     e0 = offsets[s]
     e1 = offsets[s + 1]
     W = we[0]
@@ -162,7 +165,8 @@ def _forward_kernel(
         raised = int(0)
         scale = wp.vector(one, one, one, one)
         for m in range(4):
-            weights[e, m] = lg[m]
+            if keep_weights != 0:
+                weights[e, m] = lg[m]
             if lg[m] > mx[m]:
                 scale[m] = wp.exp(mx[m] - lg[m])
                 mx[m] = lg[m]
@@ -175,17 +179,20 @@ def _forward_kernel(
         value = wp.vector(delta[0], delta[1], delta[2], vj0[0], vj0[1], vj0[2], vj1[0], vj1[1], vj1[2],
                           vj2[0], vj2[1], vj2[2], dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
         acc = acc + wp.outer(p, value)
-    if e1 > e0:
-        for m in range(4):
+    for m in range(4):
+        inv_total = one - one  # an empty segment's outputs are 0
+        if e1 > e0:
             inv_total = one / total[m]
-            for c in range(22):
-                out[s, m, c] = acc[m, c] * inv_total
+        for c in range(22):
+            out[s, m, c] = acc[m, c] * inv_total
+        if keep_weights != 0:
             for e in range(e0, e1):
                 weights[e, m] = wp.exp(weights[e, m] - mx[m]) * inv_total
 
 
 @wp.kernel
 def _backward_kernel(
+    s_begin: int,
     offsets: wp.array(dtype=wp.int32),
     dst: wp.array(dtype=wp.int32),
     src: wp.array(dtype=wp.int32),
@@ -207,7 +214,7 @@ def _backward_kernel(
     g_wo: wp.array2d(dtype=Any),
     g_bo: wp.array(dtype=Any),
 ):
-    s = wp.tid()
+    s = s_begin + wp.tid()
     e0 = offsets[s]
     e1 = offsets[s + 1]
     hh = we.shape[0]
@@ -321,68 +328,136 @@ for _s in (wp.float32, wp.float64):
     _TYPES[_s] = (_vh, _mh, _v4, _m422)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2,
+    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2,
                                   "pd": wp.array(dtype=_vh), "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh),
                                   "wo": wp.array(dtype=_v4), "bo": _a1, "acc0": wp.array(dtype=_m422),
                                   "weights": _a2, "out": _a3})
-    wp.overload(_backward_kernel, {"offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
+    wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
                                    "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
                                    "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
                                    "g_bo": _a1})
+
+
+THREADS = 2
+"""CPU launch threads of :func:`edge_attention` by default (Warp runs a CPU launch on one thread and releases the
+GIL; the segments are split into ``THREADS`` ranges of about equal edge counts, one launch per range)."""
 
 
 def _wp(t, dtype=None):
     return wp.from_torch(t.contiguous(), dtype=dtype, requires_grad=False)
 
 
+def _segment_ranges(offsets: torch.Tensor, threads: int) -> list[tuple[int, int]]:
+    """``threads`` contiguous segment ranges ``[(s_begin, s_end)]`` holding about equal numbers of edges (empty
+    ranges dropped; a segment is never split, so each range's outputs are disjoint from the others')."""
+    s = offsets.shape[0] - 1
+    if threads <= 1 or s <= 1:
+        return [(0, s)] if s else []
+    off = offsets.cpu().numpy()
+    cuts = np.searchsorted(off, np.linspace(0, int(off[-1]), threads + 1)[1:-1], side="left")
+    bounds = [0, *sorted({int(min(max(c, 0), s)) for c in cuts}), s]
+    return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]
+
+
+TIMINGS: dict | None = None
+"""When a dict: each call adds its launches' thread CPU seconds under ``"<name> cpu"`` (summed over the threads)
+and ``"<name> critical"`` (the slowest thread's), ``name`` = ``forward`` / ``backward`` (the benchmark's profile)."""
+
+
+def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
+    """One ``wp.launch`` of ``kernel`` per segment range, side by side on the CPU launch threads: inputs
+    ``[s_begin, *head, *tail(r)]`` for range ``r`` (``tail``: that launch's own outputs)."""
+    import time
+
+    from kernels.raster import _run_parallel
+
+    if len(ranges) > 1:
+        wp.load_module(kernel.module, device=device)  # compile / load once, before the threads race to it
+    spent = [0.0] * len(ranges)
+
+    def job(r, b, e):
+        t = time.thread_time()
+        wp.launch(kernel, dim=e - b, inputs=[b, *head, *tail(r)], device=device, record_tape=False)
+        spent[r] = time.thread_time() - t
+
+    _run_parallel([(lambda r=r, b=b, e=e: job(r, b, e)) for r, (b, e) in enumerate(ranges)])
+    if TIMINGS is not None and ranges:
+        TIMINGS[f"{name} cpu"] = TIMINGS.get(f"{name} cpu", 0.0) + sum(spent)
+        TIMINGS[f"{name} critical"] = TIMINGS.get(f"{name} critical", 0.0) + max(spent)
+
+
 class _EdgeAttention(torch.autograd.Function):
-    """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4]."""
+    """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4] ([0, 4] when
+    ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
+        keep = keep or grad  # the backward reads the normalised weights
         vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
-        weights = torch.zeros(e, 4, dtype=q.dtype, device=q.device)
-        out = torch.zeros(s, 4, N_VALUES, dtype=q.dtype, device=q.device)
-        if s and e:
+        weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
+        out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
+        if s:
             vh, mh, v4, m422 = _TYPES[wp.float64 if q.dtype == torch.float64 else wp.float32]
             acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
-            wp.launch(_forward_kernel, dim=s,
-                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
-                              _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422)],
-                      outputs=[_wp(weights), _wp(out)], device=device)
-        ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
+            w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
+            head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
+                    _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422), w_out, _wp(out)]
+            ranges = _segment_ranges(offsets, 1 if device.is_cuda else threads)
+            _launch_ranges("forward", _forward_kernel, ranges, head, lambda r: [], device)
+        ctx.threads = threads
+        if grad:
+            ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
         return out, weights
 
     @staticmethod
     def backward(ctx, g_out, g_w):
         offsets, dst, src, q, V, vn, pd, ps, we, wo, weights = ctx.saved_tensors
         device = _warp.device_of(q)
-        grads = [torch.zeros_like(x) for x in (q, V, pd, ps, we, wo)] + [torch.zeros(4, dtype=q.dtype,
-                                                                                      device=q.device)]
         g_out = torch.zeros(offsets.shape[0] - 1, 4, N_VALUES, dtype=q.dtype, device=q.device) \
             if g_out is None else g_out.contiguous()
         g_w = torch.zeros_like(weights) if g_w is None else g_w.contiguous()
-        if offsets.shape[0] > 1 and dst.shape[0]:
-            wp.launch(_backward_kernel, dim=offsets.shape[0] - 1,
-                      inputs=[_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we),
-                              _wp(wo), _wp(weights), _wp(g_out), _wp(g_w)],
-                      outputs=[_wp(g) for g in grads], device=device)
-        return (None, None, None, *grads)
+        ranges = _segment_ranges(offsets, 1 if device.is_cuda else ctx.threads) if dst.shape[0] else []
+        # one set of gradient buffers per launch (CPU atomics are plain adds: concurrent launches must not share
+        # them), summed afterwards in range order
+        sets = [[torch.zeros_like(x) for x in (q, V, pd, ps, we, wo)] + [torch.zeros(4, dtype=q.dtype,
+                                                                                      device=q.device)]
+                for _ in range(max(len(ranges), 1))]
+        if ranges:
+            head = [_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo),
+                    _wp(weights), _wp(g_out), _wp(g_w)]
+            _launch_ranges("backward", _backward_kernel, ranges, head, lambda r: [_wp(g) for g in sets[r]], device)
+        grads = sets[0]
+        for extra in sets[1:]:
+            for g, x in zip(grads, extra):
+                g.add_(x)
+        return (None, None, None, *grads, None, None, None)
 
 
-def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo) -> None:
+_TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
+
+
+def _finite(x: torch.Tensor) -> bool:
+    """All entries finite (one reduction pass: a NaN propagates through amax, ±inf shows in amin / amax)."""
+    if x.numel() == 0:
+        return True
+    lo, hi = torch.aminmax(x.detach())
+    return bool(torch.isfinite(lo) & torch.isfinite(hi))
+
+
+def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> None:
     e = dst.shape[0]
     nn_ = q.shape[0]
     if offsets.dim() != 1 or offsets.shape[0] < 1 or int(offsets[0]) != 0 or int(offsets[-1]) != e:
         raise ValueError(f"offsets: expected [S + 1] rising from 0 to the {e} edges, got {list(offsets.shape)}")
-    if bool((offsets[1:] < offsets[:-1]).any()):
-        raise ValueError("offsets: must be non-decreasing")
     if src.shape != dst.shape or dst.dim() != 1:
         raise ValueError(f"dst/src: expected two [E] index vectors, got {list(dst.shape)}, {list(src.shape)}")
-    if e and (int(torch.minimum(dst, src).min()) < 0 or int(torch.maximum(dst, src).max()) >= nn_):
-        raise ValueError(f"dst/src: node indices must lie in [0, {nn_})")
+    if graph:
+        if bool((offsets[1:] < offsets[:-1]).any()):
+            raise ValueError("offsets: must be non-decreasing")
+        if e and (int(torch.minimum(dst, src).min()) < 0 or int(torch.maximum(dst, src).max()) >= nn_):
+            raise ValueError(f"dst/src: node indices must lie in [0, {nn_})")
     hidden = we.shape[0]
     for name, x, shape in (("q", q, (nn_, 3)), ("V", V, (nn_, 9)), ("pd", pd, (nn_, hidden)),
                            ("ps", ps, (nn_, hidden)), ("we", we, (hidden, N_INVARIANTS)),
@@ -398,25 +473,35 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo) -> None:
     if not 1 <= wo.shape[0] <= MAX_HEADS:
         raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
     for name, x in (("q", q), ("V", V), ("pd", pd), ("ps", ps)):
-        if not torch.isfinite(x.detach()).all():
+        if not _finite(x):
             raise ValueError(f"{name}: contains NaN or inf")
 
 
 def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, q: torch.Tensor, V: torch.Tensor,
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
-                   bo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                   bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
+                   check_graph: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
         offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment);
         q ``[Nn, 3]`` node positions (m); V ``[Nn, 3, 3]`` or ``[Nn, 9]`` vector channels; pd, ps ``[Nn, H]``;
         we ``[H, 10]``; wo ``[M, H]``; bo ``[M]``.
+        need_weights: False → the second output is ``None`` (the kernel then skips the normalised weights unless
+            autograd needs them for the backward); the first output is the same either way.
+        threads: CPU launch threads (default :data:`THREADS`; 1 on CUDA); the result does not depend on it (each
+            segment is computed by one launch, the backward sums per-launch gradient buffers).
+        check_graph: False skips the O(E) checks of the indices (a caller that built the graph itself).
 
-    Returns ``(out [S, M, 22], weights [E, M])``, differentiable in q, V, pd, ps, we, wo and bo.
+    Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
     V9 = V.reshape(V.shape[0], -1)
-    _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo)
+    _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo, graph=check_graph)
+    threads = THREADS if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads: must be ≥ 1, got {threads}")
     i32 = lambda x: x.to(torch.int32).contiguous()  # noqa: E731
+    grad = torch.is_grad_enabled() and any(x.requires_grad for x in (q, V, pd, ps, we, wo, bo))
     m = wo.shape[0]
     pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
     wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
@@ -428,8 +513,11 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         wo4 = torch.nn.functional.pad(wo4, (0, hpad))
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous())
-    return (out[:, :m], weights[:, :m]) if pad else (out, weights)
+                                        bo4.contiguous(), bool(need_weights), threads, grad)
+    if pad:
+        out = out[:, :m]
+        weights = weights[:, :m]
+    return out, (weights if need_weights else None)
 
 
 def _normalized_dot(a, b, eps: float = EPS_DOT):

@@ -71,3 +71,27 @@ def test_bad_input():
         edge_attention(off, dst, src, xs[0], xs[1] * float("nan"), *xs[2:])
     with pytest.raises(TypeError, match="pd: expected"):
         edge_attention(off, dst, src, xs[0], xs[1], xs[2].float(), *xs[3:])
+
+
+def test_threaded_launch_equals_one_thread_and_skipping_the_weights_changes_nothing():
+    # the segments split over 1, 2 and 3 launch threads (one launch per range): the forward is bit for bit the
+    # one-thread result (each segment is computed by one launch), the backward sums per-launch buffers
+    (off, dst, src), xs = _graph(n_nodes=40, hidden=6, heads=4, dtype=torch.float32, seed=7)
+    outs = {t: edge_attention(off, dst, src, *xs, threads=t) for t in (1, 2, 3)}
+    from kernels.edge_attention import _segment_ranges
+
+    assert len(_segment_ranges(off.to(torch.int32), 2)) == 2 and len(_segment_ranges(off.to(torch.int32), 3)) == 3
+    for t in (2, 3):
+        assert torch.equal(outs[t][0], outs[1][0]) and torch.equal(outs[t][1], outs[1][1])
+    g = torch.Generator().manual_seed(2)
+    go = torch.randn(outs[1][0].shape, generator=g)
+    gw = torch.randn(outs[1][1].shape, generator=g)
+    grads = {t: torch.autograd.grad((o * go).sum() + (w * gw).sum(), xs) for t, (o, w) in outs.items()}
+    for t in (2, 3):
+        for a, b in zip(grads[t], grads[1]):
+            assert torch.allclose(a, b, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        out_nw, none = edge_attention(off, dst, src, *xs, need_weights=False, threads=2)
+    assert none is None and torch.equal(out_nw, outs[1][0])
+    with pytest.raises(ValueError, match="threads"):
+        edge_attention(off, dst, src, *xs, threads=0)
