@@ -14,6 +14,8 @@ Graph construction has no gradient (indices). The twin :func:`knn_graph_referenc
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import warp as wp
@@ -76,12 +78,16 @@ def knn_graph(
     *,
     k: int = 16,
     max_rounds: int = 24,
+    threads: int = 2,
 ) -> torch.Tensor:
     """``[N, k]`` int64 indices of each point's ``k`` nearest other points of its group (module docstring).
 
     The first radius of a group with ``n`` points spread over a box of diagonal ``L`` is ``L·(k / n)^(1/3)``
-    (about ``k`` points of a uniform cloud); rows short of neighbours double it, at most ``max_rounds`` times.
-    Runs on the points' device.
+    (about ``k`` points of a uniform cloud), or the radius of a disc holding about ``k`` points when they are
+    uniform on the faces of the group's bounding box (×1.5) if that is smaller; rows short of neighbours double
+    it, at most ``max_rounds`` times (the result is the exact kNN whatever the first radius). Runs on the
+    points' device; on the CPU the rows are split over ``threads`` launch threads (the result does not depend on
+    it).
     """
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points: expected a [N, 3] tensor, got {getattr(points, 'shape', type(points).__name__)}")
@@ -109,8 +115,15 @@ def knn_graph(
         0, gl[:, None].expand(-1, 3), pts, reduce="amin")
     hi = torch.full((n_groups, 3), float("-inf"), device=pts.device).scatter_reduce(
         0, gl[:, None].expand(-1, 3), pts, reduce="amax")
-    diag = torch.linalg.vector_norm(hi - lo, dim=1).clamp(min=1e-6)
-    r0 = diag * (k / counts.clamp(min=1).to(torch.float32)).clamp(max=1.0) ** (1.0 / 3.0)
+    ext = (hi - lo).clamp(min=0)
+    diag = torch.linalg.vector_norm(ext, dim=1).clamp(min=1e-6)
+    frac = (k / counts.clamp(min=1).to(torch.float32)).clamp(max=1.0)
+    # first radius: the smaller of a volume estimate (k of n points uniform in the box's diagonal cube) and a
+    # surface estimate (uniform on the box's faces, area 2(ab + bc + ca), ×1.5): splats lie on surfaces, and a
+    # radius holding hundreds of candidates costs more than re-querying the few short rows at twice the radius
+    area = 2 * (ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0])
+    r_surface = 1.5 * torch.sqrt(frac * area / math.pi)
+    r0 = torch.minimum(diag * frac ** (1.0 / 3.0), r_surface).clamp(min=1e-6 * diag)
     radius = r0[gl].contiguous()
     want = torch.clamp(counts[gl] - 1, max=k).to(torch.int32)
 
@@ -124,10 +137,19 @@ def knn_graph(
     dist2 = torch.empty(n, k, dtype=torch.float32, device=pts.device)
     found = torch.zeros(n, dtype=torch.int32, device=pts.device)
     todo = torch.arange(n, dtype=torch.int32, device=pts.device)
+    from kernels.raster import _run_parallel
+
+    wp.load_module(_knn_query_kernel.module, device=device)  # before the launch threads race to load it
+    common = [wp.from_torch(grp), wp.from_torch(radius)]
+    outs = [wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)]
+    threads = 1 if device.is_cuda else max(1, int(threads))
     for _ in range(max_rounds):
-        wp.launch(_knn_query_kernel, dim=todo.shape[0],
-                  inputs=[grid.id, wp_points, wp.from_torch(grp), wp.from_torch(radius), wp.from_torch(todo), k],
-                  outputs=[wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)], device=device)
+        common[1] = wp.from_torch(radius)
+        # rows are independent (each writes only its own row): the todo list split over the launch threads
+        cuts = [round(todo.shape[0] * t / threads) for t in range(threads + 1)]
+        _run_parallel([(lambda b=b, e=e: wp.launch(
+            _knn_query_kernel, dim=e - b, inputs=[grid.id, wp_points, *common, wp.from_torch(todo[b:e]), k],
+            outputs=outs, device=device)) for b, e in zip(cuts[:-1], cuts[1:]) if e > b])
         short = found < want
         if not bool(short.any()):
             break

@@ -37,6 +37,25 @@ def test_knn_graph_is_exact_for_clustered_points():
     assert torch.equal(knn_graph(pts, grp, k=16), knn_graph_reference(pts, grp, k=16))
 
 
+def test_knn_graph_threads_and_surface_clouds():
+    # points on the faces of flat and long boxes (the first radius is the surface estimate) and a volume cloud,
+    # split over 1, 2 and 3 launch threads: always the brute-force kNN
+    g = torch.Generator().manual_seed(4)
+    pts, grp = [], []
+    for k, ext in enumerate(([4.2, 1.5, 1.8], [0.6, 1.7, 0.05], [3.0, 0.01, 0.01])):
+        p = (torch.rand(700, 3, generator=g) - 0.5) * torch.tensor(ext)
+        face = torch.randint(0, 3, (700,), generator=g)
+        p[torch.arange(700), face] = torch.sign(p[torch.arange(700), face]) * torch.tensor(ext)[face] / 2
+        pts.append(p)
+        grp.append(torch.full((700,), k))
+    pts.append(torch.randn(500, 3, generator=g))
+    grp.append(torch.full((500,), 3))
+    pts, grp = torch.cat(pts), torch.cat(grp)
+    ref = knn_graph_reference(pts, grp, k=16)
+    for t in (1, 2, 3):
+        assert torch.equal(knn_graph(pts, grp, k=16, threads=t), ref), t
+
+
 def test_knn_graph_bad_arguments():
     pts, grp = _clouds()
     with pytest.raises(ValueError, match="k: must be"):
