@@ -1,25 +1,34 @@
 """Time one world-model step on N object splats (default 50 000) against the rigid step, in the same run.
 
-    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--profile] [--compare-torch]
+    python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--stages]
+                                         [--profile] [--compare-torch] [--attn-hidden H] [--swiglu-hidden H]
 
 The scene holds one car (60 % of the splats), one cyclist and one pedestrian; the splats are random points on
-box surfaces of the objects' sizes. Prints the per-stage wall times of W (graph, layers, decoder, kernels are
-inside one forward) and the ratio to rigid transport; load of the machine beside them.
+box surfaces of the objects' sizes. Prints the best wall time and process CPU time of one W step (all threads)
+and the ratio to rigid transport, with the load of the machine beside them. ``--stages`` adds the process CPU
+time of each stage of one step (graph build, kNN, per-layer edge kernel with its launch threads' critical path,
+SwiGLU, the other node MLPs and tensor work, decoder + blend + transport, colour transport, appearance): on a
+loaded machine, CPU time is what to compare. ``--attn-hidden`` / ``--swiglu-hidden`` time an untrained W of
+those (open) hidden widths instead of the checkpoint (what narrower widths would give; the defaults are 32
+and 256).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import os
 import sys
 import time
+from collections import defaultdict
 
 import numpy as np
 import torch
 
 from wamwarp import Camera, Engine
 from wamwarp.gaussians import GaussianState  # noqa: E402
-from wamwarp.models.world_model import WorldModel, load_default_world_model  # noqa: E402
+from wamwarp.models.world_model import WorldModel, WorldModelConfig, load_default_world_model  # noqa: E402
 from wamwarp.scene import EgoTrajectory, ObjectInfo, SceneState, Trajectory  # noqa: E402
 
 
@@ -57,6 +66,66 @@ def make_scene(n_splats: int, seed: int = 0) -> SceneState:
     return SceneState(static=static, dynamic=dyn, objects=objects, trajectories=trajs, ego=ego, frame=5, camera=cam)
 
 
+@contextlib.contextmanager
+def stage_profile(times: dict):
+    """Record into ``times`` the process CPU seconds (all threads; ``name``) and the calling thread's CPU seconds
+    (``name + " thread"``) of W's stages while the block runs, by wrapping the world model's kernels and modules;
+    exclusive times (a stage's nested stages subtracted). With one torch thread the calling thread does all the
+    torch work and one share of each Warp launch, so its CPU time is the step's critical path."""
+    import kernels.edge_attention as ea_mod
+    import wamwarp.models.world_model as wm
+
+    stack = []
+
+    def timed(label, fn):
+        def run(*a, **k):
+            name = label(*a) if callable(label) else label
+            stack.append([0.0, 0.0])
+            t, tt = time.process_time(), time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt, dtt = time.process_time() - t, time.thread_time() - tt
+                inner = stack.pop()
+                times[name] += dt - inner[0]
+                times[name + " thread"] += dtt - inner[1]
+                if stack:
+                    stack[-1][0] += dt
+                    stack[-1][1] += dtt
+        return run
+
+    in_layer = []
+    patches = [(wm, "build_typed_graph", "graph: CSR assembly"), (wm, "knn_graph", "graph: kNN (HashGrid)"),
+               (wm, "farthest_point_seeds", "centres, seeds"), (wm, "object_centers", "centres, seeds"),
+               (wm, "blend_part_twists", "blend + transport"), (wm, "transport_splats", "blend + transport"),
+               (wm, "edge_attention", lambda *a: "layers: edge kernel" if in_layer else "appearance: colour kernel"),
+               (wm.SwiGLU, "forward", "layers: SwiGLU")]
+    saved = [(obj, name, getattr(obj, name)) for obj, name, _ in patches]
+    layer_fwd = wm.TypedTensorLayer.forward
+
+    def layer(self, *a, **k):
+        in_layer.append(1)
+        try:
+            return layer_fwd(self, *a, **k)
+        finally:
+            in_layer.pop()
+
+    model_fwd = wm.WorldModel.forward
+    for obj, name, label in patches:
+        setattr(obj, name, timed(label, getattr(obj, name)))
+    wm.TypedTensorLayer.forward = timed("layers: node MLPs and tensor work", layer)
+    wm.WorldModel.forward = timed("the rest (lifts, decoder, appearance head)", model_fwd)
+    ea_mod.TIMINGS = times
+    try:
+        yield
+    finally:
+        ea_mod.TIMINGS = None
+        wm.TypedTensorLayer.forward = layer_fwd
+        wm.WorldModel.forward = model_fwd
+        for obj, name, fn in saved:
+            setattr(obj, name, fn)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--splats", type=int, default=50_000)
@@ -66,12 +135,22 @@ def main() -> int:
     p.add_argument("--profile", action="store_true", help="also print torch's profile of one W step (top ops)")
     p.add_argument("--compare-torch", action="store_true",
                    help="also time W with the edge kernel's torch twin (per-edge tensors) in the same run")
+    p.add_argument("--stages", action="store_true", help="also print the per-stage process CPU time of one step")
+    p.add_argument("--attn-hidden", type=int, default=None, help="untrained W with this attention-MLP width")
+    p.add_argument("--swiglu-hidden", type=int, default=None, help="untrained W with this SwiGLU width")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    model = None if args.ckpt == "init" else (load_default_world_model() if args.ckpt == "default"
-                                              else WorldModel.load(args.ckpt))
-    label = args.ckpt if model is not None else "init (untrained)"
-    model = (model or WorldModel()).eval()
+    widths = {k: v for k, v in (("attn_hidden", args.attn_hidden), ("swiglu_hidden", args.swiglu_hidden))
+              if v is not None}
+    if widths:
+        model = WorldModel(dataclasses.replace(WorldModelConfig(), **widths))
+        label = "init, " + ", ".join(f"{k} {v}" for k, v in widths.items())
+    else:
+        model = None if args.ckpt == "init" else (load_default_world_model() if args.ckpt == "default"
+                                                  else WorldModel.load(args.ckpt))
+        label = args.ckpt if model is not None else "init (untrained)"
+        model = model or WorldModel()
+    model = model.eval().requires_grad_(False)
     state = make_scene(args.splats)
     actions = {0: np.array([0.3, 0, 1.2, 0, 0, 0.05]), 1: np.array([0.5, 0, 0.4, 0, 0, 0.02]),
                2: np.array([0.1, 0, 0.3, 0, 0, 0.0])}
@@ -85,6 +164,23 @@ def main() -> int:
             w_eng.step(state, actions, 3)
             tw.append(time.perf_counter() - t0); cw.append(time.process_time() - c0)
             t0 = time.perf_counter(); r_eng.step(state, actions, 3); tr.append(time.perf_counter() - t0)
+        if args.stages:
+            times = defaultdict(float)
+            c0, t0 = time.process_time(), time.thread_time()
+            with stage_profile(times):
+                w_eng.step(state, actions, 3)
+            total, total_t = time.process_time() - c0, time.thread_time() - t0
+            print(f"stages of one W step: CPU seconds of the calling thread (with --threads 1 the critical path: it does "
+                  f"all torch work and one share of each Warp launch) and of the process (all threads); "
+                  f"{args.threads} torch threads, load {os.getloadavg()[0]:.1f}")
+            names = [k for k in times if not k.endswith((" thread", " cpu", " critical"))]
+            for name in sorted(names, key=lambda k: -times[k + " thread"]):
+                print(f"  {name:44s} thread {times[name + ' thread']:7.3f} s   process {times[name]:7.3f} s")
+            print(f"  {'engine step outside W':44s} thread {total_t - sum(times[k + ' thread'] for k in names):7.3f} s"
+                  f"   process {total - sum(times[k] for k in names):7.3f} s")
+            print(f"  {'total':44s} thread {total_t:7.3f} s   process {total:7.3f} s")
+            print(f"  edge-kernel launches (layers + colour): {times['forward cpu']:.3f} s CPU over the launch threads, "
+                  f"critical path {times['forward critical']:.3f} s")
         if args.profile:
             from torch.profiler import ProfilerActivity, profile
 

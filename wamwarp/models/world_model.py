@@ -309,6 +309,30 @@ N_EDGE_TYPES = 4
 N_INVARIANTS = 1 + 3 * 3  # d, ⟨V_i,V_j⟩_n, ⟨V_i,Δ⟩_n, ⟨V_j,Δ⟩_n per vector channel
 
 
+def _segment_mix(gate_a: torch.Tensor, gate_b: torch.Tensor) -> torch.Tensor:
+    """``[4 types, M·22, 3C + 20]``: one segment's edge-kernel output row ``out [M, 22]`` (values Δ, V_j (C·3),
+    e (10) per head) times this gives ``[ΔV (C·3); agg block]`` of that segment: ΔV_cd = Σ_m a^m_τc out_m,d +
+    b^m_τc out_m,3+3c+d, and the head mean of out_m,3+3C+k in columns 3C + k (types 0, 2: a node's first
+    segment) or 3C + 10 + k (types 1, 3). Differentiable in the gates ``[4, M, C]``."""
+    t, m, c = gate_a.shape
+    nv = 3 + 3 * c + N_INVARIANTS
+    dt, dev = gate_a.dtype, gate_a.device
+    sel_delta = torch.zeros(nv, c, 3, dtype=dt, device=dev)  # value j feeds (c, d) through a: j = d
+    sel_v = torch.zeros(nv, c, 3, dtype=dt, device=dev)  # … through b: j = 3 + 3c + d
+    for ci in range(c):
+        for d in range(3):
+            sel_delta[d, ci, d] = 1
+            sel_v[3 + 3 * ci + d, ci, d] = 1
+    vec = (torch.einsum("tmc,jcd->tmjcd", gate_a, sel_delta) + torch.einsum("tmc,jcd->tmjcd", gate_b, sel_v))
+    vec = vec.reshape(t, m * nv, 3 * c)
+    pool = torch.zeros(t, m, nv, 2 * N_INVARIANTS, dtype=dt, device=dev)
+    for ti in range(t):
+        col = (ti % 2) * N_INVARIANTS
+        for k in range(N_INVARIANTS):
+            pool[ti, :, 3 + 3 * c + k, col + k] = 1.0 / m
+    return torch.cat([vec, pool.reshape(t, m * nv, 2 * N_INVARIANTS)], 2)
+
+
 class TypedTensorLayer(nn.Module):
     """One typed geometric tensor layer (module docstring)."""
 
@@ -333,31 +357,57 @@ class TypedTensorLayer(nn.Module):
         self.scale_phi = nn.Parameter(torch.ones(()))
         self.scale_vec = nn.Parameter(torch.full((), 0.1))
 
-    def forward(self, phi, V, q, iota, graph: TypedGraph):
-        """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota [Nn, 3] → (phi', V', weights [E, M])."""
+    def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True):
+        """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota_obj [B, 3] (ι_a per object), node_obj [Nn]
+        → (phi', V', weights [E, M], or None when ``need_weights`` is False)."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         out, weights = edge_attention(graph.offsets, graph.dst, graph.src, q, V, self.attn_dst(phi),
                                       self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
-                                      self.attn_out.bias)  # out [S, M, 22], weights [E, M]
+                                      self.attn_out.bias, need_weights=need_weights,
+                                      check_graph=False)  # out [S, M, 22], weights [E, M]
         c = V.shape[1]
-        out_delta = out[:, :, :3]  # [S, M, 3]
-        out_v = out[:, :, 3:3 + 3 * c].reshape(out.shape[0], self.heads, c, 3)
-        out_inv = out[:, :, 3 + 3 * c:].mean(1)  # pooled across heads [S, 10]
-        a, b = self.gate_a[graph.seg_type], self.gate_b[graph.seg_type]  # [S, M, C]
-        dv_seg = (a[..., None] * out_delta[:, :, None, :] + b[..., None] * out_v).sum(1)  # [S, C, 3]
         n, p = graph.n_splats, graph.n_parts
-        # each node owns two segments: splats (kNN, parts), parts (splats, parts)
-        dv = torch.cat([dv_seg[:n] + dv_seg[n:2 * n], dv_seg[2 * n:2 * n + p] + dv_seg[2 * n + p:]])
-        agg = torch.cat([torch.cat([out_inv[:n], out_inv[n:2 * n]], 1),
-                         torch.cat([out_inv[2 * n:2 * n + p], out_inv[2 * n + p:]], 1)])  # [Nn, 20]
-        gamma, beta = self.film(iota).chunk(2, -1)
-        upd = (1 + gamma) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) + beta
-        phi = phi + self.scale_phi * upd
+        # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
+        # splats, parts) as one product per segment block with a [M·22, 3C + 20] matrix built from the gates:
+        # ΔV = Σ_m a^m_τ ⊙ out_Δ + b^m_τ ⊙ out_V and agg = [head mean of out_e (first type); (second type)]
+        flat = out.reshape(out.shape[0], -1)
+        mix = _segment_mix(self.gate_a, self.gate_b)  # [4 types, M·22, 3C + 20]
+        z = torch.cat([torch.addmm(flat[:n] @ mix[0], flat[n:2 * n], mix[1]),
+                       torch.addmm(flat[2 * n:2 * n + p] @ mix[2], flat[2 * n + p:], mix[3])])  # [Nn, 3C + 20]
+        dv = z[:, :3 * c].reshape(-1, c, 3)
+        agg = z[:, 3 * c:]  # [Nn, 20]
+        gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
+        if torch.is_grad_enabled() or self.training:
+            upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
+                + beta[node_obj]
+            phi = phi + self.scale_phi * upd
+        else:
+            phi = self._scalar_update_inference(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta,
+                                                node_obj)
         rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
         V = V + self.scale_vec * dv / rms
         return phi, V, weights
 
+    INFERENCE_ROWS = 4096
+    """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
+
+    def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
+        """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without autograd (eval, dropout off), in row blocks:
+        ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same function as the training path."""
+        sw = self.swiglu
+        hidden = sw.down.in_features
+        new = torch.empty_like(phi)
+        rows = self.INFERENCE_ROWS
+        for r0 in range(0, phi.shape[0], rows):
+            sl = slice(r0, min(r0 + rows, phi.shape[0]))
+            x = torch.cat([self.norm(phi[sl]), agg[sl]], 1)
+            h = F.linear(x, sw.gate_up.weight, sw.gate_up.bias)
+            a = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
+            y = F.linear(a, sw.down.weight, sw.down.bias)
+            o = node_obj[sl]
+            torch.addcmul(phi[sl] + shift[o], y, gain[o], out=new[sl])
+        return new
 
 def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
     """``[P, 3, 3]`` right-handed frames (columns u1, u2, u3) from two equivariant vectors of each part:
@@ -438,7 +488,6 @@ class WorldModel(nn.Module):
                                 batch.h.to(dt)], 1)
         h_obj = batch.h.to(dt)[:, None]
         node_obj = torch.cat([obj, part_object])
-        iota = iota_obj[node_obj]
 
         alpha = torch.sigmoid(batch.opacity_logits)[:, None]
         rgb = (SH_C0 * batch.sh_dc + 0.5).clamp(0, 1)
@@ -452,9 +501,12 @@ class WorldModel(nn.Module):
         q = torch.cat([y, seed_pos])
 
         graph = build_typed_graph(y, obj, part_object, part0, n_parts, self.config.knn_k)
+        graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
+                                    src=graph.src.to(torch.int32))  # the kernels' index type, converted once
         weights = None
-        for layer in self.layers:
-            phi, V, weights = layer(phi, V, q, iota, graph)
+        for li, layer in enumerate(self.layers):
+            # only the last layer's weights are read (w_ik); inference skips the others'
+            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1)
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
@@ -491,7 +543,8 @@ class WorldModel(nn.Module):
         we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
         colour = torch.stack([rgb, torch.zeros_like(rgb), torch.zeros_like(rgb)], 1)  # [N, 3, 3]
         t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y, colour, self.transport_dst(phi_s),
-                                  self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias)
+                                  self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
+                                  need_weights=False, check_graph=False)
         rgb_tilde = t_out[:, 0, 3:6]
         raw = self.appearance_head(phi_s)
         bnd = APPEARANCE_BOUNDS
