@@ -24,9 +24,16 @@ instead of storing them, with
 and atomic accumulation into the node tensors (q, V, pd, ps) and the shared weights (We, Wo, bo).
 
 Layout for speed on the CPU (one thread per segment, so per-edge work is scalar code): the forward reads
-We as one fixed-size 32 × 10 matrix and pd/ps rows as 32-vectors (a narrower MLP is zero-padded to 32: padded
-units contribute silu(0)·0), runs 4 heads (fewer are padded and dropped), keeps the 4 × 22 accumulator in a
-local matrix, and takes the channel norms |V_c| once per node. About 1 µs of CPU per edge forward here.
+We as one fixed-size H × 10 matrix and pd/ps rows as H-vectors, H the next of 8 / 16 / 32 above the MLP's width
+(a narrower MLP is zero-padded: padded units contribute silu(0)·0), runs 4 heads (fewer are padded and
+dropped), keeps the 4 × 22 accumulator in a local matrix, and takes the channel norms |V_c| once per node.
+
+CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the segments are split into
+``threads`` ranges of about equal edge counts, one launch per range side by side (``kernels.raster``'s pool); a
+segment is never split, so the forward is bit for bit the one-thread result. The backward gives each launch its
+own gradient buffers (CPU atomics are plain adds) and sums them. Inference (``need_weights=False``, no
+gradient) skips the normalised weights. About 0.45 µs of CPU per edge forward at H = 32 on this AVX2 machine
+(0.46 s over the launch threads for the 1.0 M edges of a 50k-splat layer, critical path 0.25 s on 2 threads).
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
@@ -47,7 +54,10 @@ N_INVARIANTS = 10
 N_VALUES = 3 + 9 + N_INVARIANTS
 MAX_HEADS = 4
 HIDDEN = 32
-"""The kernel's hidden width; a narrower MLP is zero-padded to it (padded units contribute silu(0)·0 = 0)."""
+"""The kernel's largest hidden width; a narrower MLP is zero-padded to the next of :data:`HIDDEN_SIZES` (padded
+units contribute silu(0)·0 = 0)."""
+HIDDEN_SIZES = (8, 16, 32)
+"""The hidden widths the forward kernel is compiled for (fixed-size vectors and matrices)."""
 EPS_DOT = 1e-6
 
 
@@ -115,10 +125,10 @@ def _forward_kernel(
     q: wp.array2d(dtype=Any),  # [Nn, 3]
     V: wp.array2d(dtype=Any),  # [Nn, 9]
     vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
-    pd: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
-    ps: wp.array(dtype=Any),  # [Nn] of HIDDEN-vectors
-    we: wp.array(dtype=Any),  # [1] HIDDEN × 10 matrix
-    wo: wp.array(dtype=Any),  # [HIDDEN] 4-vectors: column k of Wo (heads padded to 4)
+    pd: wp.array(dtype=Any),  # [Nn] of H-vectors (H in HIDDEN_SIZES)
+    ps: wp.array(dtype=Any),  # [Nn] of H-vectors
+    we: wp.array(dtype=Any),  # [1] H × 10 matrix
+    wo: wp.array(dtype=Any),  # [H] 4-vectors: column k of Wo (heads padded to 4)
     bo: wp.array(dtype=Any),  # [4]
     acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
     weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
@@ -157,7 +167,7 @@ def _forward_kernel(
         x9 = _nd(vj2, delta, vn[j, 2], dn)
         hid = pd[i] + ps[j] + W @ wp.vector(dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
         lg = wp.vector(bo[0], bo[1], bo[2], bo[3])
-        for k in range(HIDDEN):
+        for k in range(len(hid)):
             h = hid[k]
             lg = lg + (h / (one + wp.exp(-h))) * wo[k]
         if e == e0:
@@ -319,19 +329,20 @@ def _backward_kernel(
                 wp.atomic_add(g_q, i, d, -g_delta[d])
 
 
-_TYPES = {}  # scalar → (HIDDEN-vector, HIDDEN × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
+_TYPES = {}  # (scalar, H) → (H-vector, H × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
 for _s in (wp.float32, wp.float64):
-    _vh = wp.types.vector(HIDDEN, dtype=_s)
-    _mh = wp.types.matrix(shape=(HIDDEN, N_INVARIANTS), dtype=_s)
     _v4 = wp.types.vector(4, dtype=_s)
     _m422 = wp.types.matrix(shape=(4, N_VALUES), dtype=_s)
-    _TYPES[_s] = (_vh, _mh, _v4, _m422)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2,
-                                  "pd": wp.array(dtype=_vh), "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh),
-                                  "wo": wp.array(dtype=_v4), "bo": _a1, "acc0": wp.array(dtype=_m422),
-                                  "weights": _a2, "out": _a3})
+    for _h in HIDDEN_SIZES:
+        _vh = wp.types.vector(_h, dtype=_s)
+        _mh = wp.types.matrix(shape=(_h, N_INVARIANTS), dtype=_s)
+        _TYPES[_s, _h] = (_vh, _mh, _v4, _m422)
+        wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i,
+                                      "q": _a2, "V": _a2, "vn": _a2, "pd": wp.array(dtype=_vh),
+                                      "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh), "wo": wp.array(dtype=_v4),
+                                      "bo": _a1, "acc0": wp.array(dtype=_m422), "weights": _a2, "out": _a3})
     wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
                                    "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
                                    "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
@@ -399,7 +410,7 @@ class _EdgeAttention(torch.autograd.Function):
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
         out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
         if s:
-            vh, mh, v4, m422 = _TYPES[wp.float64 if q.dtype == torch.float64 else wp.float32]
+            vh, mh, v4, m422 = _TYPES[_TYPES_SCALAR[q.dtype], we.shape[0]]
             acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
             head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
@@ -468,7 +479,7 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
             raise TypeError(f"{name}: expected {q.dtype} on {q.device}, got {x.dtype} on {x.device}")
     if q.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"q: need float32 or float64, got {q.dtype}")
-    if not 1 <= hidden <= HIDDEN:
+    if not 1 <= hidden <= HIDDEN:  # (HIDDEN = max(HIDDEN_SIZES))
         raise ValueError(f"we: the attention MLP's hidden width must be 1…{HIDDEN}, got {hidden}")
     if not 1 <= wo.shape[0] <= MAX_HEADS:
         raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
@@ -506,7 +517,7 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
     wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
     bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
-    hpad = HIDDEN - we.shape[0]
+    hpad = min(h for h in HIDDEN_SIZES if h >= we.shape[0]) - we.shape[0]
     if hpad:
         pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
         we = torch.nn.functional.pad(we, (0, 0, 0, hpad))

@@ -95,3 +95,16 @@ def test_threaded_launch_equals_one_thread_and_skipping_the_weights_changes_noth
     assert none is None and torch.equal(out_nw, outs[1][0])
     with pytest.raises(ValueError, match="threads"):
         edge_attention(off, dst, src, *xs, threads=0)
+
+
+@pytest.mark.parametrize("hidden", [3, 12, 16, 32])
+def test_every_compiled_hidden_width_matches_the_twin(hidden):
+    # the forward kernel is compiled for hidden widths 8, 16 and 32; narrower MLPs are zero-padded to the next
+    (off, dst, src), xs = _graph(n_nodes=9, hidden=hidden, heads=4, seed=11)
+    out, w = edge_attention(off, dst, src, *xs)
+    ref, wr = edge_attention_reference(off, dst, src, *xs)
+    assert torch.allclose(out, ref, atol=1e-12) and torch.allclose(w, wr, atol=1e-12)
+    ga = torch.autograd.grad(out.sum() + (w * w).sum(), xs)
+    gb = torch.autograd.grad(ref.sum() + (wr * wr).sum(), xs)
+    for a, b in zip(ga, gb):
+        assert torch.allclose(a, b, atol=1e-10)

@@ -266,3 +266,41 @@ def test_colour_transport_through_the_edge_kernel_equals_the_per_edge_mlp():
     got = 0.5 + 0.28209479177387814 * out.sh_dc
     assert seeds.numel() == 9 and float((rgb_t - rgb).detach().abs().max()) > 1e-3  # the transport does something
     assert torch.allclose(got, want, atol=1e-10)
+
+
+def test_inference_path_equals_the_training_path():
+    # no_grad + eval takes the inference path (row blocks, no autograd, only the last layer's weights, FiLM and
+    # s_φ folded per object); with grad enabled the autograd path: the same function (fp64 to 1e-12, and with
+    # every parameter randomised so FiLM, gates and scales all matter); blocks of 7 rows exercise the blocking
+    m, bt = _model(), _batch()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    for layer in m.layers:
+        layer.INFERENCE_ROWS = 7
+    with torch.no_grad():
+        fast = m(bt)
+    with torch.enable_grad():
+        slow = m(bt)
+    assert slow.means.requires_grad and not fast.means.requires_grad
+    for name in ("means", "rotations", "log_scales", "opacity_logits", "sh_dc", "part_twists", "part_weights"):
+        a, b = getattr(fast, name), getattr(slow, name).detach()
+        assert float((a - b).abs().max()) < 1e-12, name
+    assert float((slow.part_twists.detach()).abs().max()) > 1e-3  # the twists are not trivially zero
+
+
+def test_segment_mix_equals_the_per_head_gate_sum():
+    from wamwarp.models.world_model import _segment_mix
+
+    g = torch.Generator().manual_seed(9)
+    a, b = torch.randn(4, 3, 3, generator=g, dtype=torch.float64), torch.randn(4, 3, 3, generator=g, dtype=torch.float64)
+    out = torch.randn(5, 3, 22, generator=g, dtype=torch.float64)  # 5 segments of one type, 3 heads
+    mix = _segment_mix(a, b)
+    assert mix.shape == (4, 66, 29)
+    for t in range(4):
+        z = out.reshape(5, -1) @ mix[t]
+        dv = (a[t][None, :, :, None] * out[:, :, None, :3] + b[t][None, :, :, None] * out[:, :, 3:12].reshape(5, 3, 3, 3)).sum(1)
+        assert torch.allclose(z[:, :9], dv.reshape(5, 9), atol=1e-12)
+        inv = out[:, :, 12:].mean(1)
+        first, second = (z[:, 9:19], z[:, 19:]) if t % 2 == 0 else (z[:, 19:], z[:, 9:19])
+        assert torch.allclose(first, inv, atol=1e-12) and torch.all(second == 0)
