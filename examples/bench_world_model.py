@@ -126,7 +126,7 @@ def stage_profile(times: dict):
             setattr(obj, name, fn)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--splats", type=int, default=50_000)
     p.add_argument("--repeats", type=int, default=3)
@@ -138,7 +138,7 @@ def main() -> int:
     p.add_argument("--stages", action="store_true", help="also print the per-stage process CPU time of one step")
     p.add_argument("--attn-hidden", type=int, default=None, help="untrained W with this attention-MLP width")
     p.add_argument("--swiglu-hidden", type=int, default=None, help="untrained W with this SwiGLU width")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     widths = {k: v for k, v in (("attn_hidden", args.attn_hidden), ("swiglu_hidden", args.swiglu_hidden))
               if v is not None}

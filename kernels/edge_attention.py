@@ -545,8 +545,10 @@ def edge_invariants(q, V, dst, src):
     return delta, inv
 
 
-def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo):
-    """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors)."""
+def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo, *, need_weights: bool = True,
+                             threads: int | None = None, check_graph: bool = True):
+    """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors; the keywords as
+    there: ``need_weights=False`` gives ``None`` weights, ``threads`` and ``check_graph`` change nothing)."""
     from kernels.knn_attention import segment_attention_reference
 
     V3 = V.reshape(V.shape[0], 3, 3)
@@ -555,4 +557,5 @@ def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo):
     hidden = pd[dst] + ps[src] + inv @ we.T
     logits = torch.nn.functional.silu(hidden) @ wo.T + bo
     values = torch.cat([delta, V3[src].reshape(-1, 9), inv], 1)
-    return segment_attention_reference(offsets.long(), logits, values)
+    out, weights = segment_attention_reference(offsets.long(), logits, values)
+    return out, (weights if need_weights else None)

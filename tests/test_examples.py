@@ -32,3 +32,13 @@ def test_examples_do_not_edit_sys_path():
     """Examples import the installed package (editable install), never a patched sys.path."""
     for f in sorted((REPO / "examples").glob("*.py")):
         assert "sys.path.insert" not in f.read_text(), f
+
+
+def test_bench_world_model_stages_widths_and_torch_twin(capsys):
+    bench = _example("bench_world_model")
+    assert bench.main(["--splats", "400", "--repeats", "1", "--stages", "--compare-torch"]) == 0
+    printed = capsys.readouterr().out
+    for line in ("layers: edge kernel", "layers: node MLPs", "graph: kNN", "total", "torch twin", "per step"):
+        assert line in printed, line
+    assert bench.main(["--splats", "300", "--repeats", "1", "--attn-hidden", "8", "--swiglu-hidden", "64"]) == 0
+    assert "attn_hidden 8, swiglu_hidden 64" in capsys.readouterr().out
