@@ -158,11 +158,11 @@ def main(argv=None) -> int:
     with torch.no_grad():
         w_eng.step(state, actions, 3)  # warm-up (kernel load)
         r_eng.step(state, actions, 3)
-        tw, tr, cw = [], [], []
+        tw, tr, cw, th = [], [], [], []
         for _ in range(args.repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0, h0 = time.perf_counter(), time.process_time(), time.thread_time()
             w_eng.step(state, actions, 3)
-            tw.append(time.perf_counter() - t0); cw.append(time.process_time() - c0)
+            tw.append(time.perf_counter() - t0); cw.append(time.process_time() - c0); th.append(time.thread_time() - h0)
             t0 = time.perf_counter(); r_eng.step(state, actions, 3); tr.append(time.perf_counter() - t0)
         if args.stages:
             times = defaultdict(float)
@@ -179,8 +179,9 @@ def main(argv=None) -> int:
             print(f"  {'engine step outside W':44s} thread {total_t - sum(times[k + ' thread'] for k in names):7.3f} s"
                   f"   process {total - sum(times[k] for k in names):7.3f} s")
             print(f"  {'total':44s} thread {total_t:7.3f} s   process {total:7.3f} s")
-            print(f"  edge-kernel launches (layers + colour): {times['forward cpu']:.3f} s CPU over the launch threads, "
-                  f"critical path {times['forward critical']:.3f} s")
+            if "forward cpu" in times:
+                print(f"  edge-kernel launches (layers + colour): {times['forward cpu']:.3f} s CPU over the launch "
+                      f"threads, critical path {times['forward critical']:.3f} s")
         if args.profile:
             from torch.profiler import ProfilerActivity, profile
 
@@ -204,7 +205,8 @@ def main(argv=None) -> int:
     print(f"W ({label}, {n_params} parameters) on {args.splats} object splats (3 objects), torch threads "
           f"{args.threads}: best {min(tw):.3f} s, median {np.median(tw):.3f} s per step; rigid step best "
           f"{min(tr) * 1e3:.1f} ms (W / rigid ×{min(tw) / min(tr):.0f}); W process CPU time {min(cw):.2f} s "
-          f"(all threads); load {os.getloadavg()[0]:.1f}")
+          f"(all threads), calling thread {min(th):.2f} s (the critical path with --threads 1); load "
+          f"{os.getloadavg()[0]:.1f}")
     return 0
 
 
