@@ -287,6 +287,9 @@ def test_inference_path_equals_the_training_path():
         a, b = getattr(fast, name), getattr(slow, name).detach()
         assert float((a - b).abs().max()) < 1e-12, name
     assert float((slow.part_twists.detach()).abs().max()) > 1e-3  # the twists are not trivially zero
+    m.requires_grad_(False)  # a frozen checkpoint in the engine (grad mode on, nothing requires a gradient)
+    frozen = m(bt)
+    assert not frozen.means.requires_grad and torch.equal(frozen.means, fast.means)
 
 
 def test_segment_mix_equals_the_per_head_gate_sum():

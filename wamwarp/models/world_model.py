@@ -378,7 +378,9 @@ class TypedTensorLayer(nn.Module):
         dv = z[:, :3 * c].reshape(-1, c, 3)
         agg = z[:, 3 * c:]  # [Nn, 20]
         gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
-        if torch.is_grad_enabled() or self.training:
+        if self.training or (torch.is_grad_enabled() and any(
+                x.requires_grad for x in (phi, agg, gamma, beta, self.scale_phi, self.norm.weight,
+                                          *self.swiglu.parameters()))):
             upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
                 + beta[node_obj]
             phi = phi + self.scale_phi * upd
@@ -393,7 +395,8 @@ class TypedTensorLayer(nn.Module):
     """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
 
     def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
-        """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without autograd (eval, dropout off), in row blocks:
+        """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
+        ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks:
         ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same function as the training path."""
         sw = self.swiglu
         hidden = sw.down.in_features
