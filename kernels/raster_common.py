@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -61,6 +61,37 @@ EXP_LANE = r"""
         } else {
             G = (REAL)wp::exp((double)p);
         }
+"""
+
+# The 8-lane row code of the compositing snippets on AVX2 CPUs without AVX-512 (float32 only; the float64 build,
+# AVX-512 CPUs and CUDA keep the 16-lane loops). ROW8_COND is the preprocessor test, ROW8_TYPES the vector types
+# (clang/gcc vector extensions and x86 builtins: Warp's JIT has no <immintrin.h>), EXP8 the same Cephes expf as
+# EXP_LANE on one 8-lane vector, operation for operation (so the same bits: no FMA contraction in these builds).
+ROW8_COND = "(defined(__AVX2__) && !defined(__AVX512F__) && !defined(__CUDA_ARCH__))"
+ROW8_TYPES = r"""
+    typedef float f8 __attribute__((vector_size(32)));
+    typedef int i8 __attribute__((vector_size(32)));
+    typedef float f8u __attribute__((vector_size(32), aligned(4)));
+    typedef int i8u __attribute__((vector_size(32), aligned(4)));
+"""
+EXP8 = r"""
+    f8 G;
+    {
+        const f8 pc = __builtin_ia32_blendvps256(p, (f8){} - 87.0f, (f8)(p < -87.0f));
+        const f8 kf = __builtin_ia32_roundps256(pc * 1.44269504088896341f, 4);
+        f8 x = pc - kf * 0.693359375f;
+        x = x - kf * -2.12194440e-4f;
+        const f8 xx = x * x;
+        f8 y = (f8){} + 1.9875691500e-4f;
+        y = y * x + 1.3981999507e-3f;
+        y = y * x + 8.3334519073e-3f;
+        y = y * x + 4.1665795894e-2f;
+        y = y * x + 1.6666665459e-1f;
+        y = y * x + 5.0000001201e-1f;
+        y = y * xx + x + 1.0f;
+        const i8 bits = (__builtin_convertvector(kf, i8) + 127) << 23;
+        G = y * (f8)bits;
+    }
 """
 
 # C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte

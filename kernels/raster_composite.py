@@ -5,7 +5,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, TILE_SIZE, TILE_TAKE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, TILE_SIZE, TILE_TAKE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 
@@ -15,6 +15,9 @@ __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 # α = min(0.99, o·G), the stop test and the blend, as selects. Stopped lanes get their stop index and leave
 # their row's live count. REAL is float or double. Returns α evaluations | stopped pixels << 16.
 COMPOSITE_PAIR_SNIPPET = r"""
+#if WW_ROW8
+ROW8_BODY
+#else
     int n_eval = 0, n_stop = 0;
     const REAL half_tau = (REAL)-0.5 * tau;
     for (int py = py_lo; py <= py_hi; ++py) {
@@ -85,6 +88,92 @@ EXP_LANE
         }
     }
     return n_eval | (n_stop << 16);
+#endif
+"""
+
+
+# COMPOSITE_PAIR_SNIPPET's body on AVX2 (ROW8_COND, float32): the same per-lane arithmetic on 8-lane vectors, in
+# windows of 8 lanes. Per pair, the per-column terms (dx, a·dx², the |dx| ≤ r and lane < nx test) are computed once
+# for the 16 columns. Per row, a first pass over both halves finds the lanes whose footprint holds a running pixel;
+# when they span at most 8 columns, one 8-lane window (at min(first, 8): it stays inside the row) does the row,
+# else the two halves. Lanes outside the window have no running pixel in the footprint, so in the 16-lane loop
+# they change nothing either: the image is the same, bit for bit.
+COMPOSITE_PAIR_ROW8 = r"""
+ROW8_TYPES
+    int n_eval = 0, n_stop = 0;
+    const float half_tau = -0.5f * tau;
+    float dxs[16], adx2[16];
+    int colm[16];
+    {
+        const i8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
+        for (int h = 0; h < 16; h += 8) {
+            const f8 dx = __builtin_convertvector(lane + (x0 + h), f8) + 0.5f - u;
+            const f8 adx = a * dx;
+            *(f8u*)(dxs + h) = dx;
+            *(f8u*)(adx2 + h) = adx * dx;
+            const f8 adx_abs = (f8)((i8)dx & 0x7fffffff);
+            *(i8u*)(colm + h) = (lane + h < nx) & (adx_abs <= r);
+        }
+    }
+    for (int py = py_lo; py <= py_hi; ++py) {
+        const int ry = py - y0;
+        if (row_live.data[row_live_base + ry] == 0) continue;
+        const float dy = (float)py + 0.5f - v;
+        if ((dy < 0.0f ? -dy : dy) > r) continue;
+        float* pr = state.data + base + ry * 16;
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        int live16 = 0;  // the first pass: lanes whose footprint holds a running pixel
+        for (int h = 0; h < 16; h += 8) {
+            const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
+            const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (*(const f8u*)(pr + 1024 + h) > 0.0f);
+            live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+        }
+        if (!live16) continue;
+        const int first = __builtin_ctz(live16), last = 31 - __builtin_clz(live16);
+        const int s_lo = last - first < 8 ? (first < 8 ? first : 8) : 0;
+        const int s_hi = last - first < 8 ? s_lo : 8;
+        float wl[16];
+        int stopped = 0;
+        for (int s = s_lo; s <= s_hi; s += 8) {
+            float* q = pr + s;
+            const f8 dx = *(const f8u*)(dxs + s);
+            const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
+EXP8
+            const f8 t = *(const f8u*)(q + 1024);
+            const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (t > 0.0f);
+            const f8 og = o * G;
+            const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, og, (f8)(og < alpha_max));
+            const f8 t_next = t * (1.0f - al);
+            const i8 ends = t_next <= t_min;
+            const f8 stop_here = (f8)(live & ends);
+            const f8 blend = (f8)(live & ~ends);
+            const f8 w = al * t;
+            const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
+                vd = *(const f8u*)(q + 768);
+            *(f8u*)q = __builtin_ia32_blendvps256(vr, vr + w * c0, blend);
+            *(f8u*)(q + 256) = __builtin_ia32_blendvps256(vg, vg + w * c1, blend);
+            *(f8u*)(q + 512) = __builtin_ia32_blendvps256(vb, vb + w * c2, blend);
+            *(f8u*)(q + 768) = __builtin_ia32_blendvps256(vd, vd + w * z, blend);
+            *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(__builtin_ia32_blendvps256(t, t_next, blend), -t, stop_here);
+            n_eval += __builtin_popcount(__builtin_ia32_movmskps256((f8)live));
+            stopped |= __builtin_ia32_movmskps256(stop_here) << s;
+            if (sg >= 0) *(f8u*)(wl + s) = (f8)((i8)w & (i8)blend);
+        }
+        if (sg >= 0) {  // attribution: w into the object's channel (the window's lanes; the others add 0)
+            float* ap = attribution.data + (long long)sg * attribution.shape[1] + py * width + x0;
+            const int l_end = s_hi + 8 < nx ? s_hi + 8 : nx;
+            for (int l = s_lo; l < l_end; ++l) ap[l] = ap[l] + wl[l];
+        }
+        while (stopped) {
+            const int l = __builtin_ctz(stopped);
+            stopped &= stopped - 1;
+            stop.data[py * width + x0 + l] = k;
+            row_live.data[row_live_base + ry] -= 1;
+            n_stop += 1;
+        }
+    }
+    return n_eval | (n_stop << 16);
 """
 
 
@@ -105,7 +194,11 @@ def build(real) -> SimpleNamespace:
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE  # one channel of a tile's running state
 
-    @wp.func_native(COMPOSITE_PAIR_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    row8 = COMPOSITE_PAIR_ROW8.replace("ROW8_TYPES", ROW8_TYPES).replace("EXP8", EXP8)
+    snippet = COMPOSITE_PAIR_SNIPPET.replace("ROW8_BODY", row8).replace("EXP_LANE", EXP_LANE).replace("REAL", ctype)
+    snippet = snippet.replace("WW_ROW8", ROW8_COND if real == wp.float32 else "0")
+
+    @wp.func_native(snippet)
     def composite_pair(state: wp.array(dtype=real), base: int, row_live: wp.array(dtype=wp.int32),
                        row_live_base: int, stop: wp.array(dtype=wp.int32), width: int, k: int,
                        x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
