@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -18,6 +18,9 @@ __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 # groups of 4 were 30 % slower. SoA planes of 256 at
 # base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
 COMPOSITE_PAIR_BWD_SNIPPET = r"""
+#if WW_ROW8
+ROW8_BODY
+#else
 #if defined(__AVX512F__) || defined(__CUDA_ARCH__)
 #define LANE_GROUP 16
 #else
@@ -110,6 +113,136 @@ EXP_LANE
         gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
     }
     return touched;
+#endif
+"""
+
+
+# COMPOSITE_PAIR_BWD_SNIPPET's body on AVX2 (ROW8_COND, float32): the same per-lane arithmetic on 8-lane vectors.
+# Per pair, the per-column terms are computed once, and a first pass over the rows finds the lanes that take part
+# (inside the footprint, k before the pixel's stop; none of this changes during the pair). When they span at most
+# 8 columns, one 8-lane window at min(first, 8) does every row and the ten sums stay in registers; else both
+# halves do. Lane l's sums are lane l's of the 16-lane code (the lanes left out would have added zeros), so the
+# pairwise reduction at the end sees the same numbers: the gradients are the same, bit for bit.
+COMPOSITE_PAIR_BWD_ROW8 = r"""
+ROW8_TYPES
+    float dxs[16], adx[16], adx2[16], hdx2[16], bdx[16], fa[16];
+    int colm[16], rmask[16];
+    {
+        const i8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
+        for (int h = 0; h < 16; h += 8) {
+            const f8 dx = __builtin_convertvector(lane + (x0 + h), f8) + 0.5f - u;
+            const f8 ax = a * dx;
+            *(f8u*)(dxs + h) = dx;
+            *(f8u*)(adx + h) = ax;
+            *(f8u*)(adx2 + h) = ax * dx;
+            *(f8u*)(hdx2 + h) = 0.5f * dx * dx;
+            *(f8u*)(bdx + h) = b * dx;
+            *(f8u*)(fa + h) = (f8){};
+            const f8 dx_abs = (f8)((i8)dx & 0x7fffffff);
+            *(i8u*)(colm + h) = (lane + h < nx) & (dx_abs <= r);
+        }
+    }
+    const float half_tau = -0.5f * tau;
+    int any = 0;
+    for (int py = py_lo; py <= py_hi; ++py) {  // the first pass: the lanes of each row that take part
+        const int ry = py - y0;
+        rmask[ry] = 0;
+        if (k >= row_stop.data[row_base + ry]) continue;
+        const float dy = (float)py + 0.5f - v;
+        if ((dy < 0.0f ? -dy : dy) > r) continue;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        int live16 = 0;
+        for (int h = 0; h < 16; h += 8) {
+            const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
+            const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (k < *(const i8u*)(sk + h));
+            live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+        }
+        rmask[ry] = live16;
+        any |= live16;
+    }
+    if (!any) return 0;
+    // one window of the row: the ten per-lane sums of lanes s..s+7 in A
+    auto window = [&](int s, int py, f8* A) {
+        const int ry = py - y0;
+        const float dy = (float)py + 0.5f - v;
+        float* q = state.data + base + ry * 16 + s;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        const f8 dx = *(const f8u*)(dxs + s);
+        const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
+EXP8
+        const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
+        const f8 raw = o * G;
+        const i8 unclamped = raw < alpha_max;
+        const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, raw, (f8)unclamped);
+        const f8 one_minus = 1.0f - al;
+        const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
+            vd = *(const f8u*)(q + 768);
+        const f8 t_behind = *(const f8u*)(q + 1024), behind = *(const f8u*)(q + 1280), tfv = *(const f8u*)(q + 1536);
+        const f8 inv_one_minus = 1.0f / one_minus;
+        const f8 t = t_behind * inv_one_minus;
+        const f8 w = al * t;
+        const f8 fv = c0 * vr + c1 * vg + c2 * vb + z * vd + *(const f8u*)(fa + s);
+        const f8 v_al = t * (fv - behind) + tfv * inv_one_minus;
+        const f8 s_new = al * fv + one_minus * behind;
+        const f8 livef = (f8)live;
+        *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(t_behind, t, livef);
+        *(f8u*)(q + 1280) = __builtin_ia32_blendvps256(behind, s_new, livef);
+        const f8 wv = (f8)((i8)w & live);
+        A[6] += (f8)((i8)(wv * vr) & live);  // selects, not products: idle lanes may hold anything
+        A[7] += (f8)((i8)(wv * vg) & live);
+        A[8] += (f8)((i8)(wv * vb) & live);
+        A[9] += (f8)((i8)(wv * vd) & live);
+        const i8 lu = live & unclamped;
+        const f8 v_pow = (f8)((i8)(al * v_al) & lu);
+        A[5] += (f8)((i8)(G * v_al) & lu);
+        A[2] -= *(const f8u*)(hdx2 + s) * v_pow;
+        A[3] -= dx * dy * v_pow;
+        A[4] -= 0.5f * dy * dy * v_pow;
+        A[0] += (*(const f8u*)(adx + s) + bdy) * v_pow;
+        A[1] += (*(const f8u*)(bdx + s) + c * dy) * v_pow;
+    };
+    auto load_fa = [&](int py) {
+        if (sg >= 0) {
+            const float* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
+            for (int l = 0; l < nx; ++l) fa[l] = ap[l];
+        }
+    };
+    // the sums of the 16 lanes, pairwise 16 → 8 → 4 → 2 → 1 as in the 16-lane code: the first step adds lane l + 8
+    // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window
+    typedef float f4 __attribute__((vector_size(16)));
+    f8 S[10];
+    const int first = __builtin_ctz(any), last = 31 - __builtin_clz(any);
+    if (last - first < 8) {
+        const int s = first < 8 ? first : 8;
+        f8 A[10] = {};
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!rmask[py - y0]) continue;
+            load_fa(py);
+            window(s, py, A);
+        }
+        const i8 rot = ((i8){0, 1, 2, 3, 4, 5, 6, 7} - s) & 7;
+        for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
+    } else {
+        f8 A[10] = {}, B[10] = {};
+        for (int py = py_lo; py <= py_hi; ++py) {
+            const int m = rmask[py - y0];
+            if (!m) continue;
+            load_fa(py);
+            if (m & 255) window(0, py, A);
+            if (m >> 8) window(8, py, B);
+        }
+        for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
+    }
+    float* gp = (float*)grad.data + (long long)grad_index * 10;
+    for (int j = 0; j < 10; ++j) {
+        const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
+        gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
+    }
+    return 1;
 """
 
 
@@ -189,7 +322,11 @@ def build(real) -> SimpleNamespace:
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE
 
-    @wp.func_native(COMPOSITE_PAIR_BWD_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    row8 = COMPOSITE_PAIR_BWD_ROW8.replace("ROW8_TYPES", ROW8_TYPES).replace("EXP8", EXP8)
+    snippet = COMPOSITE_PAIR_BWD_SNIPPET.replace("ROW8_BODY", row8).replace("EXP_LANE", EXP_LANE).replace("REAL", ctype)
+    snippet = snippet.replace("WW_ROW8", ROW8_COND if real == wp.float32 else "0")
+
+    @wp.func_native(snippet)
     def composite_pair_bwd(state: wp.array(dtype=real), base: int, stop_tile: wp.array(dtype=wp.int32),
                            row_stop: wp.array(dtype=wp.int32), row_base: int, v_attr: wp.array2d(dtype=real),
                            width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
