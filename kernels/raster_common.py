@@ -73,23 +73,34 @@ ROW8_TYPES = r"""
     typedef int i8 __attribute__((vector_size(32)));
     typedef float f8u __attribute__((vector_size(32), aligned(4)));
     typedef int i8u __attribute__((vector_size(32), aligned(4)));
+    // the exp constants as opaque register values (the empty asm): the compiler keeps or spills them instead of
+    // reloading each from the constant pool through a 64-bit address at every use (two instructions each)
+#define WW_OPAQUE(x) __asm__("" : "+x"(x))
+    f8 K_m87 = (f8){} - 87.0f, K_log2e = (f8){} + 1.44269504088896341f, K_ln2_hi = (f8){} + 0.693359375f,
+       K_ln2_lo = (f8){} - 2.12194440e-4f, K_p0 = (f8){} + 1.9875691500e-4f, K_p1 = (f8){} + 1.3981999507e-3f,
+       K_p2 = (f8){} + 8.3334519073e-3f, K_p3 = (f8){} + 4.1665795894e-2f, K_p4 = (f8){} + 1.6666665459e-1f,
+       K_p5 = (f8){} + 5.0000001201e-1f, K_one = (f8){} + 1.0f;
+    i8 K_127 = (i8){} + 127;
+    WW_OPAQUE(K_m87); WW_OPAQUE(K_log2e); WW_OPAQUE(K_ln2_hi); WW_OPAQUE(K_ln2_lo); WW_OPAQUE(K_p0);
+    WW_OPAQUE(K_p1); WW_OPAQUE(K_p2); WW_OPAQUE(K_p3); WW_OPAQUE(K_p4); WW_OPAQUE(K_p5); WW_OPAQUE(K_one);
+    WW_OPAQUE(K_127);
 """
 EXP8 = r"""
     f8 G;
     {
-        const f8 pc = __builtin_ia32_blendvps256(p, (f8){} - 87.0f, (f8)(p < -87.0f));
-        const f8 kf = __builtin_ia32_roundps256(pc * 1.44269504088896341f, 4);
-        f8 x = pc - kf * 0.693359375f;
-        x = x - kf * -2.12194440e-4f;
+        const f8 pc = __builtin_ia32_blendvps256(p, K_m87, (f8)(p < K_m87));
+        const f8 kf = __builtin_ia32_roundps256(pc * K_log2e, 4);
+        f8 x = pc - kf * K_ln2_hi;
+        x = x - kf * K_ln2_lo;
         const f8 xx = x * x;
-        f8 y = (f8){} + 1.9875691500e-4f;
-        y = y * x + 1.3981999507e-3f;
-        y = y * x + 8.3334519073e-3f;
-        y = y * x + 4.1665795894e-2f;
-        y = y * x + 1.6666665459e-1f;
-        y = y * x + 5.0000001201e-1f;
-        y = y * xx + x + 1.0f;
-        const i8 bits = (__builtin_convertvector(kf, i8) + 127) << 23;
+        f8 y = K_p0;
+        y = y * x + K_p1;
+        y = y * x + K_p2;
+        y = y * x + K_p3;
+        y = y * x + K_p4;
+        y = y * x + K_p5;
+        y = y * xx + x + K_one;
+        const i8 bits = (__builtin_convertvector(kf, i8) + K_127) << 23;
         G = y * (f8)bits;
     }
 """
