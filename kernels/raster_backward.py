@@ -226,14 +226,17 @@ EXP8
         }
         const i8 rot = ((i8){0, 1, 2, 3, 4, 5, 6, 7} - s) & 7;
         for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
-    } else {
+    } else {  // both halves, one pass over the rows each (each lane's rows in the same order; ten sums at a time)
         f8 A[10] = {}, B[10] = {};
         for (int py = py_lo; py <= py_hi; ++py) {
-            const int m = rmask[py - y0];
-            if (!m) continue;
+            if (!(rmask[py - y0] & 255)) continue;
             load_fa(py);
-            if (m & 255) window(0, py, A);
-            if (m >> 8) window(8, py, B);
+            window(0, py, A);
+        }
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!(rmask[py - y0] >> 8)) continue;
+            load_fa(py);
+            window(8, py, B);
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
