@@ -669,11 +669,11 @@ def rasterize_backward(
     v_rot = POOL.take(tmp, "v_rot", m_alloc, K.mat33, dev, zero=True)
     v_trans = POOL.take(tmp, "v_trans", m_alloc, K.vec3, dev, zero=True)
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
-    inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
+    inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
               W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
-            _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
+            _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([
         (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
         for b, e in _split(n, nthreads)

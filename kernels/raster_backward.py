@@ -431,7 +431,7 @@ def build(real) -> SimpleNamespace:
     @wp.kernel(module=module)
     def project_bwd(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
-        opacity_logits: wp.array(dtype=real), sh: wp.array3d(dtype=real), sh_count: int,
+        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
@@ -441,26 +441,23 @@ def build(real) -> SimpleNamespace:
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
-        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array3d(dtype=real),  # out, every entry written
+        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array2d(dtype=vec3),  # out, every entry written
         v_rot_cw: wp.array(dtype=mat33),  # [N] ∂L/∂R_cw per Gaussian (when pose_grad)
         v_trans_cw: wp.array(dtype=vec3),  # [N] ∂L/∂t_cw per Gaussian
         v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
     ):
         i = wp.tid() + begin
         # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
-        for k in range(sh_count, v_sh.shape[1]):
-            v_sh[i, k, 0] = real(0.0)
-            v_sh[i, k, 1] = real(0.0)
-            v_sh[i, k, 2] = real(0.0)
+        zero3 = vec3(real(0.0), real(0.0), real(0.0))
+        for k in range(sh_count, v_sh.shape[1]):  # [N, K] of vec3: one store, one load per coefficient
+            v_sh[i, k] = zero3
         if radius[i] <= real(0.0):
             v_means[i] = vec3(real(0.0), real(0.0), real(0.0))
             v_quats[i] = vec4(real(0.0), real(0.0), real(0.0), real(0.0))
             v_log_scales[i] = vec3(real(0.0), real(0.0), real(0.0))
             v_opacity_logits[i] = real(0.0)
             for k in range(sh_count):
-                v_sh[i, k, 0] = real(0.0)
-                v_sh[i, k, 1] = real(0.0)
-                v_sh[i, k, 2] = real(0.0)
+                v_sh[i, k] = zero3
             return
         gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
         for s in range(1, slices):
@@ -496,10 +493,9 @@ def build(real) -> SimpleNamespace:
         for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
             if k < sh_count:
                 yb = sh_basis(k, d[0], d[1], d[2])
-                v_sh[i, k, 0] = yb[0] * v_raw[0]
-                v_sh[i, k, 1] = yb[0] * v_raw[1]
-                v_sh[i, k, 2] = yb[0] * v_raw[2]
-                s_dot = sh[i, k, 0] * v_raw[0] + sh[i, k, 1] * v_raw[1] + sh[i, k, 2] * v_raw[2]
+                v_sh[i, k] = vec3(yb[0] * v_raw[0], yb[0] * v_raw[1], yb[0] * v_raw[2])
+                shk = sh[i, k]
+                s_dot = shk[0] * v_raw[0] + shk[1] * v_raw[1] + shk[2] * v_raw[2]
                 v_d = v_d + s_dot * vec3(yb[1], yb[2], yb[3])
         v_dvec = (v_d - d * wp.dot(d, v_d)) / dn
         v_m = v_dvec
