@@ -18,7 +18,8 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
 3. **compositing** (``composite_fwd``, one thread per tile, :mod:`kernels.raster_composite`): one walk of the
    tile's list; for each Gaussian the rows of its α ≥ 1/255 ellipse inside the tile, each row's 16 pixels at
    once in a native snippet the compiler turns into masked SIMD (one 512-bit register of float32 per row where
-   the CPU has AVX-512): the exact per-pixel footprint test, ``exp(power)`` per lane (a vectorised Cephes
+   the CPU has AVX-512; on AVX2, 8-lane vectors over the window of the row's lanes that take part, the same
+   per-lane arithmetic): the exact per-pixel footprint test, ``exp(power)`` per lane (a vectorised Cephes
    ``expf``, ≤ ~1 ulp), the α clamp, the stop test and the blend as selects. A cheap first pass skips a row
    whose footprint holds no running pixel.
 4. **backward** (``composite_bwd`` back to front per tile over the same footprints and α values, then
@@ -97,6 +98,10 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 
 
 # ---------------------------------------------------------------------------------------------- host side
+# The compositing snippets' AVX2 bodies (8-lane windows, kernels.raster_common.ROW8_COND: float32 on AVX2 CPUs
+# without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
+# of the AVX2 bodies compares the two), only slower.
+ROW8 = True
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -572,7 +577,7 @@ def rasterize_forward(
                 K.bin_scatter, dim=1,
                 inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists, queue], device=dev))
         timer.step("composite", lambda: _launch(
-            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, bg],
+            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live],
             device=dev))
@@ -658,7 +663,7 @@ def rasterize_backward(
         _launch(K.composite_bwd, dim=count,
                 inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
                                w_depth_sum, flags, w_vattr]
-                + scratch + [j * n, grad2d], device=dev)
+                + scratch + [j * n, grad2d, int(ROW8)], device=dev)
 
     for j in range(n_jobs):
         jobs.append(lambda j=j, count=(T - j + nthreads - 1) // nthreads: composite_job(j, count))

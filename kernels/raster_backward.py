@@ -19,8 +19,10 @@ __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 # base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
 COMPOSITE_PAIR_BWD_SNIPPET = r"""
 #if WW_ROW8
+    if (row8) {
 ROW8_BODY
-#else
+    }
+#endif
 #if defined(__AVX512F__) || defined(__CUDA_ARCH__)
 #define LANE_GROUP 16
 #else
@@ -113,7 +115,6 @@ EXP_LANE
         gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
     }
     return touched;
-#endif
 """
 
 
@@ -335,9 +336,10 @@ def build(real) -> SimpleNamespace:
                            width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                            u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
-                           grad: wp.array(dtype=vec10), grad_index: int) -> int:
+                           grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
-        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``; ``row8`` ≠ 0 runs the AVX2 body where
+        it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
         ...
 
     @wp.func_native(TILE_SETUP_BWD_SNIPPET.replace("REAL", ctype))
@@ -385,6 +387,7 @@ def build(real) -> SimpleNamespace:
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
         grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
+        row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
@@ -426,7 +429,7 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + sp.gid)
+                                   c_alpha_max, grad2d, grad_offset + sp.gid, row8)
 
     @wp.kernel(module=module)
     def project_bwd(

@@ -173,7 +173,8 @@ def stage_module(stage: str, real, *, wide_simd: bool = False):
     stage recompiles only that stage. Warp's adjoints are off (the backward is written by hand).
 
     ``wide_simd``: let the compiler use 512-bit vectors where the CPU has them (clang's default for AVX-512 CPUs
-    is 256 bits); the compositing snippets work on 16-pixel tile rows, one AVX-512 register of float32."""
+    is 256 bits); the compositing snippets work on 16-pixel tile rows, one AVX-512 register of float32 (on AVX2
+    CPUs their ROW8 bodies use 8-lane vectors, see ROW8_COND)."""
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}.{stage}")
     module.options["enable_backward"] = False

@@ -16,8 +16,10 @@ __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 # their row's live count. REAL is float or double. Returns α evaluations | stopped pixels << 16.
 COMPOSITE_PAIR_SNIPPET = r"""
 #if WW_ROW8
+    if (row8) {
 ROW8_BODY
-#else
+    }
+#endif
     int n_eval = 0, n_stop = 0;
     const REAL half_tau = (REAL)-0.5 * tau;
     for (int py = py_lo; py <= py_hi; ++py) {
@@ -88,7 +90,6 @@ EXP_LANE
         }
     }
     return n_eval | (n_stop << 16);
-#endif
 """
 
 
@@ -204,10 +205,10 @@ def build(real) -> SimpleNamespace:
                        x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                        u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                        c0: real, c1: real, c2: real, z: real, sg: int, attribution: wp.array2d(dtype=real),
-                       alpha_max: real, t_min: real) -> int:
+                       alpha_max: real, t_min: real, row8: int) -> int:
         """Blend one Gaussian into the rows py_lo..py_hi of one tile (SoA running state r, g, b, depth_sum, T:
-        planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row). Returns
-        ``α evaluations | stopped pixels << 16``."""
+        planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row); ``row8`` ≠ 0
+        runs the AVX2 body where it is compiled in (ROW8_COND). Returns ``α evaluations | stopped pixels << 16``."""
         ...
 
     @wp.func_native(PREFETCH_ENTRY)
@@ -231,6 +232,7 @@ def build(real) -> SimpleNamespace:
         tile_set: int, tile_sets: int,  # this launch's own tile set (tiles ≡ tile_set mod tile_sets) and the count
         queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
         tile_count: int,
+        row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
         background: vec3,
         rgb: wp.array(dtype=vec3),  # [H·W] out
         trans: wp.array(dtype=real),  # [H·W] out: final transmittance
@@ -291,7 +293,7 @@ def build(real) -> SimpleNamespace:
                 packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
                                         y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
                                         sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
-                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min)
+                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8)
                 n_eval += packed & 65535
                 n_done += packed >> 16
             k += 1

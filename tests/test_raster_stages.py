@@ -281,3 +281,31 @@ def _tile_stats(out):
     import warp as wp
 
     return wp.to_torch(out._saved.tile_stats)
+
+
+@pytest.mark.parametrize("seed,kind,deg,threads", [(91, "mixed", 3, 2), (92, "overlap", 1, 1), (93, "aniso", 2, 2)])
+def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
+    """The compositing snippets' AVX2 bodies (8-lane windows, ``kernels.raster.ROW8``; float32 on AVX2 CPUs without
+    AVX-512) against their 16-lane loops: bit-identical images, attribution and gradients of every input, the pose
+    and the background, with attribution on and a partial tile column and row (61×45). Where the AVX2 bodies are
+    not compiled in (other CPUs) both runs take the 16-lane loop and the test checks nothing beyond determinism."""
+    import kernels.raster as kr
+
+    scene, cam = make_scene(1500, seed, kind=kind, sh_degree=deg, n_objects=2, width=61, height=45)
+    runs = []
+    for row8 in (True, False):
+        monkeypatch.setattr(kr, "ROW8", row8)
+        leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+        pose = torch.tensor(cam.world_from_cam, dtype=torch.float32, requires_grad=True)
+        bg = torch.tensor([0.3, 0.1, 0.6], requires_grad=True)
+        out = wamwarp.render(dict(leaves, object_id=scene["object_id"]), cam, world_from_cam=pose, background=bg,
+                             attribution_ids=[-1, 0, 1], threads=threads)
+        g = torch.Generator().manual_seed(seed)
+        loss = sum((x * torch.randn(x.shape, generator=g)).sum()
+                   for x in (out.rgb, out.alpha, out.depth_sum, out.attribution)) + 0.01 * out.depth.sum()
+        loss.backward()
+        runs.append([out.rgb, out.alpha, out.depth, out.depth_sum, out.attribution]
+                    + [leaves[k].grad for k in PARAMS] + [pose.grad, bg.grad])
+    assert runs[0][0].abs().sum() > 0 and runs[0][5].abs().sum() > 0  # something was drawn and differentiated
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
