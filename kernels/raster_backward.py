@@ -144,6 +144,11 @@ ROW8_TYPES
         }
     }
     const float half_tau = -0.5f * tau;
+    // when the box's columns in the tile span at most 8 lanes the window is known without the first pass: every row
+    // runs it, and a row without a lane that takes part leaves the window before the exp (it would add zeros)
+    const int colm16 = __builtin_ia32_movmskps256(*(const f8u*)colm)
+        | __builtin_ia32_movmskps256(*(const f8u*)(colm + 8)) << 8;
+    const bool narrow = colm16 != 0 && (31 - __builtin_clz(colm16)) - __builtin_ctz(colm16) < 8;
     int any = 0;
     for (int py = py_lo; py <= py_hi; ++py) {  // the first pass: the lanes of each row that take part
         const int ry = py - y0;
@@ -151,6 +156,11 @@ ROW8_TYPES
         if (k >= row_stop.data[row_base + ry]) continue;
         const float dy = (float)py + 0.5f - v;
         if ((dy < 0.0f ? -dy : dy) > r) continue;
+        if (narrow) {
+            rmask[ry] = colm16;
+            any |= colm16;
+            continue;
+        }
         const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
         const float cdy = c * dy * dy;
         const float bdy = b * dy;
@@ -174,8 +184,9 @@ ROW8_TYPES
         const float bdy = b * dy;
         const f8 dx = *(const f8u*)(dxs + s);
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
-EXP8
         const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
+        if (!__builtin_ia32_movmskps256((f8)live)) return;
+EXP8
         const f8 raw = o * G;
         const i8 unclamped = raw < alpha_max;
         const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, raw, (f8)unclamped);
