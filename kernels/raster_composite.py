@@ -116,6 +116,13 @@ ROW8_TYPES
             *(i8u*)(colm + h) = (lane + h < nx) & (adx_abs <= r);
         }
     }
+    // when the box's columns in the tile span at most 8 lanes, every row takes the window at the first of them
+    // without the first pass (and leaves it before the exp when no lane of it runs)
+    const int colm16 = __builtin_ia32_movmskps256(*(const f8u*)colm)
+        | __builtin_ia32_movmskps256(*(const f8u*)(colm + 8)) << 8;
+    if (!colm16) return 0;
+    const int c_first = __builtin_ctz(colm16);
+    const bool narrow = (31 - __builtin_clz(colm16)) - c_first < 8;
     for (int py = py_lo; py <= py_hi; ++py) {
         const int ry = py - y0;
         if (row_live.data[row_live_base + ry] == 0) continue;
@@ -124,25 +131,34 @@ ROW8_TYPES
         float* pr = state.data + base + ry * 16;
         const float cdy = c * dy * dy;
         const float bdy = b * dy;
-        int live16 = 0;  // the first pass: lanes whose footprint holds a running pixel
-        for (int h = 0; h < 16; h += 8) {
-            const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
-            const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (*(const f8u*)(pr + 1024 + h) > 0.0f);
-            live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+        int s_lo, s_hi;
+        if (narrow) {
+            s_lo = s_hi = c_first < 8 ? c_first : 8;
+        } else {
+            int live16 = 0;  // the first pass: lanes whose footprint holds a running pixel
+            for (int h = 0; h < 16; h += 8) {
+                const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
+                const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (*(const f8u*)(pr + 1024 + h) > 0.0f);
+                live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+            }
+            if (!live16) continue;
+            const int first = __builtin_ctz(live16), last = 31 - __builtin_clz(live16);
+            s_lo = last - first < 8 ? (first < 8 ? first : 8) : 0;
+            s_hi = last - first < 8 ? s_lo : 8;
         }
-        if (!live16) continue;
-        const int first = __builtin_ctz(live16), last = 31 - __builtin_clz(live16);
-        const int s_lo = last - first < 8 ? (first < 8 ? first : 8) : 0;
-        const int s_hi = last - first < 8 ? s_lo : 8;
         float wl[16];
         int stopped = 0;
         for (int s = s_lo; s <= s_hi; s += 8) {
             float* q = pr + s;
             const f8 dx = *(const f8u*)(dxs + s);
             const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
-EXP8
             const f8 t = *(const f8u*)(q + 1024);
             const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (t > 0.0f);
+            if (!__builtin_ia32_movmskps256((f8)live)) {
+                if (sg >= 0) *(f8u*)(wl + s) = (f8){};
+                continue;
+            }
+EXP8
             const f8 og = o * G;
             const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, og, (f8)(og < alpha_max));
             const f8 t_next = t * (1.0f - al);
