@@ -434,6 +434,9 @@ def rasterize_forward(
     order = take(keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
     bad = take(tmp, "bad", 3, wp.int32, zero=True)  # [0], [1]: bad-input flags of project_fwd; [2]: pairs
+    splat_g = take(tmp, "splat_g", n_alloc, K.Splat)  # project_fwd's packed Splats by Gaussian index
+    slot = slot.to(torch.int32)  # held by this frame while the launches read it (_wp's view does not own it)
+    w_slot = _wp(slot) if n else None
 
     scatter = plan.binning == "scatter"
     if not scatter and plan.binning != "radix":
@@ -463,11 +466,12 @@ def rasterize_forward(
         common = [w_means, w_quats, w_scales, w_logits, w_sh, plan.sh_count, rot, trans, campos,
                   real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy), W, H, real(plan.near), real(plan.far),
                   plan.tiles_x, plan.tiles_y, float(4.0e9 / plan.far)]
-        outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad]
+        outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad,
+                splat_g]
 
         def project_job(r, b, e):
             counts = tile_counts[r * (T + 1):(r + 1) * (T + 1)]
-            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m], outputs=outs,
+            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m, w_slot], outputs=outs,
                                                   device=dev))
 
             def count():
@@ -495,12 +499,10 @@ def rasterize_forward(
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
-    slot = slot.to(torch.int32)  # held by this frame while the launches read it (_wp's view does not own it)
-    w_slot = _wp(slot) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
     lists_len = max(total, 1)
-    pack_inputs = [mean2d, conic, opacity, color, depth, radius, w_slot, rect]
+    pack_inputs = [splat_g, rect]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
         if len(sort_runs) == 2:

@@ -23,32 +23,18 @@ def build(real) -> SimpleNamespace:
     @wp.kernel(module=module)
     def pack_splats(
         order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
-        mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3), opacity: wp.array(dtype=real),
-        color: wp.array(dtype=vec3), depth: wp.array(dtype=real), radius: wp.array(dtype=real),
-        slot: wp.array(dtype=wp.int32), rect: wp.array(dtype=wp.vec4i),
+        splat_g: wp.array(dtype=Splat),  # [N] the packed Splats by Gaussian index (project_fwd)
+        rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles by Gaussian index
         begin: int,
-        splats: wp.array(dtype=Splat),  # [N] out
+        splats: wp.array(dtype=Splat),  # [N] out: in slot order
         rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
     ):
+        # a gather of one 64-byte struct and one rectangle per slot (it gathered eight arrays: eight cache misses
+        # per Gaussian)
         j = wp.tid() + begin
         g = order[j]
         rect_sorted[j] = rect[g]
-        sp = Splat()
-        sp.gid = g
-        sp.radius = radius[g]
-        if sp.radius > real(0.0):
-            cn = conic[g]
-            o = opacity[g]
-            sp.uv = mean2d[g]
-            sp.conic = cn
-            sp.opacity = o
-            sp.tau = real(2.0) * wp.log(real(255.0) * o)
-            # the ellipse q ≤ τ has half-height sqrt(τ Σyy), Σyy = a / det(conic)
-            sp.y_extent = wp.sqrt(wp.max(sp.tau, real(0.0)) * cn[0] / (cn[0] * cn[2] - cn[1] * cn[1]))
-            sp.color = color[g]
-            sp.depth = depth[g]
-            sp.slot = slot[g]
-        splats[j] = sp
+        splats[j] = splat_g[g]
 
     @wp.kernel(module=module)
     def merge_runs(

@@ -26,6 +26,7 @@ def build(real) -> SimpleNamespace:
     covariance_world = C.covariance_world
     ewa_project = C.ewa_project
     view_dir = C.view_dir
+    Splat = C.Splat
 
     @wp.kernel(module=module)
     def project_fwd(
@@ -44,6 +45,7 @@ def build(real) -> SimpleNamespace:
         far_key_scale: wp.float64,  # 4e9 / far, for the quantised depth key of the radix path
         begin: int,  # first Gaussian of this launch (launch ranges split across threads)
         key_split: int,  # m: the sort runs are Gaussians [0, m) and [m, N) (m = N: one run)
+        slot: wp.array(dtype=wp.int32),  # [N] attribution channel or −1
         mean2d: wp.array(dtype=vec2),  # [N] out: pixel coordinates
         conic: wp.array(dtype=vec3),  # [N] out: inverse 2D covariance (a, b, c)
         opacity: wp.array(dtype=real),  # [N] out
@@ -57,6 +59,8 @@ def build(real) -> SimpleNamespace:
         order: wp.array(dtype=wp.int32),  # [2N] out: Gaussian ids (sort values), laid out as depth_key
         depth_key_q: wp.array(dtype=wp.int64),  # [N] out: quantised depth for radix keys
         bad: wp.array(dtype=wp.int32),  # [2] out: 1 + index of a non-finite input / zero quaternion
+        splat_g: wp.array(dtype=Splat),  # [N] out: the packed Splat by Gaussian index (pack_splats gathers it in
+        # depth order: one 64-byte struct per Gaussian instead of eight arrays)
     ):
         i = wp.tid() + begin
         key_at = i
@@ -67,6 +71,9 @@ def build(real) -> SimpleNamespace:
         rect[i] = wp.vec4i(0, 0, 0, 0)
         depth_key[key_at] = wp.float32(_DEPTH_KEY_CULLED)
         order[key_at] = i
+        culled = Splat()
+        culled.gid = i
+        splat_g[i] = culled
         m = means[i]
         q = quats[i]
         ls = log_scales[i]
@@ -83,7 +90,8 @@ def build(real) -> SimpleNamespace:
         if not wp.isfinite(col):
             bad[0] = i + 1
             return
-        color[i] = vec3(wp.max(col[0], real(0.0)), wp.max(col[1], real(0.0)), wp.max(col[2], real(0.0)))
+        col_c = vec3(wp.max(col[0], real(0.0)), wp.max(col[1], real(0.0)), wp.max(col[2], real(0.0)))
+        color[i] = col_c
 
         pc = rot_cw * m + trans_cw
         z = pc[2]
@@ -119,8 +127,9 @@ def build(real) -> SimpleNamespace:
         y1 = int(wp.clamp(wp.floor((v + ry - c_half) / ts) + real(1.0), real(0.0), real(tiles_y)))
         if x1 <= x0 or y1 <= y0:
             return
+        cn = vec3(c / det, -b / det, a / det)
         mean2d[i] = vec2(u, v)
-        conic[i] = vec3(c / det, -b / det, a / det)
+        conic[i] = cn
         opacity[i] = o
         depth[i] = z
         radius[i] = r
@@ -128,6 +137,19 @@ def build(real) -> SimpleNamespace:
         tile_count[i] = (x1 - x0) * (y1 - y0)
         depth_key[key_at] = wp.float32(z)
         depth_key_q[i] = wp.int64(wp.float64(z) * far_key_scale)
+        sp = Splat()
+        sp.gid = i
+        sp.radius = r
+        sp.uv = vec2(u, v)
+        sp.conic = cn
+        sp.opacity = o
+        sp.tau = tau
+        # the ellipse q ≤ τ has half-height sqrt(τ Σyy), Σyy = a / det(conic)
+        sp.y_extent = wp.sqrt(wp.max(tau, real(0.0)) * cn[0] / (cn[0] * cn[2] - cn[1] * cn[1]))
+        sp.color = col_c
+        sp.depth = z
+        sp.slot = slot[i]
+        splat_g[i] = sp
 
 
     return SimpleNamespace(project_fwd=project_fwd)
