@@ -265,8 +265,12 @@ def main(argv=None):
     ap.add_argument("--verbose", action="store_true", help="show the extension build")
     ap.add_argument("--build-dir", type=Path, default=Path.home() / ".cache" / "wamwarp" / "opensplat-ext",
                     help="where the extension is built (reused by later runs; default %(default)s)")
+    ap.add_argument("--torch-threads", type=int, default=2,
+                    help="torch's intra-op threads for both sides (default 2: OpenSplat projects with torch ops; "
+                         "with 2, torch's OpenMP threads spin after each op and take a core from wamwarp's second "
+                         "thread, see docs/rasterizer.md; 1 is what bench_raster.py and a 2-core training loop use)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.torch_threads)
     reason = missing_prerequisite(args.opensplat.expanduser().resolve() if args.opensplat else None)
     uptime = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     if reason:
