@@ -13,8 +13,9 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    that projected them, merged stably by ``merge_runs``) followed by a stable scatter into the tiles
    (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix sort of int64
    ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
-   ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
-   the scatter path (the lists hold depth ranks, so a tile's walk moves forwards through memory).
+   ``pack_splats`` then gathers what compositing reads, one 64-byte struct per Gaussian (``project_fwd`` writes
+   it by Gaussian index), in depth order on the scatter path (the lists hold depth ranks, so a tile's walk
+   moves forwards through memory).
 3. **compositing** (``composite_fwd``, one thread per tile, :mod:`kernels.raster_composite`): one walk of the
    tile's list; for each Gaussian the rows of its α ≥ 1/255 ellipse inside the tile, each row's 16 pixels at
    once in a native snippet the compiler turns into masked SIMD (one 512-bit register of float32 per row where
