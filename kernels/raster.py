@@ -13,12 +13,14 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    that projected them, merged stably by ``merge_runs``) followed by a stable scatter into the tiles
    (``bin_scatter``, the CPU default: linear in the number of pairs) or from one radix sort of int64
    ``tile << 32 | depth`` keys (``emit_keys`` + ``wp.utils.radix_sort_pairs``, the CUDA default).
-   ``pack_splats`` then packs what compositing reads into one 64-byte struct per Gaussian, in depth order on
-   the scatter path (the lists hold depth ranks, so a tile's walk moves forwards through memory).
+   ``pack_splats`` then gathers what compositing reads, one 64-byte struct per Gaussian (``project_fwd`` writes
+   it by Gaussian index), in depth order on the scatter path (the lists hold depth ranks, so a tile's walk
+   moves forwards through memory).
 3. **compositing** (``composite_fwd``, one thread per tile, :mod:`kernels.raster_composite`): one walk of the
    tile's list; for each Gaussian the rows of its α ≥ 1/255 ellipse inside the tile, each row's 16 pixels at
    once in a native snippet the compiler turns into masked SIMD (one 512-bit register of float32 per row where
-   the CPU has AVX-512): the exact per-pixel footprint test, ``exp(power)`` per lane (a vectorised Cephes
+   the CPU has AVX-512; on AVX2, 8-lane vectors over the window of the row's lanes that take part, the same
+   per-lane arithmetic): the exact per-pixel footprint test, ``exp(power)`` per lane (a vectorised Cephes
    ``expf``, ≤ ~1 ulp), the α clamp, the stop test and the blend as selects. A cheap first pass skips a row
    whose footprint holds no running pixel.
 4. **backward** (``composite_bwd`` back to front per tile over the same footprints and α values, then
@@ -97,6 +99,10 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 
 
 # ---------------------------------------------------------------------------------------------- host side
+# The compositing snippets' AVX2 bodies (8-lane windows, kernels.raster_common.ROW8_COND: float32 on AVX2 CPUs
+# without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
+# of the AVX2 bodies compares the two), only slower.
+ROW8 = True
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -429,6 +435,9 @@ def rasterize_forward(
     order = take(keep, "order", 2 * n_alloc, wp.int32)
     depth_key_q = take(tmp, "depth_key_q", n_alloc, wp.int64)
     bad = take(tmp, "bad", 3, wp.int32, zero=True)  # [0], [1]: bad-input flags of project_fwd; [2]: pairs
+    splat_g = take(tmp, "splat_g", n_alloc, K.Splat)  # project_fwd's packed Splats by Gaussian index
+    slot = slot.to(torch.int32)  # held by this frame while the launches read it (_wp's view does not own it)
+    w_slot = _wp(slot) if n else None
 
     scatter = plan.binning == "scatter"
     if not scatter and plan.binning != "radix":
@@ -458,11 +467,12 @@ def rasterize_forward(
         common = [w_means, w_quats, w_scales, w_logits, w_sh, plan.sh_count, rot, trans, campos,
                   real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy), W, H, real(plan.near), real(plan.far),
                   plan.tiles_x, plan.tiles_y, float(4.0e9 / plan.far)]
-        outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad]
+        outs = [mean2d, conic, opacity, color, depth, radius, rect, g_tiles, depth_key, order, depth_key_q, bad,
+                splat_g]
 
         def project_job(r, b, e):
             counts = tile_counts[r * (T + 1):(r + 1) * (T + 1)]
-            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m], outputs=outs,
+            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m, w_slot], outputs=outs,
                                                   device=dev))
 
             def count():
@@ -490,12 +500,10 @@ def rasterize_forward(
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
-    slot = slot.to(torch.int32)  # held by this frame while the launches read it (_wp's view does not own it)
-    w_slot = _wp(slot) if n else None
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
     lists_len = max(total, 1)
-    pack_inputs = [mean2d, conic, opacity, color, depth, radius, w_slot, rect]
+    pack_inputs = [splat_g, rect]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
         if len(sort_runs) == 2:
@@ -572,7 +580,7 @@ def rasterize_forward(
                 K.bin_scatter, dim=1,
                 inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists, queue], device=dev))
         timer.step("composite", lambda: _launch(
-            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, bg],
+            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live],
             device=dev))
@@ -658,7 +666,7 @@ def rasterize_backward(
         _launch(K.composite_bwd, dim=count,
                 inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
                                w_depth_sum, flags, w_vattr]
-                + scratch + [j * n, grad2d], device=dev)
+                + scratch + [j * n, grad2d, int(ROW8)], device=dev)
 
     for j in range(n_jobs):
         jobs.append(lambda j=j, count=(T - j + nthreads - 1) // nthreads: composite_job(j, count))
@@ -669,11 +677,11 @@ def rasterize_backward(
     v_rot = POOL.take(tmp, "v_rot", m_alloc, K.mat33, dev, zero=True)
     v_trans = POOL.take(tmp, "v_trans", m_alloc, K.vec3, dev, zero=True)
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
-    inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh),
+    inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
               W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
-            _wp(grads["opacity_logits"]), _wp(grads["sh"]), v_rot, v_trans, v_campos]
+            _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([
         (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
         for b, e in _split(n, nthreads)

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -18,6 +18,11 @@ __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 # groups of 4 were 30 % slower. SoA planes of 256 at
 # base + c·256: 0–2 ∂L/∂rgb, 3 ∂L/∂depth_sum, 4 T, 5 S, 6 T_final·(∂L/∂alpha − bg·∂L/∂rgb).
 COMPOSITE_PAIR_BWD_SNIPPET = r"""
+#if WW_ROW8
+    if (row8) {
+ROW8_BODY
+    }
+#endif
 #if defined(__AVX512F__) || defined(__CUDA_ARCH__)
 #define LANE_GROUP 16
 #else
@@ -113,6 +118,149 @@ EXP_LANE
 """
 
 
+# COMPOSITE_PAIR_BWD_SNIPPET's body on AVX2 (ROW8_COND, float32): the same per-lane arithmetic on 8-lane vectors.
+# Per pair, the per-column terms are computed once, and a first pass over the rows finds the lanes that take part
+# (inside the footprint, k before the pixel's stop; none of this changes during the pair). When they span at most
+# 8 columns, one 8-lane window at min(first, 8) does every row and the ten sums stay in registers; else both
+# halves do. Lane l's sums are lane l's of the 16-lane code (the lanes left out would have added zeros), so the
+# pairwise reduction at the end sees the same numbers: the gradients are the same, bit for bit.
+COMPOSITE_PAIR_BWD_ROW8 = r"""
+ROW8_TYPES
+    float dxs[16], adx[16], adx2[16], hdx2[16], bdx[16], fa[16];
+    int colm[16], rmask[16];
+    {
+        const i8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
+        for (int h = 0; h < 16; h += 8) {
+            const f8 dx = __builtin_convertvector(lane + (x0 + h), f8) + 0.5f - u;
+            const f8 ax = a * dx;
+            *(f8u*)(dxs + h) = dx;
+            *(f8u*)(adx + h) = ax;
+            *(f8u*)(adx2 + h) = ax * dx;
+            *(f8u*)(hdx2 + h) = 0.5f * dx * dx;
+            *(f8u*)(bdx + h) = b * dx;
+            *(f8u*)(fa + h) = (f8){};
+            const f8 dx_abs = (f8)((i8)dx & 0x7fffffff);
+            *(i8u*)(colm + h) = (lane + h < nx) & (dx_abs <= r);
+        }
+    }
+    const float half_tau = -0.5f * tau;
+    // when the box's columns in the tile span at most 8 lanes the window is known without the first pass: every row
+    // runs it, and a row without a lane that takes part leaves the window before the exp (it would add zeros)
+    const int colm16 = __builtin_ia32_movmskps256(*(const f8u*)colm)
+        | __builtin_ia32_movmskps256(*(const f8u*)(colm + 8)) << 8;
+    const bool narrow = colm16 != 0 && (31 - __builtin_clz(colm16)) - __builtin_ctz(colm16) < 8;
+    int any = 0;
+    for (int py = py_lo; py <= py_hi; ++py) {  // the first pass: the lanes of each row that take part
+        const int ry = py - y0;
+        rmask[ry] = 0;
+        if (k >= row_stop.data[row_base + ry]) continue;
+        const float dy = (float)py + 0.5f - v;
+        if ((dy < 0.0f ? -dy : dy) > r) continue;
+        if (narrow) {
+            rmask[ry] = colm16;
+            any |= colm16;
+            continue;
+        }
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        int live16 = 0;
+        for (int h = 0; h < 16; h += 8) {
+            const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
+            const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (k < *(const i8u*)(sk + h));
+            live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+        }
+        rmask[ry] = live16;
+        any |= live16;
+    }
+    if (!any) return 0;
+    // one window of the row: the ten per-lane sums of lanes s..s+7 in A
+    auto window = [&](int s, int py, f8* A) {
+        const int ry = py - y0;
+        const float dy = (float)py + 0.5f - v;
+        float* q = state.data + base + ry * 16 + s;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        const f8 dx = *(const f8u*)(dxs + s);
+        const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
+        const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
+        if (!__builtin_ia32_movmskps256((f8)live)) return;
+EXP8
+        const f8 raw = o * G;
+        const i8 unclamped = raw < alpha_max;
+        const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, raw, (f8)unclamped);
+        const f8 one_minus = 1.0f - al;
+        const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
+            vd = *(const f8u*)(q + 768);
+        const f8 t_behind = *(const f8u*)(q + 1024), behind = *(const f8u*)(q + 1280), tfv = *(const f8u*)(q + 1536);
+        const f8 inv_one_minus = 1.0f / one_minus;
+        const f8 t = t_behind * inv_one_minus;
+        const f8 w = al * t;
+        const f8 fv = c0 * vr + c1 * vg + c2 * vb + z * vd + *(const f8u*)(fa + s);
+        const f8 v_al = t * (fv - behind) + tfv * inv_one_minus;
+        const f8 s_new = al * fv + one_minus * behind;
+        const f8 livef = (f8)live;
+        *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(t_behind, t, livef);
+        *(f8u*)(q + 1280) = __builtin_ia32_blendvps256(behind, s_new, livef);
+        const f8 wv = (f8)((i8)w & live);
+        A[6] += (f8)((i8)(wv * vr) & live);  // selects, not products: idle lanes may hold anything
+        A[7] += (f8)((i8)(wv * vg) & live);
+        A[8] += (f8)((i8)(wv * vb) & live);
+        A[9] += (f8)((i8)(wv * vd) & live);
+        const i8 lu = live & unclamped;
+        const f8 v_pow = (f8)((i8)(al * v_al) & lu);
+        A[5] += (f8)((i8)(G * v_al) & lu);
+        A[2] -= *(const f8u*)(hdx2 + s) * v_pow;
+        A[3] -= dx * dy * v_pow;
+        A[4] -= 0.5f * dy * dy * v_pow;
+        A[0] += (*(const f8u*)(adx + s) + bdy) * v_pow;
+        A[1] += (*(const f8u*)(bdx + s) + c * dy) * v_pow;
+    };
+    auto load_fa = [&](int py) {
+        if (sg >= 0) {
+            const float* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
+            for (int l = 0; l < nx; ++l) fa[l] = ap[l];
+        }
+    };
+    // the sums of the 16 lanes, pairwise 16 → 8 → 4 → 2 → 1 as in the 16-lane code: the first step adds lane l + 8
+    // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window
+    typedef float f4 __attribute__((vector_size(16)));
+    f8 S[10];
+    const int first = __builtin_ctz(any), last = 31 - __builtin_clz(any);
+    if (last - first < 8) {
+        const int s = first < 8 ? first : 8;
+        f8 A[10] = {};
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!rmask[py - y0]) continue;
+            load_fa(py);
+            window(s, py, A);
+        }
+        const i8 rot = ((i8){0, 1, 2, 3, 4, 5, 6, 7} - s) & 7;
+        for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
+    } else {  // both halves, one pass over the rows each (each lane's rows in the same order; ten sums at a time)
+        f8 A[10] = {}, B[10] = {};
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!(rmask[py - y0] & 255)) continue;
+            load_fa(py);
+            window(0, py, A);
+        }
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!(rmask[py - y0] >> 8)) continue;
+            load_fa(py);
+            window(8, py, B);
+        }
+        for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
+    }
+    float* gp = (float*)grad.data + (long long)grad_index * 10;
+    for (int j = 0; j < 10; ++j) {
+        const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
+        gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
+    }
+    return 1;
+"""
+
+
 # The per-tile set-up of composite_bwd, one tile row of 16 pixels at a time (the lane loops vectorise): each
 # pixel's stop index (and the per-row bound past which no entry blends into the row), its output gradients,
 # with ∂L/∂depth chained into ∂L/∂depth_sum and ∂L/∂alpha, and the seven SoA planes. The same operations, one
@@ -189,15 +337,20 @@ def build(real) -> SimpleNamespace:
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE
 
-    @wp.func_native(COMPOSITE_PAIR_BWD_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    row8 = COMPOSITE_PAIR_BWD_ROW8.replace("ROW8_TYPES", ROW8_TYPES).replace("EXP8", EXP8)
+    snippet = COMPOSITE_PAIR_BWD_SNIPPET.replace("ROW8_BODY", row8).replace("EXP_LANE", EXP_LANE).replace("REAL", ctype)
+    snippet = snippet.replace("WW_ROW8", ROW8_COND if real == wp.float32 else "0")
+
+    @wp.func_native(snippet)
     def composite_pair_bwd(state: wp.array(dtype=real), base: int, stop_tile: wp.array(dtype=wp.int32),
                            row_stop: wp.array(dtype=wp.int32), row_base: int, v_attr: wp.array2d(dtype=real),
                            width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                            u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
-                           grad: wp.array(dtype=vec10), grad_index: int) -> int:
+                           grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
-        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``. Returns 1 if it touched a pixel."""
+        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``; ``row8`` ≠ 0 runs the AVX2 body where
+        it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
         ...
 
     @wp.func_native(TILE_SETUP_BWD_SNIPPET.replace("REAL", ctype))
@@ -245,6 +398,7 @@ def build(real) -> SimpleNamespace:
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
         grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
+        row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
@@ -286,12 +440,12 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + sp.gid)
+                                   c_alpha_max, grad2d, grad_offset + sp.gid, row8)
 
     @wp.kernel(module=module)
     def project_bwd(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
-        opacity_logits: wp.array(dtype=real), sh: wp.array3d(dtype=real), sh_count: int,
+        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
         fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
@@ -301,26 +455,23 @@ def build(real) -> SimpleNamespace:
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
-        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array3d(dtype=real),  # out, every entry written
+        v_opacity_logits: wp.array(dtype=real), v_sh: wp.array2d(dtype=vec3),  # out, every entry written
         v_rot_cw: wp.array(dtype=mat33),  # [N] ∂L/∂R_cw per Gaussian (when pose_grad)
         v_trans_cw: wp.array(dtype=vec3),  # [N] ∂L/∂t_cw per Gaussian
         v_campos: wp.array(dtype=vec3),  # [N] ∂L/∂campos per Gaussian
     ):
         i = wp.tid() + begin
         # the gradient arrays come uninitialised (no memset of N·K·3 floats): every entry is written here
-        for k in range(sh_count, v_sh.shape[1]):
-            v_sh[i, k, 0] = real(0.0)
-            v_sh[i, k, 1] = real(0.0)
-            v_sh[i, k, 2] = real(0.0)
+        zero3 = vec3(real(0.0), real(0.0), real(0.0))
+        for k in range(sh_count, v_sh.shape[1]):  # [N, K] of vec3: one store, one load per coefficient
+            v_sh[i, k] = zero3
         if radius[i] <= real(0.0):
             v_means[i] = vec3(real(0.0), real(0.0), real(0.0))
             v_quats[i] = vec4(real(0.0), real(0.0), real(0.0), real(0.0))
             v_log_scales[i] = vec3(real(0.0), real(0.0), real(0.0))
             v_opacity_logits[i] = real(0.0)
             for k in range(sh_count):
-                v_sh[i, k, 0] = real(0.0)
-                v_sh[i, k, 1] = real(0.0)
-                v_sh[i, k, 2] = real(0.0)
+                v_sh[i, k] = zero3
             return
         gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
         for s in range(1, slices):
@@ -356,10 +507,9 @@ def build(real) -> SimpleNamespace:
         for k in range(16):  # constant trip count: Warp unrolls it, so each sh_basis(k) folds to its one case
             if k < sh_count:
                 yb = sh_basis(k, d[0], d[1], d[2])
-                v_sh[i, k, 0] = yb[0] * v_raw[0]
-                v_sh[i, k, 1] = yb[0] * v_raw[1]
-                v_sh[i, k, 2] = yb[0] * v_raw[2]
-                s_dot = sh[i, k, 0] * v_raw[0] + sh[i, k, 1] * v_raw[1] + sh[i, k, 2] * v_raw[2]
+                v_sh[i, k] = vec3(yb[0] * v_raw[0], yb[0] * v_raw[1], yb[0] * v_raw[2])
+                shk = sh[i, k]
+                s_dot = shk[0] * v_raw[0] + shk[1] * v_raw[1] + shk[2] * v_raw[2]
                 v_d = v_d + s_dot * vec3(yb[1], yb[2], yb[3])
         v_dvec = (v_d - d * wp.dot(d, v_d)) / dn
         v_m = v_dvec

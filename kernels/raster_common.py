@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -61,6 +61,48 @@ EXP_LANE = r"""
         } else {
             G = (REAL)wp::exp((double)p);
         }
+"""
+
+# The 8-lane row code of the compositing snippets on AVX2 CPUs without AVX-512 (float32 only; the float64 build,
+# AVX-512 CPUs and CUDA keep the 16-lane loops). ROW8_COND is the preprocessor test, ROW8_TYPES the vector types
+# (clang/gcc vector extensions and x86 builtins: Warp's JIT has no <immintrin.h>), EXP8 the same Cephes expf as
+# EXP_LANE on one 8-lane vector, operation for operation (so the same bits: no FMA contraction in these builds).
+ROW8_COND = "(defined(__AVX2__) && !defined(__AVX512F__) && !defined(__CUDA_ARCH__))"
+ROW8_TYPES = r"""
+    typedef float f8 __attribute__((vector_size(32)));
+    typedef int i8 __attribute__((vector_size(32)));
+    typedef float f8u __attribute__((vector_size(32), aligned(4)));
+    typedef int i8u __attribute__((vector_size(32), aligned(4)));
+    // the exp constants as opaque register values (the empty asm): the compiler keeps or spills them instead of
+    // reloading each from the constant pool through a 64-bit address at every use (two instructions each)
+#define WW_OPAQUE(x) __asm__("" : "+x"(x))
+    f8 K_m87 = (f8){} - 87.0f, K_log2e = (f8){} + 1.44269504088896341f, K_ln2_hi = (f8){} + 0.693359375f,
+       K_ln2_lo = (f8){} - 2.12194440e-4f, K_p0 = (f8){} + 1.9875691500e-4f, K_p1 = (f8){} + 1.3981999507e-3f,
+       K_p2 = (f8){} + 8.3334519073e-3f, K_p3 = (f8){} + 4.1665795894e-2f, K_p4 = (f8){} + 1.6666665459e-1f,
+       K_p5 = (f8){} + 5.0000001201e-1f, K_one = (f8){} + 1.0f;
+    i8 K_127 = (i8){} + 127;
+    WW_OPAQUE(K_m87); WW_OPAQUE(K_log2e); WW_OPAQUE(K_ln2_hi); WW_OPAQUE(K_ln2_lo); WW_OPAQUE(K_p0);
+    WW_OPAQUE(K_p1); WW_OPAQUE(K_p2); WW_OPAQUE(K_p3); WW_OPAQUE(K_p4); WW_OPAQUE(K_p5); WW_OPAQUE(K_one);
+    WW_OPAQUE(K_127);
+"""
+EXP8 = r"""
+    f8 G;
+    {
+        const f8 pc = __builtin_ia32_blendvps256(p, K_m87, (f8)(p < K_m87));
+        const f8 kf = __builtin_ia32_roundps256(pc * K_log2e, 4);
+        f8 x = pc - kf * K_ln2_hi;
+        x = x - kf * K_ln2_lo;
+        const f8 xx = x * x;
+        f8 y = K_p0;
+        y = y * x + K_p1;
+        y = y * x + K_p2;
+        y = y * x + K_p3;
+        y = y * x + K_p4;
+        y = y * x + K_p5;
+        y = y * xx + x + K_one;
+        const i8 bits = (__builtin_convertvector(kf, i8) + K_127) << 23;
+        G = y * (f8)bits;
+    }
 """
 
 # C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte
@@ -131,7 +173,8 @@ def stage_module(stage: str, real, *, wide_simd: bool = False):
     stage recompiles only that stage. Warp's adjoints are off (the backward is written by hand).
 
     ``wide_simd``: let the compiler use 512-bit vectors where the CPU has them (clang's default for AVX-512 CPUs
-    is 256 bits); the compositing snippets work on 16-pixel tile rows, one AVX-512 register of float32."""
+    is 256 bits); the compositing snippets work on 16-pixel tile rows, one AVX-512 register of float32 (on AVX2
+    CPUs their ROW8 bodies use 8-lane vectors, see ROW8_COND)."""
     suffix = "f32" if real == wp.float32 else "f64"
     module = wp.get_module(f"kernels.raster.{suffix}.{stage}")
     module.options["enable_backward"] = False

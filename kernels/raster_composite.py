@@ -5,7 +5,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP_LANE, LIST_PREFETCH, PREFETCH_ENTRY, TILE_SIZE, TILE_TAKE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, TILE_SIZE, TILE_TAKE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 
@@ -15,6 +15,11 @@ __all__ = ["build", "COMPOSITE_PAIR_SNIPPET"]
 # α = min(0.99, o·G), the stop test and the blend, as selects. Stopped lanes get their stop index and leave
 # their row's live count. REAL is float or double. Returns α evaluations | stopped pixels << 16.
 COMPOSITE_PAIR_SNIPPET = r"""
+#if WW_ROW8
+    if (row8) {
+ROW8_BODY
+    }
+#endif
     int n_eval = 0, n_stop = 0;
     const REAL half_tau = (REAL)-0.5 * tau;
     for (int py = py_lo; py <= py_hi; ++py) {
@@ -88,6 +93,107 @@ EXP_LANE
 """
 
 
+# COMPOSITE_PAIR_SNIPPET's body on AVX2 (ROW8_COND, float32): the same per-lane arithmetic on 8-lane vectors, in
+# windows of 8 lanes. Per pair, the per-column terms (dx, a·dx², the |dx| ≤ r and lane < nx test) are computed once
+# for the 16 columns. Per row, a first pass over both halves finds the lanes whose footprint holds a running pixel;
+# when they span at most 8 columns, one 8-lane window (at min(first, 8): it stays inside the row) does the row,
+# else the two halves. Lanes outside the window have no running pixel in the footprint, so in the 16-lane loop
+# they change nothing either: the image is the same, bit for bit.
+COMPOSITE_PAIR_ROW8 = r"""
+ROW8_TYPES
+    int n_eval = 0, n_stop = 0;
+    const float half_tau = -0.5f * tau;
+    float dxs[16], adx2[16];
+    int colm[16];
+    {
+        const i8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
+        for (int h = 0; h < 16; h += 8) {
+            const f8 dx = __builtin_convertvector(lane + (x0 + h), f8) + 0.5f - u;
+            const f8 adx = a * dx;
+            *(f8u*)(dxs + h) = dx;
+            *(f8u*)(adx2 + h) = adx * dx;
+            const f8 adx_abs = (f8)((i8)dx & 0x7fffffff);
+            *(i8u*)(colm + h) = (lane + h < nx) & (adx_abs <= r);
+        }
+    }
+    // when the box's columns in the tile span at most 8 lanes, every row takes the window at the first of them
+    // without the first pass (and leaves it before the exp when no lane of it runs)
+    const int colm16 = __builtin_ia32_movmskps256(*(const f8u*)colm)
+        | __builtin_ia32_movmskps256(*(const f8u*)(colm + 8)) << 8;
+    if (!colm16) return 0;
+    const int c_first = __builtin_ctz(colm16);
+    const bool narrow = (31 - __builtin_clz(colm16)) - c_first < 8;
+    for (int py = py_lo; py <= py_hi; ++py) {
+        const int ry = py - y0;
+        if (row_live.data[row_live_base + ry] == 0) continue;
+        const float dy = (float)py + 0.5f - v;
+        if ((dy < 0.0f ? -dy : dy) > r) continue;
+        float* pr = state.data + base + ry * 16;
+        const float cdy = c * dy * dy;
+        const float bdy = b * dy;
+        int s_lo, s_hi;
+        if (narrow) {
+            s_lo = s_hi = c_first < 8 ? c_first : 8;
+        } else {
+            int live16 = 0;  // the first pass: lanes whose footprint holds a running pixel
+            for (int h = 0; h < 16; h += 8) {
+                const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
+                const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (*(const f8u*)(pr + 1024 + h) > 0.0f);
+                live16 |= __builtin_ia32_movmskps256((f8)in) << h;
+            }
+            if (!live16) continue;
+            const int first = __builtin_ctz(live16), last = 31 - __builtin_clz(live16);
+            s_lo = last - first < 8 ? (first < 8 ? first : 8) : 0;
+            s_hi = last - first < 8 ? s_lo : 8;
+        }
+        float wl[16];
+        int stopped = 0;
+        for (int s = s_lo; s <= s_hi; s += 8) {
+            float* q = pr + s;
+            const f8 dx = *(const f8u*)(dxs + s);
+            const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
+            const f8 t = *(const f8u*)(q + 1024);
+            const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (t > 0.0f);
+            if (!__builtin_ia32_movmskps256((f8)live)) {
+                if (sg >= 0) *(f8u*)(wl + s) = (f8){};
+                continue;
+            }
+EXP8
+            const f8 og = o * G;
+            const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, og, (f8)(og < alpha_max));
+            const f8 t_next = t * (1.0f - al);
+            const i8 ends = t_next <= t_min;
+            const f8 stop_here = (f8)(live & ends);
+            const f8 blend = (f8)(live & ~ends);
+            const f8 w = al * t;
+            const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
+                vd = *(const f8u*)(q + 768);
+            *(f8u*)q = __builtin_ia32_blendvps256(vr, vr + w * c0, blend);
+            *(f8u*)(q + 256) = __builtin_ia32_blendvps256(vg, vg + w * c1, blend);
+            *(f8u*)(q + 512) = __builtin_ia32_blendvps256(vb, vb + w * c2, blend);
+            *(f8u*)(q + 768) = __builtin_ia32_blendvps256(vd, vd + w * z, blend);
+            *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(__builtin_ia32_blendvps256(t, t_next, blend), -t, stop_here);
+            n_eval += __builtin_popcount(__builtin_ia32_movmskps256((f8)live));
+            stopped |= __builtin_ia32_movmskps256(stop_here) << s;
+            if (sg >= 0) *(f8u*)(wl + s) = (f8)((i8)w & (i8)blend);
+        }
+        if (sg >= 0) {  // attribution: w into the object's channel (the window's lanes; the others add 0)
+            float* ap = attribution.data + (long long)sg * attribution.shape[1] + py * width + x0;
+            const int l_end = s_hi + 8 < nx ? s_hi + 8 : nx;
+            for (int l = s_lo; l < l_end; ++l) ap[l] = ap[l] + wl[l];
+        }
+        while (stopped) {
+            const int l = __builtin_ctz(stopped);
+            stopped &= stopped - 1;
+            stop.data[py * width + x0 + l] = k;
+            row_live.data[row_live_base + ry] -= 1;
+            n_stop += 1;
+        }
+    }
+    return n_eval | (n_stop << 16);
+"""
+
+
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
@@ -105,16 +211,20 @@ def build(real) -> SimpleNamespace:
     ctype = "float" if real == wp.float32 else "double"
     PLANE = TILE_SIZE * TILE_SIZE  # one channel of a tile's running state
 
-    @wp.func_native(COMPOSITE_PAIR_SNIPPET.replace("EXP_LANE", EXP_LANE).replace("REAL", ctype))
+    row8 = COMPOSITE_PAIR_ROW8.replace("ROW8_TYPES", ROW8_TYPES).replace("EXP8", EXP8)
+    snippet = COMPOSITE_PAIR_SNIPPET.replace("ROW8_BODY", row8).replace("EXP_LANE", EXP_LANE).replace("REAL", ctype)
+    snippet = snippet.replace("WW_ROW8", ROW8_COND if real == wp.float32 else "0")
+
+    @wp.func_native(snippet)
     def composite_pair(state: wp.array(dtype=real), base: int, row_live: wp.array(dtype=wp.int32),
                        row_live_base: int, stop: wp.array(dtype=wp.int32), width: int, k: int,
                        x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                        u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                        c0: real, c1: real, c2: real, z: real, sg: int, attribution: wp.array2d(dtype=real),
-                       alpha_max: real, t_min: real) -> int:
+                       alpha_max: real, t_min: real, row8: int) -> int:
         """Blend one Gaussian into the rows py_lo..py_hi of one tile (SoA running state r, g, b, depth_sum, T:
-        planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row). Returns
-        ``α evaluations | stopped pixels << 16``."""
+        planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row); ``row8`` ≠ 0
+        runs the AVX2 body where it is compiled in (ROW8_COND). Returns ``α evaluations | stopped pixels << 16``."""
         ...
 
     @wp.func_native(PREFETCH_ENTRY)
@@ -138,6 +248,7 @@ def build(real) -> SimpleNamespace:
         tile_set: int, tile_sets: int,  # this launch's own tile set (tiles ≡ tile_set mod tile_sets) and the count
         queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
         tile_count: int,
+        row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
         background: vec3,
         rgb: wp.array(dtype=vec3),  # [H·W] out
         trans: wp.array(dtype=real),  # [H·W] out: final transmittance
@@ -198,7 +309,7 @@ def build(real) -> SimpleNamespace:
                 packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
                                         y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
                                         sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
-                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min)
+                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8)
                 n_eval += packed & 65535
                 n_done += packed >> 16
             k += 1
