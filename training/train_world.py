@@ -297,12 +297,11 @@ def run(args) -> int:
 
     t_start = time.time()
     seqs = load_sequences(args.data) + (load_sequences(args.extra_data) if args.extra_data else [])
-    prefixes = []
-    for s in seqs:
-        for t in range(1, s.frames - max(horizons), args.every):
-            prefixes.append(make_prefix(s, t, horizons, stride=args.stride, max_object_splats=args.max_object_splats))
-    if args.max_prefixes:
-        prefixes = prefixes[: args.max_prefixes]
+    wanted = [(s, t) for s in seqs for t in range(1, s.frames - max(horizons), args.every)]
+    if args.max_prefixes:  # build only the prefixes that are used (each costs a lift and its targets)
+        wanted = wanted[: args.max_prefixes]
+    prefixes = [make_prefix(s, t, horizons, stride=args.stride, max_object_splats=args.max_object_splats)
+                for s, t in wanted]
     if not prefixes:
         raise UsageError(f"--data: no prefix fits horizons {horizons} (sequences need > {max(horizons) + 1} frames)")
     t_data = time.time() - t_start
