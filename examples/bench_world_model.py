@@ -142,6 +142,10 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     widths = {k: v for k, v in (("attn_hidden", args.attn_hidden), ("swiglu_hidden", args.swiglu_hidden))
               if v is not None}
+    if args.attn_hidden is not None and not 1 <= args.attn_hidden <= 32:
+        p.error(f"--attn-hidden: the edge kernel takes 1…32, got {args.attn_hidden}")
+    if args.swiglu_hidden is not None and args.swiglu_hidden < 1:
+        p.error(f"--swiglu-hidden: must be ≥ 1, got {args.swiglu_hidden}")
     if widths:
         model = WorldModel(dataclasses.replace(WorldModelConfig(), **widths))
         label = "init, " + ", ".join(f"{k} {v}" for k, v in widths.items())

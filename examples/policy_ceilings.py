@@ -100,7 +100,7 @@ def ratios(rows, weights: dict, groups) -> dict:
             err, cv = [], []
             for g, x, r in rows:
                 if g in members and all(k in r for k in range(1, h + 1)):
-                    w = weights.get(g, weights) if isinstance(weights.get(g), dict) else weights
+                    w = weights[g] if g in weights else weights  # gated: keyed by group; else by k
                     err.append(np.mean([np.linalg.norm(x @ w[k] - r[k]) for k in range(1, h + 1)]))
                     cv.append(np.mean([np.linalg.norm(r[k]) for k in range(1, h + 1)]))
             line.append(float(np.mean(err) / np.mean(cv)))

@@ -40,6 +40,7 @@ generic over float32/float64.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,8 @@ import torch
 import warp as wp
 
 from wamwarp import _warp
+
+from ._threads import run_parallel
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -349,6 +352,8 @@ for _s in (wp.float32, wp.float64):
                                    "g_bo": _a1})
 
 
+_TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
+
 THREADS = 2
 """CPU launch threads of :func:`edge_attention` by default (Warp runs a CPU launch on one thread and releases the
 GIL; the segments are split into ``THREADS`` ranges of about equal edge counts, one launch per range)."""
@@ -378,10 +383,6 @@ and ``"<name> critical"`` (the slowest thread's), ``name`` = ``forward`` / ``bac
 def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
     """One ``wp.launch`` of ``kernel`` per segment range, side by side on the CPU launch threads: inputs
     ``[s_begin, *head, *tail(r)]`` for range ``r`` (``tail``: that launch's own outputs)."""
-    import time
-
-    from kernels.raster import _run_parallel
-
     if len(ranges) > 1:
         wp.load_module(kernel.module, device=device)  # compile / load once, before the threads race to it
     spent = [0.0] * len(ranges)
@@ -391,7 +392,7 @@ def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
         wp.launch(kernel, dim=e - b, inputs=[b, *head, *tail(r)], device=device, record_tape=False)
         spent[r] = time.thread_time() - t
 
-    _run_parallel([(lambda r=r, b=b, e=e: job(r, b, e)) for r, (b, e) in enumerate(ranges)])
+    run_parallel([(lambda r=r, b=b, e=e: job(r, b, e)) for r, (b, e) in enumerate(ranges)])
     if TIMINGS is not None and ranges:
         TIMINGS[f"{name} cpu"] = TIMINGS.get(f"{name} cpu", 0.0) + sum(spent)
         TIMINGS[f"{name} critical"] = TIMINGS.get(f"{name} critical", 0.0) + max(spent)
@@ -444,9 +445,6 @@ class _EdgeAttention(torch.autograd.Function):
             for g, x in zip(grads, extra):
                 g.add_(x)
         return (None, None, None, *grads, None, None, None)
-
-
-_TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 
 
 def _finite(x: torch.Tensor) -> bool:

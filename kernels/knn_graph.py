@@ -22,6 +22,8 @@ import warp as wp
 
 from wamwarp import _warp
 
+from ._threads import run_parallel, split_range
+
 __all__ = ["knn_graph", "knn_graph_reference", "KNN_MAX"]
 
 KNN_MAX = 32
@@ -89,6 +91,8 @@ def knn_graph(
     points' device; on the CPU the rows are split over ``threads`` launch threads (the result does not depend on
     it).
     """
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads: must be an integer ≥ 1, got {threads!r}")
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points: expected a [N, 3] tensor, got {getattr(points, 'shape', type(points).__name__)}")
     n = points.shape[0]
@@ -137,19 +141,16 @@ def knn_graph(
     dist2 = torch.empty(n, k, dtype=torch.float32, device=pts.device)
     found = torch.zeros(n, dtype=torch.int32, device=pts.device)
     todo = torch.arange(n, dtype=torch.int32, device=pts.device)
-    from kernels.raster import _run_parallel
-
     wp.load_module(_knn_query_kernel.module, device=device)  # before the launch threads race to load it
     common = [wp.from_torch(grp), wp.from_torch(radius)]
     outs = [wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)]
-    threads = 1 if device.is_cuda else max(1, int(threads))
+    threads = 1 if device.is_cuda else threads
     for _ in range(max_rounds):
         common[1] = wp.from_torch(radius)
         # rows are independent (each writes only its own row): the todo list split over the launch threads
-        cuts = [round(todo.shape[0] * t / threads) for t in range(threads + 1)]
-        _run_parallel([(lambda b=b, e=e: wp.launch(
+        run_parallel([(lambda b=b, e=e: wp.launch(
             _knn_query_kernel, dim=e - b, inputs=[grid.id, wp_points, *common, wp.from_torch(todo[b:e]), k],
-            outputs=outs, device=device)) for b, e in zip(cuts[:-1], cuts[1:]) if e > b])
+            outputs=outs, device=device)) for b, e in split_range(todo.shape[0], threads)])
         short = found < want
         if not bool(short.any()):
             break

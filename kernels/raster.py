@@ -52,7 +52,6 @@ accumulates per-Gaussian 2D gradients into one buffer per thread (no races), sum
 
 import threading
 import weakref
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -61,6 +60,8 @@ import torch
 import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
+
+from ._threads import run_parallel, split_range
 
 from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT, T_MIN, TILE_SIZE,  # noqa: F401
                              common)
@@ -103,32 +104,9 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 # without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
 # of the AVX2 bodies compares the two), only slower.
 ROW8 = True
-_POOL: ThreadPoolExecutor | None = None
-_POOL_LOCK = threading.Lock()
-
-
-def _run_parallel(jobs) -> None:
-    """Run callables concurrently: the first on this thread, the rest on a persistent pool (Warp CPU launches
-    release the GIL, so two threads give two cores)."""
-    global _POOL
-    if len(jobs) == 1:
-        jobs[0]()
-        return
-    with _POOL_LOCK:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=7, thread_name_prefix="wamwarp-raster")
-    futures = [_POOL.submit(job) for job in jobs[1:]]
-    try:
-        jobs[0]()
-    finally:
-        for f in futures:
-            f.result()
-
-
-def _split(n: int, parts: int) -> list[tuple[int, int]]:
-    """[0, n) as ``parts`` contiguous (begin, end) ranges, empty ones dropped."""
-    bounds = [round(n * p / parts) for p in range(parts + 1)]
-    return [(bounds[p], bounds[p + 1]) for p in range(parts) if bounds[p + 1] > bounds[p]]
+# the shared launch pool (kernels._threads); module-level names so that examples/raster_ab.py can wrap them
+_run_parallel = run_parallel
+_split = split_range
 
 
 class ArrayPool:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -42,3 +44,7 @@ def test_bench_world_model_stages_widths_and_torch_twin(capsys):
         assert line in printed, line
     assert bench.main(["--splats", "300", "--repeats", "1", "--attn-hidden", "8", "--swiglu-hidden", "64"]) == 0
     assert "attn_hidden 8, swiglu_hidden 64" in capsys.readouterr().out
+    for flag, bad in (("--attn-hidden", "33"), ("--attn-hidden", "0"), ("--swiglu-hidden", "0")):
+        with pytest.raises(SystemExit):
+            bench.main(["--splats", "300", flag, bad])
+        assert flag in capsys.readouterr().err

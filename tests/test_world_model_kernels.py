@@ -54,6 +54,9 @@ def test_knn_graph_threads_and_surface_clouds():
     ref = knn_graph_reference(pts, grp, k=16)
     for t in (1, 2, 3):
         assert torch.equal(knn_graph(pts, grp, k=16, threads=t), ref), t
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            knn_graph(pts, grp, k=16, threads=bad)
 
 
 def test_knn_graph_bad_arguments():

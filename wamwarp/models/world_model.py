@@ -317,19 +317,17 @@ def _segment_mix(gate_a: torch.Tensor, gate_b: torch.Tensor) -> torch.Tensor:
     t, m, c = gate_a.shape
     nv = 3 + 3 * c + N_INVARIANTS
     dt, dev = gate_a.dtype, gate_a.device
+    eye3 = torch.eye(3, dtype=dt, device=dev)
     sel_delta = torch.zeros(nv, c, 3, dtype=dt, device=dev)  # value j feeds (c, d) through a: j = d
+    sel_delta[:3] = eye3[:, None, :]
     sel_v = torch.zeros(nv, c, 3, dtype=dt, device=dev)  # … through b: j = 3 + 3c + d
-    for ci in range(c):
-        for d in range(3):
-            sel_delta[d, ci, d] = 1
-            sel_v[3 + 3 * ci + d, ci, d] = 1
+    sel_v[3:3 + 3 * c] = torch.eye(3 * c, dtype=dt, device=dev).reshape(3 * c, c, 3)
     vec = (torch.einsum("tmc,jcd->tmjcd", gate_a, sel_delta) + torch.einsum("tmc,jcd->tmjcd", gate_b, sel_v))
     vec = vec.reshape(t, m * nv, 3 * c)
-    pool = torch.zeros(t, m, nv, 2 * N_INVARIANTS, dtype=dt, device=dev)
-    for ti in range(t):
-        col = (ti % 2) * N_INVARIANTS
-        for k in range(N_INVARIANTS):
-            pool[ti, :, 3 + 3 * c + k, col + k] = 1.0 / m
+    pool = torch.zeros(t, m, nv, 2, N_INVARIANTS, dtype=dt, device=dev)  # head mean of e into block t % 2
+    eye_e = torch.eye(N_INVARIANTS, dtype=dt, device=dev) / m
+    pool[0::2, :, 3 + 3 * c:, 0] = eye_e
+    pool[1::2, :, 3 + 3 * c:, 1] = eye_e
     return torch.cat([vec, pool.reshape(t, m * nv, 2 * N_INVARIANTS)], 2)
 
 
