@@ -317,3 +317,47 @@ def test_threaded_right_view_gives_the_same_images():
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.rgb_right, b.rgb_right)
     np.testing.assert_array_equal(a.depth, b.depth)
+
+
+# ------------------------------------------------------------------------------------------------ gait
+def _rel_angle(T_parent, T_child):
+    """rot_y angle of a child part relative to its parent (both object_from_part [4, 4])."""
+    R = (np.linalg.inv(T_parent) @ T_child)[:3, :3]
+    return float(np.arctan2(R[0, 2], R[0, 0]))
+
+
+def test_walk_pose_shows_the_gait_phase():
+    """The swinging leg (thigh moving forward) is the bent one: phases φ and π − φ, which straight legs show
+    alike (same sin φ), differ in the knee — one pose tells where the limbs go next."""
+    from wamwarp.data import _synth_scene as sc
+
+    names, _, joints = sc.pedestrian_parts((1.75, 0.6, 0.8), np.random.default_rng(0))
+    s = np.linspace(0.0, sc.STRIDE_M, 61)
+    P = sc.gait_poses(s, names, joints, "Pedestrian")
+    thigh = np.array([_rel_angle(np.eye(4), P[f, names.index("leg_left")]) for f in range(len(s))])
+    knee = np.array([_rel_angle(P[f, names.index("leg_left")], P[f, names.index("shin_left")]) for f in range(len(s))])
+    forward = np.gradient(thigh) < -1e-3            # rot_y angle decreasing: the foot moves forward
+    backward = np.gradient(thigh) > 1e-3
+    assert forward.sum() > 15 and backward.sum() > 15
+    assert knee[forward].max() > 0.6 and knee[backward].max() < 0.1
+    # φ and π − φ: same thigh angle, different knee
+    f1, f2 = 5, 25                                   # φ = π/6 and 5π/6
+    assert abs(thigh[f1] - thigh[f2]) < 1e-9 and abs(knee[f1] - knee[f2]) > 0.3
+    # the knee hangs from the thigh's end
+    seg = 0.25 * 1.75
+    knee_pos = P[:, names.index("leg_left")] @ np.array([0, 0, -seg, 1.0])
+    np.testing.assert_allclose(P[:, names.index("shin_left"), :, 3], knee_pos, atol=1e-12)
+
+
+def test_cyclist_feet_ride_the_pedals():
+    """Two-link legs: each foot is on the pedal circle at its crank angle (left and right half a turn apart)."""
+    from wamwarp.data import _synth_scene as sc
+
+    names, _, joints = sc.cyclist_parts((1.75, 0.6, 1.8), np.random.default_rng(0))
+    s = np.linspace(0.0, 3.0, 31)
+    P = sc.gait_poses(s, names, joints, "Cyclist")
+    for side, off in (("left", 0.0), ("right", np.pi)):
+        foot = P[:, names.index(f"shin_{side}")] @ np.array([0, 0, -sc.CYCLIST_SEGMENT, 1.0])
+        crank = s / sc.WHEEL_R / sc.GEAR + off
+        pedal = sc.CYCLIST_CRANK + sc.CRANK_M * np.stack([-np.sin(crank), -np.cos(crank)], 1)
+        np.testing.assert_allclose(foot[:, [0, 2]], pedal, atol=1e-9)

@@ -254,8 +254,17 @@ def vehicle_shapes(category: str, dims, rng: np.random.Generator) -> list[ShapeS
     return out
 
 
+STRIDE_M = 1.5                              # pedestrians: one gait cycle per 1.5 m walked
+CYCLIST_HIP = np.array([-0.22, 0.0, 0.98])  # rider's hip in the cyclist's object frame (x forward, z up)
+CYCLIST_CRANK = np.array([-0.10, 0.36])     # bottom bracket (x, z)
+CRANK_M, CYCLIST_SEGMENT = 0.17, 0.41       # crank arm; thigh = shin length
+WHEEL_R, GEAR = 0.34, 2.2                   # the crank turns 1/GEAR as fast as the wheels
+
+
 def pedestrian_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]:
-    """Torso(+head), two legs swinging about the hips, two arms swinging about the shoulders."""
+    """Torso(+head), two thighs swinging about the hips with a shin each bending at the knee, two arms swinging
+    about the shoulders. The knees make the gait phase visible in one pose (the swinging leg is the bent one),
+    as in a real walk; with straight legs sin φ would show but not the sign of cos φ."""
     h, w, l = dims
     shirt = CLOTHES[rng.integers(len(CLOTHES))]
     trousers = CLOTHES[rng.integers(len(CLOTHES))]
@@ -265,26 +274,28 @@ def pedestrian_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]
     torso = [_box((0, 0, (hip_z + shoulder_z) / 2 + 0.02), (0.11, 0.19, (shoulder_z - hip_z) / 2 + 0.03), shirt),
              _sphere((0, 0, h - head_r), head_r, skin),
              _box((0, 0, shoulder_z + 0.05), (0.05, 0.05, 0.05), skin)]
-    leg = lambda: [_box((0, 0, -hip_z / 2), (0.075, 0.075, hip_z / 2), trousers)]  # noqa: E731
+    seg = hip_z / 2   # thigh = shin length
+    limb = lambda length, half_w, col: [_box((0, 0, -length / 2), (half_w, half_w, length / 2), col)]  # noqa: E731
     arm_len = shoulder_z - hip_z + 0.1
-    arm = lambda: [_box((0, 0, -arm_len / 2), (0.04, 0.04, arm_len / 2), shirt)]  # noqa: E731
     joints = {"leg_left": (0, 0.1, hip_z), "leg_right": (0, -0.1, hip_z),
-              "arm_left": (0, 0.23, shoulder_z), "arm_right": (0, -0.23, shoulder_z)}
-    names = ["torso", "leg_left", "leg_right", "arm_left", "arm_right"]
-    shapes = [torso, leg(), leg(), arm(), arm()]
+              "arm_left": (0, 0.23, shoulder_z), "arm_right": (0, -0.23, shoulder_z),
+              "shin_left": ("leg_left", (0, 0, -seg)), "shin_right": ("leg_right", (0, 0, -seg))}
+    names = ["torso", "leg_left", "leg_right", "arm_left", "arm_right", "shin_left", "shin_right"]
+    shapes = [torso, limb(seg, 0.075, trousers), limb(seg, 0.075, trousers), limb(arm_len, 0.04, shirt),
+              limb(arm_len, 0.04, shirt), limb(seg, 0.07, trousers), limb(seg, 0.07, trousers)]
     return names, shapes, joints
 
 
 def cyclist_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]:
     """Bicycle frame with the rider's torso and head, two spoked wheels spinning, two pedalling legs."""
     h, w, l = dims
-    r = 0.34
+    r = WHEEL_R
     frame_col = CAR_PAINTS[rng.integers(len(CAR_PAINTS))]
     shirt = CLOTHES[rng.integers(len(CLOTHES))]
     trousers = CLOTHES[rng.integers(len(CLOTHES))]
     skin = SKIN[rng.integers(len(SKIN))]
     ax = l / 2 - r - 0.02
-    hip = np.array([-0.22, 0.0, 0.98])
+    hip = CYCLIST_HIP
     frame = [
         _box((0.0, 0, 0.62), (0.30, 0.02, 0.02), frame_col, R=rot_y(0.15)),        # top tube
         _box((0.05, 0, 0.48), (0.34, 0.02, 0.02), frame_col, R=rot_y(0.75)),       # down tube
@@ -304,11 +315,13 @@ def cyclist_parts(dims, rng) -> tuple[list[str], list[list[ShapeSpec]], dict]:
         return [_cyl_y((0, 0, 0), r, 0.02, (0.05, 0.05, 0.05)),
                 _box((0, 0, 0), (r * 0.8, 0.025, 0.015), spoke), _box((0, 0, 0), (0.015, 0.025, r * 0.8), spoke)]
 
-    leg = lambda: [_box((0, 0, -0.33), (0.07, 0.07, 0.33), trousers)]  # noqa: E731
+    seg = CYCLIST_SEGMENT
+    leg = lambda: [_box((0, 0, -seg / 2), (0.07, 0.07, seg / 2), trousers)]  # noqa: E731
     joints = {"wheel_front": (ax, 0, r), "wheel_rear": (-ax, 0, r),
-              "leg_left": (hip[0], 0.12, hip[2]), "leg_right": (hip[0], -0.12, hip[2])}
-    names = ["frame", "wheel_front", "wheel_rear", "leg_left", "leg_right"]
-    return names, [frame, wheel(), wheel(), leg(), leg()], joints
+              "leg_left": (hip[0], 0.12, hip[2]), "leg_right": (hip[0], -0.12, hip[2]),
+              "shin_left": ("leg_left", (0, 0, -seg)), "shin_right": ("leg_right", (0, 0, -seg))}
+    names = ["frame", "wheel_front", "wheel_rear", "leg_left", "leg_right", "shin_left", "shin_right"]
+    return names, [frame, wheel(), wheel(), leg(), leg(), leg(), leg()], joints
 
 
 # ================================================================================================ motion
@@ -442,27 +455,62 @@ def _turn_path(x0, y_lane, direction, s_straight, radius, turn_left, s_total) ->
     return np.asarray(pts)
 
 
+def _walk_angles(phase: float, side: float) -> tuple[float, float, float]:
+    """Thigh, knee and arm angles (rad, rot_y: positive = the limb's end moves backward) of a walker.
+
+    The thigh swings ±0.32 sin φ; the knee flexes in the swing phase (the thigh moving forward, i.e.
+    side·cos φ < 0), 0.05 rad in stance, up to 0.75 rad at mid-swing; the arm swings against the leg."""
+    thigh = side * 0.32 * math.sin(phase)
+    knee = 0.05 + 0.7 * max(0.0, -side * math.cos(phase)) ** 2
+    arm = -side * 0.28 * math.sin(phase)
+    return thigh, knee, arm
+
+
+def _pedal_angles(crank: float) -> tuple[float, float]:
+    """Thigh and knee angles (rad, rot_y convention) of a leg whose foot rides the pedal at crank angle c.
+
+    Two-link inverse kinematics in the x-z plane: pedal = bracket + CRANK_M·(−sin c, −cos c) (c = 0 at the
+    bottom, turning backward there as a forward-riding crank does), the knee in front of the hip–pedal line."""
+    hip = CYCLIST_HIP[[0, 2]]
+    pedal = CYCLIST_CRANK + CRANK_M * np.array([-math.sin(crank), -math.cos(crank)])
+    d = pedal - hip
+    dist = float(np.hypot(*d))
+    L = CYCLIST_SEGMENT
+    bend = math.acos(min(1.0, dist / (2 * L)))          # equal segments: angle between thigh and hip→pedal
+    toward = math.atan2(-d[0], -d[1])                   # rot_y angle of the hip→pedal direction
+    thigh = toward - bend
+    return thigh, 2 * bend
+
+
 def gait_poses(s: np.ndarray, part_names, joints, category: str) -> np.ndarray:
-    """Per-part poses relative to the object ``[F, P, 4, 4]`` driven by the travelled distance s ``[F]``."""
+    """Per-part poses relative to the object ``[F, P, 4, 4]`` driven by the travelled distance s ``[F]`` (m).
+
+    ``joints[name]`` is the joint's position in the object frame, or ``(parent, offset)`` for a part hanging
+    from another part's frame (shins from thighs, at the knee); parents come before children in
+    ``part_names``."""
     F, P = len(s), len(part_names)
     out = np.tile(np.eye(4), (F, P, 1, 1))
-    for p, name in enumerate(part_names):
-        if name not in joints:
-            continue
-        j = joints[name]
-        for f in range(F):
-            if category == "Pedestrian":
-                phase = 2 * math.pi * s[f] / 1.5
-                sign = 1.0 if name.endswith("left") else -1.0
-                amp = 0.32 if name.startswith("leg") else -0.28
-                ang = sign * amp * math.sin(phase)
-            else:  # cyclist
-                if name.startswith("wheel"):
-                    ang = s[f] / 0.34
-                else:
-                    crank = s[f] / 0.34 / 2.2   # gear ratio: crank turns slower than the wheel
-                    ang = -0.45 - 0.35 * math.sin(crank + (0.0 if name.endswith("left") else math.pi))
-            out[f, p] = transform(rot_y(ang), j)
+    index = {n: i for i, n in enumerate(part_names)}
+    for f in range(F):
+        if category == "Pedestrian":
+            angles = {}
+            for side_name, side in (("left", 1.0), ("right", -1.0)):
+                thigh, knee, arm = _walk_angles(2 * math.pi * s[f] / STRIDE_M, side)
+                angles.update({f"leg_{side_name}": thigh, f"shin_{side_name}": knee, f"arm_{side_name}": arm})
+        else:  # cyclist
+            crank = s[f] / WHEEL_R / GEAR
+            angles = {"wheel_front": s[f] / WHEEL_R, "wheel_rear": s[f] / WHEEL_R}
+            for side_name, off in (("left", 0.0), ("right", math.pi)):
+                thigh, knee = _pedal_angles(crank + off)
+                angles.update({f"leg_{side_name}": thigh, f"shin_{side_name}": knee})
+        for p, name in enumerate(part_names):
+            if name not in joints:
+                continue
+            j = joints[name]
+            if isinstance(j[0], str):   # (parent, offset in the parent's frame)
+                out[f, p] = out[f, index[j[0]]] @ transform(rot_y(angles[name]), j[1])
+            else:
+                out[f, p] = transform(rot_y(angles[name]), j)
     return out
 
 
