@@ -42,7 +42,7 @@ def _batch(sizes=(40, 30, 50), cats=CATS, seed=0, dtype=torch.float64):
         log_scales=torch.randn(n, 3, generator=g, dtype=dtype) * 0.3 - 3,
         opacity_logits=torch.randn(n, generator=g, dtype=dtype) * 2,
         sh_dc=torch.randn(n, 3, generator=g, dtype=dtype) * 0.8, splat_object=obj,
-        action_R=M[:, :3, :3], action_t=M[:, :3, 3], h=torch.tensor([1.0, 3.0, 2.0], dtype=dtype)[:b],
+        action_R=M[:, :3, :3], action_t=M[:, :3, 3], h=torch.tensor([1.0, 3.0, 2.0, 1.0, 2.0], dtype=dtype)[:b],
         n_parts=torch.tensor([parts_for_category(c) for c in cats]))
 
 
@@ -98,20 +98,23 @@ def test_splat_order_invariance():
         assert torch.allclose(getattr(a, name)[perm], getattr(b, name), atol=1e-10), name
 
 
-def test_k1_objects_move_rigidly_and_at_init_exactly_by_the_action():
-    m, bt = _model(2), _batch(cats=("Car", "Van", "unknown"))
+def test_k1_objects_reduce_exactly_to_the_action():
+    """K = 1 (vehicles, unknown) is the rigid fallback: with every head randomised the one-part objects move
+    exactly by the action, while the K = 3 / 5 objects of the same batch get W's own residual twists."""
+    m, bt = _model(2), _batch(sizes=(40, 30, 50, 35), cats=("Car", "Van", "unknown", "Pedestrian"))
     with torch.no_grad():
         out = m(bt)
+    act_R = bt.action_R[bt.splat_object]
     for o in range(3):
         sel = bt.splat_object == o
         assert torch.all(out.part_weights[sel, 0] == 1)
-        assert torch.allclose(out.rot_q[sel], out.rot_q[sel][:1].expand(int(sel.sum()), 4), atol=1e-14)
-        assert torch.allclose(out.trans[sel], out.trans[sel][:1].expand(int(sel.sum()), 3), atol=1e-14)
-    assert out.part_twists.abs().max() > 1e-2
-    with torch.no_grad():
-        zero = WorldModel().double().eval()(bt)
-    assert torch.allclose(zero.trans, bt.action_t[bt.splat_object], atol=1e-14)
-    assert torch.allclose(_rot_matrix(zero.rot_q), bt.action_R[bt.splat_object], atol=1e-12)
+        assert torch.allclose(out.trans[sel], bt.action_t[o].expand(int(sel.sum()), 3), atol=1e-14)
+        assert torch.allclose(_rot_matrix(out.rot_q[sel]), act_R[sel], atol=1e-12)
+    assert torch.all(out.part_twists[:3] == 0)
+    person = out.part_twists[3:]
+    assert person.shape == (5, 6) and person.abs().max() > 1e-2
+    sel = bt.splat_object == 3
+    assert (out.trans[sel] - bt.action_t[3]).abs().max() > 1e-3
 
 
 def test_paper_constants():
@@ -147,8 +150,10 @@ def test_twist_and_appearance_bounds():
         head = m.appearance_head[-1]
         head.bias.copy_(torch.tensor([50.0, 50, 50, 0, 50, 50, 50, 50], dtype=torch.float64))
         out = m(bt)
-    assert torch.allclose(torch.linalg.vector_norm(out.part_twists[:, :3], dim=1),
-                          torch.full((9,), 0.2 * math.sqrt(3), dtype=torch.float64), atol=1e-9)
+    # the Car's one part (K = 1, part 0) is the rigid fallback: no residual; the 3 + 5 others sit at the bound
+    assert torch.all(out.part_twists[0] == 0)
+    assert torch.allclose(torch.linalg.vector_norm(out.part_twists[1:, :3], dim=1),
+                          torch.full((8,), 0.2 * math.sqrt(3), dtype=torch.float64), atol=1e-9)
     lim = math.log(1e-4 / (1 - 1e-4))
     assert torch.allclose(out.opacity_logits, bt.opacity_logits.clamp(lim, -lim) + 3.0, atol=1e-12)
     assert torch.allclose(out.log_scales, bt.log_scales + 0.223, atol=1e-12)

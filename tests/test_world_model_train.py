@@ -48,12 +48,13 @@ def _weights(path):
 
 def test_prefix_targets_and_loss_terms(synth_dir):
     from training.train_world import LOSS_WEIGHTS, prefix_loss
-    from training.world_data import load_sequences, make_prefix
+    from training.world_data import category_group, load_sequences, make_prefix
 
     assert LOSS_WEIGHTS == {"photo": 1.0, "miss": 0.2, "splat": 0.5, "center": 0.5, "anchor": 0.05}
     seq = load_sequences(synth_dir)[0]
-    pre = make_prefix(seq, 1, (1, 2), stride=4)
+    pre = make_prefix(seq, 1, (1, 2), stride=2)
     assert pre.state.objects and all(o.splat_count >= 2 for o in pre.state.objects)
+    assert any(category_group(o.category) != "vehicle" for o in pre.state.objects)  # W's twists get a gradient
     torch.manual_seed(0)
     model = WorldModel()
     loss, terms = prefix_loss(model, pre)
@@ -189,7 +190,9 @@ def test_teacher_action_moves_rigid_bodies_exactly_and_geometry_only_loss(synth_
     assert terms["photo"] == 0 and terms["miss"] == 0
     assert abs(float(loss.detach()) - LOSS_WEIGHTS["splat"] * terms["splat"] - LOSS_WEIGHTS["center"] * terms["center"]) < 1e-6
     loss.backward()
-    assert model.twist_mlp[-1].weight.grad.abs().max() > 0
+    # only vehicles at this stride: K = 1 is the rigid fallback, so the twist decoder learns nothing from them
+    assert all(category_group(o.category) == "vehicle" for o in pre.state.objects)
+    assert model.twist_mlp[-1].weight.grad is None or model.twist_mlp[-1].weight.grad.abs().max() == 0
     assert model.appearance_head[-1].weight.grad is None or model.appearance_head[-1].weight.grad.abs().max() == 0
 
 

@@ -518,6 +518,9 @@ class WorldModel(nn.Module):
                             iota_obj[part_object], h_obj[part_object]], 1)
         local = TWIST_BOUND * torch.tanh(self.twist_mlp(dec_in))  # [P, 6] (ρ, ω) in the part frame
         twists = torch.cat([(frame @ local[:, :3, None])[..., 0], (frame @ local[:, 3:, None])[..., 0]], 1)
+        # K = 1 objects (vehicles, unknown) reduce to the action, the paper's rigid fallback: a one-part residual
+        # would only re-estimate the supplied rigid motion (exact for a rigid body), never articulate it
+        twists = twists.masked_fill((n_parts[part_object] == 1)[:, None], 0.0)
 
         # w_ik: last layer's splat←part attention, averaged over heads, padded to MAX_PARTS
         e0, e1 = graph.part_edge_range
