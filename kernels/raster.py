@@ -405,7 +405,7 @@ def rasterize_forward(
     color = take(keep, "color", n_alloc, K.vec3)
     depth = take(keep, "depth", n_alloc, real)
     radius = take(keep, "radius", n_alloc, real)  # project_fwd writes every entry of these
-    rect = take(tmp, "rect", n_alloc, wp.vec4i)
+    rect = take(keep, "rect", n_alloc, wp.vec4i)  # the backward's project_bwd walks each Gaussian's tiles
     g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32)
     depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
     # sort values: Gaussian ids (depth-sorted in place with one thread; with two the sorted halves are merged
@@ -475,13 +475,21 @@ def rasterize_forward(
     else:
         tile_start.zero_()
         total = 0
+    # each Gaussian's (Gaussian, tile) pairs get consecutive slots, row-major over its tile rectangle, from
+    # pair_offsets[g] on: the backward writes each pair's gradient sums into its own slot (emit_keys uses the same
+    # offsets for the radix keys)
+    pair_offsets = take(keep, "pair_offsets", n_alloc, wp.int32)
+    if n and total:
+        wp.utils.array_scan(g_tiles[:n], pair_offsets[:n], inclusive=False)
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
+    pair_at = take(keep, "pair_at", n_alloc, wp.vec2i)
     lists_len = max(total, 1)
-    pack_inputs = [splat_g, rect]
+    pack_inputs = [splat_g, rect, pair_offsets]
+    pack_outputs = [splats, rect_sorted, pair_at]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
         if len(sort_runs) == 2:
@@ -491,23 +499,21 @@ def rasterize_forward(
                 timer.step("merge", lambda: _launch(K.merge_runs, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e],
                                                     outputs=[sorted_order], device=dev))
                 timer.step("pack", lambda: _launch(K.pack_splats, dim=e - b, inputs=[sorted_order] + pack_inputs + [b],
-                                                   outputs=[splats, rect_sorted], device=dev))
+                                                   outputs=pack_outputs, device=dev))
 
             _run_parallel([(lambda b=b, e=e: merge_and_pack(b, e)) for b, e in ranges])
             order = sorted_order
         elif n:  # one run, sorted in place
             _run_parallel([lambda: timer.step("pack", lambda: _launch(
-                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=[splats, rect_sorted], device=dev))])
+                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=pack_outputs, device=dev))])
         timer.lap("merge+pack")
     else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
         values = take(keep, "values", 2 * lists_len, wp.int32)
         if total:
-            offsets = take(tmp, "offsets", n, wp.int32)
-            wp.utils.array_scan(g_tiles[:n], offsets, inclusive=False)
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.emit_keys, dim=e - b,
-                                            inputs=[rect, offsets, depth_key_q, plan.tiles_x, b, keys, values],
+                                            inputs=[rect, pair_offsets, depth_key_q, plan.tiles_x, b, keys, values],
                                             device=dev))
                 for b, e in ranges
             ])
@@ -518,7 +524,7 @@ def rasterize_forward(
         if n:  # order is the identity here: splat slot = Gaussian id
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b, inputs=[order] + pack_inputs + [b],
-                                            outputs=[splats, rect_sorted], device=dev))
+                                            outputs=pack_outputs, device=dev))
                 for b, e in ranges
             ])
         timer.lap("pack")
@@ -569,7 +575,8 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos))
+                          viewmat=viewmat, camera=(rot, trans, campos), rect=rect, pair_offsets=pair_offsets,
+                          pair_at=pair_at)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -618,9 +625,11 @@ def rasterize_backward(
     grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
-    slices = nthreads
     tmp: list = []  # pooled scratch of this call
-    grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev)  # each job zeroes its own slice, in parallel
+    # one gradient slot per (Gaussian, tile) pair, each written by the tile that holds the pair (no accumulation,
+    # no zeroing beforehand): so the tiles can be taken from a queue by whichever job is free, and project_bwd
+    # sums each Gaussian's slots in a fixed order, whatever the schedule and the thread count
+    pair_grad = POOL.take(tmp, "pair_grad", saved.total, K.vec10, dev)
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
                POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
@@ -633,22 +642,14 @@ def rasterize_backward(
     w_depth_sum = _wp(depth_sum.reshape(P)) if v_depth is not None else dummy
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
-    head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
-    jobs = []
     n_jobs = min(nthreads, T)
-    if n_jobs < slices:
-        grad2d[n_jobs * n:].zero_()
-
-    def composite_job(j, count):
-        grad2d[j * n:(j + 1) * n].zero_()
-        _launch(K.composite_bwd, dim=count,
-                inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
-                               w_depth_sum, flags, w_vattr]
-                + scratch + [j * n, grad2d, int(ROW8)], device=dev)
-
-    for j in range(n_jobs):
-        jobs.append(lambda j=j, count=(T - j + nthreads - 1) // nthreads: composite_job(j, count))
-    _run_parallel(jobs)
+    # the tile queue: one counter, each job's launch takes tiles from it until none is left (on CUDA one launch,
+    # a tile per thread)
+    queue = POOL.take(tmp, "bwd_tile_queue", 1, wp.int32, dev, zero=True)
+    inputs = [saved.tile_start, saved.lists, saved.splats, saved.pair_at, W, H, plan.tiles_x, T, queue,
+              int(not dev.is_cuda), saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum,
+              flags, w_vattr] + scratch + [pair_grad, int(ROW8)]
+    _run_parallel([(lambda: _launch(K.composite_bwd, dim=T, inputs=inputs, device=dev)) for _ in range(n_jobs)])
     timer.lap("composite_bwd")
 
     m_alloc = n if pose_grad else 1
@@ -657,7 +658,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
+              W, H, plan.tiles_x, saved.radius, saved.color, saved.rect, saved.pair_offsets, pair_grad, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([

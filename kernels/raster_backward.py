@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY_BWD, PREFETCH_PAIR_SLOT, TILE_NEXT, TILE_SIZE, ZERO_PAIR_SLOTS, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -101,7 +101,10 @@ EXP_LANE
         }
         touched |= live_any;
     }
-    if (touched) {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
+    REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
+    if (!touched) {
+        for (int j = 0; j < 10; ++j) gp[j] = (REAL)0;
+    } else {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
         for (int h = 8; h >= 1; h /= 2) {
             for (int l = 0; l < h; ++l) {
                 acc_u[l] += acc_u[l + h]; acc_v[l] += acc_v[l + h]; acc_a[l] += acc_a[l + h];
@@ -110,9 +113,8 @@ EXP_LANE
                 acc_z[l] += acc_z[l + h];
             }
         }
-        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;
-        gp[0] += acc_u[0]; gp[1] += acc_v[0]; gp[2] += acc_a[0]; gp[3] += acc_b[0]; gp[4] += acc_c[0];
-        gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
+        gp[0] = acc_u[0]; gp[1] = acc_v[0]; gp[2] = acc_a[0]; gp[3] = acc_b[0]; gp[4] = acc_c[0];
+        gp[5] = acc_o[0]; gp[6] = acc_r[0]; gp[7] = acc_g[0]; gp[8] = acc_bl[0]; gp[9] = acc_z[0];
     }
     return touched;
 """
@@ -173,7 +175,11 @@ ROW8_TYPES
         rmask[ry] = live16;
         any |= live16;
     }
-    if (!any) return 0;
+    float* gp = (float*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
+    if (!any) {
+        for (int j = 0; j < 10; ++j) gp[j] = 0.0f;
+        return 0;
+    }
     // one window of the row: the ten per-lane sums of lanes s..s+7 in A
     auto window = [&](int s, int py, f8* A) {
         const int ry = py - y0;
@@ -252,10 +258,9 @@ EXP8
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
-    float* gp = (float*)grad.data + (long long)grad_index * 10;
     for (int j = 0; j < 10; ++j) {
         const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
-        gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
+        gp[j] = (s4[0] + s4[2]) + (s4[1] + s4[3]);
     }
     return 1;
 """
@@ -348,8 +353,8 @@ def build(real) -> SimpleNamespace:
                            u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
                            grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
-        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
-        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``; ``row8`` ≠ 0 runs the AVX2 body where
+        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; writes the pair's 2D gradient
+        (u, v, conic a, b, c, opacity, colour, depth) into its slot ``grad[grad_index]`` (zeros if it touches no pixel); ``row8`` ≠ 0 runs the AVX2 body where
         it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
         ...
 
@@ -364,24 +369,40 @@ def build(real) -> SimpleNamespace:
         pixels blended (k_begin − 1 if none)."""
         ...
 
-    @wp.func_native(PREFETCH_ENTRY)
-    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
-                       k_hi: int) -> int:
-        """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
+    @wp.func_native(PREFETCH_ENTRY_BWD)
+    def prefetch_entry_bwd(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
+                           pair_at: wp.array(dtype=wp.vec2i), k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch the Splat and the pair_at entry of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value).
+        Returns 0."""
         ...
 
-    @wp.func_native(PREFETCH_GRAD_OF_ENTRY)
-    def prefetch_grad_of_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
-                               grad: wp.array(dtype=vec10), grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
-        """Prefetch grad[grad_offset + gid] of list entry k's Gaussian when k_lo ≤ k < k_hi (its Splat should be
-        in cache already; CPU only; changes no value). Returns 0."""
+    @wp.func_native(PREFETCH_PAIR_SLOT)
+    def prefetch_pair_slot(lists: wp.array(dtype=wp.int32), pair_at: wp.array(dtype=wp.vec2i),
+                           grad: wp.array(dtype=vec10), tx: int, ty: int, k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch (for writing) the gradient slot of list entry k's pair with tile (tx, ty) when k_lo ≤ k < k_hi (its
+        pair_at entry should be in cache already; CPU only; changes no value). Returns 0."""
+        ...
+
+    @wp.func_native(ZERO_PAIR_SLOTS.replace("REAL", ctype))
+    def zero_pair_slots(lists: wp.array(dtype=wp.int32), pair_at: wp.array(dtype=wp.vec2i),
+                        grad: wp.array(dtype=vec10), tx: int, ty: int, k_lo: int, k_hi: int) -> int:
+        """Write zeros into the gradient slots of list entries k_lo ≤ k < k_hi of tile (tx, ty): the entries behind
+        the last one any pixel of the tile blended, which the walk does not visit. Returns 0."""
+        ...
+
+    @wp.func_native(TILE_NEXT)
+    def tile_next(queue: wp.array(dtype=wp.int32), tile_count: int) -> int:
+        """The next tile of the backward's queue (an atomic counter), −1 once every tile is taken."""
         ...
 
     @wp.kernel(module=module_c)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
-        width: int, height: int, tiles_x: int, tile_offset: int, tile_stride: int,
+        pair_at: wp.array(dtype=wp.vec2i),  # [N] by splat slot: the pair of tile (tx, ty) has slot x + ty·y + tx
+        width: int, height: int, tiles_x: int, tile_count: int,
+        queue: wp.array(dtype=wp.int32),  # [1] the tile queue's counter (zero at the launch)
+        dynamic: int,  # 1: each thread index takes its tile from the queue (CPU: every job launches dim T); 0: tid
         background: vec3,
         trans_final: wp.array(dtype=real),  # [H·W] forward T
         stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
@@ -396,19 +417,23 @@ def build(real) -> SimpleNamespace:
         #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
-        grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
-        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
+        pair_grad: wp.array(dtype=vec10),  # [pairs] out: each pair's 2D gradient (u, v, conic a, b, c, opacity, rgb,
+        #   depth), every slot written (zeros for pairs that touch no pixel)
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
-        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
-        into this thread's own buffer, at the Gaussian's index (project_bwd then reads the buffers in order; the walk
-        prefetches the slot a few entries ahead), so there are no atomics and no cache line shared between threads.
+        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair writes its sums into
+        its own slot (pair_at; the walk prefetches the slot a few entries ahead), so no two tiles write the same
+        memory and any thread may take any tile: project_bwd sums each Gaussian's slots in a fixed order.
         """
-        tile = tile_offset + tile_stride * wp.tid()
+        tile = wp.tid()
+        if dynamic != 0:
+            tile = tile_next(queue, tile_count)
+            if tile < 0:
+                return
         ty = tile / tiles_x
         tx = tile - ty * tiles_x
         x_begin = tx * TILE_SIZE
@@ -424,12 +449,15 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
+        zero_pair_slots(lists, pair_at, pair_grad, tx, ty, k_end + 1, k_stop)
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
-            prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
-            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_entry_bwd(lists, splats, pair_at, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_pair_slot(lists, pair_at, pair_grad, tx, ty, k - LIST_PREFETCH, k_begin, k_end + 1)
             j = lists[k]
             sp = splats[j]
+            pa = pair_at[j]
+            slot = pa[0] + ty * pa[1] + tx
             r = sp.radius
             v = sp.uv[1]
             ry = wp.min(r, sp.y_extent) + c_row_margin
@@ -440,18 +468,21 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + sp.gid, row8)
+                                   c_alpha_max, pair_grad, slot, row8)
+            else:
+                pair_grad[slot] = vec10()
 
     @wp.kernel(module=module)
     def project_bwd(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
         opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
-        fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+        fx: real, fy: real, cx: real, cy: real, width: int, height: int, tiles_x: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
         color: wp.array(dtype=vec3),  # [N] forward clamped SH colour (its zeros are the clamp's)
-        grad2d: wp.array(dtype=vec10),  # [slices·N]
-        slices: int,
+        rect: wp.array(dtype=wp.vec4i),  # [N] forward tile rectangle (x0, y0, x1, y1)
+        pair_offsets: wp.array(dtype=wp.int32),  # [N] first slot of the Gaussian's pairs (row-major over rect)
+        pair_grad: wp.array(dtype=vec10),  # [pairs] composite_bwd's per-pair 2D gradients
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
@@ -473,9 +504,22 @@ def build(real) -> SimpleNamespace:
             for k in range(sh_count):
                 v_sh[i, k] = zero3
             return
-        gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
-        for s in range(1, slices):
-            gr = gr + grad2d[s * radius.shape[0] + i]
+        # the Gaussian's pair slots (consecutive, read in order), summed in a fixed order whatever thread composited
+        # which tile: the tiles of even index in tile order, those of odd index, then the two (the sums of the
+        # earlier static split of the tiles over two threads, bit for bit)
+        rc = rect[i]
+        at = pair_offsets[i]
+        g_even = vec10()
+        g_odd = vec10()
+        for tile_y in range(rc[1], rc[3]):
+            row = tile_y * tiles_x
+            for tile_x in range(rc[0], rc[2]):
+                if ((row + tile_x) & 1) == 0:
+                    g_even = g_even + pair_grad[at]
+                else:
+                    g_odd = g_odd + pair_grad[at]
+                at += 1
+        gr = g_even + g_odd
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]

@@ -25,16 +25,23 @@ def build(real) -> SimpleNamespace:
         order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
         splat_g: wp.array(dtype=Splat),  # [N] the packed Splats by Gaussian index (project_fwd)
         rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles by Gaussian index
+        pair_offsets: wp.array(dtype=wp.int32),  # [N] exclusive scan of the tiles per Gaussian (Gaussian order)
         begin: int,
         splats: wp.array(dtype=Splat),  # [N] out: in slot order
         rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
+        pair_at: wp.array(dtype=wp.vec2i),  # [N] out, in slot order: (base, columns), the backward's gradient slot
+        # of the Gaussian's pair with tile (tx, ty) is base + ty·columns + tx (its pairs are stored row-major over
+        # its tile rectangle, from pair_offsets[g] on)
     ):
         # a gather of one 64-byte struct and one rectangle per slot (it gathered eight arrays: eight cache misses
         # per Gaussian)
         j = wp.tid() + begin
         g = order[j]
-        rect_sorted[j] = rect[g]
+        rc = rect[g]
+        rect_sorted[j] = rc
         splats[j] = splat_g[g]
+        cols = rc[2] - rc[0]
+        pair_at[j] = wp.vec2i(pair_offsets[g] - rc[1] * cols - rc[0], cols)
 
     @wp.kernel(module=module)
     def merge_runs(

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_ENTRY_BWD", "PREFETCH_PAIR_SLOT", "ZERO_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -106,11 +106,12 @@ EXP8 = r"""
 """
 
 # C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte
-# Splat per entry, at depth ranks scattered over the whole array, and the backward also adds into the thread's
-# gradient buffer at the entry's Gaussian: each entry's loads missed the caches, and the long per-entry SIMD
+# Splat per entry, at depth ranks scattered over the whole array, and the backward also writes the pair's
+# gradient slot (by Gaussian): each entry's loads missed the caches, and the long per-entry SIMD
 # body leaves the core no room to overlap them (a third of composite_bwd's time). So the walks prefetch the
-# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the gradient slot of the
-# entry LIST_PREFETCH ahead (PREFETCH_GRAD_OF_ENTRY: its Splat, holding the Gaussian id, is in cache by then).
+# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY; the backward's PREFETCH_ENTRY_BWD also its pair_at entry)
+# and, in the backward, the pair's gradient slot of the entry LIST_PREFETCH ahead (PREFETCH_PAIR_SLOT: its pair_at
+# entry is in cache by then).
 LIST_PREFETCH = 3
 PREFETCH_ENTRY = r"""
 #if !defined(__CUDA_ARCH__)
@@ -122,15 +123,57 @@ PREFETCH_ENTRY = r"""
 #endif
     return 0;
 """
-PREFETCH_GRAD_OF_ENTRY = r"""
+PREFETCH_ENTRY_BWD = r"""
 #if !defined(__CUDA_ARCH__)
     if (k >= k_lo && k < k_hi) {
-        const char* gp = (const char*)(grad.data + grad_offset + splats.data[lists.data[k]].gid);
+        const int j = lists.data[k];
+        const char* sp = (const char*)(splats.data + j);
+        __builtin_prefetch(sp, 0, 3);
+        __builtin_prefetch(sp + sizeof(splats.data[0]) - 1, 0, 3);
+        __builtin_prefetch(pair_at.data + j, 0, 3);
+    }
+#endif
+    return 0;
+"""
+PREFETCH_PAIR_SLOT = r"""
+#if !defined(__CUDA_ARCH__)
+    if (k >= k_lo && k < k_hi) {
+        const int* pa = (const int*)(pair_at.data + lists.data[k]);
+        const char* gp = (const char*)(grad.data + (pa[0] + ty * pa[1] + tx));
         __builtin_prefetch(gp, 1, 3);
         __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
     }
 #endif
     return 0;
+"""
+# composite_bwd's entries behind the last one any pixel of the tile blended (a third of the pairs on the benchmark
+# scenes: saturated tiles): their slots get zeros, with the pair_at entry and the slot prefetched ahead.
+ZERO_PAIR_SLOTS = r"""
+    for (int k = k_lo; k < k_hi; ++k) {
+#if !defined(__CUDA_ARCH__)
+        if (k + 16 < k_hi) __builtin_prefetch(pair_at.data + lists.data[k + 16], 0, 3);
+        if (k + 8 < k_hi) {
+            const int* qa = (const int*)(pair_at.data + lists.data[k + 8]);
+            const char* ga = (const char*)(grad.data + (qa[0] + ty * qa[1] + tx));
+            __builtin_prefetch(ga, 1, 3);
+            __builtin_prefetch(ga + sizeof(grad.data[0]) - 1, 1, 3);
+        }
+#endif
+        const int* pa = (const int*)(pair_at.data + lists.data[k]);
+        REAL* gp = (REAL*)(grad.data + (pa[0] + ty * pa[1] + tx));
+        for (int c = 0; c < 10; ++c) gp[c] = (REAL)0;
+    }
+    return 0;
+"""
+# composite_bwd's tile queue: one counter (every tile writes only its own pixels' scratch and its own pairs' gradient
+# slots, so which thread takes which tile changes no value).
+TILE_NEXT = r"""
+#if defined(__CUDA_ARCH__)
+    const int t = atomicAdd(queue.data, 1);
+#else
+    const int t = __atomic_fetch_add(queue.data, 1, __ATOMIC_RELAXED);
+#endif
+    return t < tile_count ? t : -1;
 """
 
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
