@@ -1,6 +1,7 @@
-"""Paired A/B of the rasterizer against an older revision, in one process: scene (a) of ``bench_raster.py``.
+"""Paired A/B of the rasterizer against an older revision, in one process: scene (a) (or ``--scene b``) of
+``bench_raster.py``.
 
-    python examples/raster_ab.py --base f4dab26 [--pairs 20]
+    python examples/raster_ab.py --base f4dab26 [--pairs 20] [--scene b]
 
 The ``kernels`` package of revision ``--base`` is extracted (``git archive``) into a temporary folder as the
 package ``kernels_base`` (its Warp modules renamed, so both builds coexist), and the two rasterizers run
@@ -83,6 +84,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", required=True, help="git revision to compare with (e.g. f4dab26)")
     ap.add_argument("--pairs", type=int, default=20)
+    ap.add_argument("--scene", choices=("a", "b"), default="a", help="(a) 100k Gaussians 621×188, (b) 300k 1242×375")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     spec = importlib.util.spec_from_file_location("bench_raster", REPO / "examples" / "bench_raster.py")
@@ -93,7 +95,7 @@ def main(argv=None):
 
     with tempfile.TemporaryDirectory() as tmp:
         base = load_base(args.base, Path(tmp))
-        scene, cam, _ = bench.build_scene(100_000, 621, 188)
+        scene, cam, _ = bench.build_scene(*{"a": (100_000, 621, 188), "b": (300_000, 1242, 375)}[args.scene])
         n = scene["means"].shape[0]
         leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
         gen = torch.Generator().manual_seed(0)
@@ -141,13 +143,13 @@ def main(argv=None):
                     wall, cpu, _ = _measure(mod, prepare, timed)
                     r[part + "_1thread"].append(cpu)
                     r[part + "_1thread_wall"].append(wall)
-        print(f"scene (a), {args.pairs} pairs, base {args.base} vs the working tree; gradients (2 threads) "
+        print(f"scene ({args.scene}), {args.pairs} pairs, base {args.base} vs the working tree; gradients (2 threads) "
               f"bit-identical: {same}")
         for key in rows["base"]:
             b, w = rows["base"][key], rows["new"][key]
             ratio = statistics.median(y / x for x, y in zip(b, w) if x > 0)
             print(f"  {key:12s} median base {1e3 * statistics.median(b):8.2f} ms, new {1e3 * statistics.median(w):8.2f} ms;"
-                  f" median paired ratio new/base {ratio:.3f}")
+                  f" fastest {1e3 * min(b):8.2f} / {1e3 * min(w):8.2f} ms; median paired ratio new/base {ratio:.3f}")
         med = {name: {k: statistics.median(v) for k, v in rows[name].items()} for name in sides}
         for name in sides:
             m = med[name]

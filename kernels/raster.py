@@ -146,6 +146,20 @@ class ArrayPool:
             view.zero_()
         return view
 
+    def take_marks(self, held: list, name: str, count: int, device):
+        """A uint8 array for per-call marks and this call's mark, 1–255: an entry equals the mark only where this
+        call wrote it, so nothing needs clearing per call. The mark is counted per array (which may come back with
+        another count), and the whole array is zeroed when it is new (unknown contents) and when the count passes
+        255 (every 255th call)."""
+        view = self.take(held, name, count, wp.uint8, device)
+        arr = held[-1][1]
+        mark = getattr(arr, "_mark", 0) + 1
+        if mark == 1 or mark > 255:
+            arr.zero_()
+            mark = 1
+        arr._mark = mark
+        return view, mark
+
     def give(self, held: list) -> None:
         with self._lock:
             for key, arr in held:
@@ -626,9 +640,9 @@ def rasterize_backward(
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
     tmp: list = []  # pooled scratch of this call
-    # one gradient slot per (Gaussian, tile) pair, each written by the tile that holds the pair (no accumulation,
-    # no zeroing beforehand): so the tiles can be taken from a queue by whichever job is free, and project_bwd
-    # sums each Gaussian's slots in a fixed order, whatever the schedule and the thread count
+    # one gradient slot per (Gaussian, tile) pair, written by the tile that holds the pair if the pair touches a pixel
+    # (no accumulation, no zeroing beforehand): so the tiles can be taken from a queue by whichever job is free, and
+    # project_bwd sums each Gaussian's slots in a fixed order, whatever the schedule and the thread count
     pair_grad = POOL.take(tmp, "pair_grad", saved.total, K.vec10, dev)
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
@@ -643,12 +657,14 @@ def rasterize_backward(
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
     n_jobs = min(nthreads, T)
-    # the tile queue: one counter, each job's launch takes tiles from it until none is left (on CUDA one launch,
-    # a tile per thread)
+    # the slots written (the pairs that touch a pixel) are marked with this call's mark; project_bwd adds those
+    marks, mark = POOL.take_marks(tmp, "pair_marks", saved.total, dev)
+    # the tile queue: one counter, each job's launch takes tiles from it until none is left (TILE_NEXT; on CUDA one
+    # launch, a tile per thread)
     queue = POOL.take(tmp, "bwd_tile_queue", 1, wp.int32, dev, zero=True)
     inputs = [saved.tile_start, saved.lists, saved.splats, saved.pair_at, W, H, plan.tiles_x, T, queue,
-              int(not dev.is_cuda), saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum,
-              flags, w_vattr] + scratch + [pair_grad, int(ROW8)]
+              0 if dev.is_cuda else n_jobs, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
+              w_depth_sum, flags, w_vattr] + scratch + [pair_grad, marks, mark, int(ROW8)]
     _run_parallel([(lambda: _launch(K.composite_bwd, dim=T, inputs=inputs, device=dev)) for _ in range(n_jobs)])
     timer.lap("composite_bwd")
 
@@ -658,7 +674,8 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, plan.tiles_x, saved.radius, saved.color, saved.rect, saved.pair_offsets, pair_grad, int(pose_grad)]
+              W, H, plan.tiles_x, saved.radius, saved.color, saved.rect, saved.pair_offsets, pair_grad, marks, mark,
+              int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([

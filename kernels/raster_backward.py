@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY_BWD, PREFETCH_PAIR_SLOT, TILE_NEXT, TILE_SIZE, ZERO_PAIR_SLOTS, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY_BWD, PREFETCH_PAIR_SLOT, SUM_PAIR_SLOTS, TILE_NEXT, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -101,10 +101,7 @@ EXP_LANE
         }
         touched |= live_any;
     }
-    REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
-    if (!touched) {
-        for (int j = 0; j < 10; ++j) gp[j] = (REAL)0;
-    } else {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
+    if (touched) {  // pairwise lane sums 16 → 8 → 4 → 2 → 1 (vectorised; a serial sum would be 10 chains of 16)
         for (int h = 8; h >= 1; h /= 2) {
             for (int l = 0; l < h; ++l) {
                 acc_u[l] += acc_u[l + h]; acc_v[l] += acc_v[l + h]; acc_a[l] += acc_a[l + h];
@@ -113,6 +110,7 @@ EXP_LANE
                 acc_z[l] += acc_z[l + h];
             }
         }
+        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
         gp[0] = acc_u[0]; gp[1] = acc_v[0]; gp[2] = acc_a[0]; gp[3] = acc_b[0]; gp[4] = acc_c[0];
         gp[5] = acc_o[0]; gp[6] = acc_r[0]; gp[7] = acc_g[0]; gp[8] = acc_bl[0]; gp[9] = acc_z[0];
     }
@@ -175,11 +173,7 @@ ROW8_TYPES
         rmask[ry] = live16;
         any |= live16;
     }
-    float* gp = (float*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
-    if (!any) {
-        for (int j = 0; j < 10; ++j) gp[j] = 0.0f;
-        return 0;
-    }
+    if (!any) return 0;
     // one window of the row: the ten per-lane sums of lanes s..s+7 in A
     auto window = [&](int s, int py, f8* A) {
         const int ry = py - y0;
@@ -258,6 +252,7 @@ EXP8
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
+    float* gp = (float*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
     for (int j = 0; j < 10; ++j) {
         const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
         gp[j] = (s4[0] + s4[2]) + (s4[1] + s4[3]);
@@ -354,7 +349,7 @@ def build(real) -> SimpleNamespace:
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
                            grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; writes the pair's 2D gradient
-        (u, v, conic a, b, c, opacity, colour, depth) into its slot ``grad[grad_index]`` (zeros if it touches no pixel); ``row8`` ≠ 0 runs the AVX2 body where
+        (u, v, conic a, b, c, opacity, colour, depth) into its slot ``grad[grad_index]`` if it touches a pixel; ``row8`` ≠ 0 runs the AVX2 body where
         it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
         ...
 
@@ -383,16 +378,16 @@ def build(real) -> SimpleNamespace:
         pair_at entry should be in cache already; CPU only; changes no value). Returns 0."""
         ...
 
-    @wp.func_native(ZERO_PAIR_SLOTS.replace("REAL", ctype))
-    def zero_pair_slots(lists: wp.array(dtype=wp.int32), pair_at: wp.array(dtype=wp.vec2i),
-                        grad: wp.array(dtype=vec10), tx: int, ty: int, k_lo: int, k_hi: int) -> int:
-        """Write zeros into the gradient slots of list entries k_lo ≤ k < k_hi of tile (tx, ty): the entries behind
-        the last one any pixel of the tile blended, which the walk does not visit. Returns 0."""
+    @wp.func_native(SUM_PAIR_SLOTS.replace("REAL", ctype))
+    def sum_pair_slots(grad: wp.array(dtype=vec10), marks: wp.array(dtype=wp.uint8), mark: int, at: int, x0: int,
+                       y0: int, x1: int, y1: int, tiles_x: int) -> vec10:
+        """The sum of one Gaussian's pair slots (from ``at`` on, row-major over its tile rectangle [x0, x1) × [y0, y1);
+        a slot counts where its mark is ``mark``), in the fixed order of SUM_PAIR_SLOTS."""
         ...
 
     @wp.func_native(TILE_NEXT)
-    def tile_next(queue: wp.array(dtype=wp.int32), tile_count: int) -> int:
-        """The next tile of the backward's queue (an atomic counter), −1 once every tile is taken."""
+    def tile_next(queue: wp.array(dtype=wp.int32), tile_count: int, jobs: int) -> int:
+        """The next tile of the backward's queue (see TILE_NEXT), −1 once every tile is taken."""
         ...
 
     @wp.kernel(module=module_c)
@@ -402,7 +397,8 @@ def build(real) -> SimpleNamespace:
         pair_at: wp.array(dtype=wp.vec2i),  # [N] by splat slot: the pair of tile (tx, ty) has slot x + ty·y + tx
         width: int, height: int, tiles_x: int, tile_count: int,
         queue: wp.array(dtype=wp.int32),  # [1] the tile queue's counter (zero at the launch)
-        dynamic: int,  # 1: each thread index takes its tile from the queue (CPU: every job launches dim T); 0: tid
+        jobs: int,  # > 0: each thread index takes its tile from the queue (CPU: each of the `jobs` jobs launches dim
+        #   T); 0: the thread index is the tile (CUDA)
         background: vec3,
         trans_final: wp.array(dtype=real),  # [H·W] forward T
         stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
@@ -418,7 +414,10 @@ def build(real) -> SimpleNamespace:
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
         pair_grad: wp.array(dtype=vec10),  # [pairs] out: each pair's 2D gradient (u, v, conic a, b, c, opacity, rgb,
-        #   depth), every slot written (zeros for pairs that touch no pixel)
+        #   depth), written where the pair touches a pixel
+        marks: wp.array(dtype=wp.uint8),  # [pairs] out: `mark` where pair_grad was written (other slots keep older
+        #   marks: nothing is cleared per call)
+        mark: int,  # this call's mark, 1–255
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
@@ -430,8 +429,8 @@ def build(real) -> SimpleNamespace:
         memory and any thread may take any tile: project_bwd sums each Gaussian's slots in a fixed order.
         """
         tile = wp.tid()
-        if dynamic != 0:
-            tile = tile_next(queue, tile_count)
+        if jobs > 0:
+            tile = tile_next(queue, tile_count, jobs)
             if tile < 0:
                 return
         ty = tile / tiles_x
@@ -449,7 +448,6 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
-        zero_pair_slots(lists, pair_at, pair_grad, tx, ty, k_end + 1, k_stop)
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
             prefetch_entry_bwd(lists, splats, pair_at, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
@@ -465,12 +463,12 @@ def build(real) -> SimpleNamespace:
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             if py_lo <= py_hi:
                 col = sp.color
-                composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
-                                   y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
-                                   sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, pair_grad, slot, row8)
-            else:
-                pair_grad[slot] = vec10()
+                touched = composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k,
+                                             x_begin, y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
+                                             sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
+                                             sp.depth, sp.slot, c_alpha_max, pair_grad, slot, row8)
+                if touched != 0:
+                    marks[slot] = wp.uint8(mark)
 
     @wp.kernel(module=module)
     def project_bwd(
@@ -483,6 +481,8 @@ def build(real) -> SimpleNamespace:
         rect: wp.array(dtype=wp.vec4i),  # [N] forward tile rectangle (x0, y0, x1, y1)
         pair_offsets: wp.array(dtype=wp.int32),  # [N] first slot of the Gaussian's pairs (row-major over rect)
         pair_grad: wp.array(dtype=vec10),  # [pairs] composite_bwd's per-pair 2D gradients
+        marks: wp.array(dtype=wp.uint8),  # [pairs] `mark` where composite_bwd wrote the slot
+        mark: int,
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
@@ -508,18 +508,7 @@ def build(real) -> SimpleNamespace:
         # which tile: the tiles of even index in tile order, those of odd index, then the two (the sums of the
         # earlier static split of the tiles over two threads, bit for bit)
         rc = rect[i]
-        at = pair_offsets[i]
-        g_even = vec10()
-        g_odd = vec10()
-        for tile_y in range(rc[1], rc[3]):
-            row = tile_y * tiles_x
-            for tile_x in range(rc[0], rc[2]):
-                if ((row + tile_x) & 1) == 0:
-                    g_even = g_even + pair_grad[at]
-                else:
-                    g_odd = g_odd + pair_grad[at]
-                at += 1
-        gr = g_even + g_odd
+        gr = sum_pair_slots(pair_grad, marks, mark, pair_offsets[i], rc[0], rc[1], rc[2], rc[3], tiles_x)
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_ENTRY_BWD", "PREFETCH_PAIR_SLOT", "ZERO_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_ENTRY_BWD", "PREFETCH_PAIR_SLOT", "SUM_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -146,34 +146,51 @@ PREFETCH_PAIR_SLOT = r"""
 #endif
     return 0;
 """
-# composite_bwd's entries behind the last one any pixel of the tile blended (a third of the pairs on the benchmark
-# scenes: saturated tiles): their slots get zeros, with the pair_at entry and the slot prefetched ahead.
-ZERO_PAIR_SLOTS = r"""
-    for (int k = k_lo; k < k_hi; ++k) {
-#if !defined(__CUDA_ARCH__)
-        if (k + 16 < k_hi) __builtin_prefetch(pair_at.data + lists.data[k + 16], 0, 3);
-        if (k + 8 < k_hi) {
-            const int* qa = (const int*)(pair_at.data + lists.data[k + 8]);
-            const char* ga = (const char*)(grad.data + (qa[0] + ty * qa[1] + tx));
-            __builtin_prefetch(ga, 1, 3);
-            __builtin_prefetch(ga + sizeof(grad.data[0]) - 1, 1, 3);
+# project_bwd's sum of one Gaussian's pair slots (composite_bwd wrote the slots of the pairs that touch a pixel and
+# marked them; the others hold whatever was there): the slots of even tiles in tile order, those of odd tiles, then
+# the two, branch-free (a pair's tile parity and mark are data-dependent; an unmarked slot adds +0, which changes no
+# sum). That order is the one of the earlier static split of the tiles over two threads (even and odd tiles, each
+# thread adding into its own buffer in tile order, the two buffers added), so the gradients are its bits.
+SUM_PAIR_SLOTS = r"""
+    REAL ge[10], go[10];
+    for (int c = 0; c < 10; ++c) ge[c] = go[c] = (REAL)0;
+    int s = at;
+    for (int ty = y0; ty < y1; ++ty) {
+        for (int tx = x0; tx < x1; ++tx, ++s) {
+            const bool live = marks.data[s] == (unsigned char)mark;
+            const bool odd = ((ty * tiles_x + tx) & 1) != 0;
+            const REAL* q = (const REAL*)(grad.data + s);
+            REAL x[10];
+            for (int c = 0; c < 10; ++c) x[c] = q[c];  // unconditional loads (the slot exists), then selects
+            for (int c = 0; c < 10; ++c) {
+                const REAL v = live ? x[c] : (REAL)0;
+                ge[c] += odd ? (REAL)0 : v;
+                go[c] += odd ? v : (REAL)0;
+            }
         }
-#endif
-        const int* pa = (const int*)(pair_at.data + lists.data[k]);
-        REAL* gp = (REAL*)(grad.data + (pa[0] + ty * pa[1] + tx));
-        for (int c = 0; c < 10; ++c) gp[c] = (REAL)0;
     }
-    return 0;
+    wp::vec_t<10, REAL> out;
+    for (int c = 0; c < 10; ++c) out[c] = ge[c] + go[c];
+    return out;
 """
 # composite_bwd's tile queue: one counter (every tile writes only its own pixels' scratch and its own pairs' gradient
-# slots, so which thread takes which tile changes no value).
+# slots, so which thread takes which tile changes no value). Handed out in an order that gives each of the `jobs`
+# jobs its own band of consecutive tiles while they take turns (the q-th tile is q mod jobs bands in, q / jobs into
+# the band): two threads working side by side are far apart in the image, so they do not write the same cache lines
+# of the slots (a Gaussian's pairs with neighbouring tiles are neighbouring slots), while each walks on through tiles
+# that share Gaussians with the one before.
 TILE_NEXT = r"""
+    const int band = (tile_count + jobs - 1) / jobs;
+    for (;;) {
 #if defined(__CUDA_ARCH__)
-    const int t = atomicAdd(queue.data, 1);
+        const int q = atomicAdd(queue.data, 1);
 #else
-    const int t = __atomic_fetch_add(queue.data, 1, __ATOMIC_RELAXED);
+        const int q = __atomic_fetch_add(queue.data, 1, __ATOMIC_RELAXED);
 #endif
-    return t < tile_count ? t : -1;
+        if (q >= band * jobs) return -1;
+        const int t = (q % jobs) * band + q / jobs;
+        if (t < tile_count) return t;
+    }
 """
 
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread

@@ -309,3 +309,51 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
     assert runs[0][0].abs().sum() > 0 and runs[0][5].abs().sum() > 0  # something was drawn and differentiated
     for a, b in zip(*runs):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("binning", ["scatter", "radix"])
+def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning):
+    """composite_bwd takes its tiles from a queue and writes each (Gaussian, tile) pair's sums into the pair's own
+    slot; project_bwd adds each Gaussian's slots in a fixed order. So 1, 2 and 3 concurrent threads, and two jobs run
+    one after the other (the first takes every tile), give bit-identical gradients: a sum whose order followed the
+    schedule (the earlier per-thread buffers) differs between 1 and 2 threads. The slot array is handed out filled
+    with NaN, so a slot left unwritten (a pair that touches no pixel, or one behind a saturated tile's last blend,
+    which the walk does not visit: the scene has both) would show."""
+    import warp as wp
+
+    import kernels.raster as kr
+
+    scene, cam = make_scene(3000, 83, kind="overlap", sh_degree=2, n_objects=2, width=93, height=61)
+    take = kr.POOL.take
+
+    def poisoned(held, name, count, dtype, device, zero=False):
+        arr = take(held, name, count, dtype, device, zero)
+        if name == "pair_grad":
+            wp.to_torch(arr).fill_(float("nan"))
+        return arr
+
+    monkeypatch.setattr(kr.POOL, "take", poisoned)
+    run = kr._run_parallel
+
+    def one_after_the_other(jobs):
+        for job in jobs:
+            run([job])
+
+    def grads(threads, sequential=False):
+        monkeypatch.setattr(kr, "_run_parallel", one_after_the_other if sequential else run)
+        leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+        pose = torch.tensor(cam.world_from_cam, dtype=torch.float32, requires_grad=True)
+        out = wamwarp.render(dict(leaves, object_id=scene["object_id"]), cam, world_from_cam=pose,
+                             attribution_ids=[-1, 0, 1], threads=threads, binning=binning)
+        g = torch.Generator().manual_seed(83)
+        loss = sum((x * torch.randn(x.shape, generator=g)).sum() for x in (out.rgb, out.alpha, out.attribution))
+        loss.backward()
+        return out.stats, [leaves[k].grad for k in PARAMS] + [pose.grad]
+
+    stats, want = grads(2)
+    assert stats["entries_walked"] < stats["intersections"]  # saturated tiles: entries the walks never reach
+    assert all(torch.isfinite(g).all() for g in want) and want[0].abs().sum() > 0
+    for threads, sequential in ((1, False), (3, False), (2, True), (2, False)):
+        _, got = grads(threads, sequential)
+        for a, b in zip(got, want):
+            assert torch.equal(a, b), (threads, sequential)
