@@ -314,16 +314,19 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
 @pytest.mark.parametrize("binning", ["scatter", "radix"])
 def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning):
     """composite_bwd takes its tiles from a queue and writes each (Gaussian, tile) pair's sums into the pair's own
-    slot; project_bwd adds each Gaussian's slots in a fixed order. So 1, 2 and 3 concurrent threads, and two jobs run
-    one after the other (the first takes every tile), give bit-identical gradients: a sum whose order followed the
-    schedule (the earlier per-thread buffers) differs between 1 and 2 threads. The slot array is handed out filled
-    with NaN, so a slot left unwritten (a pair that touches no pixel, or one behind a saturated tile's last blend,
-    which the walk does not visit: the scene has both) would show."""
+    slot (and marks it); project_bwd adds each Gaussian's marked slots in a fixed order. So 1, 2 and 3 concurrent
+    threads, and two jobs run one after the other (the first takes every tile), give bit-identical gradients: a sum
+    whose order followed the schedule (the earlier per-thread buffers) differs between 1 and 2 threads. The slot array
+    is handed out filled with NaN each call, so an unmarked slot that was read (a pair that touches no pixel, or one
+    behind a saturated tile's last blend, which the walk does not visit: the scene has both; or a slot marked in an
+    earlier call, the arrays coming back from the pool) would show."""
     import warp as wp
 
     import kernels.raster as kr
 
     scene, cam = make_scene(3000, 83, kind="overlap", sh_degree=2, n_objects=2, width=93, height=61)
+    scene["opacity_logits"] = scene["opacity_logits"] + 4.0  # large and opaque: tiles saturate
+    scene["log_scales"] = scene["log_scales"] + 1.5
     take = kr.POOL.take
 
     def poisoned(held, name, count, dtype, device, zero=False):
