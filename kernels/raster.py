@@ -495,15 +495,16 @@ def rasterize_forward(
     pair_offsets = take(keep, "pair_offsets", n_alloc, wp.int32)
     if n and total:
         wp.utils.array_scan(g_tiles[:n], pair_offsets[:n], inclusive=False)
+    elif n:
+        pair_offsets.zero_()  # no pairs: pack_splats still reads them
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
-    pair_at = take(keep, "pair_at", n_alloc, wp.vec2i)
     lists_len = max(total, 1)
     pack_inputs = [splat_g, rect, pair_offsets]
-    pack_outputs = [splats, rect_sorted, pair_at]
+    pack_outputs = [splats, rect_sorted]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
         if len(sort_runs) == 2:
@@ -589,8 +590,7 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos), rect=rect, pair_offsets=pair_offsets,
-                          pair_at=pair_at)
+                          viewmat=viewmat, camera=(rot, trans, campos), rect=rect, pair_offsets=pair_offsets)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -662,7 +662,7 @@ def rasterize_backward(
     # the tile queue: one counter, each job's launch takes tiles from it until none is left (TILE_NEXT; on CUDA one
     # launch, a tile per thread)
     queue = POOL.take(tmp, "bwd_tile_queue", 1, wp.int32, dev, zero=True)
-    inputs = [saved.tile_start, saved.lists, saved.splats, saved.pair_at, W, H, plan.tiles_x, T, queue,
+    inputs = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x, T, queue,
               0 if dev.is_cuda else n_jobs, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
               w_depth_sum, flags, w_vattr] + scratch + [pair_grad, marks, mark, int(ROW8)]
     _run_parallel([(lambda: _launch(K.composite_bwd, dim=T, inputs=inputs, device=dev)) for _ in range(n_jobs)])

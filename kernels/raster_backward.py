@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY_BWD, PREFETCH_PAIR_SLOT, SUM_PAIR_SLOTS, TILE_NEXT, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_PAIR_SLOT, SUM_PAIR_SLOTS, TILE_NEXT, TILE_SIZE, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -364,18 +364,17 @@ def build(real) -> SimpleNamespace:
         pixels blended (k_begin − 1 if none)."""
         ...
 
-    @wp.func_native(PREFETCH_ENTRY_BWD)
-    def prefetch_entry_bwd(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
-                           pair_at: wp.array(dtype=wp.vec2i), k: int, k_lo: int, k_hi: int) -> int:
-        """Prefetch the Splat and the pair_at entry of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value).
-        Returns 0."""
+    @wp.func_native(PREFETCH_ENTRY)
+    def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
+                       k_hi: int) -> int:
+        """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
         ...
 
     @wp.func_native(PREFETCH_PAIR_SLOT)
-    def prefetch_pair_slot(lists: wp.array(dtype=wp.int32), pair_at: wp.array(dtype=wp.vec2i),
+    def prefetch_pair_slot(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
                            grad: wp.array(dtype=vec10), tx: int, ty: int, k: int, k_lo: int, k_hi: int) -> int:
         """Prefetch (for writing) the gradient slot of list entry k's pair with tile (tx, ty) when k_lo ≤ k < k_hi (its
-        pair_at entry should be in cache already; CPU only; changes no value). Returns 0."""
+        Splat should be in cache already; CPU only; changes no value). Returns 0."""
         ...
 
     @wp.func_native(SUM_PAIR_SLOTS.replace("REAL", ctype))
@@ -394,7 +393,6 @@ def build(real) -> SimpleNamespace:
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
-        pair_at: wp.array(dtype=wp.vec2i),  # [N] by splat slot: the pair of tile (tx, ty) has slot x + ty·y + tx
         width: int, height: int, tiles_x: int, tile_count: int,
         queue: wp.array(dtype=wp.int32),  # [1] the tile queue's counter (zero at the launch)
         jobs: int,  # > 0: each thread index takes its tile from the queue (CPU: each of the `jobs` jobs launches dim
@@ -425,7 +423,7 @@ def build(real) -> SimpleNamespace:
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
         background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair writes its sums into
-        its own slot (pair_at; the walk prefetches the slot a few entries ahead), so no two tiles write the same
+        its own slot (Splat.pair_base, pair_cols; the walk prefetches the slot a few entries ahead), so no two tiles write the same
         memory and any thread may take any tile: project_bwd sums each Gaussian's slots in a fixed order.
         """
         tile = wp.tid()
@@ -450,12 +448,11 @@ def build(real) -> SimpleNamespace:
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
-            prefetch_entry_bwd(lists, splats, pair_at, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
-            prefetch_pair_slot(lists, pair_at, pair_grad, tx, ty, k - LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_pair_slot(lists, splats, pair_grad, tx, ty, k - LIST_PREFETCH, k_begin, k_end + 1)
             j = lists[k]
             sp = splats[j]
-            pa = pair_at[j]
-            slot = pa[0] + ty * pa[1] + tx
+            slot = sp.pair_base + ty * sp.pair_cols + tx
             r = sp.radius
             v = sp.uv[1]
             ry = wp.min(r, sp.y_extent) + c_row_margin

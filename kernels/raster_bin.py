@@ -29,19 +29,17 @@ def build(real) -> SimpleNamespace:
         begin: int,
         splats: wp.array(dtype=Splat),  # [N] out: in slot order
         rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
-        pair_at: wp.array(dtype=wp.vec2i),  # [N] out, in slot order: (base, columns), the backward's gradient slot
-        # of the Gaussian's pair with tile (tx, ty) is base + ty·columns + tx (its pairs are stored row-major over
-        # its tile rectangle, from pair_offsets[g] on)
     ):
         # a gather of one 64-byte struct and one rectangle per slot (it gathered eight arrays: eight cache misses
         # per Gaussian)
         j = wp.tid() + begin
         g = order[j]
-        rc = rect[g]
-        rect_sorted[j] = rc
-        splats[j] = splat_g[g]
-        cols = rc[2] - rc[0]
-        pair_at[j] = wp.vec2i(pair_offsets[g] - rc[1] * cols - rc[0], cols)
+        rect_sorted[j] = rect[g]
+        sp = splat_g[g]
+        # the backward's gradient slot of the pair with tile (tx, ty) is pair_base + ty·pair_cols + tx: the
+        # Gaussian's pairs are stored row-major over its tile rectangle, from pair_offsets[g] on
+        sp.pair_base = sp.pair_base + pair_offsets[g]
+        splats[j] = sp
 
     @wp.kernel(module=module)
     def merge_runs(

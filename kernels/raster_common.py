@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_ENTRY_BWD", "PREFETCH_PAIR_SLOT", "SUM_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_PAIR_SLOT", "SUM_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -109,9 +109,8 @@ EXP8 = r"""
 # Splat per entry, at depth ranks scattered over the whole array, and the backward also writes the pair's
 # gradient slot (by Gaussian): each entry's loads missed the caches, and the long per-entry SIMD
 # body leaves the core no room to overlap them (a third of composite_bwd's time). So the walks prefetch the
-# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY; the backward's PREFETCH_ENTRY_BWD also its pair_at entry)
-# and, in the backward, the pair's gradient slot of the entry LIST_PREFETCH ahead (PREFETCH_PAIR_SLOT: its pair_at
-# entry is in cache by then).
+# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the pair's gradient slot of the
+# entry LIST_PREFETCH ahead (PREFETCH_PAIR_SLOT: its Splat, which locates the slot, is in cache by then).
 LIST_PREFETCH = 3
 PREFETCH_ENTRY = r"""
 #if !defined(__CUDA_ARCH__)
@@ -123,23 +122,11 @@ PREFETCH_ENTRY = r"""
 #endif
     return 0;
 """
-PREFETCH_ENTRY_BWD = r"""
-#if !defined(__CUDA_ARCH__)
-    if (k >= k_lo && k < k_hi) {
-        const int j = lists.data[k];
-        const char* sp = (const char*)(splats.data + j);
-        __builtin_prefetch(sp, 0, 3);
-        __builtin_prefetch(sp + sizeof(splats.data[0]) - 1, 0, 3);
-        __builtin_prefetch(pair_at.data + j, 0, 3);
-    }
-#endif
-    return 0;
-"""
 PREFETCH_PAIR_SLOT = r"""
 #if !defined(__CUDA_ARCH__)
     if (k >= k_lo && k < k_hi) {
-        const int* pa = (const int*)(pair_at.data + lists.data[k]);
-        const char* gp = (const char*)(grad.data + (pa[0] + ty * pa[1] + tx));
+        const auto& sp = splats.data[lists.data[k]];
+        const char* gp = (const char*)(grad.data + (sp.pair_base + ty * sp.pair_cols + tx));
         __builtin_prefetch(gp, 1, 3);
         __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
     }
@@ -441,12 +428,13 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         opacity: real
         radius: real  # box half-size
         tau: real  # 2 ln(255 o): q ≤ τ ⇔ α ≥ 1/255
-        pad: real  # unused: keeps the struct at 64 bytes (one cache line) in float32
+        pair_cols: wp.int32  # tile columns of the Gaussian's rectangle: its pair with tile (tx, ty) has the backward's
+        #   gradient slot pair_base + ty·pair_cols + tx
         y_extent: real  # half-height of the α ≥ 1/255 ellipse (rows beyond it are empty)
         color: vec3
         depth: real
         slot: wp.int32  # attribution channel or −1
-        gid: wp.int32  # Gaussian index (gradient destination)
+        pair_base: wp.int32  # see pair_cols (project_fwd writes −y0·cols − x0, pack_splats adds the Gaussian's first slot)
 
 
     return SimpleNamespace(
