@@ -146,20 +146,6 @@ class ArrayPool:
             view.zero_()
         return view
 
-    def take_marks(self, held: list, name: str, count: int, device):
-        """A uint8 array for per-call marks and this call's mark, 1–255: an entry equals the mark only where this
-        call wrote it, so nothing needs clearing per call. The mark is counted per array (which may come back with
-        another count), and the whole array is zeroed when it is new (unknown contents) and when the count passes
-        255 (every 255th call)."""
-        view = self.take(held, name, count, wp.uint8, device)
-        arr = held[-1][1]
-        mark = getattr(arr, "_mark", 0) + 1
-        if mark == 1 or mark > 255:
-            arr.zero_()
-            mark = 1
-        arr._mark = mark
-        return view, mark
-
     def give(self, held: list) -> None:
         with self._lock:
             for key, arr in held:
@@ -419,7 +405,7 @@ def rasterize_forward(
     color = take(keep, "color", n_alloc, K.vec3)
     depth = take(keep, "depth", n_alloc, real)
     radius = take(keep, "radius", n_alloc, real)  # project_fwd writes every entry of these
-    rect = take(keep, "rect", n_alloc, wp.vec4i)  # the backward's project_bwd walks each Gaussian's tiles
+    rect = take(tmp, "rect", n_alloc, wp.vec4i)
     g_tiles = take(tmp, "g_tiles", n_alloc, wp.int32)
     depth_key = take(tmp, "depth_key", 2 * n_alloc, wp.float32)
     # sort values: Gaussian ids (depth-sorted in place with one thread; with two the sorted halves are merged
@@ -489,22 +475,13 @@ def rasterize_forward(
     else:
         tile_start.zero_()
         total = 0
-    # each Gaussian's (Gaussian, tile) pairs get consecutive slots, row-major over its tile rectangle, from
-    # pair_offsets[g] on: the backward writes each pair's gradient sums into its own slot (emit_keys uses the same
-    # offsets for the radix keys)
-    pair_offsets = take(keep, "pair_offsets", n_alloc, wp.int32)
-    if n and total:
-        wp.utils.array_scan(g_tiles[:n], pair_offsets[:n], inclusive=False)
-    elif n:
-        pair_offsets.zero_()  # no pairs: pack_splats still reads them
     timer.lap("project+count+sort" if scatter else "project+count")
 
     # -- pack the projected Gaussians in list order (depth order on the scatter path)
     splats = take(keep, "splats", n_alloc, K.Splat)
     rect_sorted = take(tmp, "rect_sorted", n_alloc, wp.vec4i)
     lists_len = max(total, 1)
-    pack_inputs = [splat_g, rect, pair_offsets]
-    pack_outputs = [splats, rect_sorted]
+    pack_inputs = [splat_g, rect]
     if scatter:
         lists = take(keep, "lists", lists_len, wp.int32)
         if len(sort_runs) == 2:
@@ -514,21 +491,23 @@ def rasterize_forward(
                 timer.step("merge", lambda: _launch(K.merge_runs, dim=1, inputs=[depth_key, order, m, 2 * m, n - m, b, e],
                                                     outputs=[sorted_order], device=dev))
                 timer.step("pack", lambda: _launch(K.pack_splats, dim=e - b, inputs=[sorted_order] + pack_inputs + [b],
-                                                   outputs=pack_outputs, device=dev))
+                                                   outputs=[splats, rect_sorted], device=dev))
 
             _run_parallel([(lambda b=b, e=e: merge_and_pack(b, e)) for b, e in ranges])
             order = sorted_order
         elif n:  # one run, sorted in place
             _run_parallel([lambda: timer.step("pack", lambda: _launch(
-                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=pack_outputs, device=dev))])
+                K.pack_splats, dim=n, inputs=[order] + pack_inputs + [0], outputs=[splats, rect_sorted], device=dev))])
         timer.lap("merge+pack")
     else:
         keys = take(tmp, "keys", 2 * lists_len, wp.int64)
         values = take(keep, "values", 2 * lists_len, wp.int32)
         if total:
+            offsets = take(tmp, "offsets", n, wp.int32)
+            wp.utils.array_scan(g_tiles[:n], offsets, inclusive=False)
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.emit_keys, dim=e - b,
-                                            inputs=[rect, pair_offsets, depth_key_q, plan.tiles_x, b, keys, values],
+                                            inputs=[rect, offsets, depth_key_q, plan.tiles_x, b, keys, values],
                                             device=dev))
                 for b, e in ranges
             ])
@@ -539,7 +518,7 @@ def rasterize_forward(
         if n:  # order is the identity here: splat slot = Gaussian id
             _run_parallel([
                 (lambda b=b, e=e: _launch(K.pack_splats, dim=e - b, inputs=[order] + pack_inputs + [b],
-                                            outputs=pack_outputs, device=dev))
+                                            outputs=[splats, rect_sorted], device=dev))
                 for b, e in ranges
             ])
         timer.lap("pack")
@@ -590,7 +569,7 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos), rect=rect, pair_offsets=pair_offsets)
+                          viewmat=viewmat, camera=(rot, trans, campos))
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -640,10 +619,15 @@ def rasterize_backward(
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
     tmp: list = []  # pooled scratch of this call
-    # one gradient slot per (Gaussian, tile) pair, written by the tile that holds the pair if the pair touches a pixel
-    # (no accumulation, no zeroing beforehand): so the tiles can be taken from a queue by whichever job is free, and
-    # project_bwd sums each Gaussian's slots in a fixed order, whatever the schedule and the thread count
-    pair_grad = POOL.take(tmp, "pair_grad", saved.total, K.vec10, dev)
+    # composite_bwd's schedule (kernels.raster_common.TILE_TAKE_BWD): tile classes even / odd, each summed into its
+    # own buffer in ascending tile order by its owner job; a job out of work steals tiles of the other class from the
+    # back into per-entry slots, which the owner then adds in tile order: the same bits for any thread count and
+    # schedule (those of the earlier static split over two threads)
+    n_jobs = 1 if dev.is_cuda else min(nthreads, T)
+    stolen_at = 2 * n
+    grad2d = POOL.take(tmp, "grad2d", 2 * n + (saved.total if n_jobs > 1 else 0), K.vec10, dev)
+    queue = POOL.take(tmp, "bwd_queue", 16, wp.int32, dev, zero=True)
+    claims = POOL.take(tmp, "bwd_claims", T, wp.int32, dev, zero=True)
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
                POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
@@ -656,16 +640,28 @@ def rasterize_backward(
     w_depth_sum = _wp(depth_sum.reshape(P)) if v_depth is not None else dummy
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
-    n_jobs = min(nthreads, T)
-    # the slots written (the pairs that touch a pixel) are marked with this call's mark; project_bwd adds those
-    marks, mark = POOL.take_marks(tmp, "pair_marks", saved.total, dev)
-    # the tile queue: one counter, each job's launch takes tiles from it until none is left (TILE_NEXT; on CUDA one
-    # launch, a tile per thread)
-    queue = POOL.take(tmp, "bwd_tile_queue", 1, wp.int32, dev, zero=True)
-    inputs = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x, T, queue,
-              0 if dev.is_cuda else n_jobs, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
-              w_depth_sum, flags, w_vattr] + scratch + [pair_grad, marks, mark, int(ROW8)]
-    _run_parallel([(lambda: _launch(K.composite_bwd, dim=T, inputs=inputs, device=dev)) for _ in range(n_jobs)])
+    head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x, T, queue, claims]
+    tail = [n, stolen_at, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum, flags,
+            w_vattr] + scratch + [grad2d, int(ROW8)]
+
+    def composite(own, steal):
+        _launch(K.composite_bwd, dim=T, inputs=head + [own, steal] + tail, device=dev)
+
+    def composite_job(j):
+        if j < 2:
+            grad2d[j * n:(j + 1) * n].zero_()
+        composite(j if j < 2 else -1, 1)
+        if j < 2:
+            _launch(K.merge_stolen, dim=1, inputs=[saved.tile_start, saved.lists, saved.splats, queue, T, j, n,
+                                                  stolen_at, grad2d], device=dev)
+
+    if dev.is_cuda:
+        grad2d.zero_()
+        composite(-2, 0)
+    elif n_jobs == 1:  # both classes on this thread, nothing to steal
+        _run_parallel([lambda: (grad2d.zero_(), composite(0, 0), composite(1, 0))])
+    else:
+        _run_parallel([(lambda j=j: composite_job(j)) for j in range(n_jobs)])
     timer.lap("composite_bwd")
 
     m_alloc = n if pose_grad else 1
@@ -674,8 +670,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, plan.tiles_x, saved.radius, saved.color, saved.rect, saved.pair_offsets, pair_grad, marks, mark,
-              int(pose_grad)]
+              W, H, saved.radius, saved.color, grad2d, 2, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_PAIR_SLOT, SUM_PAIR_SLOTS, TILE_NEXT, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, MERGE_STOLEN, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, STOLEN_DONE, TILE_SIZE, TILE_TAKE_BWD, ZERO_SLOTS, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -110,9 +110,15 @@ EXP_LANE
                 acc_z[l] += acc_z[l + h];
             }
         }
-        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
-        gp[0] = acc_u[0]; gp[1] = acc_v[0]; gp[2] = acc_a[0]; gp[3] = acc_b[0]; gp[4] = acc_c[0];
-        gp[5] = acc_o[0]; gp[6] = acc_r[0]; gp[7] = acc_g[0]; gp[8] = acc_bl[0]; gp[9] = acc_z[0];
+        REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;
+#if defined(__CUDA_ARCH__)  // one launch, tiles in parallel: tiles of a class add into the same buffer
+        const REAL sums[10] = {acc_u[0], acc_v[0], acc_a[0], acc_b[0], acc_c[0], acc_o[0], acc_r[0], acc_g[0],
+                               acc_bl[0], acc_z[0]};
+        for (int j = 0; j < 10; ++j) atomicAdd(gp + j, sums[j]);
+#else
+        gp[0] += acc_u[0]; gp[1] += acc_v[0]; gp[2] += acc_a[0]; gp[3] += acc_b[0]; gp[4] += acc_c[0];
+        gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
+#endif
     }
     return touched;
 """
@@ -252,10 +258,10 @@ EXP8
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
-    float* gp = (float*)grad.data + (long long)grad_index * 10;  // the pair's own slot: written, not added to
+    float* gp = (float*)grad.data + (long long)grad_index * 10;
     for (int j = 0; j < 10; ++j) {
         const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
-        gp[j] = (s4[0] + s4[2]) + (s4[1] + s4[3]);
+        gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
     }
     return 1;
 """
@@ -348,8 +354,8 @@ def build(real) -> SimpleNamespace:
                            u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
                            grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
-        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; writes the pair's 2D gradient
-        (u, v, conic a, b, c, opacity, colour, depth) into its slot ``grad[grad_index]`` if it touches a pixel; ``row8`` ≠ 0 runs the AVX2 body where
+        """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
+        (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``; ``row8`` ≠ 0 runs the AVX2 body where
         it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
         ...
 
@@ -370,33 +376,55 @@ def build(real) -> SimpleNamespace:
         """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
         ...
 
-    @wp.func_native(PREFETCH_PAIR_SLOT)
-    def prefetch_pair_slot(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
-                           grad: wp.array(dtype=vec10), tx: int, ty: int, k: int, k_lo: int, k_hi: int) -> int:
-        """Prefetch (for writing) the gradient slot of list entry k's pair with tile (tx, ty) when k_lo ≤ k < k_hi (its
-        Splat should be in cache already; CPU only; changes no value). Returns 0."""
+    @wp.func_native(PREFETCH_GRAD_OF_ENTRY)
+    def prefetch_grad_of_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat),
+                               grad: wp.array(dtype=vec10), grad_offset: int, k: int, k_lo: int, k_hi: int) -> int:
+        """Prefetch grad[grad_offset + gid] of list entry k's Gaussian when k_lo ≤ k < k_hi (its Splat should be
+        in cache already; CPU only; changes no value). Returns 0."""
         ...
 
-    @wp.func_native(SUM_PAIR_SLOTS.replace("REAL", ctype))
-    def sum_pair_slots(grad: wp.array(dtype=vec10), marks: wp.array(dtype=wp.uint8), mark: int, at: int, x0: int,
-                       y0: int, x1: int, y1: int, tiles_x: int) -> vec10:
-        """The sum of one Gaussian's pair slots (from ``at`` on, row-major over its tile rectangle [x0, x1) × [y0, y1);
-        a slot counts where its mark is ``mark``), in the fixed order of SUM_PAIR_SLOTS."""
+    @wp.func_native(TILE_TAKE_BWD)
+    def tile_take_bwd(queue: wp.array(dtype=wp.int32), claims: wp.array(dtype=wp.int32), own: int, steal: int,
+                      tile_count: int) -> int:
+        """The next tile of composite_bwd's schedule (see TILE_TAKE_BWD): the tile for its owner, −(tile + 2) for a
+        thief, −1 when none is left."""
         ...
 
-    @wp.func_native(TILE_NEXT)
-    def tile_next(queue: wp.array(dtype=wp.int32), tile_count: int, jobs: int) -> int:
-        """The next tile of the backward's queue (see TILE_NEXT), −1 once every tile is taken."""
+    @wp.func_native(STOLEN_DONE)
+    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int) -> int:
+        """Count a finished stolen tile for its class's merge (a release increment). Returns 0."""
         ...
+
+    @wp.func_native(ZERO_SLOTS.replace("REAL", ctype))
+    def zero_slots(grad: wp.array(dtype=vec10), at: int, k_lo: int, k_hi: int) -> int:
+        """Zero grad[at + k] for k_lo ≤ k < k_hi (a stolen tile's slots). Returns 0."""
+        ...
+
+    @wp.func_native(MERGE_STOLEN.replace("REAL", ctype))
+    def merge_stolen_tiles(tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
+                           splats: wp.array(dtype=Splat), queue: wp.array(dtype=wp.int32), tile_count: int, c: int,
+                           n: int, stolen_at: int, grad: wp.array(dtype=vec10)) -> int:
+        """Add the stolen tiles' slots of class c into its buffer, in tile order (see MERGE_STOLEN). Returns 0."""
+        ...
+
+    @wp.kernel(module=module_c)
+    def merge_stolen(tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
+                     splats: wp.array(dtype=Splat), queue: wp.array(dtype=wp.int32), tile_count: int, c: int, n: int,
+                     stolen_at: int, grad2d: wp.array(dtype=vec10)):
+        """dim 1, by the owner of tile class c after its composite_bwd launch (CPU)."""
+        merge_stolen_tiles(tile_start, lists, splats, queue, tile_count, c, n, stolen_at, grad2d)
 
     @wp.kernel(module=module_c)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int, tile_count: int,
-        queue: wp.array(dtype=wp.int32),  # [1] the tile queue's counter (zero at the launch)
-        jobs: int,  # > 0: each thread index takes its tile from the queue (CPU: each of the `jobs` jobs launches dim
-        #   T); 0: the thread index is the tile (CUDA)
+        queue: wp.array(dtype=wp.int32),  # [16] the schedule's counters (TILE_TAKE_BWD), zero at the launch
+        claims: wp.array(dtype=wp.int32),  # [T] per tile: 0 free, 1 its owner's, 2 stolen
+        own: int,  # the tile class this launch owns (0, 1), −1: none (a pure thief), −2: tile = thread index (CUDA)
+        steal: int,  # 1: steal from the other class once the own class is done
+        n: int,  # N: class c's buffer is grad2d[c·N : (c + 1)·N]
+        stolen_at: int,  # the slot of a stolen tile's list entry k is grad2d[stolen_at + k]
         background: vec3,
         trans_final: wp.array(dtype=real),  # [H·W] forward T
         stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
@@ -411,26 +439,30 @@ def build(real) -> SimpleNamespace:
         #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
-        pair_grad: wp.array(dtype=vec10),  # [pairs] out: each pair's 2D gradient (u, v, conic a, b, c, opacity, rgb,
-        #   depth), written where the pair touches a pixel
-        marks: wp.array(dtype=wp.uint8),  # [pairs] out: `mark` where pair_grad was written (other slots keep older
-        #   marks: nothing is cleared per call)
-        mark: int,  # this call's mark, 1–255
+        grad2d: wp.array(dtype=vec10),  # [2·N + pairs] out: the two classes' buffers, by Gaussian: (u, v, conic a, b, c,
+        #   opacity, rgb, depth), then the stolen tiles' slots by list entry
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
-        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair writes its sums into
-        its own slot (Splat.pair_base, pair_cols; the walk prefetches the slot a few entries ahead), so no two tiles write the same
-        memory and any thread may take any tile: project_bwd sums each Gaussian's slots in a fixed order.
+        background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
+        into its tile class's buffer, at the Gaussian's index (project_bwd then reads the two buffers in order; the
+        walk prefetches the slot a few entries ahead), or, on a stolen tile, into the pair's own slot (merged by the
+        owner afterwards): no atomics on the CPU, no cache line of a buffer written by two threads.
         """
         tile = wp.tid()
-        if jobs > 0:
-            tile = tile_next(queue, tile_count, jobs)
-            if tile < 0:
+        stolen = int(0)
+        if own != -2:
+            code = tile_take_bwd(queue, claims, own, steal, tile_count)
+            if code == -1:
                 return
+            if code < -1:
+                tile = -(code + 2)
+                stolen = 1
+            else:
+                tile = code
         ty = tile / tiles_x
         tx = tile - ty * tiles_x
         x_begin = tx * TILE_SIZE
@@ -446,13 +478,17 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
+        grad_offset = (tile & 1) * n
+        k_prefetch_end = k_end + 1
+        if stolen != 0:
+            zero_slots(grad2d, stolen_at, k_begin, k_stop)
+            k_prefetch_end = k_begin  # the slots are the tile's own (just zeroed): nothing to prefetch
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
             prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
-            prefetch_pair_slot(lists, splats, pair_grad, tx, ty, k - LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_prefetch_end)
             j = lists[k]
             sp = splats[j]
-            slot = sp.pair_base + ty * sp.pair_cols + tx
             r = sp.radius
             v = sp.uv[1]
             ry = wp.min(r, sp.y_extent) + c_row_margin
@@ -460,26 +496,26 @@ def build(real) -> SimpleNamespace:
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             if py_lo <= py_hi:
                 col = sp.color
-                touched = composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k,
-                                             x_begin, y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
-                                             sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
-                                             sp.depth, sp.slot, c_alpha_max, pair_grad, slot, row8)
-                if touched != 0:
-                    marks[slot] = wp.uint8(mark)
+                dst = grad_offset + sp.gid
+                if stolen != 0:
+                    dst = stolen_at + k
+                composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
+                                   y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
+                                   sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
+                                   c_alpha_max, grad2d, dst, row8)
+        if stolen != 0:
+            stolen_done(queue, tile)
 
     @wp.kernel(module=module)
     def project_bwd(
         means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
         opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
         rot_cw: mat33, trans_cw: vec3, campos: vec3,
-        fx: real, fy: real, cx: real, cy: real, width: int, height: int, tiles_x: int,
+        fx: real, fy: real, cx: real, cy: real, width: int, height: int,
         radius: wp.array(dtype=real),  # [N] forward; 0 = culled
         color: wp.array(dtype=vec3),  # [N] forward clamped SH colour (its zeros are the clamp's)
-        rect: wp.array(dtype=wp.vec4i),  # [N] forward tile rectangle (x0, y0, x1, y1)
-        pair_offsets: wp.array(dtype=wp.int32),  # [N] first slot of the Gaussian's pairs (row-major over rect)
-        pair_grad: wp.array(dtype=vec10),  # [pairs] composite_bwd's per-pair 2D gradients
-        marks: wp.array(dtype=wp.uint8),  # [pairs] `mark` where composite_bwd wrote the slot
-        mark: int,
+        grad2d: wp.array(dtype=vec10),  # [slices·N]
+        slices: int,
         pose_grad: int,  # 1: write the per-Gaussian camera-gradient terms
         begin: int,
         v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3),
@@ -501,11 +537,9 @@ def build(real) -> SimpleNamespace:
             for k in range(sh_count):
                 v_sh[i, k] = zero3
             return
-        # the Gaussian's pair slots (consecutive, read in order), summed in a fixed order whatever thread composited
-        # which tile: the tiles of even index in tile order, those of odd index, then the two (the sums of the
-        # earlier static split of the tiles over two threads, bit for bit)
-        rc = rect[i]
-        gr = sum_pair_slots(pair_grad, marks, mark, pair_offsets[i], rc[0], rc[1], rc[2], rc[3], tiles_x)
+        gr = grad2d[i]  # the threads' sums, by Gaussian: read in order
+        for s in range(1, slices):
+            gr = gr + grad2d[s * radius.shape[0] + i]
         v_u = gr[0]
         v_v = gr[1]
         v_ca = gr[2]
@@ -628,4 +662,4 @@ def build(real) -> SimpleNamespace:
             v_campos[i] = -v_dvec
 
 
-    return SimpleNamespace(composite_bwd=composite_bwd, project_bwd=project_bwd)
+    return SimpleNamespace(composite_bwd=composite_bwd, merge_stolen=merge_stolen, project_bwd=project_bwd)

@@ -25,7 +25,6 @@ def build(real) -> SimpleNamespace:
         order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
         splat_g: wp.array(dtype=Splat),  # [N] the packed Splats by Gaussian index (project_fwd)
         rect: wp.array(dtype=wp.vec4i),  # [N] tile rectangles by Gaussian index
-        pair_offsets: wp.array(dtype=wp.int32),  # [N] exclusive scan of the tiles per Gaussian (Gaussian order)
         begin: int,
         splats: wp.array(dtype=Splat),  # [N] out: in slot order
         rect_sorted: wp.array(dtype=wp.vec4i),  # [N] out: rect in splat order (the scatter then reads it in order)
@@ -35,11 +34,7 @@ def build(real) -> SimpleNamespace:
         j = wp.tid() + begin
         g = order[j]
         rect_sorted[j] = rect[g]
-        sp = splat_g[g]
-        # the backward's gradient slot of the pair with tile (tx, ty) is pair_base + ty·pair_cols + tx: the
-        # Gaussian's pairs are stored row-major over its tile rectangle, from pair_offsets[g] on
-        sp.pair_base = sp.pair_base + pair_offsets[g]
-        splats[j] = sp
+        splats[j] = splat_g[g]
 
     @wp.kernel(module=module)
     def merge_runs(

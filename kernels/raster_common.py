@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_PAIR_SLOT", "SUM_PAIR_SLOTS", "TILE_NEXT", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -106,11 +106,11 @@ EXP8 = r"""
 """
 
 # C++ bodies of the native prefetch helpers (CPU only; they change no value). A tile's list walk loads one 64-byte
-# Splat per entry, at depth ranks scattered over the whole array, and the backward also writes the pair's
-# gradient slot (by Gaussian): each entry's loads missed the caches, and the long per-entry SIMD
+# Splat per entry, at depth ranks scattered over the whole array, and the backward also adds into the thread's
+# gradient buffer at the entry's Gaussian: each entry's loads missed the caches, and the long per-entry SIMD
 # body leaves the core no room to overlap them (a third of composite_bwd's time). So the walks prefetch the
-# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the pair's gradient slot of the
-# entry LIST_PREFETCH ahead (PREFETCH_PAIR_SLOT: its Splat, which locates the slot, is in cache by then).
+# Splat of the entry 2·LIST_PREFETCH ahead (PREFETCH_ENTRY) and, in the backward, the gradient slot of the
+# entry LIST_PREFETCH ahead (PREFETCH_GRAD_OF_ENTRY: its Splat, holding the Gaussian id, is in cache by then).
 LIST_PREFETCH = 3
 PREFETCH_ENTRY = r"""
 #if !defined(__CUDA_ARCH__)
@@ -122,62 +122,15 @@ PREFETCH_ENTRY = r"""
 #endif
     return 0;
 """
-PREFETCH_PAIR_SLOT = r"""
+PREFETCH_GRAD_OF_ENTRY = r"""
 #if !defined(__CUDA_ARCH__)
     if (k >= k_lo && k < k_hi) {
-        const auto& sp = splats.data[lists.data[k]];
-        const char* gp = (const char*)(grad.data + (sp.pair_base + ty * sp.pair_cols + tx));
+        const char* gp = (const char*)(grad.data + grad_offset + splats.data[lists.data[k]].gid);
         __builtin_prefetch(gp, 1, 3);
         __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
     }
 #endif
     return 0;
-"""
-# project_bwd's sum of one Gaussian's pair slots (composite_bwd wrote the slots of the pairs that touch a pixel and
-# marked them; the others hold whatever was there): the slots of even tiles in tile order, those of odd tiles, then
-# the two, branch-free (a pair's tile parity and mark are data-dependent; an unmarked slot adds +0, which changes no
-# sum). That order is the one of the earlier static split of the tiles over two threads (even and odd tiles, each
-# thread adding into its own buffer in tile order, the two buffers added), so the gradients are its bits.
-SUM_PAIR_SLOTS = r"""
-    REAL ge[10], go[10];
-    for (int c = 0; c < 10; ++c) ge[c] = go[c] = (REAL)0;
-    int s = at;
-    for (int ty = y0; ty < y1; ++ty) {
-        for (int tx = x0; tx < x1; ++tx, ++s) {
-            const bool live = marks.data[s] == (unsigned char)mark;
-            const bool odd = ((ty * tiles_x + tx) & 1) != 0;
-            const REAL* q = (const REAL*)(grad.data + s);
-            REAL x[10];
-            for (int c = 0; c < 10; ++c) x[c] = q[c];  // unconditional loads (the slot exists), then selects
-            for (int c = 0; c < 10; ++c) {
-                const REAL v = live ? x[c] : (REAL)0;
-                ge[c] += odd ? (REAL)0 : v;
-                go[c] += odd ? v : (REAL)0;
-            }
-        }
-    }
-    wp::vec_t<10, REAL> out;
-    for (int c = 0; c < 10; ++c) out[c] = ge[c] + go[c];
-    return out;
-"""
-# composite_bwd's tile queue: one counter (every tile writes only its own pixels' scratch and its own pairs' gradient
-# slots, so which thread takes which tile changes no value). Handed out in an order that gives each of the `jobs`
-# jobs its own band of consecutive tiles while they take turns (the q-th tile is q mod jobs bands in, q / jobs into
-# the band): two threads working side by side are far apart in the image, so they do not write the same cache lines
-# of the slots (a Gaussian's pairs with neighbouring tiles are neighbouring slots), while each walks on through tiles
-# that share Gaussians with the one before.
-TILE_NEXT = r"""
-    const int band = (tile_count + jobs - 1) / jobs;
-    for (;;) {
-#if defined(__CUDA_ARCH__)
-        const int q = atomicAdd(queue.data, 1);
-#else
-        const int q = __atomic_fetch_add(queue.data, 1, __ATOMIC_RELAXED);
-#endif
-        if (q >= band * jobs) return -1;
-        const int t = (q % jobs) * band + q / jobs;
-        if (t < tile_count) return t;
-    }
 """
 
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
@@ -208,6 +161,87 @@ TILE_SET_READY = r"""
 #else
     __atomic_store_n(queue.data + sets + p, 1, __ATOMIC_RELEASE);
 #endif
+    return 0;
+"""
+
+# composite_bwd's schedule (CPU). The tiles fall in two classes, even and odd tile index, each summed into its own
+# per-Gaussian gradient buffer in ascending tile order: the order of the earlier static split over two threads, so
+# its bits. Job c < 2 owns class c and takes its tiles from the front, ascending; a job that has run out of work
+# (and any job beyond the second) steals tiles of the other class from the back, descending; a claim per tile
+# (compare-and-swap) settles which of the two gets a tile. A stolen tile's pairs write their sums into slots of
+# their own (by list entry) instead of the class buffer, and once the owner has stopped (at the first tile it found
+# claimed) and the thieves have finished, the owner adds the stolen tiles' slots into its buffer in ascending tile
+# order (MERGE_STOLEN): the same sequence of additions as if it had done those tiles itself. So the gradients are
+# the same bits for any thread count and any schedule. queue[16] (zero at the launch): [c] front and [2 + c] back
+# counters of class c, [4 + c] stolen tiles finished, [6 + c] 1 + the owner's stopping index, [8 + c] owner done,
+# [10 + c] nothing left to steal. Returns the tile for its owner, −(tile + 2) for a thief, −1 when nothing is left.
+TILE_TAKE_BWD = r"""
+#if !defined(__CUDA_ARCH__)
+    int* qd = queue.data;
+    if (own >= 0 && __atomic_load_n(qd + 8 + own, __ATOMIC_RELAXED) == 0) {
+        const int n_c = (tile_count - own + 1) / 2;
+        const int i = __atomic_fetch_add(qd + own, 1, __ATOMIC_RELAXED);
+        if (i < n_c) {
+            int expect = 0;
+            if (__atomic_compare_exchange_n(claims.data + own + 2 * i, &expect, 1, false, __ATOMIC_ACQ_REL,
+                                            __ATOMIC_ACQUIRE))
+                return own + 2 * i;
+        }
+        __atomic_store_n(qd + 6 + own, (i < n_c ? i : n_c) + 1, __ATOMIC_RELEASE);
+        __atomic_store_n(qd + 8 + own, 1, __ATOMIC_RELAXED);
+    }
+    if (!steal) return -1;
+    for (int s = 0; s < 2; ++s) {
+        const int c = own >= 0 ? 1 - own : s;
+        if (__atomic_load_n(qd + 10 + c, __ATOMIC_RELAXED) == 0) {
+            const int n_c = (tile_count - c + 1) / 2;
+            const int i = __atomic_fetch_add(qd + 2 + c, 1, __ATOMIC_RELAXED);
+            if (i < n_c) {
+                const int t = c + 2 * (n_c - 1 - i);
+                int expect = 0;
+                if (__atomic_compare_exchange_n(claims.data + t, &expect, 2, false, __ATOMIC_ACQ_REL,
+                                                __ATOMIC_ACQUIRE))
+                    return -(t + 2);
+            }
+            __atomic_store_n(qd + 10 + c, 1, __ATOMIC_RELAXED);
+        }
+        if (own >= 0) break;
+    }
+#endif
+    return -1;
+"""
+# A thief has finished stolen tile t (its slots are written): count it for the owner's merge.
+STOLEN_DONE = r"""
+#if !defined(__CUDA_ARCH__)
+    __atomic_fetch_add(queue.data + 4 + (tile & 1), 1, __ATOMIC_RELEASE);
+#endif
+    return 0;
+"""
+# dim 1, run by the owner of class c after its compositing launch: wait until the thieves have finished the tiles
+# they took from class c (from the owner's stopping index to the class's end), then add their slots into the class
+# buffer in ascending tile order and entry order (each slot holds one pair's sums; the tile's other slots are zero).
+MERGE_STOLEN = r"""
+#if !defined(__CUDA_ARCH__)
+    const int n_c = (tile_count - c + 1) / 2;
+    const int stop_i = __atomic_load_n(queue.data + 6 + c, __ATOMIC_ACQUIRE) - 1;
+    if (stop_i < 0) return 0;  // the owner never ran (no tiles)
+    const int stolen = n_c - stop_i;
+    while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) __builtin_ia32_pause();
+    for (int i = stop_i; i < n_c; ++i) {
+        const int t = c + 2 * i;
+        for (int k = tile_start.data[t]; k < tile_start.data[t + 1]; ++k) {
+            REAL* dst = (REAL*)(grad.data + (long long)c * n + splats.data[lists.data[k]].gid);
+            const REAL* src = (const REAL*)(grad.data + stolen_at + k);
+            for (int j = 0; j < 10; ++j) dst[j] += src[j];
+        }
+    }
+#endif
+    return 0;
+"""
+# A stolen tile's slots (list entries k_lo ≤ k < k_hi, at grad[at + k]) start at zero.
+ZERO_SLOTS = r"""
+    REAL* p = (REAL*)(grad.data + at + k_lo);
+    for (long long j = 0; j < 10LL * (k_hi - k_lo); ++j) p[j] = (REAL)0;
     return 0;
 """
 
@@ -428,13 +462,12 @@ def _build_common(real):  # noqa: C901 - one namespace per float type
         opacity: real
         radius: real  # box half-size
         tau: real  # 2 ln(255 o): q ≤ τ ⇔ α ≥ 1/255
-        pair_cols: wp.int32  # tile columns of the Gaussian's rectangle: its pair with tile (tx, ty) has the backward's
-        #   gradient slot pair_base + ty·pair_cols + tx
+        pad: real  # unused: keeps the struct at 64 bytes (one cache line) in float32
         y_extent: real  # half-height of the α ≥ 1/255 ellipse (rows beyond it are empty)
         color: vec3
         depth: real
         slot: wp.int32  # attribution channel or −1
-        pair_base: wp.int32  # see pair_cols (project_fwd writes −y0·cols − x0, pack_splats adds the Gaussian's first slot)
+        gid: wp.int32  # Gaussian index (gradient destination)
 
 
     return SimpleNamespace(

@@ -72,6 +72,7 @@ def build(real) -> SimpleNamespace:
         depth_key[key_at] = wp.float32(_DEPTH_KEY_CULLED)
         order[key_at] = i
         culled = Splat()
+        culled.gid = i
         splat_g[i] = culled
         m = means[i]
         q = quats[i]
@@ -137,8 +138,7 @@ def build(real) -> SimpleNamespace:
         depth_key[key_at] = wp.float32(z)
         depth_key_q[i] = wp.int64(wp.float64(z) * far_key_scale)
         sp = Splat()
-        sp.pair_cols = x1 - x0  # pack_splats adds the Gaussian's first pair slot to pair_base
-        sp.pair_base = -y0 * (x1 - x0) - x0
+        sp.gid = i
         sp.radius = r
         sp.uv = vec2(u, v)
         sp.conic = cn

@@ -109,26 +109,3 @@ def test_warp_view_of_a_non_contiguous_tensor_owns_its_copy():
     _scratch = [torch.full((3000, 4), -1.0) for _ in range(8)]  # reuse whatever memory was freed
     np.testing.assert_array_equal(arr.numpy(), src.contiguous().numpy())
 
-
-def test_marks_are_new_each_call_and_cleared_on_wrap():
-    """ArrayPool.take_marks: a new array comes zeroed with mark 1; each later call on the same array gets the next
-    mark (so entries written by an earlier call never equal it), also when the array comes back with another count;
-    after mark 255 the array is zeroed and the marks start again at 1."""
-    import warp as wp
-
-    from kernels.raster import ArrayPool
-
-    pool = ArrayPool()
-    held: list = []
-    view, mark = pool.take_marks(held, "m", 100, "cpu")
-    assert mark == 1 and not view.numpy().any()
-    for want in range(2, 256):
-        view.fill_(mark)  # what a call writes
-        pool.give(held)
-        view, mark = pool.take_marks(held, "m", 90 + want % 7, "cpu")
-        assert mark == want and not (view.numpy() == mark).any()
-    view.fill_(255)
-    pool.give(held)
-    view, mark = pool.take_marks(held, "m", 100, "cpu")
-    assert mark == 1 and not view.numpy().any()
-    assert pool.allocations == 1

@@ -313,13 +313,14 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
 
 @pytest.mark.parametrize("binning", ["scatter", "radix"])
 def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning):
-    """composite_bwd takes its tiles from a queue and writes each (Gaussian, tile) pair's sums into the pair's own
-    slot (and marks it); project_bwd adds each Gaussian's marked slots in a fixed order. So 1, 2 and 3 concurrent
-    threads, and two jobs run one after the other (the first takes every tile), give bit-identical gradients: a sum
-    whose order followed the schedule (the earlier per-thread buffers) differs between 1 and 2 threads. The slot array
-    is handed out filled with NaN each call, so an unmarked slot that was read (a pair that touches no pixel, or one
-    behind a saturated tile's last blend, which the walk does not visit: the scene has both; or a slot marked in an
-    earlier call, the arrays coming back from the pool) would show."""
+    """composite_bwd's schedule: tiles of even / odd index summed by their owner job into the class's buffer in tile
+    order; a job out of work steals the other class's tiles from the back into per-entry slots, which the owner adds
+    in tile order afterwards. So 1, 2 and 3 concurrent threads, and two jobs run one after the other (the first
+    composites its own class and then steals every tile of the other; the second only merges them), give
+    bit-identical gradients: a sum whose order followed the schedule (the earlier per-thread buffers) differs
+    between 1 and 2 threads. The gradient array is handed out filled with NaN, so a stolen tile's slot left
+    unwritten (a pair that touches no pixel, or one behind a saturated tile's last blend, which the walk does not
+    visit: the scene has both) would show."""
     import warp as wp
 
     import kernels.raster as kr
@@ -328,11 +329,14 @@ def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning
     scene["opacity_logits"] = scene["opacity_logits"] + 4.0  # large and opaque: tiles saturate
     scene["log_scales"] = scene["log_scales"] + 1.5
     take = kr.POOL.take
+    claims = []
 
     def poisoned(held, name, count, dtype, device, zero=False):
         arr = take(held, name, count, dtype, device, zero)
-        if name == "pair_grad":
+        if name == "grad2d":
             wp.to_torch(arr).fill_(float("nan"))
+        if name == "bwd_claims":
+            claims.append(arr)
         return arr
 
     monkeypatch.setattr(kr.POOL, "take", poisoned)
@@ -357,6 +361,10 @@ def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning
     assert stats["entries_walked"] < stats["intersections"]  # saturated tiles: entries the walks never reach
     assert all(torch.isfinite(g).all() for g in want) and want[0].abs().sum() > 0
     for threads, sequential in ((1, False), (3, False), (2, True), (2, False)):
+        claims.clear()
         _, got = grads(threads, sequential)
         for a, b in zip(got, want):
             assert torch.equal(a, b), (threads, sequential)
+        if sequential:  # job 0: all of class 0 as owner (1), then all of class 1 stolen (2)
+            c = wp.to_torch(claims[-1])
+            assert (c[0::2] == 1).all() and (c[1::2] == 2).all()
