@@ -658,8 +658,8 @@ def rasterize_backward(
     if dev.is_cuda:
         grad2d.zero_()
         composite(-2, 0)
-    elif n_jobs == 1:  # both classes on this thread, nothing to steal
-        _run_parallel([lambda: (grad2d.zero_(), composite(0, 0), composite(1, 0))])
+    elif n_jobs == 1:  # both classes on this thread, in tile order, nothing to steal
+        _run_parallel([lambda: (grad2d.zero_(), composite(-2, 0))])
     else:
         _run_parallel([(lambda j=j: composite_job(j)) for j in range(n_jobs)])
     timer.lap("composite_bwd")

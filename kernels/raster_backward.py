@@ -391,7 +391,7 @@ def build(real) -> SimpleNamespace:
         ...
 
     @wp.func_native(STOLEN_DONE)
-    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int) -> int:
+    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int, tile_count: int) -> int:
         """Count a finished stolen tile for its class's merge (a release increment). Returns 0."""
         ...
 
@@ -478,7 +478,7 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
-        grad_offset = (tile & 1) * n
+        grad_offset = wp.where(tile >= (tile_count + 1) / 2, n, 0)  # the tile's class: first or second band
         k_prefetch_end = k_end + 1
         if stolen != 0:
             zero_slots(grad2d, stolen_at, k_begin, k_stop)
@@ -504,7 +504,7 @@ def build(real) -> SimpleNamespace:
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
                                    c_alpha_max, grad2d, dst, row8)
         if stolen != 0:
-            stolen_done(queue, tile)
+            stolen_done(queue, tile, tile_count)
 
     @wp.kernel(module=module)
     def project_bwd(

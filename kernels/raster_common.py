@@ -177,15 +177,17 @@ TILE_SET_READY = r"""
 # [10 + c] nothing left to steal. Returns the tile for its owner, −(tile + 2) for a thief, −1 when nothing is left.
 TILE_TAKE_BWD = r"""
 #if !defined(__CUDA_ARCH__)
+#define WW_BAND ((tile_count + 1) / 2)
+#define WW_CLASS_SIZE(c) ((c) == 0 ? WW_BAND : tile_count - WW_BAND)
     int* qd = queue.data;
     if (own >= 0 && __atomic_load_n(qd + 8 + own, __ATOMIC_RELAXED) == 0) {
-        const int n_c = (tile_count - own + 1) / 2;
+        const int n_c = WW_CLASS_SIZE(own);
         const int i = __atomic_fetch_add(qd + own, 1, __ATOMIC_RELAXED);
         if (i < n_c) {
             int expect = 0;
-            if (__atomic_compare_exchange_n(claims.data + own + 2 * i, &expect, 1, false, __ATOMIC_ACQ_REL,
+            if (__atomic_compare_exchange_n(claims.data + WW_BAND * own + i, &expect, 1, false, __ATOMIC_ACQ_REL,
                                             __ATOMIC_ACQUIRE))
-                return own + 2 * i;
+                return WW_BAND * own + i;
         }
         __atomic_store_n(qd + 6 + own, (i < n_c ? i : n_c) + 1, __ATOMIC_RELEASE);
         __atomic_store_n(qd + 8 + own, 1, __ATOMIC_RELAXED);
@@ -194,10 +196,10 @@ TILE_TAKE_BWD = r"""
     for (int s = 0; s < 2; ++s) {
         const int c = own >= 0 ? 1 - own : s;
         if (__atomic_load_n(qd + 10 + c, __ATOMIC_RELAXED) == 0) {
-            const int n_c = (tile_count - c + 1) / 2;
+            const int n_c = WW_CLASS_SIZE(c);
             const int i = __atomic_fetch_add(qd + 2 + c, 1, __ATOMIC_RELAXED);
             if (i < n_c) {
-                const int t = c + 2 * (n_c - 1 - i);
+                const int t = WW_BAND * c + n_c - 1 - i;
                 int expect = 0;
                 if (__atomic_compare_exchange_n(claims.data + t, &expect, 2, false, __ATOMIC_ACQ_REL,
                                                 __ATOMIC_ACQUIRE))
@@ -213,7 +215,7 @@ TILE_TAKE_BWD = r"""
 # A thief has finished stolen tile t (its slots are written): count it for the owner's merge.
 STOLEN_DONE = r"""
 #if !defined(__CUDA_ARCH__)
-    __atomic_fetch_add(queue.data + 4 + (tile & 1), 1, __ATOMIC_RELEASE);
+    __atomic_fetch_add(queue.data + 4 + (tile >= (tile_count + 1) / 2 ? 1 : 0), 1, __ATOMIC_RELEASE);
 #endif
     return 0;
 """
@@ -222,13 +224,14 @@ STOLEN_DONE = r"""
 # buffer in ascending tile order and entry order (each slot holds one pair's sums; the tile's other slots are zero).
 MERGE_STOLEN = r"""
 #if !defined(__CUDA_ARCH__)
-    const int n_c = (tile_count - c + 1) / 2;
+    const int band = (tile_count + 1) / 2;
+    const int n_c = c == 0 ? band : tile_count - band;
     const int stop_i = __atomic_load_n(queue.data + 6 + c, __ATOMIC_ACQUIRE) - 1;
     if (stop_i < 0) return 0;  // the owner never ran (no tiles)
     const int stolen = n_c - stop_i;
     while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) __builtin_ia32_pause();
     for (int i = stop_i; i < n_c; ++i) {
-        const int t = c + 2 * i;
+        const int t = band * c + i;
         for (int k = tile_start.data[t]; k < tile_start.data[t + 1]; ++k) {
             REAL* dst = (REAL*)(grad.data + (long long)c * n + splats.data[lists.data[k]].gid);
             const REAL* src = (const REAL*)(grad.data + stolen_at + k);
