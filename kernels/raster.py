@@ -45,7 +45,7 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
   Gaussian centre, not normalised), ``attribution[k] = Σ_{i: slot_i = k} wᵢ`` with ``wᵢ = αᵢ Tᵢ``.
 
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
-disjoint index ranges (Gaussians, depth ranks) or bands of tiles from ``threads`` Python threads, with
+disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
 the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
 accumulates per-Gaussian 2D gradients into one buffer per thread (no races), summed in ``project_bwd``.
 """
@@ -523,7 +523,7 @@ def rasterize_forward(
             ])
         timer.lap("pack")
 
-    # -- compositing: tile sets are bands of consecutive tiles (set p: [p·B, (p + 1)·B), B = ⌈T / jobs⌉); on the scatter path each job first
+    # -- compositing: interleaved tile sets (tile t in set t mod jobs); on the scatter path each job first
     # scatters the lists of its own set (stable, in depth order), so no barrier separates the scatter from
     # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
     # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
@@ -658,7 +658,8 @@ def rasterize_backward(
     if dev.is_cuda:
         grad2d.zero_()
         composite(-2, 0)
-    elif n_jobs == 1:  # both classes on this thread, in tile order, nothing to steal
+    elif n_jobs == 1:  # all tiles in order on this thread, each into its class's buffer: the same sums, nothing to
+        # steal, and neighbouring tiles (which share Gaussians) one after the other
         _run_parallel([lambda: (grad2d.zero_(), composite(-2, 0))])
     else:
         _run_parallel([(lambda j=j: composite_job(j)) for j in range(n_jobs)])

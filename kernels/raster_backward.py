@@ -391,7 +391,7 @@ def build(real) -> SimpleNamespace:
         ...
 
     @wp.func_native(STOLEN_DONE)
-    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int, tile_count: int) -> int:
+    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int) -> int:
         """Count a finished stolen tile for its class's merge (a release increment). Returns 0."""
         ...
 
@@ -421,7 +421,8 @@ def build(real) -> SimpleNamespace:
         width: int, height: int, tiles_x: int, tile_count: int,
         queue: wp.array(dtype=wp.int32),  # [16] the schedule's counters (TILE_TAKE_BWD), zero at the launch
         claims: wp.array(dtype=wp.int32),  # [T] per tile: 0 free, 1 its owner's, 2 stolen
-        own: int,  # the tile class this launch owns (0, 1), −1: none (a pure thief), −2: tile = thread index (CUDA)
+        own: int,  # the tile class this launch owns (0, 1), −1: none (a pure thief), −2: tile = thread index (CUDA;
+        #   on the CPU one launch doing every tile in order)
         steal: int,  # 1: steal from the other class once the own class is done
         n: int,  # N: class c's buffer is grad2d[c·N : (c + 1)·N]
         stolen_at: int,  # the slot of a stolen tile's list entry k is grad2d[stolen_at + k]
@@ -478,7 +479,7 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
-        grad_offset = wp.where(tile >= (tile_count + 1) / 2, n, 0)  # the tile's class: first or second band
+        grad_offset = (tile & 1) * n
         k_prefetch_end = k_end + 1
         if stolen != 0:
             zero_slots(grad2d, stolen_at, k_begin, k_stop)
@@ -504,7 +505,7 @@ def build(real) -> SimpleNamespace:
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
                                    c_alpha_max, grad2d, dst, row8)
         if stolen != 0:
-            stolen_done(queue, tile, tile_count)
+            stolen_done(queue, tile)
 
     @wp.kernel(module=module)
     def project_bwd(

@@ -113,30 +113,26 @@ def build(real) -> SimpleNamespace:
         count: int,
         tiles_x: int,
         tile_count: int,
-        tile_set: int, tile_sets: int,  # tiles owned by this launch: band tile_set of tile_sets (see TILE_TAKE)
+        tile_offset: int, tile_stride: int,  # tiles owned by this launch: t ≡ tile_offset (mod tile_stride)
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
         cursor: wp.array(dtype=wp.int32),  # [T + 1] scratch: write position per tile (own tiles only)
         lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
-        queue: wp.array(dtype=wp.int32),  # [2·tile_sets] compositing tile queue: set tile_set marked ready
+        queue: wp.array(dtype=wp.int32),  # [2·tile_stride] compositing tile queue: set tile_offset marked ready
     ):
         # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per tile set; the
         # same tile set as the compositing launch that follows it on the same thread).
-        band = (tile_count + tile_sets - 1) / tile_sets
-        t_lo = tile_set * band
-        t_hi = wp.min(t_lo + band, tile_count)
-        for t in range(t_lo, t_hi):
+        for t in range(tile_offset, tile_count, tile_stride):
             cursor[t] = tile_start[t]
-        if t_lo < t_hi:
-            y_lo = t_lo / tiles_x
-            y_hi = (t_hi - 1) / tiles_x + 1
-            for j in range(count):
-                rc = rect[j]
-                for ty in range(wp.max(rc[1], y_lo), wp.min(rc[3], y_hi)):
-                    row = ty * tiles_x
-                    for t in range(wp.max(row + rc[0], t_lo), wp.min(row + rc[2], t_hi)):
-                        lists[cursor[t]] = j  # splat slot j holds Gaussian g
-                        cursor[t] = cursor[t] + 1
-        tile_set_ready(queue, tile_sets, tile_set)
+        for j in range(count):
+            rc = rect[j]
+            for ty in range(rc[1], rc[3]):
+                row = ty * tiles_x
+                t0 = row + rc[0]
+                first = t0 + (tile_offset - t0 % tile_stride + tile_stride) % tile_stride
+                for t in range(first, row + rc[2], tile_stride):
+                    lists[cursor[t]] = j  # splat slot j holds Gaussian g
+                    cursor[t] = cursor[t] + 1
+        tile_set_ready(queue, tile_stride, tile_offset)
 
     @wp.kernel(module=module)
     def emit_keys(

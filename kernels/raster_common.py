@@ -134,17 +134,15 @@ PREFETCH_GRAD_OF_ENTRY = r"""
 """
 
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
-# composites a tile changes no value). Tile set p is the p-th of `sets` bands of consecutive tiles, [p·B, (p + 1)·B)
-# with B = ⌈T / sets⌉ (the tiles whose lists job p scattered; neighbouring tiles share Gaussians, so a job walking
-# them one after the other finds their Splats in its cache: the interleaved sets t ≡ p mod sets did not); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
+# composites a tile changes no value). Tile set p is the tiles p, p + sets, p + 2·sets, ... (the tiles whose
+# lists job p scattered); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
 # lists are complete. TILE_TAKE hands out the next tile of the caller's own set, then of the others whose lists
 # are complete (a job that finishes early takes over the rest of a slower job's tiles); −1 when none is left.
 # Real atomics on the CPU too (Warp's CPU atomic_add is a plain add: CPU launches normally run one at a time).
 TILE_TAKE = r"""
     for (int s = 0; s < sets; ++s) {
         const int p = (own + s) % sets;
-        const int band = (tile_count + sets - 1) / sets;
-        const int n_p = tile_count - p * band < band ? tile_count - p * band : band;
+        const int n_p = (tile_count - p + sets - 1) / sets;
 #if defined(__CUDA_ARCH__)
         if (s > 0 && atomicAdd(queue.data + sets + p, 0) == 0) continue;
         const int i = atomicAdd(queue.data + p, 1);
@@ -152,7 +150,7 @@ TILE_TAKE = r"""
         if (s > 0 && __atomic_load_n(queue.data + sets + p, __ATOMIC_ACQUIRE) == 0) continue;
         const int i = __atomic_fetch_add(queue.data + p, 1, __ATOMIC_RELAXED);
 #endif
-        if (i < n_p) return p * band + i;
+        if (i < n_p) return p + sets * i;
     }
     return -1;
 """
@@ -179,17 +177,15 @@ TILE_SET_READY = r"""
 # [10 + c] nothing left to steal. Returns the tile for its owner, −(tile + 2) for a thief, −1 when nothing is left.
 TILE_TAKE_BWD = r"""
 #if !defined(__CUDA_ARCH__)
-#define WW_BAND ((tile_count + 1) / 2)
-#define WW_CLASS_SIZE(c) ((c) == 0 ? WW_BAND : tile_count - WW_BAND)
     int* qd = queue.data;
     if (own >= 0 && __atomic_load_n(qd + 8 + own, __ATOMIC_RELAXED) == 0) {
-        const int n_c = WW_CLASS_SIZE(own);
+        const int n_c = (tile_count - own + 1) / 2;
         const int i = __atomic_fetch_add(qd + own, 1, __ATOMIC_RELAXED);
         if (i < n_c) {
             int expect = 0;
-            if (__atomic_compare_exchange_n(claims.data + WW_BAND * own + i, &expect, 1, false, __ATOMIC_ACQ_REL,
+            if (__atomic_compare_exchange_n(claims.data + own + 2 * i, &expect, 1, false, __ATOMIC_ACQ_REL,
                                             __ATOMIC_ACQUIRE))
-                return WW_BAND * own + i;
+                return own + 2 * i;
         }
         __atomic_store_n(qd + 6 + own, (i < n_c ? i : n_c) + 1, __ATOMIC_RELEASE);
         __atomic_store_n(qd + 8 + own, 1, __ATOMIC_RELAXED);
@@ -198,10 +194,10 @@ TILE_TAKE_BWD = r"""
     for (int s = 0; s < 2; ++s) {
         const int c = own >= 0 ? 1 - own : s;
         if (__atomic_load_n(qd + 10 + c, __ATOMIC_RELAXED) == 0) {
-            const int n_c = WW_CLASS_SIZE(c);
+            const int n_c = (tile_count - c + 1) / 2;
             const int i = __atomic_fetch_add(qd + 2 + c, 1, __ATOMIC_RELAXED);
             if (i < n_c) {
-                const int t = WW_BAND * c + n_c - 1 - i;
+                const int t = c + 2 * (n_c - 1 - i);
                 int expect = 0;
                 if (__atomic_compare_exchange_n(claims.data + t, &expect, 2, false, __ATOMIC_ACQ_REL,
                                                 __ATOMIC_ACQUIRE))
@@ -217,7 +213,7 @@ TILE_TAKE_BWD = r"""
 # A thief has finished stolen tile t (its slots are written): count it for the owner's merge.
 STOLEN_DONE = r"""
 #if !defined(__CUDA_ARCH__)
-    __atomic_fetch_add(queue.data + 4 + (tile >= (tile_count + 1) / 2 ? 1 : 0), 1, __ATOMIC_RELEASE);
+    __atomic_fetch_add(queue.data + 4 + (tile & 1), 1, __ATOMIC_RELEASE);
 #endif
     return 0;
 """
@@ -226,14 +222,13 @@ STOLEN_DONE = r"""
 # buffer in ascending tile order and entry order (each slot holds one pair's sums; the tile's other slots are zero).
 MERGE_STOLEN = r"""
 #if !defined(__CUDA_ARCH__)
-    const int band = (tile_count + 1) / 2;
-    const int n_c = c == 0 ? band : tile_count - band;
+    const int n_c = (tile_count - c + 1) / 2;
     const int stop_i = __atomic_load_n(queue.data + 6 + c, __ATOMIC_ACQUIRE) - 1;
     if (stop_i < 0) return 0;  // the owner never ran (no tiles)
     const int stolen = n_c - stop_i;
     while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) __builtin_ia32_pause();
     for (int i = stop_i; i < n_c; ++i) {
-        const int t = band * c + i;
+        const int t = c + 2 * i;
         for (int k = tile_start.data[t]; k < tile_start.data[t + 1]; ++k) {
             REAL* dst = (REAL*)(grad.data + (long long)c * n + splats.data[lists.data[k]].gid);
             const REAL* src = (const REAL*)(grad.data + stolen_at + k);

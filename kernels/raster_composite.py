@@ -245,7 +245,7 @@ def build(real) -> SimpleNamespace:
         lists: wp.array(dtype=wp.int32),  # [M]
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int,
-        tile_set: int, tile_sets: int,  # this launch's own tile set (band tile_set of tile_sets, see TILE_TAKE) and the count
+        tile_set: int, tile_sets: int,  # this launch's own tile set (tiles ≡ tile_set mod tile_sets) and the count
         queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
         tile_count: int,
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere

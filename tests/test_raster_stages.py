@@ -313,8 +313,8 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
 
 @pytest.mark.parametrize("binning", ["scatter", "radix"])
 def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning):
-    """composite_bwd's schedule: the tiles of the first / second half (two bands) summed by their owner job into the
-    class's buffer in tile order; a job out of work steals the other class's tiles from the back into per-entry slots, which the owner adds
+    """composite_bwd's schedule: tiles of even / odd index summed by their owner job into the class's buffer in tile
+    order; a job out of work steals the other class's tiles from the back into per-entry slots, which the owner adds
     in tile order afterwards. So 1, 2 and 3 concurrent threads, and two jobs run one after the other (the first
     composites its own class and then steals every tile of the other; the second only merges them), give
     bit-identical gradients: a sum whose order followed the schedule (the earlier per-thread buffers) differs
@@ -365,7 +365,6 @@ def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning
         _, got = grads(threads, sequential)
         for a, b in zip(got, want):
             assert torch.equal(a, b), (threads, sequential)
-        if sequential:  # job 0: all of class 0 (the first band of tiles) as owner (1), then all of class 1 stolen (2)
+        if sequential:  # job 0: all of class 0 as owner (1), then all of class 1 stolen (2)
             c = wp.to_torch(claims[-1])
-            band = (c.numel() + 1) // 2
-            assert (c[:band] == 1).all() and (c[band:] == 2).all()
+            assert (c[0::2] == 1).all() and (c[1::2] == 2).all()
