@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import TILE_SET_READY, TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import PREFETCH_GATHER, TILE_SET_READY, TILE_SIZE, common, stage_module  # noqa: F401
 
 __all__ = ["build"]
 
@@ -20,6 +20,12 @@ def build(real) -> SimpleNamespace:
     vec3 = C.vec3
     Splat = C.Splat
 
+    @wp.func_native(PREFETCH_GATHER)
+    def prefetch_gather(order: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat),
+                        rect: wp.array(dtype=wp.vec4i), j: int) -> int:
+        """Prefetch the Splat and rectangle that pack_splats gathers for slot j + 16 (CPU only; changes no value)."""
+        ...
+
     @wp.kernel(module=module)
     def pack_splats(
         order: wp.array(dtype=wp.int32),  # [≥N] Gaussian of each splat slot (depth order, or identity)
@@ -32,6 +38,7 @@ def build(real) -> SimpleNamespace:
         # a gather of one 64-byte struct and one rectangle per slot (it gathered eight arrays: eight cache misses
         # per Gaussian)
         j = wp.tid() + begin
+        prefetch_gather(order, splat_g, rect, j)
         g = order[j]
         rect_sorted[j] = rect[g]
         splats[j] = splat_g[g]

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "PREFETCH_GATHER", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -128,6 +128,23 @@ PREFETCH_GRAD_OF_ENTRY = r"""
         const char* gp = (const char*)(grad.data + grad_offset + splats.data[lists.data[k]].gid);
         __builtin_prefetch(gp, 1, 3);
         __builtin_prefetch(gp + sizeof(grad.data[0]) - 1, 1, 3);
+    }
+#endif
+    return 0;
+"""
+
+# pack_splats gathers one Splat and one rectangle per depth rank at random Gaussian indices: latency-bound (on
+# scene (b) its 2-thread section took as long as the 1-thread pack). Prefetch the ones 16 slots ahead (the ids
+# below N are valid; CPU only).
+PREFETCH_GATHER = r"""
+#if !defined(__CUDA_ARCH__)
+    const int ahead = j + 16;
+    if (ahead < splat_g.shape[0]) {
+        const int g = order.data[ahead];
+        const char* sp = (const char*)(splat_g.data + g);
+        __builtin_prefetch(sp, 0, 3);
+        __builtin_prefetch(sp + sizeof(splat_g.data[0]) - 1, 0, 3);
+        __builtin_prefetch(rect.data + g, 0, 3);
     }
 #endif
     return 0;
