@@ -27,7 +27,9 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``project_bwd`` per Gaussian, :mod:`kernels.raster_backward`), written by hand: Warp's generated adjoint is
    not trustworthy through the dynamic, early-terminating compositing loop (and Warp's adjoints are disabled
    for these modules). Each (Gaussian, tile) pair keeps its gradient sums per SIMD lane and adds them once,
-   into the launching thread's own buffer at the Gaussian's index: no atomics, no shared cache lines.
+   into its tile class's buffer (even / odd tiles) at the Gaussian's index, the class's owner job going through
+   its tiles in order; an idle job steals tiles from the back into per-entry slots that the owner adds in tile
+   order afterwards: no atomics on the CPU, and the same bits for any thread count and schedule.
 
 Warp arrays come from :data:`POOL` (an :class:`ArrayPool`): a training loop allocates none per iteration.
 
@@ -47,7 +49,8 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
 disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
 the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
-accumulates per-Gaussian 2D gradients into one buffer per thread (no races), summed in ``project_bwd``.
+accumulates per-Gaussian 2D gradients into one buffer per tile class (even / odd tiles, each written by one job
+at a time: no races), summed in ``project_bwd``; its tile schedule is dynamic (stealing) and deterministic.
 """
 
 import threading
