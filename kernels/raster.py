@@ -540,6 +540,7 @@ def rasterize_forward(
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
     row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
+    entry_live = take(keep, "entry_live", lists_len, wp.uint8)  # the backward skips the entries marked 0
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
@@ -563,7 +564,7 @@ def rasterize_forward(
         timer.step("composite", lambda: _launch(
             K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
-                     pixel_state, row_live],
+                     pixel_state, row_live, entry_live],
             device=dev))
 
     _run_parallel([(lambda j=j: composite_job(j)) for j in range(jobs_n)])
@@ -572,7 +573,7 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos))
+                          viewmat=viewmat, camera=(rot, trans, campos), entry_live=entry_live)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -643,7 +644,7 @@ def rasterize_backward(
     w_depth_sum = _wp(depth_sum.reshape(P)) if v_depth is not None else dummy
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
-    head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x, T, queue, claims]
+    head = [saved.tile_start, saved.lists, saved.splats, saved.entry_live, W, H, plan.tiles_x, T, queue, claims]
     tail = [n, stolen_at, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum, flags,
             w_vattr] + scratch + [grad2d, int(ROW8)]
 

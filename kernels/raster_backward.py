@@ -418,6 +418,8 @@ def build(real) -> SimpleNamespace:
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
+        entry_live: wp.array(dtype=wp.uint8),  # [M] forward: 0 where list entry k had no running pixel in its
+        #   footprint (then no pixel takes part in its backward either: skipped, with its Splat load)
         width: int, height: int, tiles_x: int, tile_count: int,
         queue: wp.array(dtype=wp.int32),  # [16] the schedule's counters (TILE_TAKE_BWD), zero at the launch
         claims: wp.array(dtype=wp.int32),  # [T] per tile: 0 free, 1 its owner's, 2 stolen
@@ -488,6 +490,8 @@ def build(real) -> SimpleNamespace:
             k = k_end - kk  # back to front
             prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
             prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_prefetch_end)
+            if entry_live[k] == wp.uint8(0):
+                continue
             j = lists[k]
             sp = splats[j]
             r = sp.radius

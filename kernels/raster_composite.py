@@ -261,6 +261,8 @@ def build(real) -> SimpleNamespace:
         tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
         state: wp.array(dtype=real),  # [T·5·256] scratch: running (r, g, b, depth_sum, T), tile-major SoA planes
         row_live: wp.array(dtype=wp.int32),  # [T·16] scratch: running pixels of each tile row
+        entry_live: wp.array(dtype=wp.uint8),  # [M] out: 1 where list entry k had a running pixel in its footprint
+        #   (for every entry the walk reaches; composite_bwd skips the others, whose pairs change nothing)
     ):
         # launched with dim = tile_count by each job: every thread index takes one tile from the queue (its own
         # set's first, then what is left of the others), so a job that runs ahead takes over the tail of the
@@ -304,6 +306,7 @@ def build(real) -> SimpleNamespace:
             ry = wp.min(r, sp.y_extent) + c_row_margin  # rows beyond the α ≥ 1/255 ellipse are empty
             py_lo = int(wp.ceil(wp.clamp(v - ry - c_half, real(y_begin), real(y_end))))
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
+            live = int(0)
             if py_lo <= py_hi:
                 col = sp.color
                 packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
@@ -312,6 +315,9 @@ def build(real) -> SimpleNamespace:
                                         sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8)
                 n_eval += packed & 65535
                 n_done += packed >> 16
+                if (packed & 65535) != 0:
+                    live = 1
+            entry_live[k] = wp.uint8(live)
             k += 1
         for py in range(y_begin, y_end):
             for px in range(x_begin, x_end):
