@@ -243,7 +243,11 @@ MERGE_STOLEN = r"""
     const int stop_i = __atomic_load_n(queue.data + 6 + c, __ATOMIC_ACQUIRE) - 1;
     if (stop_i < 0) return 0;  // the owner never ran (no tiles)
     const int stolen = n_c - stop_i;
-    while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) __builtin_ia32_pause();
+    while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) {
+#if defined(__x86_64__) || defined(__i386__)
+        __builtin_ia32_pause();
+#endif
+    }
     for (int i = stop_i; i < n_c; ++i) {
         const int t = c + 2 * i;
         for (int k = tile_start.data[t]; k < tile_start.data[t + 1]; ++k) {
