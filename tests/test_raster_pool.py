@@ -108,4 +108,3 @@ def test_warp_view_of_a_non_contiguous_tensor_owns_its_copy():
     gc.collect()
     _scratch = [torch.full((3000, 4), -1.0) for _ in range(8)]  # reuse whatever memory was freed
     np.testing.assert_array_equal(arr.numpy(), src.contiguous().numpy())
-
