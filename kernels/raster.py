@@ -27,7 +27,9 @@ finite-difference tests), composed by :func:`rasterize_forward` / :func:`rasteri
    ``project_bwd`` per Gaussian, :mod:`kernels.raster_backward`), written by hand: Warp's generated adjoint is
    not trustworthy through the dynamic, early-terminating compositing loop (and Warp's adjoints are disabled
    for these modules). Each (Gaussian, tile) pair keeps its gradient sums per SIMD lane and adds them once,
-   into the launching thread's own buffer at the Gaussian's index: no atomics, no shared cache lines.
+   into its tile class's buffer (even / odd tiles) at the Gaussian's index, the class's owner job going through
+   its tiles in order; an idle job steals tiles from the back into per-entry slots that the owner adds in tile
+   order afterwards: no atomics on the CPU, and the same bits for any thread count and schedule.
 
 Warp arrays come from :data:`POOL` (an :class:`ArrayPool`): a training loop allocates none per iteration.
 
@@ -47,7 +49,8 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
 disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
 the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
-accumulates per-Gaussian 2D gradients into one buffer per thread (no races), summed in ``project_bwd``.
+accumulates per-Gaussian 2D gradients into one buffer per tile class (even / odd tiles, each written by one job
+at a time: no races), summed in ``project_bwd``; its tile schedule is dynamic (stealing) and deterministic.
 """
 
 import threading
@@ -537,6 +540,7 @@ def rasterize_forward(
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
     row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
+    entry_live = take(keep, "entry_live", lists_len, wp.uint8)  # the backward skips the entries marked 0
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
@@ -560,7 +564,7 @@ def rasterize_forward(
         timer.step("composite", lambda: _launch(
             K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
-                     pixel_state, row_live],
+                     pixel_state, row_live, entry_live],
             device=dev))
 
     _run_parallel([(lambda j=j: composite_job(j)) for j in range(jobs_n)])
@@ -569,7 +573,7 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos))
+                          viewmat=viewmat, camera=(rot, trans, campos), entry_live=entry_live)
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -618,9 +622,16 @@ def rasterize_backward(
     grads = {k: GRADIENTS.take(k, x.shape, x.dtype, x.device) for k, x in
              (("means", means), ("quats", quats), ("log_scales", log_scales), ("opacity_logits", opacity_logits),
               ("sh", sh))}
-    slices = nthreads
     tmp: list = []  # pooled scratch of this call
-    grad2d = POOL.take(tmp, "grad2d", slices * n, K.vec10, dev)  # each job zeroes its own slice, in parallel
+    # composite_bwd's schedule (kernels.raster_common.TILE_TAKE_BWD): tile classes even / odd, each summed into its
+    # own buffer in ascending tile order by its owner job; a job out of work steals tiles of the other class from the
+    # back into per-entry slots, which the owner then adds in tile order: the same bits for any thread count and
+    # schedule (those of the earlier static split over two threads)
+    n_jobs = 1 if dev.is_cuda else min(nthreads, T)
+    stolen_at = 2 * n
+    grad2d = POOL.take(tmp, "grad2d", 2 * n + (saved.total if n_jobs > 1 else 0), K.vec10, dev)
+    queue = POOL.take(tmp, "bwd_queue", 16, wp.int32, dev, zero=True)
+    claims = POOL.take(tmp, "bwd_claims", T, wp.int32, dev, zero=True)
     scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
                POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
                POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
@@ -633,22 +644,29 @@ def rasterize_backward(
     w_depth_sum = _wp(depth_sum.reshape(P)) if v_depth is not None else dummy
     w_vattr = _wp(v_attr.reshape(plan.attr_count, P)) if plan.attr_count else _dummy_2d(real, dev)
     w_trans = _wp(trans.reshape(P))
-    head = [saved.tile_start, saved.lists, saved.splats, W, H, plan.tiles_x]
-    jobs = []
-    n_jobs = min(nthreads, T)
-    if n_jobs < slices:
-        grad2d[n_jobs * n:].zero_()
+    head = [saved.tile_start, saved.lists, saved.splats, saved.entry_live, W, H, plan.tiles_x, T, queue, claims]
+    tail = [n, stolen_at, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum, flags,
+            w_vattr] + scratch + [grad2d, int(ROW8)]
 
-    def composite_job(j, count):
-        grad2d[j * n:(j + 1) * n].zero_()
-        _launch(K.composite_bwd, dim=count,
-                inputs=head + [j, nthreads, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n,
-                               w_depth_sum, flags, w_vattr]
-                + scratch + [j * n, grad2d, int(ROW8)], device=dev)
+    def composite(own, steal):
+        _launch(K.composite_bwd, dim=T, inputs=head + [own, steal] + tail, device=dev)
 
-    for j in range(n_jobs):
-        jobs.append(lambda j=j, count=(T - j + nthreads - 1) // nthreads: composite_job(j, count))
-    _run_parallel(jobs)
+    def composite_job(j):
+        if j < 2:
+            grad2d[j * n:(j + 1) * n].zero_()
+        composite(j if j < 2 else -1, 1)
+        if j < 2:
+            _launch(K.merge_stolen, dim=1, inputs=[saved.tile_start, saved.lists, saved.splats, queue, T, j, n,
+                                                  stolen_at, grad2d], device=dev)
+
+    if dev.is_cuda:
+        grad2d.zero_()
+        composite(-2, 0)
+    elif n_jobs == 1:  # all tiles in order on this thread, each into its class's buffer: the same sums, nothing to
+        # steal, and neighbouring tiles (which share Gaussians) one after the other
+        _run_parallel([lambda: (grad2d.zero_(), composite(-2, 0))])
+    else:
+        _run_parallel([(lambda j=j: composite_job(j)) for j in range(n_jobs)])
     timer.lap("composite_bwd")
 
     m_alloc = n if pose_grad else 1
@@ -657,7 +675,7 @@ def rasterize_backward(
     v_campos = POOL.take(tmp, "v_campos", m_alloc, K.vec3, dev, zero=True)
     inputs = [_wp(means, K.vec3), _wp(quats, K.vec4), _wp(log_scales, K.vec3), _wp(opacity_logits), _wp(sh, K.vec3),
               plan.sh_count, rot, trans_cw, campos, real(plan.fx), real(plan.fy), real(plan.cx), real(plan.cy),
-              W, H, saved.radius, saved.color, grad2d, slices, int(pose_grad)]
+              W, H, saved.radius, saved.color, grad2d, 2, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     _run_parallel([

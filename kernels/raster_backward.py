@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, TILE_SIZE, common, stage_module
+from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, MERGE_STOLEN, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, STOLEN_DONE, TILE_SIZE, TILE_TAKE_BWD, ZERO_SLOTS, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -111,8 +111,14 @@ EXP_LANE
             }
         }
         REAL* gp = (REAL*)grad.data + (long long)grad_index * 10;
+#if defined(__CUDA_ARCH__)  // one launch, tiles in parallel: tiles of a class add into the same buffer
+        const REAL sums[10] = {acc_u[0], acc_v[0], acc_a[0], acc_b[0], acc_c[0], acc_o[0], acc_r[0], acc_g[0],
+                               acc_bl[0], acc_z[0]};
+        for (int j = 0; j < 10; ++j) atomicAdd(gp + j, sums[j]);
+#else
         gp[0] += acc_u[0]; gp[1] += acc_v[0]; gp[2] += acc_a[0]; gp[3] += acc_b[0]; gp[4] += acc_c[0];
         gp[5] += acc_o[0]; gp[6] += acc_r[0]; gp[7] += acc_g[0]; gp[8] += acc_bl[0]; gp[9] += acc_z[0];
+#endif
     }
     return touched;
 """
@@ -377,11 +383,51 @@ def build(real) -> SimpleNamespace:
         in cache already; CPU only; changes no value). Returns 0."""
         ...
 
+    @wp.func_native(TILE_TAKE_BWD)
+    def tile_take_bwd(queue: wp.array(dtype=wp.int32), claims: wp.array(dtype=wp.int32), own: int, steal: int,
+                      tile_count: int) -> int:
+        """The next tile of composite_bwd's schedule (see TILE_TAKE_BWD): the tile for its owner, −(tile + 2) for a
+        thief, −1 when none is left."""
+        ...
+
+    @wp.func_native(STOLEN_DONE)
+    def stolen_done(queue: wp.array(dtype=wp.int32), tile: int) -> int:
+        """Count a finished stolen tile for its class's merge (a release increment). Returns 0."""
+        ...
+
+    @wp.func_native(ZERO_SLOTS.replace("REAL", ctype))
+    def zero_slots(grad: wp.array(dtype=vec10), at: int, k_lo: int, k_hi: int) -> int:
+        """Zero grad[at + k] for k_lo ≤ k < k_hi (a stolen tile's slots). Returns 0."""
+        ...
+
+    @wp.func_native(MERGE_STOLEN.replace("REAL", ctype))
+    def merge_stolen_tiles(tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
+                           splats: wp.array(dtype=Splat), queue: wp.array(dtype=wp.int32), tile_count: int, c: int,
+                           n: int, stolen_at: int, grad: wp.array(dtype=vec10)) -> int:
+        """Add the stolen tiles' slots of class c into its buffer, in tile order (see MERGE_STOLEN). Returns 0."""
+        ...
+
+    @wp.kernel(module=module_c)
+    def merge_stolen(tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
+                     splats: wp.array(dtype=Splat), queue: wp.array(dtype=wp.int32), tile_count: int, c: int, n: int,
+                     stolen_at: int, grad2d: wp.array(dtype=vec10)):
+        """dim 1, by the owner of tile class c after its composite_bwd launch (CPU)."""
+        merge_stolen_tiles(tile_start, lists, splats, queue, tile_count, c, n, stolen_at, grad2d)
+
     @wp.kernel(module=module_c)
     def composite_bwd(
         tile_start: wp.array(dtype=wp.int32), lists: wp.array(dtype=wp.int32),
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
-        width: int, height: int, tiles_x: int, tile_offset: int, tile_stride: int,
+        entry_live: wp.array(dtype=wp.uint8),  # [M] forward: 0 where list entry k had no running pixel in its
+        #   footprint (then no pixel takes part in its backward either: skipped, with its Splat load)
+        width: int, height: int, tiles_x: int, tile_count: int,
+        queue: wp.array(dtype=wp.int32),  # [16] the schedule's counters (TILE_TAKE_BWD), zero at the launch
+        claims: wp.array(dtype=wp.int32),  # [T] per tile: 0 free, 1 its owner's, 2 stolen
+        own: int,  # the tile class this launch owns (0, 1), −1: none (a pure thief), −2: tile = thread index (CUDA;
+        #   on the CPU one launch doing every tile in order)
+        steal: int,  # 1: steal from the other class once the own class is done
+        n: int,  # N: class c's buffer is grad2d[c·N : (c + 1)·N]
+        stolen_at: int,  # the slot of a stolen tile's list entry k is grad2d[stolen_at + k]
         background: vec3,
         trans_final: wp.array(dtype=real),  # [H·W] forward T
         stop: wp.array(dtype=wp.int32),  # [H·W] forward stop index
@@ -396,8 +442,8 @@ def build(real) -> SimpleNamespace:
         #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
         stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
         row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
-        grad_offset: int,  # this launch's slice of grad2d (one per thread on CPU)
-        grad2d: wp.array(dtype=vec10),  # [threads·N] out, by Gaussian: (u, v, conic a, b, c, opacity, rgb, depth)
+        grad2d: wp.array(dtype=vec10),  # [2·N + pairs] out: the two classes' buffers, by Gaussian: (u, v, conic a, b, c,
+        #   opacity, rgb, depth), then the stolen tiles' slots by list entry
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
@@ -405,10 +451,21 @@ def build(real) -> SimpleNamespace:
         With fᵢ·v = cᵢ·∂L/∂rgb + zᵢ ∂L/∂depth_sum + ∂L/∂attribution[slotᵢ] and S the same sum over the Gaussians
         behind (normalised by the transmittance behind i), ∂L/∂αᵢ = Tᵢ (fᵢ·v − S) + T_final/(1 − αᵢ)·(∂L/∂alpha −
         background·∂L/∂rgb); Tᵢ is recovered as T_{i+1}/(1 − αᵢ). Each (Gaussian, tile) pair adds its sums once
-        into this thread's own buffer, at the Gaussian's index (project_bwd then reads the buffers in order; the walk
-        prefetches the slot a few entries ahead), so there are no atomics and no cache line shared between threads.
+        into its tile class's buffer, at the Gaussian's index (project_bwd then reads the two buffers in order; the
+        walk prefetches the slot a few entries ahead), or, on a stolen tile, into the pair's own slot (merged by the
+        owner afterwards): no atomics on the CPU, no cache line of a buffer written by two threads.
         """
-        tile = tile_offset + tile_stride * wp.tid()
+        tile = wp.tid()
+        stolen = int(0)
+        if own != -2:
+            code = tile_take_bwd(queue, claims, own, steal, tile_count)
+            if code == -1:
+                return
+            if code < -1:
+                tile = -(code + 2)
+                stolen = 1
+            else:
+                tile = code
         ty = tile / tiles_x
         tx = tile - ty * tiles_x
         x_begin = tx * TILE_SIZE
@@ -424,10 +481,17 @@ def build(real) -> SimpleNamespace:
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,
                                y_end - y_begin, width)  # last list entry any pixel of the tile blended
+        grad_offset = (tile & 1) * n
+        k_prefetch_end = k_end + 1
+        if stolen != 0:
+            zero_slots(grad2d, stolen_at, k_begin, k_stop)
+            k_prefetch_end = k_begin  # the slots are the tile's own (just zeroed): nothing to prefetch
         for kk in range(k_end - k_begin + 1):
             k = k_end - kk  # back to front
             prefetch_entry(lists, splats, k - 2 * LIST_PREFETCH, k_begin, k_end + 1)
-            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_end + 1)
+            prefetch_grad_of_entry(lists, splats, grad2d, grad_offset, k - LIST_PREFETCH, k_begin, k_prefetch_end)
+            if entry_live[k] == wp.uint8(0):
+                continue
             j = lists[k]
             sp = splats[j]
             r = sp.radius
@@ -437,10 +501,15 @@ def build(real) -> SimpleNamespace:
             py_hi = int(wp.floor(wp.clamp(v + ry - c_half, real(y_begin - 1), real(y_end - 1))))
             if py_lo <= py_hi:
                 col = sp.color
+                dst = grad_offset + sp.gid
+                if stolen != 0:
+                    dst = stolen_at + k
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, grad_offset + sp.gid, row8)
+                                   c_alpha_max, grad2d, dst, row8)
+        if stolen != 0:
+            stolen_done(queue, tile)
 
     @wp.kernel(module=module)
     def project_bwd(
@@ -598,4 +667,4 @@ def build(real) -> SimpleNamespace:
             v_campos[i] = -v_dvec
 
 
-    return SimpleNamespace(composite_bwd=composite_bwd, project_bwd=project_bwd)
+    return SimpleNamespace(composite_bwd=composite_bwd, merge_stolen=merge_stolen, project_bwd=project_bwd)

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "PREFETCH_GATHER", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -133,6 +133,23 @@ PREFETCH_GRAD_OF_ENTRY = r"""
     return 0;
 """
 
+# pack_splats gathers one Splat and one rectangle per depth rank at random Gaussian indices: latency-bound (on
+# scene (b) its 2-thread section took as long as the 1-thread pack). Prefetch the ones 16 slots ahead (the ids
+# below N are valid; CPU only).
+PREFETCH_GATHER = r"""
+#if !defined(__CUDA_ARCH__)
+    const int ahead = j + 16;
+    if (ahead < splat_g.shape[0]) {
+        const int g = order.data[ahead];
+        const char* sp = (const char*)(splat_g.data + g);
+        __builtin_prefetch(sp, 0, 3);
+        __builtin_prefetch(sp + sizeof(splat_g.data[0]) - 1, 0, 3);
+        __builtin_prefetch(rect.data + g, 0, 3);
+    }
+#endif
+    return 0;
+"""
+
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
 # composites a tile changes no value). Tile set p is the tiles p, p + sets, p + 2·sets, ... (the tiles whose
 # lists job p scattered); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
@@ -161,6 +178,91 @@ TILE_SET_READY = r"""
 #else
     __atomic_store_n(queue.data + sets + p, 1, __ATOMIC_RELEASE);
 #endif
+    return 0;
+"""
+
+# composite_bwd's schedule (CPU). The tiles fall in two classes, even and odd tile index, each summed into its own
+# per-Gaussian gradient buffer in ascending tile order: the order of the earlier static split over two threads, so
+# its bits. Job c < 2 owns class c and takes its tiles from the front, ascending; a job that has run out of work
+# (and any job beyond the second) steals tiles of the other class from the back, descending; a claim per tile
+# (compare-and-swap) settles which of the two gets a tile. A stolen tile's pairs write their sums into slots of
+# their own (by list entry) instead of the class buffer, and once the owner has stopped (at the first tile it found
+# claimed) and the thieves have finished, the owner adds the stolen tiles' slots into its buffer in ascending tile
+# order (MERGE_STOLEN): the same sequence of additions as if it had done those tiles itself. So the gradients are
+# the same bits for any thread count and any schedule. queue[16] (zero at the launch): [c] front and [2 + c] back
+# counters of class c, [4 + c] stolen tiles finished, [6 + c] 1 + the owner's stopping index, [8 + c] owner done,
+# [10 + c] nothing left to steal. Returns the tile for its owner, −(tile + 2) for a thief, −1 when nothing is left.
+TILE_TAKE_BWD = r"""
+#if !defined(__CUDA_ARCH__)
+    int* qd = queue.data;
+    if (own >= 0 && __atomic_load_n(qd + 8 + own, __ATOMIC_RELAXED) == 0) {
+        const int n_c = (tile_count - own + 1) / 2;
+        const int i = __atomic_fetch_add(qd + own, 1, __ATOMIC_RELAXED);
+        if (i < n_c) {
+            int expect = 0;
+            if (__atomic_compare_exchange_n(claims.data + own + 2 * i, &expect, 1, false, __ATOMIC_ACQ_REL,
+                                            __ATOMIC_ACQUIRE))
+                return own + 2 * i;
+        }
+        __atomic_store_n(qd + 6 + own, (i < n_c ? i : n_c) + 1, __ATOMIC_RELEASE);
+        __atomic_store_n(qd + 8 + own, 1, __ATOMIC_RELAXED);
+    }
+    if (!steal) return -1;
+    for (int s = 0; s < 2; ++s) {
+        const int c = own >= 0 ? 1 - own : s;
+        if (__atomic_load_n(qd + 10 + c, __ATOMIC_RELAXED) == 0) {
+            const int n_c = (tile_count - c + 1) / 2;
+            const int i = __atomic_fetch_add(qd + 2 + c, 1, __ATOMIC_RELAXED);
+            if (i < n_c) {
+                const int t = c + 2 * (n_c - 1 - i);
+                int expect = 0;
+                if (__atomic_compare_exchange_n(claims.data + t, &expect, 2, false, __ATOMIC_ACQ_REL,
+                                                __ATOMIC_ACQUIRE))
+                    return -(t + 2);
+            }
+            __atomic_store_n(qd + 10 + c, 1, __ATOMIC_RELAXED);
+        }
+        if (own >= 0) break;
+    }
+#endif
+    return -1;
+"""
+# A thief has finished stolen tile t (its slots are written): count it for the owner's merge.
+STOLEN_DONE = r"""
+#if !defined(__CUDA_ARCH__)
+    __atomic_fetch_add(queue.data + 4 + (tile & 1), 1, __ATOMIC_RELEASE);
+#endif
+    return 0;
+"""
+# dim 1, run by the owner of class c after its compositing launch: wait until the thieves have finished the tiles
+# they took from class c (from the owner's stopping index to the class's end), then add their slots into the class
+# buffer in ascending tile order and entry order (each slot holds one pair's sums; the tile's other slots are zero).
+MERGE_STOLEN = r"""
+#if !defined(__CUDA_ARCH__)
+    const int n_c = (tile_count - c + 1) / 2;
+    const int stop_i = __atomic_load_n(queue.data + 6 + c, __ATOMIC_ACQUIRE) - 1;
+    if (stop_i < 0) return 0;  // the owner never ran (no tiles)
+    const int stolen = n_c - stop_i;
+    while (__atomic_load_n(queue.data + 4 + c, __ATOMIC_ACQUIRE) < stolen) {
+#if defined(__x86_64__) || defined(__i386__)
+        __builtin_ia32_pause();
+#endif
+    }
+    for (int i = stop_i; i < n_c; ++i) {
+        const int t = c + 2 * i;
+        for (int k = tile_start.data[t]; k < tile_start.data[t + 1]; ++k) {
+            REAL* dst = (REAL*)(grad.data + (long long)c * n + splats.data[lists.data[k]].gid);
+            const REAL* src = (const REAL*)(grad.data + stolen_at + k);
+            for (int j = 0; j < 10; ++j) dst[j] += src[j];
+        }
+    }
+#endif
+    return 0;
+"""
+# A stolen tile's slots (list entries k_lo ≤ k < k_hi, at grad[at + k]) start at zero.
+ZERO_SLOTS = r"""
+    REAL* p = (REAL*)(grad.data + at + k_lo);
+    for (long long j = 0; j < 10LL * (k_hi - k_lo); ++j) p[j] = (REAL)0;
     return 0;
 """
 
