@@ -118,89 +118,198 @@ def _hidden(pd: wp.array2d(dtype=Any), ps: wp.array2d(dtype=Any), we: wp.array2d
     return h + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 + we[k, 8] * x8 + we[k, 9] * x9
 
 
-@wp.kernel
+LANES = 8
+"""Edges evaluated side by side by one thread of the forward kernel (one SIMD vector per per-edge quantity)."""
+
+
+@wp.func
+def _exp(x: wp.float32):
+    """e^x for float32 in plain arithmetic, so a loop over lanes vectorises (libm's expf is a scalar call): 2^n·P(f)
+    with n = rint(x·log2 e), f = x − n·ln 2 in two parts (|f| ≤ ln 2 / 2) and P the degree-7 Taylor polynomial
+    (truncation < 6e-9 relative, below float32's rounding); x is clamped to [−87, 88] (normal range)."""
+    x = wp.clamp(x, -87.0, 88.0)
+    n = wp.rint(x * 1.4426950408889634)
+    f = x - n * 0.693145751953125
+    f = f - n * 1.4286067653301870e-06
+    p = 1.0 + f * (1.0 + f * (0.5 + f * (0.16666667 + f * (0.041666668 + f * (0.008333334 + f * (
+        0.0013888889 + f * 0.0001984127))))))
+    return p * wp.cast((wp.int32(n) + 127) << 23, wp.float32)
+
+
+@wp.func
+def _exp(x: wp.float64):
+    """e^x for float64: libm (the fp64 path is the reference for the checks, not the fast path)."""
+    return wp.exp(x)
+
+
+@wp.func
+def _lanes_exp(x: Any):
+    """Componentwise e^x of a lane vector."""
+    r = x
+    for l in range(LANES):
+        r[l] = _exp(x[l])
+    return r
+
+
+@wp.func
+def _lanes_sqrt(x: Any):
+    r = x
+    for l in range(LANES):
+        r[l] = wp.sqrt(x[l])
+    return r
+
+
+@wp.func
+def _splat(z: Any, x: Any):
+    """The lane vector of type ``z`` with every lane ``x``."""
+    r = z
+    for l in range(LANES):
+        r[l] = x
+    return r
+
+
+@wp.func
+def _lanes_nd(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb: Any, eps: Any):
+    """⟨a, b⟩_n per lane, each of a, b given by its three component lane vectors (scalars broadcast)."""
+    return wp.cw_div(ax * bx + ay * by + az * bz, na * nb + eps)
+
+
+@wp.kernel(enable_backward=False)
 def _forward_kernel(
     s_begin: int,  # first segment of this launch (a launch covers segments s_begin … s_begin + dim − 1)
     keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
     offsets: wp.array(dtype=wp.int32),  # [S + 1]
-    dst: wp.array(dtype=wp.int32),  # [E] node i
+    dst: wp.array(dtype=wp.int32),  # [E] node i (one per segment: all edges of a segment share it)
     src: wp.array(dtype=wp.int32),  # [E] node j
     q: wp.array2d(dtype=Any),  # [Nn, 3]
     V: wp.array2d(dtype=Any),  # [Nn, 9]
     vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
-    pd: wp.array(dtype=Any),  # [Nn] of H-vectors (H in HIDDEN_SIZES)
-    ps: wp.array(dtype=Any),  # [Nn] of H-vectors
-    we: wp.array(dtype=Any),  # [1] H × 10 matrix
-    wo: wp.array(dtype=Any),  # [H] 4-vectors: column k of Wo (heads padded to 4)
+    pd: wp.array2d(dtype=Any),  # [Nn, H]
+    ps: wp.array2d(dtype=Any),  # [Nn, H]
+    we: wp.array2d(dtype=Any),  # [H, 10]
+    wo: wp.array2d(dtype=Any),  # [4, H] (heads padded to 4)
     bo: wp.array(dtype=Any),  # [4]
-    acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
+    acc0: wp.array(dtype=Any),  # [1] zero (4·22) × LANES matrix (the accumulator's type and initial value)
     weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
     out: wp.array3d(dtype=Any),  # [S, 4, 22] out (every entry written; an empty segment's are 0)
 ):
     s = s_begin + wp.tid()
     e0 = offsets[s]
     e1 = offsets[s + 1]
-    W = we[0]
-    acc = acc0[0]  # Σ_e exp(l_em − mx_m) value_e, one row per head
+    hh = we.shape[0]
+    acc = acc0[0]  # per head m and value c, row 22m + c: the lanes' partial sums of exp(l_em − mx_m)·value_ec
+    lane0 = acc[0]  # a zero lane vector of the scalar type
     one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
-    zero4 = wp.vector(one - one, one - one, one - one, one - one)
-    mx = zero4
-    total = zero4
-    # one pass over the edges with an online softmax per head: out accumulates exp(l − running max)·value and
-    # is rescaled when the max rises; the logits wait in `weights` for a second, cheap normalising pass
-    for e in range(e0, e1):
-        i = dst[e]
-        j = src[e]
-        delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
-        dn = wp.length(delta)
-        vi0 = _vec(V, i, 0)
-        vi1 = _vec(V, i, 1)
-        vi2 = _vec(V, i, 2)
-        vj0 = _vec(V, j, 0)
-        vj1 = _vec(V, j, 1)
-        vj2 = _vec(V, j, 2)
-        x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
-        x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
-        x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
-        x4 = _nd(vi0, delta, vn[i, 0], dn)
-        x5 = _nd(vi1, delta, vn[i, 1], dn)
-        x6 = _nd(vi2, delta, vn[i, 2], dn)
-        x7 = _nd(vj0, delta, vn[j, 0], dn)
-        x8 = _nd(vj1, delta, vn[j, 1], dn)
-        x9 = _nd(vj2, delta, vn[j, 2], dn)
-        hid = pd[i] + ps[j] + W @ wp.vector(dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
-        lg = wp.vector(bo[0], bo[1], bo[2], bo[3])
-        for k in range(len(hid)):
-            h = hid[k]
-            lg = lg + (h / (one + wp.exp(-h))) * wo[k]
-        if e == e0:
-            mx = lg
-        raised = int(0)
-        scale = wp.vector(one, one, one, one)
-        for m in range(4):
-            if keep_weights != 0:
-                weights[e, m] = lg[m]
-            if lg[m] > mx[m]:
-                scale[m] = wp.exp(mx[m] - lg[m])
-                mx[m] = lg[m]
-                raised = 1
-        if raised == 1:
-            total = wp.cw_mul(total, scale)
-            acc = wp.diag(scale) @ acc
-        p = wp.vector(wp.exp(lg[0] - mx[0]), wp.exp(lg[1] - mx[1]), wp.exp(lg[2] - mx[2]), wp.exp(lg[3] - mx[3]))
-        total = total + p
-        value = wp.vector(delta[0], delta[1], delta[2], vj0[0], vj0[1], vj0[2], vj1[0], vj1[1], vj1[2],
-                          vj2[0], vj2[1], vj2[2], dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
-        acc = acc + wp.outer(p, value)
+    zero = one - one
+    eps = _splat(lane0, type(one)(EPS_DOT))
+    mx = wp.vector(zero, zero, zero, zero)
+    total = mx
+    if e1 > e0:
+        i = dst[e0]
+        qi0 = q[i, 0]
+        qi1 = q[i, 1]
+        qi2 = q[i, 2]
+        ni0 = vn[i, 0]
+        ni1 = vn[i, 1]
+        ni2 = vn[i, 2]
+        # LANES edges at a time, one lane each (lanes past the segment's end repeat its last edge, masked out)
+        for eb in range(e0, e1, LANES):
+            mask = lane0
+            jl = wp.vector(i, i, i, i, i, i, i, i)
+            for l in range(LANES):
+                e = wp.min(eb + l, e1 - 1)
+                jl[l] = src[e]
+                if eb + l < e1:
+                    mask[l] = one
+            dx = lane0
+            dy = lane0
+            dz = lane0
+            u0 = lane0  # V_j, channel c component d: u(3c + d)
+            u1 = lane0
+            u2 = lane0
+            u3 = lane0
+            u4 = lane0
+            u5 = lane0
+            u6 = lane0
+            u7 = lane0
+            u8 = lane0
+            nj0 = lane0
+            nj1 = lane0
+            nj2 = lane0
+            for l in range(LANES):
+                j = jl[l]
+                dx[l] = q[j, 0] - qi0
+                dy[l] = q[j, 1] - qi1
+                dz[l] = q[j, 2] - qi2
+                u0[l] = V[j, 0]
+                u1[l] = V[j, 1]
+                u2[l] = V[j, 2]
+                u3[l] = V[j, 3]
+                u4[l] = V[j, 4]
+                u5[l] = V[j, 5]
+                u6[l] = V[j, 6]
+                u7[l] = V[j, 7]
+                u8[l] = V[j, 8]
+                nj0[l] = vn[j, 0]
+                nj1[l] = vn[j, 1]
+                nj2[l] = vn[j, 2]
+            dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
+            x1 = _lanes_nd(V[i, 0], V[i, 1], V[i, 2], u0, u1, u2, ni0, nj0, eps)
+            x2 = _lanes_nd(V[i, 3], V[i, 4], V[i, 5], u3, u4, u5, ni1, nj1, eps)
+            x3 = _lanes_nd(V[i, 6], V[i, 7], V[i, 8], u6, u7, u8, ni2, nj2, eps)
+            x4 = _lanes_nd(V[i, 0], V[i, 1], V[i, 2], dx, dy, dz, ni0, dn, eps)
+            x5 = _lanes_nd(V[i, 3], V[i, 4], V[i, 5], dx, dy, dz, ni1, dn, eps)
+            x6 = _lanes_nd(V[i, 6], V[i, 7], V[i, 8], dx, dy, dz, ni2, dn, eps)
+            x7 = wp.cw_div(wp.cw_mul(u0, dx) + wp.cw_mul(u1, dy) + wp.cw_mul(u2, dz), wp.cw_mul(nj0, dn) + eps)
+            x8 = wp.cw_div(wp.cw_mul(u3, dx) + wp.cw_mul(u4, dy) + wp.cw_mul(u5, dz), wp.cw_mul(nj1, dn) + eps)
+            x9 = wp.cw_div(wp.cw_mul(u6, dx) + wp.cw_mul(u7, dy) + wp.cw_mul(u8, dz), wp.cw_mul(nj2, dn) + eps)
+            lg0 = _splat(lane0, bo[0])
+            lg1 = _splat(lane0, bo[1])
+            lg2 = _splat(lane0, bo[2])
+            lg3 = _splat(lane0, bo[3])
+            if e1 - e0 > 1:  # a one-edge segment's weights are 1 whatever its logits
+                for k in range(hh):
+                    pk = lane0
+                    for l in range(LANES):
+                        pk[l] = ps[jl[l], k]
+                    hk = pk + _splat(lane0, pd[i, k]) + we[k, 0] * dn + we[k, 1] * x1 + we[k, 2] * x2 \
+                        + we[k, 3] * x3 + we[k, 4] * x4 + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 \
+                        + we[k, 8] * x8 + we[k, 9] * x9
+                    sk = wp.cw_div(hk, _lanes_exp(-hk) + _splat(lane0, one))
+                    lg0 = lg0 + wo[0, k] * sk
+                    lg1 = lg1 + wo[1, k] * sk
+                    lg2 = lg2 + wo[2, k] * sk
+                    lg3 = lg3 + wo[3, k] * sk
+            lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
+            vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
+                                       x7, x8, x9)
+            for m in range(4):
+                lg = lgs[m]
+                cmax = lg[0]
+                for l in range(LANES):
+                    if eb + l < e1:
+                        if keep_weights != 0:
+                            weights[eb + l, m] = lg[l]
+                        cmax = wp.max(cmax, lg[l])
+                scale = one
+                if eb == e0:
+                    mx[m] = cmax
+                elif cmax > mx[m]:
+                    scale = _exp(mx[m] - cmax)
+                    mx[m] = cmax
+                p = wp.cw_mul(_lanes_exp(lg - _splat(lane0, mx[m])), mask)
+                total[m] = total[m] * scale + wp.dot(p, mask)
+                for c in range(N_VALUES):
+                    acc[22 * m + c] = acc[22 * m + c] * scale + wp.cw_mul(p, vals[c])
     for m in range(4):
-        inv_total = one - one  # an empty segment's outputs are 0
+        inv_total = zero  # an empty segment's outputs are 0
         if e1 > e0:
             inv_total = one / total[m]
-        for c in range(22):
-            out[s, m, c] = acc[m, c] * inv_total
+        for c in range(N_VALUES):
+            out[s, m, c] = wp.dot(acc[22 * m + c], _splat(lane0, one)) * inv_total
         if keep_weights != 0:
             for e in range(e0, e1):
-                weights[e, m] = wp.exp(weights[e, m] - mx[m]) * inv_total
+                weights[e, m] = _exp(weights[e, m] - mx[m]) * inv_total
 
 
 @wp.kernel
@@ -332,20 +441,15 @@ def _backward_kernel(
                 wp.atomic_add(g_q, i, d, -g_delta[d])
 
 
-_TYPES = {}  # (scalar, H) → (H-vector, H × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
+_ACC = {}  # scalar → the forward kernel's (4·22) × LANES accumulator type
 for _s in (wp.float32, wp.float64):
-    _v4 = wp.types.vector(4, dtype=_s)
-    _m422 = wp.types.matrix(shape=(4, N_VALUES), dtype=_s)
+    _acc = wp.types.matrix(shape=(4 * N_VALUES, LANES), dtype=_s)
+    _ACC[_s] = _acc
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    for _h in HIDDEN_SIZES:
-        _vh = wp.types.vector(_h, dtype=_s)
-        _mh = wp.types.matrix(shape=(_h, N_INVARIANTS), dtype=_s)
-        _TYPES[_s, _h] = (_vh, _mh, _v4, _m422)
-        wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i,
-                                      "q": _a2, "V": _a2, "vn": _a2, "pd": wp.array(dtype=_vh),
-                                      "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh), "wo": wp.array(dtype=_v4),
-                                      "bo": _a1, "acc0": wp.array(dtype=_m422), "weights": _a2, "out": _a3})
+    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i,
+                                  "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2, "we": _a2, "wo": _a2,
+                                  "bo": _a1, "acc0": wp.array(dtype=_acc), "weights": _a2, "out": _a3})
     wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
                                    "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
                                    "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
@@ -411,11 +515,11 @@ class _EdgeAttention(torch.autograd.Function):
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
         out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
         if s:
-            vh, mh, v4, m422 = _TYPES[_TYPES_SCALAR[q.dtype], we.shape[0]]
-            acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
+            acc = _ACC[_TYPES_SCALAR[q.dtype]]
+            acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
-            head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
-                    _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422), w_out, _wp(out)]
+            head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps),
+                    _wp(we), _wp(wo), _wp(bo), _wp(acc0, acc), w_out, _wp(out)]
             ranges = _segment_ranges(offsets, 1 if device.is_cuda else threads)
             _launch_ranges("forward", _forward_kernel, ranges, head, lambda r: [], device)
         ctx.threads = threads
@@ -515,11 +619,6 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
     wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
     bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
-    hpad = min(h for h in HIDDEN_SIZES if h >= we.shape[0]) - we.shape[0]
-    if hpad:
-        pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
-        we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
-        wo4 = torch.nn.functional.pad(wo4, (0, hpad))
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
                                         bo4.contiguous(), bool(need_weights), threads, grad)
