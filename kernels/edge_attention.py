@@ -176,8 +176,9 @@ def _lanes_nd(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb:
 
 @wp.kernel(enable_backward=False)
 def _forward_kernel(
-    s_begin: int,  # first segment of this launch (a launch covers segments s_begin … s_begin + dim − 1)
+    s_begin: int,  # first entry of ``segs`` of this launch
     keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
+    segs: wp.array(dtype=wp.int32),  # the segments this kernel evaluates (the long ones)
     offsets: wp.array(dtype=wp.int32),  # [S + 1]
     dst: wp.array(dtype=wp.int32),  # [E] node i (one per segment: all edges of a segment share it)
     src: wp.array(dtype=wp.int32),  # [E] node j
@@ -193,7 +194,7 @@ def _forward_kernel(
     weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
     out: wp.array3d(dtype=Any),  # [S, 4, 22] out (every entry written; an empty segment's are 0)
 ):
-    s = s_begin + wp.tid()
+    s = segs[s_begin + wp.tid()]
     e0 = offsets[s]
     e1 = offsets[s + 1]
     hh = we.shape[0]
@@ -268,18 +269,19 @@ def _forward_kernel(
             lg2 = _splat(lane0, bo[2])
             lg3 = _splat(lane0, bo[3])
             if e1 - e0 > 1:  # a one-edge segment's weights are 1 whatever its logits
-                for k in range(hh):
-                    pk = lane0
-                    for l in range(LANES):
-                        pk[l] = ps[jl[l], k]
-                    hk = pk + _splat(lane0, pd[i, k]) + we[k, 0] * dn + we[k, 1] * x1 + we[k, 2] * x2 \
-                        + we[k, 3] * x3 + we[k, 4] * x4 + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 \
-                        + we[k, 8] * x8 + we[k, 9] * x9
-                    sk = wp.cw_div(hk, _lanes_exp(-hk) + _splat(lane0, one))
-                    lg0 = lg0 + wo[0, k] * sk
-                    lg1 = lg1 + wo[1, k] * sk
-                    lg2 = lg2 + wo[2, k] * sk
-                    lg3 = lg3 + wo[3, k] * sk
+                ones = _splat(lane0, one)
+                for kb in range(0, hh, 4):  # four independent units per pass (hh is a multiple of 4)
+                    for u in range(4):
+                        k = kb + u
+                        pk = lane0
+                        for l in range(LANES):
+                            pk[l] = ps[jl[l], k]
+                        sk = _silu_unit(pk, _splat(lane0, pd[i, k]), we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9,
+                                        ones)
+                        lg0 = lg0 + wo[0, k] * sk
+                        lg1 = lg1 + wo[1, k] * sk
+                        lg2 = lg2 + wo[2, k] * sk
+                        lg3 = lg3 + wo[3, k] * sk
             lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
             vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
                                        x7, x8, x9)
@@ -310,6 +312,207 @@ def _forward_kernel(
         if keep_weights != 0:
             for e in range(e0, e1):
                 weights[e, m] = _exp(weights[e, m] - mx[m]) * inv_total
+
+
+@wp.func
+def _lanes_nd3(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb: Any, eps: Any):
+    """⟨a, b⟩_n per lane, a and b both lane vectors per component."""
+    return wp.cw_div(wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz), wp.cw_mul(na, nb) + eps)
+
+
+@wp.func
+def _silu_unit(pk: Any, pdk: Any, we: wp.array2d(dtype=Any), k: int, dn: Any, x1: Any, x2: Any, x3: Any, x4: Any,
+               x5: Any, x6: Any, x7: Any, x8: Any, x9: Any, ones: Any):
+    """silu of hidden unit k per lane, hidden = ps_jk + pd_ik + Σ_c We_kc inv_c (summed as a tree: a short
+    dependency chain)."""
+    h = (pk + pdk) + ((we[k, 0] * dn + we[k, 1] * x1) + (we[k, 2] * x2 + we[k, 3] * x3)) \
+        + (((we[k, 4] * x4 + we[k, 5] * x5) + (we[k, 6] * x6 + we[k, 7] * x7)) + (we[k, 8] * x8 + we[k, 9] * x9))
+    return wp.cw_div(h, _lanes_exp(-h) + ones)
+
+
+SHORT_EDGES = 4 * LANES
+"""Segments with at most this many edges go to :func:`_forward_short_kernel` (one segment per lane, LANES
+segments per thread); longer ones (a part's splats) to :func:`_forward_kernel` (LANES edges of one segment per
+step)."""
+
+
+@wp.kernel(enable_backward=False)
+def _forward_short_kernel(
+    g_begin: int,  # first group of this launch
+    keep_weights: int,
+    groups: wp.array(dtype=wp.int32),  # [G·LANES] segment ids, LANES per group (−1: an unused lane)
+    offsets: wp.array(dtype=wp.int32),
+    dst: wp.array(dtype=wp.int32),
+    src: wp.array(dtype=wp.int32),
+    q: wp.array2d(dtype=Any),
+    V: wp.array2d(dtype=Any),
+    vn: wp.array2d(dtype=Any),
+    pd: wp.array2d(dtype=Any),
+    ps: wp.array2d(dtype=Any),
+    we: wp.array2d(dtype=Any),
+    wo: wp.array2d(dtype=Any),
+    bo: wp.array(dtype=Any),
+    acc0: wp.array(dtype=Any),  # [1] zero (4·22) × LANES matrix
+    pd0: wp.array(dtype=Any),  # [1] zero HIDDEN × LANES matrix
+    weights: wp.array2d(dtype=Any),
+    out: wp.array3d(dtype=Any),
+):
+    """The same function as :func:`_forward_kernel` with one segment per lane: step t evaluates edge t of each of
+    the group's LANES segments (lanes whose segment is shorter are masked), so no value is summed across lanes."""
+    g = g_begin + wp.tid()
+    hh = we.shape[0]
+    acc = acc0[0]  # row 22m + c: per lane Σ_t exp(l_tm − mx_m)·value_tc
+    lane0 = acc[0]
+    one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
+    zero = one - one
+    ones = _splat(lane0, one)
+    big = _splat(lane0, type(one)(-3.0e38))  # the running max before any edge
+    eps = _splat(lane0, type(one)(EPS_DOT))
+    seg = wp.vector(-1, -1, -1, -1, -1, -1, -1, -1)
+    first = wp.vector(0, 0, 0, 0, 0, 0, 0, 0)
+    count = first
+    qi0 = lane0
+    qi1 = lane0
+    qi2 = lane0
+    w0 = lane0  # V_i, component 3c + d
+    w1 = lane0
+    w2 = lane0
+    w3 = lane0
+    w4 = lane0
+    w5 = lane0
+    w6 = lane0
+    w7 = lane0
+    w8 = lane0
+    ni0 = lane0
+    ni1 = lane0
+    ni2 = lane0
+    pdm = pd0[0]  # row k: pd_ik of each lane's node i
+    steps = int(0)
+    for l in range(LANES):
+        sg = groups[g * LANES + l]
+        seg[l] = sg
+        if sg >= 0:
+            a = offsets[sg]
+            b = offsets[sg + 1]
+            first[l] = a
+            count[l] = b - a
+            steps = wp.max(steps, b - a)
+            if b > a:
+                i = dst[a]
+                qi0[l] = q[i, 0]
+                qi1[l] = q[i, 1]
+                qi2[l] = q[i, 2]
+                w0[l] = V[i, 0]
+                w1[l] = V[i, 1]
+                w2[l] = V[i, 2]
+                w3[l] = V[i, 3]
+                w4[l] = V[i, 4]
+                w5[l] = V[i, 5]
+                w6[l] = V[i, 6]
+                w7[l] = V[i, 7]
+                w8[l] = V[i, 8]
+                ni0[l] = vn[i, 0]
+                ni1[l] = vn[i, 1]
+                ni2[l] = vn[i, 2]
+                for k in range(hh):
+                    pdm[k, l] = pd[i, k]
+    mx = wp.matrix_from_rows(big, big, big, big)
+    total = wp.matrix_from_rows(lane0, lane0, lane0, lane0)
+    for t in range(steps):
+        valid = lane0
+        jl = wp.vector(0, 0, 0, 0, 0, 0, 0, 0)
+        for l in range(LANES):
+            if t < count[l]:
+                valid[l] = one
+                jl[l] = src[first[l] + t]
+        dx = lane0
+        dy = lane0
+        dz = lane0
+        u0 = lane0
+        u1 = lane0
+        u2 = lane0
+        u3 = lane0
+        u4 = lane0
+        u5 = lane0
+        u6 = lane0
+        u7 = lane0
+        u8 = lane0
+        nj0 = lane0
+        nj1 = lane0
+        nj2 = lane0
+        for l in range(LANES):
+            j = jl[l]
+            dx[l] = q[j, 0] - qi0[l]
+            dy[l] = q[j, 1] - qi1[l]
+            dz[l] = q[j, 2] - qi2[l]
+            u0[l] = V[j, 0]
+            u1[l] = V[j, 1]
+            u2[l] = V[j, 2]
+            u3[l] = V[j, 3]
+            u4[l] = V[j, 4]
+            u5[l] = V[j, 5]
+            u6[l] = V[j, 6]
+            u7[l] = V[j, 7]
+            u8[l] = V[j, 8]
+            nj0[l] = vn[j, 0]
+            nj1[l] = vn[j, 1]
+            nj2[l] = vn[j, 2]
+        dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
+        x1 = _lanes_nd3(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
+        x2 = _lanes_nd3(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
+        x3 = _lanes_nd3(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
+        x4 = _lanes_nd3(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
+        x5 = _lanes_nd3(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
+        x6 = _lanes_nd3(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
+        x7 = _lanes_nd3(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
+        x8 = _lanes_nd3(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
+        x9 = _lanes_nd3(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
+        lg0 = _splat(lane0, bo[0])
+        lg1 = _splat(lane0, bo[1])
+        lg2 = _splat(lane0, bo[2])
+        lg3 = _splat(lane0, bo[3])
+        if steps > 1:  # one-edge segments' weights are 1 whatever their logits
+            for kb in range(0, hh, 4):  # four independent units per pass (hh is a multiple of 4)
+                for u in range(4):
+                    k = kb + u
+                    pk = lane0
+                    for l in range(LANES):
+                        pk[l] = ps[jl[l], k]
+                    sk = _silu_unit(pk, pdm[k], we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9, ones)
+                    lg0 = lg0 + wo[0, k] * sk
+                    lg1 = lg1 + wo[1, k] * sk
+                    lg2 = lg2 + wo[2, k] * sk
+                    lg3 = lg3 + wo[3, k] * sk
+        lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
+        vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
+                                   x7, x8, x9)
+        invalid = ones - valid
+        for m in range(4):
+            if keep_weights != 0:
+                for l in range(LANES):
+                    if t < count[l]:
+                        weights[first[l] + t, m] = lgs[m, l]
+            lgm = wp.cw_mul(lgs[m], valid) + wp.cw_mul(big, invalid)
+            new = wp.max(mx[m], lgm)
+            scale = _lanes_exp(mx[m] - new)
+            p = wp.cw_mul(_lanes_exp(lgm - new), valid)
+            total[m] = wp.cw_mul(total[m], scale) + p
+            mx[m] = new
+            for c in range(N_VALUES):
+                acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+    for l in range(LANES):
+        sg = seg[l]
+        if sg >= 0:
+            for m in range(4):
+                inv_total = zero  # an empty segment's outputs are 0
+                if count[l] > 0:
+                    inv_total = one / total[m, l]
+                for c in range(N_VALUES):
+                    out[sg, m, c] = acc[22 * m + c, l] * inv_total
+                if keep_weights != 0:
+                    for t in range(count[l]):
+                        e = first[l] + t
+                        weights[e, m] = _exp(weights[e, m] - mx[m, l]) * inv_total
 
 
 @wp.kernel
@@ -441,13 +644,18 @@ def _backward_kernel(
                 wp.atomic_add(g_q, i, d, -g_delta[d])
 
 
-_ACC = {}  # scalar → the forward kernel's (4·22) × LANES accumulator type
+_ACC = {}  # scalar → the forward kernels' (4·22) × LANES accumulator and HIDDEN × LANES matrix types
 for _s in (wp.float32, wp.float64):
     _acc = wp.types.matrix(shape=(4 * N_VALUES, LANES), dtype=_s)
-    _ACC[_s] = _acc
+    _pdm = wp.types.matrix(shape=(HIDDEN, LANES), dtype=_s)
+    _ACC[_s] = (_acc, _pdm)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i,
+    wp.overload(_forward_short_kernel, {"g_begin": int, "keep_weights": int, "groups": _i, "offsets": _i,
+                                        "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2,
+                                        "we": _a2, "wo": _a2, "bo": _a1, "acc0": wp.array(dtype=_acc),
+                                        "pd0": wp.array(dtype=_pdm), "weights": _a2, "out": _a3})
+    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "segs": _i, "offsets": _i, "dst": _i, "src": _i,
                                   "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2, "we": _a2, "wo": _a2,
                                   "bo": _a1, "acc0": wp.array(dtype=_acc), "weights": _a2, "out": _a3})
     wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
@@ -502,6 +710,59 @@ def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
         TIMINGS[f"{name} critical"] = TIMINGS.get(f"{name} critical", 0.0) + max(spent)
 
 
+def _split_segments(offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(groups [G·LANES], longs [L])`` int32: the segments of at most :data:`SHORT_EDGES` edges in order, LANES
+    per group (the last group padded with −1), and the longer ones."""
+    counts = offsets[1:] - offsets[:-1]
+    short = counts <= SHORT_EDGES
+    ids = torch.nonzero(short).reshape(-1).to(torch.int32)
+    pad = (-ids.shape[0]) % LANES
+    groups = torch.cat([ids, torch.full((pad,), -1, dtype=torch.int32, device=ids.device)]) if pad else ids
+    return groups.contiguous(), torch.nonzero(~short).reshape(-1).to(torch.int32).contiguous()
+
+
+def _work_ranges(groups, longs, offsets, threads: int) -> list[tuple[int, int, int, int]]:
+    """Per launch thread ``(g0, g1, l0, l1)``: contiguous ranges of the groups and of the long segments, cut so
+    that the threads' estimated costs (a group: LANES × its longest segment, plus one; a long segment: its
+    edges) are about equal. Each segment is evaluated by exactly one launch."""
+    counts = (offsets[1:] - offsets[:-1]).to(torch.int64)
+    g = groups.shape[0] // LANES
+    gc = torch.where(groups >= 0, counts[groups.clamp(min=0).long()], 0).reshape(g, LANES).amax(1) * LANES + 1
+    cost = torch.cat([gc, counts[longs.long()]])
+    n = cost.shape[0]
+    if threads <= 1 or n <= 1:
+        cuts = [0, n]
+    else:
+        cum = torch.cumsum(cost, 0)
+        inner = torch.searchsorted(cum, torch.linspace(0, float(cum[-1]), threads + 1)[1:-1].to(cum.dtype))
+        cuts = [0, *sorted({int(min(max(c, 0), n)) for c in inner}), n]
+    return [(min(a, g), min(b, g), max(a - g, 0), max(b - g, 0)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+
+def _launch_jobs(jobs, keep: int, groups, longs, tail, pd0, w_out, out, device) -> None:
+    """The forward's launches, one job per launch thread (its groups, then its long segments), side by side."""
+    kernels = [k for k in (_forward_short_kernel, _forward_kernel)]
+    if len(jobs) > 1:
+        for k in kernels:
+            wp.load_module(k.module, device=device)  # compile / load once, before the threads race to it
+    spent = [0.0] * len(jobs)
+
+    def job(r, g0, g1, l0, l1):
+        t = time.thread_time()
+        if g1 > g0:
+            wp.launch(_forward_short_kernel, dim=g1 - g0, inputs=[g0, keep, groups, *tail, pd0, w_out, out],
+                      device=device, record_tape=False)
+        if l1 > l0:
+            wp.launch(_forward_kernel, dim=l1 - l0, inputs=[l0, keep, longs, *tail, w_out, out], device=device,
+                      record_tape=False)
+        spent[r] = time.thread_time() - t
+
+    run_parallel([(lambda r=r, j=j: job(r, *j)) for r, j in enumerate(jobs)])
+    if TIMINGS is not None and jobs:
+        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent)
+        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent)
+
+
 class _EdgeAttention(torch.autograd.Function):
     """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4] ([0, 4] when
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
@@ -515,13 +776,15 @@ class _EdgeAttention(torch.autograd.Function):
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
         out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
         if s:
-            acc = _ACC[_TYPES_SCALAR[q.dtype]]
+            acc_t, pdm_t = _ACC[_TYPES_SCALAR[q.dtype]]
             acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
+            pd0 = torch.zeros(1, HIDDEN, LANES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
-            head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps),
-                    _wp(we), _wp(wo), _wp(bo), _wp(acc0, acc), w_out, _wp(out)]
-            ranges = _segment_ranges(offsets, 1 if device.is_cuda else threads)
-            _launch_ranges("forward", _forward_kernel, ranges, head, lambda r: [], device)
+            tail = [_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo),
+                    _wp(bo), _wp(acc0, acc_t)]
+            groups, longs = _split_segments(offsets)
+            jobs = _work_ranges(groups, longs, offsets, 1 if device.is_cuda else threads)
+            _launch_jobs(jobs, int(keep), _wp(groups), _wp(longs), tail, _wp(pd0, pdm_t), w_out, _wp(out), device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
@@ -619,6 +882,11 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
     wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
     bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
+    hpad = (-we.shape[0]) % 4  # the kernels evaluate four hidden units per pass (padded units: silu(0)·0 = 0)
+    if hpad:
+        pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
+        we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
+        wo4 = torch.nn.functional.pad(wo4, (0, hpad))
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
                                         bo4.contiguous(), bool(need_weights), threads, grad)
