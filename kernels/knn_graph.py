@@ -1,7 +1,8 @@
 """Per-object k-nearest-neighbour graph of splats on a ``wp.HashGrid`` (the world model's splat–splat edges).
 
 For every splat ``i`` of object ``o`` (``group[i] = o``), ``neighbours[i]`` lists the ``k`` nearest *other*
-splats of the same object by Euclidean distance, nearest first (ties broken by the lower index), padded with
+splats of the same object by Euclidean distance, nearest first (ties broken by the lower index, or by a given
+key), padded with
 ``-1`` when the object has fewer than ``k + 1`` splats.
 
 One hash grid holds every splat of every object; each query walks the radius ``radius[i]`` and keeps the
@@ -37,6 +38,7 @@ def _knn_query_kernel(
     group: wp.array(dtype=wp.int32),  # [N] object index
     radius: wp.array(dtype=wp.float32),  # [N] query radius
     todo: wp.array(dtype=wp.int32),  # [T] rows to (re)query
+    key: wp.array(dtype=wp.int32),  # [N] tie-break key of each point (equal distances: the lower key first)
     k: int,
     neighbours: wp.array2d(dtype=wp.int32),  # [N, k] out, nearest first, -1 padded
     dist2: wp.array2d(dtype=wp.float32),  # [N, k] out, squared distances (scratch for the insertion)
@@ -59,11 +61,13 @@ def _knn_query_kernel(
             d = points[j] - p
             dd = wp.dot(d, d)
             if dd <= r2:
-                # insertion into the sorted row (distance, then index)
+                # insertion into the sorted row (distance, then key)
                 last = k - 1
-                if dd < dist2[i, last] or (dd == dist2[i, last] and j < neighbours[i, last]) or neighbours[i, last] < 0:
+                kj = key[j]
+                nl = neighbours[i, last]
+                if nl < 0 or dd < dist2[i, last] or (dd == dist2[i, last] and kj < key[wp.max(nl, 0)]):
                     s = last
-                    while s > 0 and (dd < dist2[i, s - 1] or (dd == dist2[i, s - 1] and j < neighbours[i, s - 1])):
+                    while s > 0 and (dd < dist2[i, s - 1] or (dd == dist2[i, s - 1] and kj < key[wp.max(neighbours[i, s - 1], 0)])):
                         dist2[i, s] = dist2[i, s - 1]
                         neighbours[i, s] = neighbours[i, s - 1]
                         s = s - 1
@@ -81,6 +85,7 @@ def knn_graph(
     k: int = 16,
     max_rounds: int = 24,
     threads: int = 2,
+    tie_key: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``[N, k]`` int64 indices of each point's ``k`` nearest other points of its group (module docstring).
 
@@ -109,6 +114,13 @@ def knn_graph(
     grp = group.detach().to(torch.int32).contiguous()
     if int(grp.min()) < 0:
         raise ValueError("group: indices must be ≥ 0")
+    # (an empty slot's key is read at index 0: the distance test already decides for it)
+    if tie_key is None:
+        key = torch.arange(n, dtype=torch.int32, device=pts.device)
+    else:
+        if not isinstance(tie_key, torch.Tensor) or tie_key.shape != (n,) or tie_key.dtype.is_floating_point:
+            raise ValueError(f"tie_key: expected an integer tensor of shape [{n}], got {getattr(tie_key, 'shape', tie_key)}")
+        key = tie_key.detach().to(device=pts.device, dtype=torch.int32).contiguous()
     device = _warp.device_of(pts)
 
     # per-group first radius and the number of neighbours each row can get
@@ -143,13 +155,14 @@ def knn_graph(
     todo = torch.arange(n, dtype=torch.int32, device=pts.device)
     wp.load_module(_knn_query_kernel.module, device=device)  # before the launch threads race to load it
     common = [wp.from_torch(grp), wp.from_torch(radius)]
+    wp_key = wp.from_torch(key)
     outs = [wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)]
     threads = 1 if device.is_cuda else threads
     for _ in range(max_rounds):
         common[1] = wp.from_torch(radius)
         # rows are independent (each writes only its own row): the todo list split over the launch threads
         run_parallel([(lambda b=b, e=e: wp.launch(
-            _knn_query_kernel, dim=e - b, inputs=[grid.id, wp_points, *common, wp.from_torch(todo[b:e]), k],
+            _knn_query_kernel, dim=e - b, inputs=[grid.id, wp_points, *common, wp.from_torch(todo[b:e]), wp_key, k],
             outputs=outs, device=device)) for b, e in split_range(todo.shape[0], threads)])
         short = found < want
         if not bool(short.any()):

@@ -59,6 +59,28 @@ def test_knn_graph_threads_and_surface_clouds():
             knn_graph(pts, grp, k=16, threads=bad)
 
 
+def test_knn_graph_tie_key_makes_a_reordering_give_the_same_graph():
+    # exact duplicates (distance ties) and a permutation of the points: with their original indices as the
+    # tie-break key the graph is the original one, relabelled; without it the ties come out differently
+    g = torch.Generator().manual_seed(8)
+    base = torch.randn(60, 3, generator=g)
+    pts = torch.cat([base, base[:25], base[:10]])  # every one of the first 10 points three times
+    grp = torch.cat([torch.zeros(60), torch.zeros(35)]).long()
+    grp[::7] = 1
+    ref = knn_graph(pts, grp, k=8)
+    assert torch.equal(ref, knn_graph_reference(pts, grp, k=8))
+    perm = torch.randperm(pts.shape[0], generator=g)
+    inv = torch.empty_like(perm)
+    inv[perm] = torch.arange(perm.shape[0])
+    relabel = lambda nb: torch.where(nb >= 0, inv[nb.clamp(min=0)], nb)  # noqa: E731   old ids → new ids
+    keyed = knn_graph(pts[perm], grp[perm], k=8, tie_key=perm)
+    assert torch.equal(keyed, relabel(ref[perm]))
+    plain = knn_graph(pts[perm], grp[perm], k=8)
+    assert not torch.equal(plain, relabel(ref[perm]))  # the ties really are there
+    with pytest.raises(ValueError, match="tie_key"):
+        knn_graph(pts, grp, k=8, tie_key=torch.zeros(3, dtype=torch.long))
+
+
 def test_knn_graph_bad_arguments():
     pts, grp = _clouds()
     with pytest.raises(ValueError, match="k: must be"):
