@@ -226,6 +226,37 @@ def test_engine_default_uses_a_shipped_checkpoint_when_present(tmp_path, monkeyp
         Engine(world_model="rigid")
 
 
+def test_spatial_reordering_keeps_the_function_with_duplicate_splats(monkeypatch):
+    # W runs its graph and layers on the splats in a Morton order (a memory layout); with exact distance ties in
+    # the kNN (broken by the original index) and coincident splats of different colours and scales, the outputs
+    # must be those of the input order (fp64), and they differ if the reordered kNN broke ties by the new index
+    import wamwarp.models.world_model as wm
+
+    m, bt = _model(3), _batch(sizes=(64, 40, 50))
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    # object 0: a 4 × 4 × 4 lattice in shuffled order (centre and offsets exact in float32: many exactly equal
+    # distances at the 16th neighbour, between points that the Morton order reorders), object 1: coincident pairs
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4.0, dtype=torch.float64)] * 3, indexing="ij"), -1).reshape(64, 3)
+    bt.means[:64] = grid[torch.randperm(64, generator=torch.Generator().manual_seed(5))] + torch.tensor([5.0, -3, 2])
+    dup = torch.arange(64, 104, 2)
+    bt.means[dup + 1] = bt.means[dup]  # their other fields differ
+    perm = wm.spatial_order(bt.means, bt.splat_object)
+    assert not torch.equal(perm, torch.arange(154))
+    with torch.no_grad():
+        fast = m(bt)
+        monkeypatch.setattr(wm, "spatial_order", lambda y, obj: torch.arange(y.shape[0]))
+        plain = m(bt)
+        knn = wm.knn_graph
+        monkeypatch.setattr(wm, "spatial_order", lambda y, obj: perm)
+        monkeypatch.setattr(wm, "knn_graph", lambda y, obj, k, tie_key=None: knn(y, obj, k=k))
+        untied = m(bt)
+    for name in ("means", "rotations", "log_scales", "opacity_logits", "sh_dc", "part_twists", "part_weights"):
+        assert float((getattr(fast, name) - getattr(plain, name)).abs().max()) < 1e-12, name
+    assert float((untied.sh_dc - plain.sh_dc).abs().max()) > 1e-9  # the ties matter
+
+
 def test_colour_transport_through_the_edge_kernel_equals_the_per_edge_mlp():
     # λ = 0, β = 0.5·tanh(1) → r̂gb = rgb + β (rgb~ − rgb) (clamps inactive for these colours): rgb~ must be the
     # softmax over the kNN edges of MLP_T([φ_i; φ_j; d_ij]) = out(silu(W_dst φ_i + W_src φ_j + w_d d_ij)) applied
@@ -256,7 +287,10 @@ def test_colour_transport_through_the_edge_kernel_equals_the_per_edge_mlp():
     graph = build_typed_graph(y, obj, part_object, torch.cumsum(n_parts, 0) - n_parts, n_parts, 16)
     ke = graph.knn_edges
     dst, src = graph.dst[:ke], graph.src[:ke]
-    phi = feats["phi"][:n]
+    from wamwarp.models.world_model import spatial_order
+    perm = spatial_order(y, obj)  # the layers run on the splats in this order
+    phi = torch.empty_like(feats["phi"][:n])
+    phi[perm] = feats["phi"][:n]
     dist = torch.linalg.vector_norm(y[src] - y[dst], dim=-1, keepdim=True)
     lg = m.transport_out(F.silu(m.transport_dst(phi)[dst] + m.transport_src(phi)[src] + m.transport_dist(dist)))
     rgb = (0.28209479177387814 * b.sh_dc + 0.5).clamp(0, 1)

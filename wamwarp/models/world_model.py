@@ -232,6 +232,29 @@ def farthest_point_seeds(y: torch.Tensor, splat_object: torch.Tensor, n_parts: t
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.long, device=y.device)
 
 
+def spatial_order(y: torch.Tensor, splat_object: torch.Tensor, bits: int = 10) -> torch.Tensor:
+    """``[N]`` permutation (new → old) listing the splats object by object (objects in order) and, within an
+    object, along a Morton (Z-order) curve of ``y`` quantised to ``2^bits`` cells per axis of its bounding box;
+    splats in the same cell keep their input order. Only a memory layout: W's function does not depend on it."""
+    n = y.shape[0]
+    if n == 0:
+        return torch.zeros(0, dtype=torch.long, device=y.device)
+    obj = splat_object.long()
+    yd = y.detach()
+    b = int(obj.max()) + 1
+    lo = torch.full((b, 3), float("inf"), dtype=yd.dtype, device=yd.device).scatter_reduce(
+        0, obj[:, None].expand(-1, 3), yd, reduce="amin")
+    hi = torch.full((b, 3), float("-inf"), dtype=yd.dtype, device=yd.device).scatter_reduce(
+        0, obj[:, None].expand(-1, 3), yd, reduce="amax")
+    cells = (1 << bits) - 1
+    u = ((yd - lo[obj]) / (hi - lo).clamp(min=1e-12)[obj] * cells).round().clamp(0, cells).long()  # [N, 3]
+    code = torch.zeros(n, dtype=torch.long, device=yd.device)
+    for bit in range(bits):
+        for d in range(3):
+            code |= ((u[:, d] >> bit) & 1) << (3 * bit + d)
+    return torch.argsort(obj * (1 << (3 * bits)) + code, stable=True)
+
+
 # ---------------------------------------------------------------------------------------------- the graph
 @dataclass
 class TypedGraph:
@@ -251,12 +274,13 @@ class TypedGraph:
 
 
 def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: torch.Tensor,
-                      part0: torch.Tensor, n_parts: torch.Tensor, k: int) -> TypedGraph:
+                      part0: torch.Tensor, n_parts: torch.Tensor, k: int,
+                      tie_key: torch.Tensor | None = None) -> TypedGraph:
     dev = y.device
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
     # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
-    nbr = knn_graph(y, obj, k=k)
+    nbr = knn_graph(y, obj, k=k, tie_key=tie_key)  # ties: by tie_key (default the index)
     valid = nbr >= 0
     cnt0 = valid.sum(1)
     dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
@@ -488,20 +512,27 @@ class WorldModel(nn.Module):
         iota_obj = torch.stack([torch.linalg.vector_norm(omega, dim=-1), torch.linalg.vector_norm(batch.action_t, dim=-1),
                                 batch.h.to(dt)], 1)
         h_obj = batch.h.to(dt)[:, None]
-        node_obj = torch.cat([obj, part_object])
 
         alpha = torch.sigmoid(batch.opacity_logits)[:, None]
         rgb = (SH_C0 * batch.sh_dc + 0.5).clamp(0, 1)
-        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1))
+        # the graph and layers run on the splats in a spatial (Morton) order within each object — the same
+        # function (the kNN breaks distance ties by the original index, so the graph is the original one
+        # relabelled); neighbours' rows then lie close in memory, which the edge kernels' gathers need
+        perm = spatial_order(y, obj)
+        inv = torch.empty_like(perm)
+        inv[perm] = torch.arange(n, device=dev)
+        obj_p, y_p = obj[perm], y[perm]
+        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm])
         part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
                              h_obj[part_object]], 1)
         phi = torch.cat([phi_splat, self.embed(part_in)])
         t_a, w_a = batch.action_t, omega
-        V = torch.cat([torch.stack([y, t_a[obj], w_a[obj]], 1),
+        V = torch.cat([torch.stack([y_p, t_a[obj_p], w_a[obj_p]], 1),
                        torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
-        q = torch.cat([y, seed_pos])
+        q = torch.cat([y_p, seed_pos])
+        node_obj = torch.cat([obj_p, part_object])
 
-        graph = build_typed_graph(y, obj, part_object, part0, n_parts, self.config.knn_k)
+        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm)
         graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
                                     src=graph.src.to(torch.int32))  # the kernels' index type, converted once
         weights = None
@@ -521,12 +552,13 @@ class WorldModel(nn.Module):
 
         # w_ik: last layer's splat←part attention, averaged over heads, padded to MAX_PARTS
         e0, e1 = graph.part_edge_range
-        w_sp = weights[e0:e1].mean(1)  # [Σ K_o over splats]
-        kk = n_parts[obj]
-        slot = torch.arange(e1 - e0, device=dev) - (torch.cumsum(kk, 0) - kk).repeat_interleave(kk)
-        row = torch.arange(n, device=dev).repeat_interleave(kk)
-        w_ik = torch.zeros(n, MAX_PARTS, dtype=dt, device=dev).index_put((row, slot), w_sp)
+        w_sp = weights[e0:e1].mean(1)  # [Σ K_o over splats], splats in the spatial order
+        kk_p = n_parts[obj_p]
+        slot = torch.arange(e1 - e0, device=dev) - (torch.cumsum(kk_p, 0) - kk_p).repeat_interleave(kk_p)
+        row = torch.arange(n, device=dev).repeat_interleave(kk_p)
+        w_ik = torch.zeros(n, MAX_PARTS, dtype=dt, device=dev).index_put((row, slot), w_sp)[inv]  # original order
 
+        kk = n_parts[obj]
         action_q = _rotation_quat(batch.action_R) if batch.action_q is None else batch.action_q
         rot_q, trans = blend_part_twists(w_ik, part0[obj], kk, obj, twists, action_q, t_a)
         pivots = centers[obj]
@@ -542,12 +574,13 @@ class WorldModel(nn.Module):
         # aggregate is the kernel's value block 3:6 — the same function as the per-edge MLP, nothing [E, 32]
         ah = self.transport_dst.out_features
         we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
-        colour = torch.stack([rgb, torch.zeros_like(rgb), torch.zeros_like(rgb)], 1)  # [N, 3, 3]
-        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y, colour, self.transport_dst(phi_s),
+        rgb_p = rgb[perm]
+        colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
+        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y_p, colour, self.transport_dst(phi_s),
                                   self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
                                   need_weights=False, check_graph=False)
-        rgb_tilde = t_out[:, 0, 3:6]
-        raw = self.appearance_head(phi_s)
+        rgb_tilde = t_out[:, 0, 3:6][inv]
+        raw = self.appearance_head(phi_s)[inv]
         bnd = APPEARANCE_BOUNDS
         lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])
         beta = bnd["beta"] * torch.tanh(raw[:, 3:4])
