@@ -413,25 +413,34 @@ class TypedTensorLayer(nn.Module):
         V = V + self.scale_vec * dv / rms
         return phi, V, weights
 
-    INFERENCE_ROWS = 4096
+    INFERENCE_ROWS = 2048
     """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
 
     def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
         """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
-        ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks:
-        ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same function as the training path."""
-        sw = self.swiglu
+        ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks within
+        runs of nodes of one object: ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same
+        function as the training path, rearranged: the RMSNorm gain is folded into SwiGLU's first weights and
+        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each block's
+        object's gain and shift broadcast (no per-row gathers)."""
+        sw, norm = self.swiglu, self.norm
         hidden = sw.down.in_features
+        w = phi.shape[1]
+        w_phi = (sw.gate_up.weight[:, :w] * norm.weight).T  # [w, 2·hidden]
+        w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
+        w_down = sw.down.weight.T
         new = torch.empty_like(phi)
         rows = self.INFERENCE_ROWS
-        for r0 in range(0, phi.shape[0], rows):
-            sl = slice(r0, min(r0 + rows, phi.shape[0]))
-            x = torch.cat([self.norm(phi[sl]), agg[sl]], 1)
-            h = F.linear(x, sw.gate_up.weight, sw.gate_up.bias)
-            a = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
-            y = F.linear(a, sw.down.weight, sw.down.bias)
-            o = node_obj[sl]
-            torch.addcmul(phi[sl] + shift[o], y, gain[o], out=new[sl])
+        cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
+        for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
+            o = int(node_obj[a])
+            for r0 in range(a, b, rows):
+                sl = slice(r0, min(r0 + rows, b))
+                x = phi[sl]
+                h = torch.addmm(sw.gate_up.bias, agg[sl], w_agg)
+                h.addcmul_(x @ w_phi, torch.rsqrt((x * x).mean(-1, keepdim=True) + norm.eps))
+                act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
+                torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
         return new
 
 def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
