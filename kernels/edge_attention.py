@@ -340,6 +340,8 @@ step)."""
 def _forward_short_kernel(
     g_begin: int,  # first group of this launch
     keep_weights: int,
+    full: int,  # 0: the colour-transport form (logits from d alone, only values 3…5 aggregated; module docstring)
+    heads: int,  # heads actually used (≤ 4; the others' outputs are left 0)
     groups: wp.array(dtype=wp.int32),  # [G·LANES] segment ids, LANES per group (−1: an unused lane)
     offsets: wp.array(dtype=wp.int32),
     dst: wp.array(dtype=wp.int32),
@@ -458,15 +460,25 @@ def _forward_short_kernel(
             nj1[l] = vn[j, 1]
             nj2[l] = vn[j, 2]
         dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
-        x1 = _lanes_nd3(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
-        x2 = _lanes_nd3(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
-        x3 = _lanes_nd3(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
-        x4 = _lanes_nd3(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
-        x5 = _lanes_nd3(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
-        x6 = _lanes_nd3(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
-        x7 = _lanes_nd3(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
-        x8 = _lanes_nd3(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
-        x9 = _lanes_nd3(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
+        x1 = lane0
+        x2 = lane0
+        x3 = lane0
+        x4 = lane0
+        x5 = lane0
+        x6 = lane0
+        x7 = lane0
+        x8 = lane0
+        x9 = lane0
+        if full != 0:
+            x1 = _lanes_nd3(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
+            x2 = _lanes_nd3(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
+            x3 = _lanes_nd3(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
+            x4 = _lanes_nd3(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
+            x5 = _lanes_nd3(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
+            x6 = _lanes_nd3(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
+            x7 = _lanes_nd3(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
+            x8 = _lanes_nd3(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
+            x9 = _lanes_nd3(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
         lg0 = _splat(lane0, bo[0])
         lg1 = _splat(lane0, bo[1])
         lg2 = _splat(lane0, bo[2])
@@ -478,38 +490,49 @@ def _forward_short_kernel(
                     pk = lane0
                     for l in range(LANES):
                         pk[l] = ps[jl[l], k]
-                    sk = _silu_unit(pk, pdm[k], we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9, ones)
+                    sk = lane0
+                    if full != 0:
+                        sk = _silu_unit(pk, pdm[k], we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9, ones)
+                    else:
+                        h = (pk + pdm[k]) + we[k, 0] * dn
+                        sk = wp.cw_div(h, _lanes_exp(-h) + ones)
                     lg0 = lg0 + wo[0, k] * sk
-                    lg1 = lg1 + wo[1, k] * sk
-                    lg2 = lg2 + wo[2, k] * sk
-                    lg3 = lg3 + wo[3, k] * sk
+                    if heads > 1:
+                        lg1 = lg1 + wo[1, k] * sk
+                        lg2 = lg2 + wo[2, k] * sk
+                        lg3 = lg3 + wo[3, k] * sk
         lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
         vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
                                    x7, x8, x9)
         invalid = ones - valid
         for m in range(4):
-            if keep_weights != 0:
-                for l in range(LANES):
-                    if t < count[l]:
-                        weights[first[l] + t, m] = lgs[m, l]
-            lgm = wp.cw_mul(lgs[m], valid) + wp.cw_mul(big, invalid)
-            new = wp.max(mx[m], lgm)
-            scale = _lanes_exp(mx[m] - new)
-            p = wp.cw_mul(_lanes_exp(lgm - new), valid)
-            total[m] = wp.cw_mul(total[m], scale) + p
-            mx[m] = new
-            for c in range(N_VALUES):
-                acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+            if m < heads:
+                if keep_weights != 0:
+                    for l in range(LANES):
+                        if t < count[l]:
+                            weights[first[l] + t, m] = lgs[m, l]
+                lgm = wp.cw_mul(lgs[m], valid) + wp.cw_mul(big, invalid)
+                new = wp.max(mx[m], lgm)
+                scale = _lanes_exp(mx[m] - new)
+                p = wp.cw_mul(_lanes_exp(lgm - new), valid)
+                total[m] = wp.cw_mul(total[m], scale) + p
+                mx[m] = new
+                if full != 0:
+                    for c in range(N_VALUES):
+                        acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+                else:
+                    for c in range(3, 6):
+                        acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
     for l in range(LANES):
         sg = seg[l]
         if sg >= 0:
             for m in range(4):
-                inv_total = zero  # an empty segment's outputs are 0
-                if count[l] > 0:
+                inv_total = zero  # an empty segment's outputs are 0 (and an unused head's)
+                if count[l] > 0 and m < heads:
                     inv_total = one / total[m, l]
                 for c in range(N_VALUES):
                     out[sg, m, c] = acc[22 * m + c, l] * inv_total
-                if keep_weights != 0:
+                if keep_weights != 0 and m < heads:
                     for t in range(count[l]):
                         e = first[l] + t
                         weights[e, m] = _exp(weights[e, m] - mx[m, l]) * inv_total
@@ -651,7 +674,7 @@ for _s in (wp.float32, wp.float64):
     _ACC[_s] = (_acc, _pdm)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_short_kernel, {"g_begin": int, "keep_weights": int, "groups": _i, "offsets": _i,
+    wp.overload(_forward_short_kernel, {"g_begin": int, "keep_weights": int, "full": int, "heads": int, "groups": _i, "offsets": _i,
                                         "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2,
                                         "we": _a2, "wo": _a2, "bo": _a1, "acc0": wp.array(dtype=_acc),
                                         "pd0": wp.array(dtype=_pdm), "weights": _a2, "out": _a3})
@@ -739,7 +762,7 @@ def _work_ranges(groups, longs, offsets, threads: int) -> list[tuple[int, int, i
     return [(min(a, g), min(b, g), max(a - g, 0), max(b - g, 0)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
-def _launch_jobs(jobs, keep: int, groups, longs, tail, pd0, w_out, out, device) -> None:
+def _launch_jobs(jobs, keep: int, full: int, heads: int, groups, longs, tail, pd0, w_out, out, device) -> None:
     """The forward's launches, one job per launch thread (its groups, then its long segments), side by side."""
     kernels = [k for k in (_forward_short_kernel, _forward_kernel)]
     if len(jobs) > 1:
@@ -750,7 +773,7 @@ def _launch_jobs(jobs, keep: int, groups, longs, tail, pd0, w_out, out, device) 
     def job(r, g0, g1, l0, l1):
         t = time.thread_time()
         if g1 > g0:
-            wp.launch(_forward_short_kernel, dim=g1 - g0, inputs=[g0, keep, groups, *tail, pd0, w_out, out],
+            wp.launch(_forward_short_kernel, dim=g1 - g0, inputs=[g0, keep, full, heads, groups, *tail, pd0, w_out, out],
                       device=device, record_tape=False)
         if l1 > l0:
             wp.launch(_forward_kernel, dim=l1 - l0, inputs=[l0, keep, longs, *tail, w_out, out], device=device,
@@ -768,7 +791,7 @@ class _EdgeAttention(torch.autograd.Function):
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
         keep = keep or grad  # the backward reads the normalised weights
@@ -784,7 +807,7 @@ class _EdgeAttention(torch.autograd.Function):
                     _wp(bo), _wp(acc0, acc_t)]
             groups, longs = _split_segments(offsets)
             jobs = _work_ranges(groups, longs, offsets, 1 if device.is_cuda else threads)
-            _launch_jobs(jobs, int(keep), _wp(groups), _wp(longs), tail, _wp(pd0, pdm_t), w_out, _wp(out), device)
+            _launch_jobs(jobs, int(keep), int(full), int(heads), _wp(groups), _wp(longs), tail, _wp(pd0, pdm_t), w_out, _wp(out), device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
@@ -811,7 +834,7 @@ class _EdgeAttention(torch.autograd.Function):
         for extra in sets[1:]:
             for g, x in zip(grads, extra):
                 g.add_(x)
-        return (None, None, None, *grads, None, None, None)
+        return (None, None, None, *grads, None, None, None, None, None)
 
 
 def _finite(x: torch.Tensor) -> bool:
@@ -856,7 +879,7 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
 def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, q: torch.Tensor, V: torch.Tensor,
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
                    bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
-                   check_graph: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   check_graph: bool = True, colour_only: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
@@ -868,11 +891,16 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         threads: CPU launch threads (default :data:`THREADS`; 1 on CUDA); the result does not depend on it (each
             segment is computed by one launch, the backward sums per-launch gradient buffers).
         check_graph: False skips the O(E) checks of the indices (a caller that built the graph itself).
+        colour_only: the colour-transport form (W's T_ij): the logits depend on the distance alone (``we[:, 1:]``
+            must be 0) and only values 3…5 (the aggregate of V_j's first channel) are used — without a gradient the
+            kernel then skips the other invariants and values (left 0) and the unused heads; with one, the full form.
 
     Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
     V9 = V.reshape(V.shape[0], -1)
     _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo, graph=check_graph)
+    if colour_only and bool((we[:, 1:] != 0).any()):
+        raise ValueError("colour_only: the logits must depend on the distance alone (we[:, 1:] == 0)")
     threads = THREADS if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"threads: must be ≥ 1, got {threads}")
@@ -887,9 +915,10 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
         we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
         wo4 = torch.nn.functional.pad(wo4, (0, hpad))
+    full = not (colour_only and not grad)  # with a gradient the full form (its backward is the full one's)
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous(), bool(need_weights), threads, grad)
+                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m)
     if pad:
         out = out[:, :m]
         weights = weights[:, :m]

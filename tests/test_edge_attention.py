@@ -108,3 +108,23 @@ def test_every_compiled_hidden_width_matches_the_twin(hidden):
     gb = torch.autograd.grad(ref.sum() + (wr * wr).sum(), xs)
     for a, b in zip(ga, gb):
         assert torch.allclose(a, b, atol=1e-10)
+
+
+def test_colour_only_form_equals_the_full_kernel_on_its_values():
+    # the colour-transport form (logits from the distance alone, one head, only V_j's first channel read): values
+    # 3…5 as the full kernel's, long (part ← splat-like) and short segments, float64 and float32; with a
+    # gradient it is the full form; invariant weights other than the distance's are refused
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        (off, dst, src), xs = _graph(n_nodes=50, hidden=12, heads=1, dtype=dtype, seed=13, long_segment=True)
+        with torch.no_grad():
+            xs[4][:, 1:] = 0
+            full, _ = edge_attention(off, dst, src, *xs, need_weights=False)
+            fast, _ = edge_attention(off, dst, src, *xs, need_weights=False, colour_only=True)
+        assert full.shape == fast.shape == (51, 1, 22)
+        assert torch.allclose(fast[..., 3:6], full[..., 3:6], atol=tol) and float(full[..., 3:6].abs().max()) > 0.1
+    grad_form, _ = edge_attention(off, dst, src, *xs, colour_only=True)
+    assert grad_form.requires_grad and torch.allclose(grad_form, edge_attention(off, dst, src, *xs)[0])
+    with torch.no_grad():
+        xs[4][0, 3] = 0.5
+    with pytest.raises(ValueError, match="colour_only"):
+        edge_attention(off, dst, src, *xs, colour_only=True)

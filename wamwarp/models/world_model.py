@@ -587,7 +587,7 @@ class WorldModel(nn.Module):
         colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
         t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y_p, colour, self.transport_dst(phi_s),
                                   self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
-                                  need_weights=False, check_graph=False)
+                                  need_weights=False, check_graph=False, colour_only=True)
         rgb_tilde = t_out[:, 0, 3:6][inv]
         raw = self.appearance_head(phi_s)[inv]
         bnd = APPEARANCE_BOUNDS
