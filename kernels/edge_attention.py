@@ -791,13 +791,13 @@ class _EdgeAttention(torch.autograd.Function):
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
         keep = keep or grad  # the backward reads the normalised weights
         vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
-        out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
+        out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device) if buf is None else buf  # all written
         if s:
             acc_t, pdm_t = _ACC[_TYPES_SCALAR[q.dtype]]
             acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
@@ -834,7 +834,7 @@ class _EdgeAttention(torch.autograd.Function):
         for extra in sets[1:]:
             for g, x in zip(grads, extra):
                 g.add_(x)
-        return (None, None, None, *grads, None, None, None, None, None)
+        return (None, None, None, *grads, None, None, None, None, None, None)
 
 
 def _finite(x: torch.Tensor) -> bool:
@@ -879,7 +879,8 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
 def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, q: torch.Tensor, V: torch.Tensor,
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
                    bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
-                   check_graph: bool = True, colour_only: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   check_graph: bool = True, colour_only: bool = False,
+                   out_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
@@ -894,11 +895,19 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         colour_only: the colour-transport form (W's T_ij): the logits depend on the distance alone (``we[:, 1:]``
             must be 0) and only values 3…5 (the aggregate of V_j's first channel) are used — without a gradient the
             kernel then skips the other invariants and values (left 0) and the unused heads; with one, the full form.
+        out_buffer: a contiguous ``[S, 4, 22]`` tensor of q's dtype and device that the kernel writes into (its
+            contents are overwritten; the first output is a view of it), so that a caller evaluating several layers
+            does not fault in a fresh output each time; only without a gradient.
 
     Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
     V9 = V.reshape(V.shape[0], -1)
     _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo, graph=check_graph)
+    if out_buffer is not None and (tuple(out_buffer.shape) != (offsets.shape[0] - 1, MAX_HEADS, N_VALUES)
+                                   or out_buffer.dtype != q.dtype or out_buffer.device != q.device
+                                   or not out_buffer.is_contiguous()):
+        raise ValueError(f"out_buffer: expected a contiguous [{offsets.shape[0] - 1}, {MAX_HEADS}, {N_VALUES}] "
+                         f"{q.dtype} tensor on {q.device}, got {list(out_buffer.shape)} {out_buffer.dtype}")
     if colour_only and bool((we[:, 1:] != 0).any()):
         raise ValueError("colour_only: the logits must depend on the distance alone (we[:, 1:] == 0)")
     threads = THREADS if threads is None else int(threads)
@@ -916,9 +925,11 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
         wo4 = torch.nn.functional.pad(wo4, (0, hpad))
     full = not (colour_only and not grad)  # with a gradient the full form (its backward is the full one's)
+    if out_buffer is not None and grad:
+        raise ValueError("out_buffer: only without a gradient (autograd keeps the output)")
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m)
+                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer)
     if pad:
         out = out[:, :m]
         weights = weights[:, :m]

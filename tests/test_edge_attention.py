@@ -128,3 +128,16 @@ def test_colour_only_form_equals_the_full_kernel_on_its_values():
         xs[4][0, 3] = 0.5
     with pytest.raises(ValueError, match="colour_only"):
         edge_attention(off, dst, src, *xs, colour_only=True)
+
+
+def test_out_buffer_is_written_and_checked():
+    (off, dst, src), xs = _graph(n_nodes=30, hidden=8, heads=4, dtype=torch.float32, seed=17, long_segment=True)
+    with torch.no_grad():
+        ref, _ = edge_attention(off, dst, src, *xs, need_weights=False)
+        buf = torch.full((31, 4, 22), float("nan"))
+        out, _ = edge_attention(off, dst, src, *xs, need_weights=False, out_buffer=buf)
+        assert out.data_ptr() == buf.data_ptr() and torch.equal(out, ref)
+        with pytest.raises(ValueError, match="out_buffer"):
+            edge_attention(off, dst, src, *xs, out_buffer=torch.empty(30, 4, 22))
+    with pytest.raises(ValueError, match="out_buffer: only without a gradient"):
+        edge_attention(off, dst, src, *xs, out_buffer=buf)

@@ -379,15 +379,17 @@ class TypedTensorLayer(nn.Module):
         self.scale_phi = nn.Parameter(torch.ones(()))
         self.scale_vec = nn.Parameter(torch.full((), 0.1))
 
-    def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True):
+    def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True,
+                out_buffer: torch.Tensor | None = None):
         """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota_obj [B, 3] (ι_a per object), node_obj [Nn]
-        → (phi', V', weights [E, M], or None when ``need_weights`` is False)."""
+        → (phi', V', weights [E, M], or None when ``need_weights`` is False); ``out_buffer``: the edge kernel's
+        output buffer (inference, :func:`kernels.edge_attention.edge_attention`)."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         out, weights = edge_attention(graph.offsets, graph.dst, graph.src, q, V, self.attn_dst(phi),
                                       self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
-                                      self.attn_out.bias, need_weights=need_weights,
-                                      check_graph=False)  # out [S, M, 22], weights [E, M]
+                                      self.attn_out.bias, need_weights=need_weights, check_graph=False,
+                                      out_buffer=out_buffer if self._inference(phi, V) else None)  # out [S, M, 22]
         c = V.shape[1]
         n, p = graph.n_splats, graph.n_parts
         # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
@@ -412,6 +414,12 @@ class TypedTensorLayer(nn.Module):
         rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
         V = V + self.scale_vec * dv / rms
         return phi, V, weights
+
+    def _inference(self, phi, V) -> bool:
+        """Nothing of the edge kernel's inputs needs a gradient (its output buffer may then be reused)."""
+        return not (torch.is_grad_enabled() and any(x.requires_grad for x in (
+            phi, V, self.attn_dst.weight, self.attn_dst.bias, self.attn_src.weight, self.attn_edge.weight,
+            self.attn_out.weight, self.attn_out.bias)))
 
     INFERENCE_ROWS = 2048
     """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
@@ -545,9 +553,14 @@ class WorldModel(nn.Module):
         graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
                                     src=graph.src.to(torch.int32))  # the kernels' index type, converted once
         weights = None
+        # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
+        # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
+        buf = None if torch.is_grad_enabled() and any(p_.requires_grad for p_ in self.parameters()) else \
+            torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
-            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1)
+            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
+                                    out_buffer=buf)
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
@@ -587,7 +600,8 @@ class WorldModel(nn.Module):
         colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
         t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y_p, colour, self.transport_dst(phi_s),
                                   self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
-                                  need_weights=False, check_graph=False, colour_only=True)
+                                  need_weights=False, check_graph=False, colour_only=True,
+                                  out_buffer=None if buf is None else buf[:n])
         rgb_tilde = t_out[:, 0, 3:6][inv]
         raw = self.appearance_head(phi_s)[inv]
         bnd = APPEARANCE_BOUNDS
