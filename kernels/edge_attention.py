@@ -442,23 +442,38 @@ def _forward_short_kernel(
         nj0 = lane0
         nj1 = lane0
         nj2 = lane0
+        # one loop per gathered quantity (one lane vector live at a time: no spills of 15 half-built vectors)
         for l in range(LANES):
-            j = jl[l]
-            dx[l] = q[j, 0] - qi0[l]
-            dy[l] = q[j, 1] - qi1[l]
-            dz[l] = q[j, 2] - qi2[l]
-            u0[l] = V[j, 0]
-            u1[l] = V[j, 1]
-            u2[l] = V[j, 2]
-            u3[l] = V[j, 3]
-            u4[l] = V[j, 4]
-            u5[l] = V[j, 5]
-            u6[l] = V[j, 6]
-            u7[l] = V[j, 7]
-            u8[l] = V[j, 8]
-            nj0[l] = vn[j, 0]
-            nj1[l] = vn[j, 1]
-            nj2[l] = vn[j, 2]
+            dx[l] = q[jl[l], 0] - qi0[l]
+        for l in range(LANES):
+            dy[l] = q[jl[l], 1] - qi1[l]
+        for l in range(LANES):
+            dz[l] = q[jl[l], 2] - qi2[l]
+        for l in range(LANES):
+            u0[l] = V[jl[l], 0]
+        for l in range(LANES):
+            u1[l] = V[jl[l], 1]
+        for l in range(LANES):
+            u2[l] = V[jl[l], 2]
+        if full != 0:
+            for l in range(LANES):
+                u3[l] = V[jl[l], 3]
+            for l in range(LANES):
+                u4[l] = V[jl[l], 4]
+            for l in range(LANES):
+                u5[l] = V[jl[l], 5]
+            for l in range(LANES):
+                u6[l] = V[jl[l], 6]
+            for l in range(LANES):
+                u7[l] = V[jl[l], 7]
+            for l in range(LANES):
+                u8[l] = V[jl[l], 8]
+            for l in range(LANES):
+                nj0[l] = vn[jl[l], 0]
+            for l in range(LANES):
+                nj1[l] = vn[jl[l], 1]
+            for l in range(LANES):
+                nj2[l] = vn[jl[l], 2]
         dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
         x1 = lane0
         x2 = lane0
@@ -532,10 +547,13 @@ def _forward_short_kernel(
                     inv_total = one / total[m, l]
                 for c in range(N_VALUES):
                     out[sg, m, c] = acc[22 * m + c, l] * inv_total
-                if keep_weights != 0 and m < heads:
+                if keep_weights != 0:
                     for t in range(count[l]):
                         e = first[l] + t
-                        weights[e, m] = _exp(weights[e, m] - mx[m, l]) * inv_total
+                        if m < heads:
+                            weights[e, m] = _exp(weights[e, m] - mx[m, l]) * inv_total
+                        else:
+                            weights[e, m] = zero  # an unused head (read by the backward: it contributes 0)
 
 
 @wp.kernel
