@@ -2,15 +2,16 @@
 
     python examples/bench_world_model.py [--splats 50000] [--repeats 3] [--ckpt PATH|default|init] [--stages]
                                          [--profile] [--compare-torch] [--attn-hidden H] [--swiglu-hidden H]
+                                         [--appearance-hidden H]
 
 The scene holds one car (60 % of the splats), one cyclist and one pedestrian; the splats are random points on
 box surfaces of the objects' sizes. Prints the best wall time and process CPU time of one W step (all threads)
 and the ratio to rigid transport, with the load of the machine beside them. ``--stages`` adds the process CPU
 time of each stage of one step (graph build, kNN, per-layer edge kernel with its launch threads' critical path,
 SwiGLU, the other node MLPs and tensor work, decoder + blend + transport, colour transport, appearance): on a
-loaded machine, CPU time is what to compare. ``--attn-hidden`` / ``--swiglu-hidden`` time an untrained W of
-those (open) hidden widths instead of the checkpoint (what narrower widths would give; the defaults are 32
-and 256).
+loaded machine, CPU time is what to compare. ``--attn-hidden`` / ``--swiglu-hidden`` / ``--appearance-hidden``
+time an untrained W of those (open) hidden widths instead of the checkpoint (what narrower widths would give;
+the defaults are 32, 256 and 32).
 """
 
 from __future__ import annotations
@@ -138,14 +139,18 @@ def main(argv=None) -> int:
     p.add_argument("--stages", action="store_true", help="also print the per-stage process CPU time of one step")
     p.add_argument("--attn-hidden", type=int, default=None, help="untrained W with this attention-MLP width")
     p.add_argument("--swiglu-hidden", type=int, default=None, help="untrained W with this SwiGLU width")
+    p.add_argument("--appearance-hidden", type=int, default=None,
+                   help="untrained W with this colour-transport / appearance-head width")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    widths = {k: v for k, v in (("attn_hidden", args.attn_hidden), ("swiglu_hidden", args.swiglu_hidden))
-              if v is not None}
+    widths = {k: v for k, v in (("attn_hidden", args.attn_hidden), ("swiglu_hidden", args.swiglu_hidden),
+                                ("appearance_hidden", args.appearance_hidden)) if v is not None}
     if args.attn_hidden is not None and not 1 <= args.attn_hidden <= 32:
         p.error(f"--attn-hidden: the edge kernel takes 1…32, got {args.attn_hidden}")
     if args.swiglu_hidden is not None and args.swiglu_hidden < 1:
         p.error(f"--swiglu-hidden: must be ≥ 1, got {args.swiglu_hidden}")
+    if args.appearance_hidden is not None and not 1 <= args.appearance_hidden <= 32:
+        p.error(f"--appearance-hidden: the edge kernel takes 1…32, got {args.appearance_hidden}")
     if widths:
         model = WorldModel(dataclasses.replace(WorldModelConfig(), **widths))
         label = "init, " + ", ".join(f"{k} {v}" for k, v in widths.items())

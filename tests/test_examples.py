@@ -42,9 +42,11 @@ def test_bench_world_model_stages_widths_and_torch_twin(capsys):
     printed = capsys.readouterr().out
     for line in ("layers: edge kernel", "layers: node MLPs", "graph: kNN", "total", "torch twin", "per step"):
         assert line in printed, line
-    assert bench.main(["--splats", "300", "--repeats", "1", "--attn-hidden", "8", "--swiglu-hidden", "64"]) == 0
-    assert "attn_hidden 8, swiglu_hidden 64" in capsys.readouterr().out
-    for flag, bad in (("--attn-hidden", "33"), ("--attn-hidden", "0"), ("--swiglu-hidden", "0")):
+    assert bench.main(["--splats", "300", "--repeats", "1", "--attn-hidden", "8", "--swiglu-hidden", "64",
+                       "--appearance-hidden", "8"]) == 0
+    assert "attn_hidden 8, swiglu_hidden 64, appearance_hidden 8" in capsys.readouterr().out
+    for flag, bad in (("--attn-hidden", "33"), ("--attn-hidden", "0"), ("--swiglu-hidden", "0"),
+                      ("--appearance-hidden", "0"), ("--appearance-hidden", "33")):
         with pytest.raises(SystemExit):
             bench.main(["--splats", "300", flag, bad])
         assert flag in capsys.readouterr().err
