@@ -23,17 +23,23 @@ instead of storing them, with
 
 and atomic accumulation into the node tensors (q, V, pd, ps) and the shared weights (We, Wo, bo).
 
-Layout for speed on the CPU (one thread per segment, so per-edge work is scalar code): the forward reads
-We as one fixed-size H × 10 matrix and pd/ps rows as H-vectors, H the next of 8 / 16 / 32 above the MLP's width
-(a narrower MLP is zero-padded: padded units contribute silu(0)·0), runs 4 heads (fewer are padded and
-dropped), keeps the 4 × 22 accumulator in a local matrix, and takes the channel norms |V_c| once per node.
+Layout of the forward for speed on the CPU (AVX2): every per-edge quantity is a vector of LANES = 8 edges
+(Warp vector types; the loops over lanes vectorise, including e^x, which is written in plain arithmetic for
+float32 — `_exp`, within float32 rounding of libm's; float64 uses libm). One thread takes a group of 8 lanes:
+8 segments of at most 32 edges (kNN, splat ← part, part ← part) one per lane, step t evaluating edge t of
+each (shorter segments masked), or one long segment (a part's splats) split into 8 contiguous parts whose
+per-lane online softmaxes are merged at the end. Each lane keeps its own running max, total and weighted values,
+so nothing is summed across lanes per step. The hidden units run four at a time (independent dependency chains);
+a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated by one thread with its own
+lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
+inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
-CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the segments are split into
-``threads`` ranges of about equal edge counts, one launch per range side by side (``kernels.raster``'s pool); a
-segment is never split, so the forward is bit for bit the one-thread result. The backward gives each launch its
-own gradient buffers (CPU atomics are plain adds) and sums them. Inference (``need_weights=False``, no
-gradient) skips the normalised weights. About 0.45 µs of CPU per edge forward at H = 32 on this AVX2 machine
-(0.46 s over the launch threads for the 1.0 M edges of a 50k-splat layer, critical path 0.25 s on 2 threads).
+CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into
+``threads`` ranges of about equal cost, one launch per range side by side (``kernels._threads``' pool). The
+backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
+adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
+0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
+loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs).
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
@@ -57,10 +63,8 @@ N_INVARIANTS = 10
 N_VALUES = 3 + 9 + N_INVARIANTS
 MAX_HEADS = 4
 HIDDEN = 32
-"""The kernel's largest hidden width; a narrower MLP is zero-padded to the next of :data:`HIDDEN_SIZES` (padded
-units contribute silu(0)·0 = 0)."""
-HIDDEN_SIZES = (8, 16, 32)
-"""The hidden widths the forward kernel is compiled for (fixed-size vectors and matrices)."""
+"""The kernels' largest hidden width (the forward keeps the destination nodes' pd rows in a HIDDEN × LANES
+matrix); a width that is not a multiple of 4 is zero-padded (padded units contribute silu(0)·0 = 0)."""
 EPS_DOT = 1e-6
 
 
@@ -170,154 +174,17 @@ def _splat(z: Any, x: Any):
 
 @wp.func
 def _lanes_nd(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb: Any, eps: Any):
-    """⟨a, b⟩_n per lane, each of a, b given by its three component lane vectors (scalars broadcast)."""
-    return wp.cw_div(ax * bx + ay * by + az * bz, na * nb + eps)
-
-
-@wp.kernel(enable_backward=False)
-def _forward_kernel(
-    s_begin: int,  # first entry of ``segs`` of this launch
-    keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
-    segs: wp.array(dtype=wp.int32),  # the segments this kernel evaluates (the long ones)
-    offsets: wp.array(dtype=wp.int32),  # [S + 1]
-    dst: wp.array(dtype=wp.int32),  # [E] node i (one per segment: all edges of a segment share it)
-    src: wp.array(dtype=wp.int32),  # [E] node j
-    q: wp.array2d(dtype=Any),  # [Nn, 3]
-    V: wp.array2d(dtype=Any),  # [Nn, 9]
-    vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
-    pd: wp.array2d(dtype=Any),  # [Nn, H]
-    ps: wp.array2d(dtype=Any),  # [Nn, H]
-    we: wp.array2d(dtype=Any),  # [H, 10]
-    wo: wp.array2d(dtype=Any),  # [4, H] (heads padded to 4)
-    bo: wp.array(dtype=Any),  # [4]
-    acc0: wp.array(dtype=Any),  # [1] zero (4·22) × LANES matrix (the accumulator's type and initial value)
-    weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
-    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (every entry written; an empty segment's are 0)
-):
-    s = segs[s_begin + wp.tid()]
-    e0 = offsets[s]
-    e1 = offsets[s + 1]
-    hh = we.shape[0]
-    acc = acc0[0]  # per head m and value c, row 22m + c: the lanes' partial sums of exp(l_em − mx_m)·value_ec
-    lane0 = acc[0]  # a zero lane vector of the scalar type
-    one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
-    zero = one - one
-    eps = _splat(lane0, type(one)(EPS_DOT))
-    mx = wp.vector(zero, zero, zero, zero)
-    total = mx
-    if e1 > e0:
-        i = dst[e0]
-        qi0 = q[i, 0]
-        qi1 = q[i, 1]
-        qi2 = q[i, 2]
-        ni0 = vn[i, 0]
-        ni1 = vn[i, 1]
-        ni2 = vn[i, 2]
-        # LANES edges at a time, one lane each (lanes past the segment's end repeat its last edge, masked out)
-        for eb in range(e0, e1, LANES):
-            mask = lane0
-            jl = wp.vector(i, i, i, i, i, i, i, i)
-            for l in range(LANES):
-                e = wp.min(eb + l, e1 - 1)
-                jl[l] = src[e]
-                if eb + l < e1:
-                    mask[l] = one
-            dx = lane0
-            dy = lane0
-            dz = lane0
-            u0 = lane0  # V_j, channel c component d: u(3c + d)
-            u1 = lane0
-            u2 = lane0
-            u3 = lane0
-            u4 = lane0
-            u5 = lane0
-            u6 = lane0
-            u7 = lane0
-            u8 = lane0
-            nj0 = lane0
-            nj1 = lane0
-            nj2 = lane0
-            for l in range(LANES):
-                j = jl[l]
-                dx[l] = q[j, 0] - qi0
-                dy[l] = q[j, 1] - qi1
-                dz[l] = q[j, 2] - qi2
-                u0[l] = V[j, 0]
-                u1[l] = V[j, 1]
-                u2[l] = V[j, 2]
-                u3[l] = V[j, 3]
-                u4[l] = V[j, 4]
-                u5[l] = V[j, 5]
-                u6[l] = V[j, 6]
-                u7[l] = V[j, 7]
-                u8[l] = V[j, 8]
-                nj0[l] = vn[j, 0]
-                nj1[l] = vn[j, 1]
-                nj2[l] = vn[j, 2]
-            dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
-            x1 = _lanes_nd(V[i, 0], V[i, 1], V[i, 2], u0, u1, u2, ni0, nj0, eps)
-            x2 = _lanes_nd(V[i, 3], V[i, 4], V[i, 5], u3, u4, u5, ni1, nj1, eps)
-            x3 = _lanes_nd(V[i, 6], V[i, 7], V[i, 8], u6, u7, u8, ni2, nj2, eps)
-            x4 = _lanes_nd(V[i, 0], V[i, 1], V[i, 2], dx, dy, dz, ni0, dn, eps)
-            x5 = _lanes_nd(V[i, 3], V[i, 4], V[i, 5], dx, dy, dz, ni1, dn, eps)
-            x6 = _lanes_nd(V[i, 6], V[i, 7], V[i, 8], dx, dy, dz, ni2, dn, eps)
-            x7 = wp.cw_div(wp.cw_mul(u0, dx) + wp.cw_mul(u1, dy) + wp.cw_mul(u2, dz), wp.cw_mul(nj0, dn) + eps)
-            x8 = wp.cw_div(wp.cw_mul(u3, dx) + wp.cw_mul(u4, dy) + wp.cw_mul(u5, dz), wp.cw_mul(nj1, dn) + eps)
-            x9 = wp.cw_div(wp.cw_mul(u6, dx) + wp.cw_mul(u7, dy) + wp.cw_mul(u8, dz), wp.cw_mul(nj2, dn) + eps)
-            lg0 = _splat(lane0, bo[0])
-            lg1 = _splat(lane0, bo[1])
-            lg2 = _splat(lane0, bo[2])
-            lg3 = _splat(lane0, bo[3])
-            if e1 - e0 > 1:  # a one-edge segment's weights are 1 whatever its logits
-                ones = _splat(lane0, one)
-                for kb in range(0, hh, 4):  # four independent units per pass (hh is a multiple of 4)
-                    for u in range(4):
-                        k = kb + u
-                        pk = lane0
-                        for l in range(LANES):
-                            pk[l] = ps[jl[l], k]
-                        sk = _silu_unit(pk, _splat(lane0, pd[i, k]), we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9,
-                                        ones)
-                        lg0 = lg0 + wo[0, k] * sk
-                        lg1 = lg1 + wo[1, k] * sk
-                        lg2 = lg2 + wo[2, k] * sk
-                        lg3 = lg3 + wo[3, k] * sk
-            lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
-            vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
-                                       x7, x8, x9)
-            for m in range(4):
-                lg = lgs[m]
-                cmax = lg[0]
-                for l in range(LANES):
-                    if eb + l < e1:
-                        if keep_weights != 0:
-                            weights[eb + l, m] = lg[l]
-                        cmax = wp.max(cmax, lg[l])
-                scale = one
-                if eb == e0:
-                    mx[m] = cmax
-                elif cmax > mx[m]:
-                    scale = _exp(mx[m] - cmax)
-                    mx[m] = cmax
-                p = wp.cw_mul(_lanes_exp(lg - _splat(lane0, mx[m])), mask)
-                total[m] = total[m] * scale + wp.dot(p, mask)
-                for c in range(N_VALUES):
-                    acc[22 * m + c] = acc[22 * m + c] * scale + wp.cw_mul(p, vals[c])
-    for m in range(4):
-        inv_total = zero  # an empty segment's outputs are 0
-        if e1 > e0:
-            inv_total = one / total[m]
-        for c in range(N_VALUES):
-            out[s, m, c] = wp.dot(acc[22 * m + c], _splat(lane0, one)) * inv_total
-        if keep_weights != 0:
-            for e in range(e0, e1):
-                weights[e, m] = _exp(weights[e, m] - mx[m]) * inv_total
+    """⟨a, b⟩_n per lane, a and b both lane vectors per component."""
+    return wp.cw_div(wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz), wp.cw_mul(na, nb) + eps)
 
 
 @wp.func
-def _lanes_nd3(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb: Any, eps: Any):
-    """⟨a, b⟩_n per lane, a and b both lane vectors per component."""
-    return wp.cw_div(wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz), wp.cw_mul(na, nb) + eps)
+def _gather(a: wp.array2d(dtype=Any), jl: Any, c: int, z: Any):
+    """The lane vector of ``a[jl[l], c]`` (``z``: a zero lane vector of the scalar type)."""
+    r = z
+    for l in range(LANES):
+        r[l] = a[jl[l], c]
+    return r
 
 
 @wp.func
@@ -331,19 +198,20 @@ def _silu_unit(pk: Any, pdk: Any, we: wp.array2d(dtype=Any), k: int, dn: Any, x1
 
 
 SHORT_EDGES = 4 * LANES
-"""Segments with at most this many edges go to :func:`_forward_short_kernel` (one segment per lane, LANES
-segments per thread); longer ones (a part's splats) to :func:`_forward_kernel` (LANES edges of one segment per
-step)."""
+"""Segments with at most this many edges take one lane of :func:`_forward_kernel` (LANES segments per thread);
+a longer one (a part's splats) is split over the LANES lanes of one thread, whose partial softmaxes are merged."""
 
 
 @wp.kernel(enable_backward=False)
-def _forward_short_kernel(
+def _forward_kernel(
     g_begin: int,  # first group of this launch
-    keep_weights: int,
+    keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
     full: int,  # 0: the colour-transport form (logits from d alone, only values 3…5 aggregated; module docstring)
     heads: int,  # heads actually used (≤ 4; the others' outputs are left 0)
-    groups: wp.array(dtype=wp.int32),  # [G·LANES] segment ids, LANES per group (−1: an unused lane)
-    offsets: wp.array(dtype=wp.int32),
+    lane_seg: wp.array(dtype=wp.int32),  # [G·LANES] each lane's segment (−1: an unused lane)
+    lane_first: wp.array(dtype=wp.int32),  # [G·LANES] its first edge
+    lane_count: wp.array(dtype=wp.int32),  # [G·LANES] and number of edges
+    merged: wp.array(dtype=wp.int32),  # [G] 1: the group's lanes share one (long) segment, merged at the end
     dst: wp.array(dtype=wp.int32),
     src: wp.array(dtype=wp.int32),
     q: wp.array2d(dtype=Any),
@@ -359,8 +227,9 @@ def _forward_short_kernel(
     weights: wp.array2d(dtype=Any),
     out: wp.array3d(dtype=Any),
 ):
-    """The same function as :func:`_forward_kernel` with one segment per lane: step t evaluates edge t of each of
-    the group's LANES segments (lanes whose segment is shorter are masked), so no value is summed across lanes."""
+    """A group of LANES lanes per thread; step t evaluates edge t of each lane's range (a segment, or a part of a
+    long one), lanes whose range is shorter masked; each lane keeps its own online softmax (running max, total,
+    weighted values), so nothing is summed across lanes but in the final merge of a long segment's parts."""
     g = g_begin + wp.tid()
     hh = we.shape[0]
     acc = acc0[0]  # row 22m + c: per lane Σ_t exp(l_tm − mx_m)·value_tc
@@ -391,15 +260,14 @@ def _forward_short_kernel(
     pdm = pd0[0]  # row k: pd_ik of each lane's node i
     steps = int(0)
     for l in range(LANES):
-        sg = groups[g * LANES + l]
+        sg = lane_seg[g * LANES + l]
         seg[l] = sg
         if sg >= 0:
-            a = offsets[sg]
-            b = offsets[sg + 1]
+            a = lane_first[g * LANES + l]
             first[l] = a
-            count[l] = b - a
-            steps = wp.max(steps, b - a)
-            if b > a:
+            count[l] = lane_count[g * LANES + l]
+            steps = wp.max(steps, count[l])
+            if count[l] > 0:
                 i = dst[a]
                 qi0[l] = q[i, 0]
                 qi1[l] = q[i, 1]
@@ -427,13 +295,7 @@ def _forward_short_kernel(
             if t < count[l]:
                 valid[l] = one
                 jl[l] = src[first[l] + t]
-        dx = lane0
-        dy = lane0
-        dz = lane0
-        u0 = lane0
-        u1 = lane0
-        u2 = lane0
-        u3 = lane0
+        u3 = lane0  # V_j's channels 1 and 2 and |V_j,c| (only the full form reads them)
         u4 = lane0
         u5 = lane0
         u6 = lane0
@@ -442,38 +304,23 @@ def _forward_short_kernel(
         nj0 = lane0
         nj1 = lane0
         nj2 = lane0
-        # one loop per gathered quantity (one lane vector live at a time: no spills of 15 half-built vectors)
-        for l in range(LANES):
-            dx[l] = q[jl[l], 0] - qi0[l]
-        for l in range(LANES):
-            dy[l] = q[jl[l], 1] - qi1[l]
-        for l in range(LANES):
-            dz[l] = q[jl[l], 2] - qi2[l]
-        for l in range(LANES):
-            u0[l] = V[jl[l], 0]
-        for l in range(LANES):
-            u1[l] = V[jl[l], 1]
-        for l in range(LANES):
-            u2[l] = V[jl[l], 2]
+        # one lane vector gathered at a time (not 15 half-built ones: register spills)
+        dx = _gather(q, jl, 0, lane0) - qi0
+        dy = _gather(q, jl, 1, lane0) - qi1
+        dz = _gather(q, jl, 2, lane0) - qi2
+        u0 = _gather(V, jl, 0, lane0)
+        u1 = _gather(V, jl, 1, lane0)
+        u2 = _gather(V, jl, 2, lane0)
         if full != 0:
-            for l in range(LANES):
-                u3[l] = V[jl[l], 3]
-            for l in range(LANES):
-                u4[l] = V[jl[l], 4]
-            for l in range(LANES):
-                u5[l] = V[jl[l], 5]
-            for l in range(LANES):
-                u6[l] = V[jl[l], 6]
-            for l in range(LANES):
-                u7[l] = V[jl[l], 7]
-            for l in range(LANES):
-                u8[l] = V[jl[l], 8]
-            for l in range(LANES):
-                nj0[l] = vn[jl[l], 0]
-            for l in range(LANES):
-                nj1[l] = vn[jl[l], 1]
-            for l in range(LANES):
-                nj2[l] = vn[jl[l], 2]
+            u3 = _gather(V, jl, 3, lane0)
+            u4 = _gather(V, jl, 4, lane0)
+            u5 = _gather(V, jl, 5, lane0)
+            u6 = _gather(V, jl, 6, lane0)
+            u7 = _gather(V, jl, 7, lane0)
+            u8 = _gather(V, jl, 8, lane0)
+            nj0 = _gather(vn, jl, 0, lane0)
+            nj1 = _gather(vn, jl, 1, lane0)
+            nj2 = _gather(vn, jl, 2, lane0)
         dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
         x1 = lane0
         x2 = lane0
@@ -485,15 +332,15 @@ def _forward_short_kernel(
         x8 = lane0
         x9 = lane0
         if full != 0:
-            x1 = _lanes_nd3(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
-            x2 = _lanes_nd3(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
-            x3 = _lanes_nd3(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
-            x4 = _lanes_nd3(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
-            x5 = _lanes_nd3(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
-            x6 = _lanes_nd3(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
-            x7 = _lanes_nd3(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
-            x8 = _lanes_nd3(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
-            x9 = _lanes_nd3(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
+            x1 = _lanes_nd(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
+            x2 = _lanes_nd(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
+            x3 = _lanes_nd(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
+            x4 = _lanes_nd(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
+            x5 = _lanes_nd(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
+            x6 = _lanes_nd(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
+            x7 = _lanes_nd(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
+            x8 = _lanes_nd(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
+            x9 = _lanes_nd(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
         lg0 = _splat(lane0, bo[0])
         lg1 = _splat(lane0, bo[1])
         lg2 = _splat(lane0, bo[2])
@@ -502,9 +349,7 @@ def _forward_short_kernel(
             for kb in range(0, hh, 4):  # four independent units per pass (hh is a multiple of 4)
                 for u in range(4):
                     k = kb + u
-                    pk = lane0
-                    for l in range(LANES):
-                        pk[l] = ps[jl[l], k]
+                    pk = _gather(ps, jl, k, lane0)
                     sk = lane0
                     if full != 0:
                         sk = _silu_unit(pk, pdm[k], we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9, ones)
@@ -538,6 +383,32 @@ def _forward_short_kernel(
                 else:
                     for c in range(3, 6):
                         acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+    if merged[g] != 0:  # the lanes hold parts of one segment: merge their softmaxes (max, then rescaled sums)
+        sg = seg[0]
+        used = lane0
+        for l in range(LANES):
+            if count[l] > 0:
+                used[l] = one
+        for m in range(4):
+            top = big[0]
+            for l in range(LANES):
+                if count[l] > 0:
+                    top = wp.max(top, mx[m, l])
+            f = wp.cw_mul(_lanes_exp(mx[m] - _splat(lane0, top)), used)
+            inv_total = zero
+            if m < heads:
+                inv_total = one / wp.dot(total[m], f)
+            for c in range(N_VALUES):
+                out[sg, m, c] = wp.dot(acc[22 * m + c], f) * inv_total
+            if keep_weights != 0:
+                for l in range(LANES):
+                    for t in range(count[l]):
+                        e = first[l] + t
+                        if m < heads:
+                            weights[e, m] = _exp(weights[e, m] - top) * inv_total
+                        else:
+                            weights[e, m] = zero  # an unused head (read by the backward: it contributes 0)
+        return
     for l in range(LANES):
         sg = seg[l]
         if sg >= 0:
@@ -692,13 +563,11 @@ for _s in (wp.float32, wp.float64):
     _ACC[_s] = (_acc, _pdm)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    wp.overload(_forward_short_kernel, {"g_begin": int, "keep_weights": int, "full": int, "heads": int, "groups": _i, "offsets": _i,
-                                        "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2,
-                                        "we": _a2, "wo": _a2, "bo": _a1, "acc0": wp.array(dtype=_acc),
-                                        "pd0": wp.array(dtype=_pdm), "weights": _a2, "out": _a3})
-    wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "segs": _i, "offsets": _i, "dst": _i, "src": _i,
-                                  "q": _a2, "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2, "we": _a2, "wo": _a2,
-                                  "bo": _a1, "acc0": wp.array(dtype=_acc), "weights": _a2, "out": _a3})
+    wp.overload(_forward_kernel, {"g_begin": int, "keep_weights": int, "full": int, "heads": int, "lane_seg": _i,
+                                  "lane_first": _i, "lane_count": _i, "merged": _i, "dst": _i, "src": _i, "q": _a2,
+                                  "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2, "we": _a2, "wo": _a2, "bo": _a1,
+                                  "acc0": wp.array(dtype=_acc), "pd0": wp.array(dtype=_pdm), "weights": _a2,
+                                  "out": _a3})
     wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
                                    "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
                                    "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
@@ -751,25 +620,34 @@ def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
         TIMINGS[f"{name} critical"] = TIMINGS.get(f"{name} critical", 0.0) + max(spent)
 
 
-def _split_segments(offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(groups [G·LANES], longs [L])`` int32: the segments of at most :data:`SHORT_EDGES` edges in order, LANES
-    per group (the last group padded with −1), and the longer ones."""
-    counts = offsets[1:] - offsets[:-1]
+def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The forward's groups of LANES lanes: ``(lane_seg, lane_first, lane_count [G·LANES], merged [G])`` int32.
+    The segments of at most :data:`SHORT_EDGES` edges one per lane, in order (the last group padded with unused
+    lanes: segment −1, no edges); then each longer segment as one group, its edges split into LANES near-equal
+    contiguous parts (``merged`` 1)."""
+    counts = (offsets[1:] - offsets[:-1]).long()
+    start = offsets[:-1].long()
     short = counts <= SHORT_EDGES
-    ids = torch.nonzero(short).reshape(-1).to(torch.int32)
-    pad = (-ids.shape[0]) % LANES
-    groups = torch.cat([ids, torch.full((pad,), -1, dtype=torch.int32, device=ids.device)]) if pad else ids
-    return groups.contiguous(), torch.nonzero(~short).reshape(-1).to(torch.int32).contiguous()
+    sid = torch.nonzero(short).reshape(-1)
+    pad = (-sid.shape[0]) % LANES
+    fill = lambda x, v: torch.cat([x, torch.full((pad,), v, dtype=x.dtype, device=x.device)])  # noqa: E731
+    lid = torch.nonzero(~short).reshape(-1)
+    part = torch.arange(LANES, device=offsets.device)
+    base, rem = (counts[lid] // LANES)[:, None], (counts[lid] % LANES)[:, None]
+    l_count = base + (part < rem).long()  # [L, LANES]
+    l_first = start[lid][:, None] + part * base + torch.minimum(part, rem)
+    tables = (torch.cat([fill(sid, -1), lid.repeat_interleave(LANES)]),
+              torch.cat([fill(start[sid], 0), l_first.reshape(-1)]),
+              torch.cat([fill(counts[sid], 0), l_count.reshape(-1)]),
+              torch.cat([torch.zeros((sid.shape[0] + pad) // LANES, dtype=torch.long, device=offsets.device),
+                         torch.ones(lid.shape[0], dtype=torch.long, device=offsets.device)]))
+    return tuple(t.to(torch.int32).contiguous() for t in tables)
 
 
-def _work_ranges(groups, longs, offsets, threads: int) -> list[tuple[int, int, int, int]]:
-    """Per launch thread ``(g0, g1, l0, l1)``: contiguous ranges of the groups and of the long segments, cut so
-    that the threads' estimated costs (a group: LANES × its longest segment, plus one; a long segment: its
-    edges) are about equal. Each segment is evaluated by exactly one launch."""
-    counts = (offsets[1:] - offsets[:-1]).to(torch.int64)
-    g = groups.shape[0] // LANES
-    gc = torch.where(groups >= 0, counts[groups.clamp(min=0).long()], 0).reshape(g, LANES).amax(1) * LANES + 1
-    cost = torch.cat([gc, counts[longs.long()]])
+def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
+    """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
+    longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
+    cost = lane_count.reshape(-1, LANES).long().amax(1) * LANES + 1
     n = cost.shape[0]
     if threads <= 1 or n <= 1:
         cuts = [0, n]
@@ -777,25 +655,19 @@ def _work_ranges(groups, longs, offsets, threads: int) -> list[tuple[int, int, i
         cum = torch.cumsum(cost, 0)
         inner = torch.searchsorted(cum, torch.linspace(0, float(cum[-1]), threads + 1)[1:-1].to(cum.dtype))
         cuts = [0, *sorted({int(min(max(c, 0), n)) for c in inner}), n]
-    return [(min(a, g), min(b, g), max(a - g, 0), max(b - g, 0)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
-def _launch_jobs(jobs, keep: int, full: int, heads: int, groups, longs, tail, pd0, w_out, out, device) -> None:
-    """The forward's launches, one job per launch thread (its groups, then its long segments), side by side."""
-    kernels = [k for k in (_forward_short_kernel, _forward_kernel)]
+def _launch_jobs(jobs, head, tail, device) -> None:
+    """The forward's launches, one per launch thread (``jobs``: group ranges), side by side; inputs
+    ``[g0, *head, *tail]``."""
     if len(jobs) > 1:
-        for k in kernels:
-            wp.load_module(k.module, device=device)  # compile / load once, before the threads race to it
+        wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
     spent = [0.0] * len(jobs)
 
-    def job(r, g0, g1, l0, l1):
+    def job(r, g0, g1):
         t = time.thread_time()
-        if g1 > g0:
-            wp.launch(_forward_short_kernel, dim=g1 - g0, inputs=[g0, keep, full, heads, groups, *tail, pd0, w_out, out],
-                      device=device, record_tape=False)
-        if l1 > l0:
-            wp.launch(_forward_kernel, dim=l1 - l0, inputs=[l0, keep, longs, *tail, w_out, out], device=device,
-                      record_tape=False)
+        wp.launch(_forward_kernel, dim=g1 - g0, inputs=[g0, *head, *tail], device=device, record_tape=False)
         spent[r] = time.thread_time() - t
 
     run_parallel([(lambda r=r, j=j: job(r, *j)) for r, j in enumerate(jobs)])
@@ -821,11 +693,11 @@ class _EdgeAttention(torch.autograd.Function):
             acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
             pd0 = torch.zeros(1, HIDDEN, LANES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
-            tail = [_wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo),
-                    _wp(bo), _wp(acc0, acc_t)]
-            groups, longs = _split_segments(offsets)
-            jobs = _work_ranges(groups, longs, offsets, 1 if device.is_cuda else threads)
-            _launch_jobs(jobs, int(keep), int(full), int(heads), _wp(groups), _wp(longs), tail, _wp(pd0, pdm_t), w_out, _wp(out), device)
+            tables = _lane_tables(offsets)
+            head = [int(keep), int(full), int(heads), *(_wp(t) for t in tables)]
+            tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
+                    _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
+            _launch_jobs(_work_ranges(tables[2], 1 if device.is_cuda else threads), head, tail, device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
@@ -885,7 +757,7 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
             raise TypeError(f"{name}: expected {q.dtype} on {q.device}, got {x.dtype} on {x.device}")
     if q.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"q: need float32 or float64, got {q.dtype}")
-    if not 1 <= hidden <= HIDDEN:  # (HIDDEN = max(HIDDEN_SIZES))
+    if not 1 <= hidden <= HIDDEN:
         raise ValueError(f"we: the attention MLP's hidden width must be 1…{HIDDEN}, got {hidden}")
     if not 1 <= wo.shape[0] <= MAX_HEADS:
         raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
