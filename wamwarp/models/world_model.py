@@ -422,7 +422,8 @@ class TypedTensorLayer(nn.Module):
             self.attn_out.weight, self.attn_out.bias)))
 
     INFERENCE_ROWS = 2048
-    """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
+    """Rows per block and torch thread of the inference scalar update (its [rows, 2·hidden] intermediates stay in
+    cache; with more threads, fewer and larger blocks: each op's thread start-up is paid once per block)."""
 
     def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
         """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
@@ -438,7 +439,7 @@ class TypedTensorLayer(nn.Module):
         w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
         w_down = sw.down.weight.T
         new = torch.empty_like(phi)
-        rows = self.INFERENCE_ROWS
+        rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
         cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
         for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
             o = int(node_obj[a])
