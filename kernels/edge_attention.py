@@ -747,6 +747,11 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
             raise ValueError("offsets: must be non-decreasing")
         if e and (int(torch.minimum(dst, src).min()) < 0 or int(torch.maximum(dst, src).max()) >= nn_):
             raise ValueError(f"dst/src: node indices must lie in [0, {nn_})")
+        if e:
+            counts = (offsets[1:] - offsets[:-1]).long()
+            head = dst[offsets[:-1].long().clamp(max=e - 1)].repeat_interleave(counts)
+            if not torch.equal(head, dst.to(head.dtype)):
+                raise ValueError("dst: all edges of a segment must share their destination node")
     hidden = we.shape[0]
     for name, x, shape in (("q", q, (nn_, 3)), ("V", V, (nn_, 9)), ("pd", pd, (nn_, hidden)),
                            ("ps", ps, (nn_, hidden)), ("we", we, (hidden, N_INVARIANTS)),
@@ -774,7 +779,8 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
-        offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment);
+        offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment,
+        all edges of a segment with one destination node);
         q ``[Nn, 3]`` node positions (m); V ``[Nn, 3, 3]`` or ``[Nn, 9]`` vector channels; pd, ps ``[Nn, H]``;
         we ``[H, 10]``; wo ``[M, H]``; bo ``[M]``.
         need_weights: False → the second output is ``None`` (the kernel then skips the normalised weights unless

@@ -65,6 +65,8 @@ def test_bad_input():
         edge_attention(off + 1, dst, src, *xs)
     with pytest.raises(ValueError, match="dst/src"):
         edge_attention(off, dst, src + 100, *xs)
+    with pytest.raises(ValueError, match="share their destination"):
+        edge_attention(off, torch.roll(dst, 1), src, *xs)
     with pytest.raises(ValueError, match="we: expected shape"):
         edge_attention(off, dst, src, *xs[:4], xs[4][:, :9], *xs[5:])
     with pytest.raises(ValueError, match="V: contains NaN"):
