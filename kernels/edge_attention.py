@@ -23,17 +23,23 @@ instead of storing them, with
 
 and atomic accumulation into the node tensors (q, V, pd, ps) and the shared weights (We, Wo, bo).
 
-Layout for speed on the CPU (one thread per segment, so per-edge work is scalar code): the forward reads
-We as one fixed-size H × 10 matrix and pd/ps rows as H-vectors, H the next of 8 / 16 / 32 above the MLP's width
-(a narrower MLP is zero-padded: padded units contribute silu(0)·0), runs 4 heads (fewer are padded and
-dropped), keeps the 4 × 22 accumulator in a local matrix, and takes the channel norms |V_c| once per node.
+Layout of the forward for speed on the CPU (AVX2): every per-edge quantity is a vector of LANES = 8 edges
+(Warp vector types; the loops over lanes vectorise, including e^x, which is written in plain arithmetic for
+float32 — `_exp`, within float32 rounding of libm's; float64 uses libm). One thread takes a group of 8 lanes:
+8 segments of at most 32 edges (kNN, splat ← part, part ← part) one per lane, step t evaluating edge t of
+each (shorter segments masked), or one long segment (a part's splats) split into 8 contiguous parts whose
+per-lane online softmaxes are merged at the end. Each lane keeps its own running max, total and weighted values,
+so nothing is summed across lanes per step. The hidden units run four at a time (independent dependency chains);
+a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated by one thread with its own
+lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
+inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
-CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the segments are split into
-``threads`` ranges of about equal edge counts, one launch per range side by side (``kernels.raster``'s pool); a
-segment is never split, so the forward is bit for bit the one-thread result. The backward gives each launch its
-own gradient buffers (CPU atomics are plain adds) and sums them. Inference (``need_weights=False``, no
-gradient) skips the normalised weights. About 0.45 µs of CPU per edge forward at H = 32 on this AVX2 machine
-(0.46 s over the launch threads for the 1.0 M edges of a 50k-splat layer, critical path 0.25 s on 2 threads).
+CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into
+``threads`` ranges of about equal cost, one launch per range side by side (``kernels._threads``' pool). The
+backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
+adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
+0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
+loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs).
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
@@ -57,10 +63,8 @@ N_INVARIANTS = 10
 N_VALUES = 3 + 9 + N_INVARIANTS
 MAX_HEADS = 4
 HIDDEN = 32
-"""The kernel's largest hidden width; a narrower MLP is zero-padded to the next of :data:`HIDDEN_SIZES` (padded
-units contribute silu(0)·0 = 0)."""
-HIDDEN_SIZES = (8, 16, 32)
-"""The hidden widths the forward kernel is compiled for (fixed-size vectors and matrices)."""
+"""The kernels' largest hidden width (the forward keeps the destination nodes' pd rows in a HIDDEN × LANES
+matrix); a width that is not a multiple of 4 is zero-padded (padded units contribute silu(0)·0 = 0)."""
 EPS_DOT = 1e-6
 
 
@@ -118,89 +122,309 @@ def _hidden(pd: wp.array2d(dtype=Any), ps: wp.array2d(dtype=Any), we: wp.array2d
     return h + we[k, 5] * x5 + we[k, 6] * x6 + we[k, 7] * x7 + we[k, 8] * x8 + we[k, 9] * x9
 
 
-@wp.kernel
+LANES = 8
+"""Edges evaluated side by side by one thread of the forward kernel (one SIMD vector per per-edge quantity)."""
+
+
+@wp.func
+def _exp(x: wp.float32):
+    """e^x for float32 in plain arithmetic, so a loop over lanes vectorises (libm's expf is a scalar call): 2^n·P(f)
+    with n = rint(x·log2 e), f = x − n·ln 2 in two parts (|f| ≤ ln 2 / 2) and P the degree-7 Taylor polynomial
+    (truncation < 6e-9 relative, below float32's rounding); x is clamped to [−87, 88] (normal range)."""
+    x = wp.clamp(x, -87.0, 88.0)
+    n = wp.rint(x * 1.4426950408889634)
+    f = x - n * 0.693145751953125
+    f = f - n * 1.4286067653301870e-06
+    p = 1.0 + f * (1.0 + f * (0.5 + f * (0.16666667 + f * (0.041666668 + f * (0.008333334 + f * (
+        0.0013888889 + f * 0.0001984127))))))
+    return p * wp.cast((wp.int32(n) + 127) << 23, wp.float32)
+
+
+@wp.func
+def _exp(x: wp.float64):
+    """e^x for float64: libm (the fp64 path is the reference for the checks, not the fast path)."""
+    return wp.exp(x)
+
+
+@wp.func
+def _lanes_exp(x: Any):
+    """Componentwise e^x of a lane vector."""
+    r = x
+    for l in range(LANES):
+        r[l] = _exp(x[l])
+    return r
+
+
+@wp.func
+def _lanes_sqrt(x: Any):
+    r = x
+    for l in range(LANES):
+        r[l] = wp.sqrt(x[l])
+    return r
+
+
+@wp.func
+def _splat(z: Any, x: Any):
+    """The lane vector of type ``z`` with every lane ``x``."""
+    r = z
+    for l in range(LANES):
+        r[l] = x
+    return r
+
+
+@wp.func
+def _lanes_nd(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any, na: Any, nb: Any, eps: Any):
+    """⟨a, b⟩_n per lane, a and b both lane vectors per component."""
+    return wp.cw_div(wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz), wp.cw_mul(na, nb) + eps)
+
+
+@wp.func
+def _gather(a: wp.array2d(dtype=Any), jl: Any, c: int, z: Any):
+    """The lane vector of ``a[jl[l], c]`` (``z``: a zero lane vector of the scalar type)."""
+    r = z
+    for l in range(LANES):
+        r[l] = a[jl[l], c]
+    return r
+
+
+@wp.func
+def _silu_unit(pk: Any, pdk: Any, we: wp.array2d(dtype=Any), k: int, dn: Any, x1: Any, x2: Any, x3: Any, x4: Any,
+               x5: Any, x6: Any, x7: Any, x8: Any, x9: Any, ones: Any):
+    """silu of hidden unit k per lane, hidden = ps_jk + pd_ik + Σ_c We_kc inv_c (summed as a tree: a short
+    dependency chain)."""
+    h = (pk + pdk) + ((we[k, 0] * dn + we[k, 1] * x1) + (we[k, 2] * x2 + we[k, 3] * x3)) \
+        + (((we[k, 4] * x4 + we[k, 5] * x5) + (we[k, 6] * x6 + we[k, 7] * x7)) + (we[k, 8] * x8 + we[k, 9] * x9))
+    return wp.cw_div(h, _lanes_exp(-h) + ones)
+
+
+SHORT_EDGES = 4 * LANES
+"""Segments with at most this many edges take one lane of :func:`_forward_kernel` (LANES segments per thread);
+a longer one (a part's splats) is split over the LANES lanes of one thread, whose partial softmaxes are merged."""
+
+
+@wp.kernel(enable_backward=False)
 def _forward_kernel(
-    s_begin: int,  # first segment of this launch (a launch covers segments s_begin … s_begin + dim − 1)
+    g_begin: int,  # first group of this launch
     keep_weights: int,  # 0: skip the normalised weights (inference: nothing reads them)
-    offsets: wp.array(dtype=wp.int32),  # [S + 1]
-    dst: wp.array(dtype=wp.int32),  # [E] node i
-    src: wp.array(dtype=wp.int32),  # [E] node j
-    q: wp.array2d(dtype=Any),  # [Nn, 3]
-    V: wp.array2d(dtype=Any),  # [Nn, 9]
-    vn: wp.array2d(dtype=Any),  # [Nn, 3] |V_c| (precomputed)
-    pd: wp.array(dtype=Any),  # [Nn] of H-vectors (H in HIDDEN_SIZES)
-    ps: wp.array(dtype=Any),  # [Nn] of H-vectors
-    we: wp.array(dtype=Any),  # [1] H × 10 matrix
-    wo: wp.array(dtype=Any),  # [H] 4-vectors: column k of Wo (heads padded to 4)
-    bo: wp.array(dtype=Any),  # [4]
-    acc0: wp.array(dtype=Any),  # [1] zero 4 × 22 matrix (the accumulator's type and initial value)
-    weights: wp.array2d(dtype=Any),  # [E, 4] out (unused when keep_weights == 0)
-    out: wp.array3d(dtype=Any),  # [S, 4, 22] out (every entry written; an empty segment's are 0)
+    full: int,  # 0: the colour-transport form (logits from d alone, only values 3…5 aggregated; module docstring)
+    heads: int,  # heads actually used (≤ 4; the others' outputs are left 0)
+    lane_seg: wp.array(dtype=wp.int32),  # [G·LANES] each lane's segment (−1: an unused lane)
+    lane_first: wp.array(dtype=wp.int32),  # [G·LANES] its first edge
+    lane_count: wp.array(dtype=wp.int32),  # [G·LANES] and number of edges
+    merged: wp.array(dtype=wp.int32),  # [G] 1: the group's lanes share one (long) segment, merged at the end
+    dst: wp.array(dtype=wp.int32),
+    src: wp.array(dtype=wp.int32),
+    q: wp.array2d(dtype=Any),
+    V: wp.array2d(dtype=Any),
+    vn: wp.array2d(dtype=Any),
+    pd: wp.array2d(dtype=Any),
+    ps: wp.array2d(dtype=Any),
+    we: wp.array2d(dtype=Any),
+    wo: wp.array2d(dtype=Any),
+    bo: wp.array(dtype=Any),
+    acc0: wp.array(dtype=Any),  # [1] zero (4·22) × LANES matrix
+    pd0: wp.array(dtype=Any),  # [1] zero HIDDEN × LANES matrix
+    weights: wp.array2d(dtype=Any),
+    out: wp.array3d(dtype=Any),
 ):
-    s = s_begin + wp.tid()
-    e0 = offsets[s]
-    e1 = offsets[s + 1]
-    W = we[0]
-    acc = acc0[0]  # Σ_e exp(l_em − mx_m) value_e, one row per head
+    """A group of LANES lanes per thread; step t evaluates edge t of each lane's range (a segment, or a part of a
+    long one), lanes whose range is shorter masked; each lane keeps its own online softmax (running max, total,
+    weighted values), so nothing is summed across lanes but in the final merge of a long segment's parts."""
+    g = g_begin + wp.tid()
+    hh = we.shape[0]
+    acc = acc0[0]  # row 22m + c: per lane Σ_t exp(l_tm − mx_m)·value_tc
+    lane0 = acc[0]
     one = bo[0] * type(bo[0])(0.0) + type(bo[0])(1.0)
-    zero4 = wp.vector(one - one, one - one, one - one, one - one)
-    mx = zero4
-    total = zero4
-    # one pass over the edges with an online softmax per head: out accumulates exp(l − running max)·value and
-    # is rescaled when the max rises; the logits wait in `weights` for a second, cheap normalising pass
-    for e in range(e0, e1):
-        i = dst[e]
-        j = src[e]
-        delta = wp.vector(q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2])
-        dn = wp.length(delta)
-        vi0 = _vec(V, i, 0)
-        vi1 = _vec(V, i, 1)
-        vi2 = _vec(V, i, 2)
-        vj0 = _vec(V, j, 0)
-        vj1 = _vec(V, j, 1)
-        vj2 = _vec(V, j, 2)
-        x1 = _nd(vi0, vj0, vn[i, 0], vn[j, 0])
-        x2 = _nd(vi1, vj1, vn[i, 1], vn[j, 1])
-        x3 = _nd(vi2, vj2, vn[i, 2], vn[j, 2])
-        x4 = _nd(vi0, delta, vn[i, 0], dn)
-        x5 = _nd(vi1, delta, vn[i, 1], dn)
-        x6 = _nd(vi2, delta, vn[i, 2], dn)
-        x7 = _nd(vj0, delta, vn[j, 0], dn)
-        x8 = _nd(vj1, delta, vn[j, 1], dn)
-        x9 = _nd(vj2, delta, vn[j, 2], dn)
-        hid = pd[i] + ps[j] + W @ wp.vector(dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
-        lg = wp.vector(bo[0], bo[1], bo[2], bo[3])
-        for k in range(len(hid)):
-            h = hid[k]
-            lg = lg + (h / (one + wp.exp(-h))) * wo[k]
-        if e == e0:
-            mx = lg
-        raised = int(0)
-        scale = wp.vector(one, one, one, one)
+    zero = one - one
+    ones = _splat(lane0, one)
+    big = _splat(lane0, type(one)(-3.0e38))  # the running max before any edge
+    eps = _splat(lane0, type(one)(EPS_DOT))
+    seg = wp.vector(-1, -1, -1, -1, -1, -1, -1, -1)
+    first = wp.vector(0, 0, 0, 0, 0, 0, 0, 0)
+    count = first
+    qi0 = lane0
+    qi1 = lane0
+    qi2 = lane0
+    w0 = lane0  # V_i, component 3c + d
+    w1 = lane0
+    w2 = lane0
+    w3 = lane0
+    w4 = lane0
+    w5 = lane0
+    w6 = lane0
+    w7 = lane0
+    w8 = lane0
+    ni0 = lane0
+    ni1 = lane0
+    ni2 = lane0
+    pdm = pd0[0]  # row k: pd_ik of each lane's node i
+    steps = int(0)
+    for l in range(LANES):
+        sg = lane_seg[g * LANES + l]
+        seg[l] = sg
+        if sg >= 0:
+            a = lane_first[g * LANES + l]
+            first[l] = a
+            count[l] = lane_count[g * LANES + l]
+            steps = wp.max(steps, count[l])
+            if count[l] > 0:
+                i = dst[a]
+                qi0[l] = q[i, 0]
+                qi1[l] = q[i, 1]
+                qi2[l] = q[i, 2]
+                w0[l] = V[i, 0]
+                w1[l] = V[i, 1]
+                w2[l] = V[i, 2]
+                w3[l] = V[i, 3]
+                w4[l] = V[i, 4]
+                w5[l] = V[i, 5]
+                w6[l] = V[i, 6]
+                w7[l] = V[i, 7]
+                w8[l] = V[i, 8]
+                ni0[l] = vn[i, 0]
+                ni1[l] = vn[i, 1]
+                ni2[l] = vn[i, 2]
+                for k in range(hh):
+                    pdm[k, l] = pd[i, k]
+    mx = wp.matrix_from_rows(big, big, big, big)
+    total = wp.matrix_from_rows(lane0, lane0, lane0, lane0)
+    for t in range(steps):
+        valid = lane0
+        jl = wp.vector(0, 0, 0, 0, 0, 0, 0, 0)
+        for l in range(LANES):
+            if t < count[l]:
+                valid[l] = one
+                jl[l] = src[first[l] + t]
+        u3 = lane0  # V_j's channels 1 and 2 and |V_j,c| (only the full form reads them)
+        u4 = lane0
+        u5 = lane0
+        u6 = lane0
+        u7 = lane0
+        u8 = lane0
+        nj0 = lane0
+        nj1 = lane0
+        nj2 = lane0
+        # one lane vector gathered at a time (not 15 half-built ones: register spills)
+        dx = _gather(q, jl, 0, lane0) - qi0
+        dy = _gather(q, jl, 1, lane0) - qi1
+        dz = _gather(q, jl, 2, lane0) - qi2
+        u0 = _gather(V, jl, 0, lane0)
+        u1 = _gather(V, jl, 1, lane0)
+        u2 = _gather(V, jl, 2, lane0)
+        if full != 0:
+            u3 = _gather(V, jl, 3, lane0)
+            u4 = _gather(V, jl, 4, lane0)
+            u5 = _gather(V, jl, 5, lane0)
+            u6 = _gather(V, jl, 6, lane0)
+            u7 = _gather(V, jl, 7, lane0)
+            u8 = _gather(V, jl, 8, lane0)
+            nj0 = _gather(vn, jl, 0, lane0)
+            nj1 = _gather(vn, jl, 1, lane0)
+            nj2 = _gather(vn, jl, 2, lane0)
+        dn = _lanes_sqrt(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) + wp.cw_mul(dz, dz))
+        x1 = lane0
+        x2 = lane0
+        x3 = lane0
+        x4 = lane0
+        x5 = lane0
+        x6 = lane0
+        x7 = lane0
+        x8 = lane0
+        x9 = lane0
+        if full != 0:
+            x1 = _lanes_nd(w0, w1, w2, u0, u1, u2, ni0, nj0, eps)
+            x2 = _lanes_nd(w3, w4, w5, u3, u4, u5, ni1, nj1, eps)
+            x3 = _lanes_nd(w6, w7, w8, u6, u7, u8, ni2, nj2, eps)
+            x4 = _lanes_nd(w0, w1, w2, dx, dy, dz, ni0, dn, eps)
+            x5 = _lanes_nd(w3, w4, w5, dx, dy, dz, ni1, dn, eps)
+            x6 = _lanes_nd(w6, w7, w8, dx, dy, dz, ni2, dn, eps)
+            x7 = _lanes_nd(u0, u1, u2, dx, dy, dz, nj0, dn, eps)
+            x8 = _lanes_nd(u3, u4, u5, dx, dy, dz, nj1, dn, eps)
+            x9 = _lanes_nd(u6, u7, u8, dx, dy, dz, nj2, dn, eps)
+        lg0 = _splat(lane0, bo[0])
+        lg1 = _splat(lane0, bo[1])
+        lg2 = _splat(lane0, bo[2])
+        lg3 = _splat(lane0, bo[3])
+        if steps > 1:  # one-edge segments' weights are 1 whatever their logits
+            for kb in range(0, hh, 4):  # four independent units per pass (hh is a multiple of 4)
+                for u in range(4):
+                    k = kb + u
+                    pk = _gather(ps, jl, k, lane0)
+                    sk = lane0
+                    if full != 0:
+                        sk = _silu_unit(pk, pdm[k], we, k, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9, ones)
+                    else:
+                        h = (pk + pdm[k]) + we[k, 0] * dn
+                        sk = wp.cw_div(h, _lanes_exp(-h) + ones)
+                    lg0 = lg0 + wo[0, k] * sk
+                    if heads > 1:
+                        lg1 = lg1 + wo[1, k] * sk
+                        lg2 = lg2 + wo[2, k] * sk
+                        lg3 = lg3 + wo[3, k] * sk
+        lgs = wp.matrix_from_rows(lg0, lg1, lg2, lg3)
+        vals = wp.matrix_from_rows(dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6,
+                                   x7, x8, x9)
+        invalid = ones - valid
         for m in range(4):
+            if m < heads:
+                if keep_weights != 0:
+                    for l in range(LANES):
+                        if t < count[l]:
+                            weights[first[l] + t, m] = lgs[m, l]
+                lgm = wp.cw_mul(lgs[m], valid) + wp.cw_mul(big, invalid)
+                new = wp.max(mx[m], lgm)
+                scale = _lanes_exp(mx[m] - new)
+                p = wp.cw_mul(_lanes_exp(lgm - new), valid)
+                total[m] = wp.cw_mul(total[m], scale) + p
+                mx[m] = new
+                if full != 0:
+                    for c in range(N_VALUES):
+                        acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+                else:
+                    for c in range(3, 6):
+                        acc[22 * m + c] = wp.cw_mul(acc[22 * m + c], scale) + wp.cw_mul(p, vals[c])
+    if merged[g] != 0:  # the lanes hold parts of one segment: merge their softmaxes (max, then rescaled sums)
+        sg = seg[0]
+        used = lane0
+        for l in range(LANES):
+            if count[l] > 0:
+                used[l] = one
+        for m in range(4):
+            top = big[0]
+            for l in range(LANES):
+                if count[l] > 0:
+                    top = wp.max(top, mx[m, l])
+            f = wp.cw_mul(_lanes_exp(mx[m] - _splat(lane0, top)), used)
+            inv_total = zero
+            if m < heads:
+                inv_total = one / wp.dot(total[m], f)
+            for c in range(N_VALUES):
+                out[sg, m, c] = wp.dot(acc[22 * m + c], f) * inv_total
             if keep_weights != 0:
-                weights[e, m] = lg[m]
-            if lg[m] > mx[m]:
-                scale[m] = wp.exp(mx[m] - lg[m])
-                mx[m] = lg[m]
-                raised = 1
-        if raised == 1:
-            total = wp.cw_mul(total, scale)
-            acc = wp.diag(scale) @ acc
-        p = wp.vector(wp.exp(lg[0] - mx[0]), wp.exp(lg[1] - mx[1]), wp.exp(lg[2] - mx[2]), wp.exp(lg[3] - mx[3]))
-        total = total + p
-        value = wp.vector(delta[0], delta[1], delta[2], vj0[0], vj0[1], vj0[2], vj1[0], vj1[1], vj1[2],
-                          vj2[0], vj2[1], vj2[2], dn, x1, x2, x3, x4, x5, x6, x7, x8, x9)
-        acc = acc + wp.outer(p, value)
-    for m in range(4):
-        inv_total = one - one  # an empty segment's outputs are 0
-        if e1 > e0:
-            inv_total = one / total[m]
-        for c in range(22):
-            out[s, m, c] = acc[m, c] * inv_total
-        if keep_weights != 0:
-            for e in range(e0, e1):
-                weights[e, m] = wp.exp(weights[e, m] - mx[m]) * inv_total
+                for l in range(LANES):
+                    for t in range(count[l]):
+                        e = first[l] + t
+                        if m < heads:
+                            weights[e, m] = _exp(weights[e, m] - top) * inv_total
+                        else:
+                            weights[e, m] = zero  # an unused head (read by the backward: it contributes 0)
+        return
+    for l in range(LANES):
+        sg = seg[l]
+        if sg >= 0:
+            for m in range(4):
+                inv_total = zero  # an empty segment's outputs are 0 (and an unused head's)
+                if count[l] > 0 and m < heads:
+                    inv_total = one / total[m, l]
+                for c in range(N_VALUES):
+                    out[sg, m, c] = acc[22 * m + c, l] * inv_total
+                if keep_weights != 0:
+                    for t in range(count[l]):
+                        e = first[l] + t
+                        if m < heads:
+                            weights[e, m] = _exp(weights[e, m] - mx[m, l]) * inv_total
+                        else:
+                            weights[e, m] = zero  # an unused head (read by the backward: it contributes 0)
 
 
 @wp.kernel
@@ -332,20 +556,18 @@ def _backward_kernel(
                 wp.atomic_add(g_q, i, d, -g_delta[d])
 
 
-_TYPES = {}  # (scalar, H) → (H-vector, H × 10 matrix, 4-vector, 4 × 22 matrix) types of the forward kernel
+_ACC = {}  # scalar → the forward kernels' (4·22) × LANES accumulator and HIDDEN × LANES matrix types
 for _s in (wp.float32, wp.float64):
-    _v4 = wp.types.vector(4, dtype=_s)
-    _m422 = wp.types.matrix(shape=(4, N_VALUES), dtype=_s)
+    _acc = wp.types.matrix(shape=(4 * N_VALUES, LANES), dtype=_s)
+    _pdm = wp.types.matrix(shape=(HIDDEN, LANES), dtype=_s)
+    _ACC[_s] = (_acc, _pdm)
     _a1, _a2, _a3 = wp.array(dtype=_s), wp.array2d(dtype=_s), wp.array3d(dtype=_s)
     _i = wp.array(dtype=wp.int32)
-    for _h in HIDDEN_SIZES:
-        _vh = wp.types.vector(_h, dtype=_s)
-        _mh = wp.types.matrix(shape=(_h, N_INVARIANTS), dtype=_s)
-        _TYPES[_s, _h] = (_vh, _mh, _v4, _m422)
-        wp.overload(_forward_kernel, {"s_begin": int, "keep_weights": int, "offsets": _i, "dst": _i, "src": _i,
-                                      "q": _a2, "V": _a2, "vn": _a2, "pd": wp.array(dtype=_vh),
-                                      "ps": wp.array(dtype=_vh), "we": wp.array(dtype=_mh), "wo": wp.array(dtype=_v4),
-                                      "bo": _a1, "acc0": wp.array(dtype=_m422), "weights": _a2, "out": _a3})
+    wp.overload(_forward_kernel, {"g_begin": int, "keep_weights": int, "full": int, "heads": int, "lane_seg": _i,
+                                  "lane_first": _i, "lane_count": _i, "merged": _i, "dst": _i, "src": _i, "q": _a2,
+                                  "V": _a2, "vn": _a2, "pd": _a2, "ps": _a2, "we": _a2, "wo": _a2, "bo": _a1,
+                                  "acc0": wp.array(dtype=_acc), "pd0": wp.array(dtype=_pdm), "weights": _a2,
+                                  "out": _a3})
     wp.overload(_backward_kernel, {"s_begin": int, "offsets": _i, "dst": _i, "src": _i, "q": _a2, "V": _a2, "vn": _a2, "pd": _a2,
                                    "ps": _a2, "we": _a2, "wo": _a2, "weights": _a2, "g_out": _a3, "g_w": _a2,
                                    "g_q": _a2, "g_V": _a2, "g_pd": _a2, "g_ps": _a2, "g_we": _a2, "g_wo": _a2,
@@ -398,26 +620,84 @@ def _launch_ranges(name, kernel, ranges, head, tail, device) -> None:
         TIMINGS[f"{name} critical"] = TIMINGS.get(f"{name} critical", 0.0) + max(spent)
 
 
+def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The forward's groups of LANES lanes: ``(lane_seg, lane_first, lane_count [G·LANES], merged [G])`` int32.
+    The segments of at most :data:`SHORT_EDGES` edges one per lane, in order (the last group padded with unused
+    lanes: segment −1, no edges); then each longer segment as one group, its edges split into LANES near-equal
+    contiguous parts (``merged`` 1)."""
+    counts = (offsets[1:] - offsets[:-1]).long()
+    start = offsets[:-1].long()
+    short = counts <= SHORT_EDGES
+    sid = torch.nonzero(short).reshape(-1)
+    pad = (-sid.shape[0]) % LANES
+    fill = lambda x, v: torch.cat([x, torch.full((pad,), v, dtype=x.dtype, device=x.device)])  # noqa: E731
+    lid = torch.nonzero(~short).reshape(-1)
+    part = torch.arange(LANES, device=offsets.device)
+    base, rem = (counts[lid] // LANES)[:, None], (counts[lid] % LANES)[:, None]
+    l_count = base + (part < rem).long()  # [L, LANES]
+    l_first = start[lid][:, None] + part * base + torch.minimum(part, rem)
+    tables = (torch.cat([fill(sid, -1), lid.repeat_interleave(LANES)]),
+              torch.cat([fill(start[sid], 0), l_first.reshape(-1)]),
+              torch.cat([fill(counts[sid], 0), l_count.reshape(-1)]),
+              torch.cat([torch.zeros((sid.shape[0] + pad) // LANES, dtype=torch.long, device=offsets.device),
+                         torch.ones(lid.shape[0], dtype=torch.long, device=offsets.device)]))
+    return tuple(t.to(torch.int32).contiguous() for t in tables)
+
+
+def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
+    """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
+    longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
+    cost = lane_count.reshape(-1, LANES).long().amax(1) * LANES + 1
+    n = cost.shape[0]
+    if threads <= 1 or n <= 1:
+        cuts = [0, n]
+    else:
+        cum = torch.cumsum(cost, 0)
+        inner = torch.searchsorted(cum, torch.linspace(0, float(cum[-1]), threads + 1)[1:-1].to(cum.dtype))
+        cuts = [0, *sorted({int(min(max(c, 0), n)) for c in inner}), n]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+
+def _launch_jobs(jobs, head, tail, device) -> None:
+    """The forward's launches, one per launch thread (``jobs``: group ranges), side by side; inputs
+    ``[g0, *head, *tail]``."""
+    if len(jobs) > 1:
+        wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
+    spent = [0.0] * len(jobs)
+
+    def job(r, g0, g1):
+        t = time.thread_time()
+        wp.launch(_forward_kernel, dim=g1 - g0, inputs=[g0, *head, *tail], device=device, record_tape=False)
+        spent[r] = time.thread_time() - t
+
+    run_parallel([(lambda r=r, j=j: job(r, *j)) for r, j in enumerate(jobs)])
+    if TIMINGS is not None and jobs:
+        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent)
+        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent)
+
+
 class _EdgeAttention(torch.autograd.Function):
     """Heads padded to 4 (wo [4, H], bo [4]) by the caller; outputs out [S, 4, 22], weights [E, 4] ([0, 4] when
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
         keep = keep or grad  # the backward reads the normalised weights
         vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
-        out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device)  # the kernel writes every entry
+        out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device) if buf is None else buf  # all written
         if s:
-            vh, mh, v4, m422 = _TYPES[_TYPES_SCALAR[q.dtype], we.shape[0]]
-            acc0 = torch.zeros(1, 4, N_VALUES, dtype=q.dtype, device=q.device)
+            acc_t, pdm_t = _ACC[_TYPES_SCALAR[q.dtype]]
+            acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
+            pd0 = torch.zeros(1, HIDDEN, LANES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
-            head = [int(keep), _wp(offsets), _wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd, vh), _wp(ps, vh),
-                    _wp(we[None], mh), _wp(wo.T, v4), _wp(bo), _wp(acc0, m422), w_out, _wp(out)]
-            ranges = _segment_ranges(offsets, 1 if device.is_cuda else threads)
-            _launch_ranges("forward", _forward_kernel, ranges, head, lambda r: [], device)
+            tables = _lane_tables(offsets)
+            head = [int(keep), int(full), int(heads), *(_wp(t) for t in tables)]
+            tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
+                    _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
+            _launch_jobs(_work_ranges(tables[2], 1 if device.is_cuda else threads), head, tail, device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
@@ -444,7 +724,7 @@ class _EdgeAttention(torch.autograd.Function):
         for extra in sets[1:]:
             for g, x in zip(grads, extra):
                 g.add_(x)
-        return (None, None, None, *grads, None, None, None)
+        return (None, None, None, *grads, None, None, None, None, None, None)
 
 
 def _finite(x: torch.Tensor) -> bool:
@@ -467,6 +747,11 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
             raise ValueError("offsets: must be non-decreasing")
         if e and (int(torch.minimum(dst, src).min()) < 0 or int(torch.maximum(dst, src).max()) >= nn_):
             raise ValueError(f"dst/src: node indices must lie in [0, {nn_})")
+        if e:
+            counts = (offsets[1:] - offsets[:-1]).long()
+            head = dst[offsets[:-1].long().clamp(max=e - 1)].repeat_interleave(counts)
+            if not torch.equal(head, dst.to(head.dtype)):
+                raise ValueError("dst: all edges of a segment must share their destination node")
     hidden = we.shape[0]
     for name, x, shape in (("q", q, (nn_, 3)), ("V", V, (nn_, 9)), ("pd", pd, (nn_, hidden)),
                            ("ps", ps, (nn_, hidden)), ("we", we, (hidden, N_INVARIANTS)),
@@ -477,7 +762,7 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
             raise TypeError(f"{name}: expected {q.dtype} on {q.device}, got {x.dtype} on {x.device}")
     if q.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"q: need float32 or float64, got {q.dtype}")
-    if not 1 <= hidden <= HIDDEN:  # (HIDDEN = max(HIDDEN_SIZES))
+    if not 1 <= hidden <= HIDDEN:
         raise ValueError(f"we: the attention MLP's hidden width must be 1…{HIDDEN}, got {hidden}")
     if not 1 <= wo.shape[0] <= MAX_HEADS:
         raise ValueError(f"wo: 1…{MAX_HEADS} heads, got {wo.shape[0]}")
@@ -489,11 +774,13 @@ def _check(offsets, dst, src, q, V, pd, ps, we, wo, bo, graph: bool = True) -> N
 def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, q: torch.Tensor, V: torch.Tensor,
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
                    bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
-                   check_graph: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   check_graph: bool = True, colour_only: bool = False,
+                   out_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
-        offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment);
+        offsets ``[S + 1]`` CSR segment bounds; dst, src ``[E]`` node ids of each edge (edges sorted by segment,
+        all edges of a segment with one destination node);
         q ``[Nn, 3]`` node positions (m); V ``[Nn, 3, 3]`` or ``[Nn, 9]`` vector channels; pd, ps ``[Nn, H]``;
         we ``[H, 10]``; wo ``[M, H]``; bo ``[M]``.
         need_weights: False → the second output is ``None`` (the kernel then skips the normalised weights unless
@@ -501,11 +788,24 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         threads: CPU launch threads (default :data:`THREADS`; 1 on CUDA); the result does not depend on it (each
             segment is computed by one launch, the backward sums per-launch gradient buffers).
         check_graph: False skips the O(E) checks of the indices (a caller that built the graph itself).
+        colour_only: the colour-transport form (W's T_ij): the logits depend on the distance alone (``we[:, 1:]``
+            must be 0) and only values 3…5 (the aggregate of V_j's first channel) are used — without a gradient the
+            kernel then skips the other invariants and values (left 0) and the unused heads; with one, the full form.
+        out_buffer: a contiguous ``[S, 4, 22]`` tensor of q's dtype and device that the kernel writes into (its
+            contents are overwritten; the first output is a view of it), so that a caller evaluating several layers
+            does not fault in a fresh output each time; only without a gradient.
 
     Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
     V9 = V.reshape(V.shape[0], -1)
     _check(offsets, dst, src, q, V9, pd, ps, we, wo, bo, graph=check_graph)
+    if out_buffer is not None and (tuple(out_buffer.shape) != (offsets.shape[0] - 1, MAX_HEADS, N_VALUES)
+                                   or out_buffer.dtype != q.dtype or out_buffer.device != q.device
+                                   or not out_buffer.is_contiguous()):
+        raise ValueError(f"out_buffer: expected a contiguous [{offsets.shape[0] - 1}, {MAX_HEADS}, {N_VALUES}] "
+                         f"{q.dtype} tensor on {q.device}, got {list(out_buffer.shape)} {out_buffer.dtype}")
+    if colour_only and bool((we[:, 1:] != 0).any()):
+        raise ValueError("colour_only: the logits must depend on the distance alone (we[:, 1:] == 0)")
     threads = THREADS if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"threads: must be ≥ 1, got {threads}")
@@ -515,14 +815,17 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     pad = MAX_HEADS - m  # the kernel always runs 4 heads; padded heads are dropped from the outputs
     wo4 = torch.nn.functional.pad(wo, (0, 0, 0, pad)) if pad else wo
     bo4 = torch.nn.functional.pad(bo, (0, pad)) if pad else bo
-    hpad = min(h for h in HIDDEN_SIZES if h >= we.shape[0]) - we.shape[0]
+    hpad = (-we.shape[0]) % 4  # the kernels evaluate four hidden units per pass (padded units: silu(0)·0 = 0)
     if hpad:
         pd, ps = (torch.nn.functional.pad(x, (0, hpad)) for x in (pd, ps))
         we = torch.nn.functional.pad(we, (0, 0, 0, hpad))
         wo4 = torch.nn.functional.pad(wo4, (0, hpad))
+    full = not (colour_only and not grad)  # with a gradient the full form (its backward is the full one's)
+    if out_buffer is not None and grad:
+        raise ValueError("out_buffer: only without a gradient (autograd keeps the output)")
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous(), bool(need_weights), threads, grad)
+                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer)
     if pad:
         out = out[:, :m]
         weights = weights[:, :m]
@@ -544,9 +847,11 @@ def edge_invariants(q, V, dst, src):
 
 
 def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo, *, need_weights: bool = True,
-                             threads: int | None = None, check_graph: bool = True):
+                             threads: int | None = None, check_graph: bool = True, colour_only: bool = False,
+                             out_buffer: torch.Tensor | None = None):
     """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors; the keywords as
-    there: ``need_weights=False`` gives ``None`` weights, ``threads`` and ``check_graph`` change nothing)."""
+    there: ``need_weights=False`` gives ``None`` weights; ``threads``, ``check_graph``, ``colour_only`` (all
+    values are computed) and ``out_buffer`` (a new tensor is returned) change nothing)."""
     from kernels.knn_attention import segment_attention_reference
 
     V3 = V.reshape(V.shape[0], 3, 3)

@@ -232,6 +232,29 @@ def farthest_point_seeds(y: torch.Tensor, splat_object: torch.Tensor, n_parts: t
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.long, device=y.device)
 
 
+def spatial_order(y: torch.Tensor, splat_object: torch.Tensor, bits: int = 10) -> torch.Tensor:
+    """``[N]`` permutation (new → old) listing the splats object by object (objects in order) and, within an
+    object, along a Morton (Z-order) curve of ``y`` quantised to ``2^bits`` cells per axis of its bounding box;
+    splats in the same cell keep their input order. Only a memory layout: W's function does not depend on it."""
+    n = y.shape[0]
+    if n == 0:
+        return torch.zeros(0, dtype=torch.long, device=y.device)
+    obj = splat_object.long()
+    yd = y.detach()
+    b = int(obj.max()) + 1
+    lo = torch.full((b, 3), float("inf"), dtype=yd.dtype, device=yd.device).scatter_reduce(
+        0, obj[:, None].expand(-1, 3), yd, reduce="amin")
+    hi = torch.full((b, 3), float("-inf"), dtype=yd.dtype, device=yd.device).scatter_reduce(
+        0, obj[:, None].expand(-1, 3), yd, reduce="amax")
+    cells = (1 << bits) - 1
+    u = ((yd - lo[obj]) / (hi - lo).clamp(min=1e-12)[obj] * cells).round().clamp(0, cells).long()  # [N, 3]
+    code = torch.zeros(n, dtype=torch.long, device=yd.device)
+    for bit in range(bits):
+        for d in range(3):
+            code |= ((u[:, d] >> bit) & 1) << (3 * bit + d)
+    return torch.argsort(obj * (1 << (3 * bits)) + code, stable=True)
+
+
 # ---------------------------------------------------------------------------------------------- the graph
 @dataclass
 class TypedGraph:
@@ -251,12 +274,13 @@ class TypedGraph:
 
 
 def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: torch.Tensor,
-                      part0: torch.Tensor, n_parts: torch.Tensor, k: int) -> TypedGraph:
+                      part0: torch.Tensor, n_parts: torch.Tensor, k: int,
+                      tie_key: torch.Tensor | None = None) -> TypedGraph:
     dev = y.device
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
     # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
-    nbr = knn_graph(y, obj, k=k)
+    nbr = knn_graph(y, obj, k=k, tie_key=tie_key)  # ties: by tie_key (default the index)
     valid = nbr >= 0
     cnt0 = valid.sum(1)
     dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
@@ -355,15 +379,17 @@ class TypedTensorLayer(nn.Module):
         self.scale_phi = nn.Parameter(torch.ones(()))
         self.scale_vec = nn.Parameter(torch.full((), 0.1))
 
-    def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True):
+    def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True,
+                out_buffer: torch.Tensor | None = None):
         """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota_obj [B, 3] (ι_a per object), node_obj [Nn]
-        → (phi', V', weights [E, M], or None when ``need_weights`` is False)."""
+        → (phi', V', weights [E, M], or None when ``need_weights`` is False); ``out_buffer``: the edge kernel's
+        output buffer (inference, :func:`kernels.edge_attention.edge_attention`)."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         out, weights = edge_attention(graph.offsets, graph.dst, graph.src, q, V, self.attn_dst(phi),
                                       self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
-                                      self.attn_out.bias, need_weights=need_weights,
-                                      check_graph=False)  # out [S, M, 22], weights [E, M]
+                                      self.attn_out.bias, need_weights=need_weights, check_graph=False,
+                                      out_buffer=out_buffer if self._inference(phi, V) else None)  # out [S, M, 22]
         c = V.shape[1]
         n, p = graph.n_splats, graph.n_parts
         # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
@@ -389,25 +415,41 @@ class TypedTensorLayer(nn.Module):
         V = V + self.scale_vec * dv / rms
         return phi, V, weights
 
-    INFERENCE_ROWS = 4096
-    """Rows per block of the inference scalar update (its [rows, 2·hidden] intermediates stay in cache)."""
+    def _inference(self, phi, V) -> bool:
+        """Nothing of the edge kernel's inputs needs a gradient (its output buffer may then be reused)."""
+        return not (torch.is_grad_enabled() and any(x.requires_grad for x in (
+            phi, V, self.attn_dst.weight, self.attn_dst.bias, self.attn_src.weight, self.attn_edge.weight,
+            self.attn_out.weight, self.attn_out.bias)))
+
+    INFERENCE_ROWS = 2048
+    """Rows per block and torch thread of the inference scalar update (its [rows, 2·hidden] intermediates stay in
+    cache; with more threads, fewer and larger blocks: each op's thread start-up is paid once per block)."""
 
     def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
         """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
-        ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks:
-        ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same function as the training path."""
-        sw = self.swiglu
+        ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks within
+        runs of nodes of one object: ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same
+        function as the training path, rearranged: the RMSNorm gain is folded into SwiGLU's first weights and
+        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each block's
+        object's gain and shift broadcast (no per-row gathers)."""
+        sw, norm = self.swiglu, self.norm
         hidden = sw.down.in_features
+        w = phi.shape[1]
+        w_phi = (sw.gate_up.weight[:, :w] * norm.weight).T  # [w, 2·hidden]
+        w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
+        w_down = sw.down.weight.T
         new = torch.empty_like(phi)
-        rows = self.INFERENCE_ROWS
-        for r0 in range(0, phi.shape[0], rows):
-            sl = slice(r0, min(r0 + rows, phi.shape[0]))
-            x = torch.cat([self.norm(phi[sl]), agg[sl]], 1)
-            h = F.linear(x, sw.gate_up.weight, sw.gate_up.bias)
-            a = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
-            y = F.linear(a, sw.down.weight, sw.down.bias)
-            o = node_obj[sl]
-            torch.addcmul(phi[sl] + shift[o], y, gain[o], out=new[sl])
+        rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
+        cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
+        for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
+            o = int(node_obj[a])
+            for r0 in range(a, b, rows):
+                sl = slice(r0, min(r0 + rows, b))
+                x = phi[sl]
+                h = torch.addmm(sw.gate_up.bias, agg[sl], w_agg)
+                h.addcmul_(x @ w_phi, torch.rsqrt((x * x).mean(-1, keepdim=True) + norm.eps))
+                act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
+                torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
         return new
 
 def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
@@ -488,26 +530,38 @@ class WorldModel(nn.Module):
         iota_obj = torch.stack([torch.linalg.vector_norm(omega, dim=-1), torch.linalg.vector_norm(batch.action_t, dim=-1),
                                 batch.h.to(dt)], 1)
         h_obj = batch.h.to(dt)[:, None]
-        node_obj = torch.cat([obj, part_object])
 
         alpha = torch.sigmoid(batch.opacity_logits)[:, None]
         rgb = (SH_C0 * batch.sh_dc + 0.5).clamp(0, 1)
-        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1))
+        # the graph and layers run on the splats in a spatial (Morton) order within each object — the same
+        # function (the kNN breaks distance ties by the original index, so the graph is the original one
+        # relabelled); neighbours' rows then lie close in memory, which the edge kernels' gathers need
+        perm = spatial_order(y, obj)
+        inv = torch.empty_like(perm)
+        inv[perm] = torch.arange(n, device=dev)
+        obj_p, y_p = obj[perm], y[perm]
+        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm])
         part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
                              h_obj[part_object]], 1)
         phi = torch.cat([phi_splat, self.embed(part_in)])
         t_a, w_a = batch.action_t, omega
-        V = torch.cat([torch.stack([y, t_a[obj], w_a[obj]], 1),
+        V = torch.cat([torch.stack([y_p, t_a[obj_p], w_a[obj_p]], 1),
                        torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
-        q = torch.cat([y, seed_pos])
+        q = torch.cat([y_p, seed_pos])
+        node_obj = torch.cat([obj_p, part_object])
 
-        graph = build_typed_graph(y, obj, part_object, part0, n_parts, self.config.knn_k)
+        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm)
         graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
                                     src=graph.src.to(torch.int32))  # the kernels' index type, converted once
         weights = None
+        # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
+        # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
+        buf = None if torch.is_grad_enabled() and any(p_.requires_grad for p_ in self.parameters()) else \
+            torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
-            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1)
+            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
+                                    out_buffer=buf)
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
@@ -524,12 +578,13 @@ class WorldModel(nn.Module):
 
         # w_ik: last layer's splat←part attention, averaged over heads, padded to MAX_PARTS
         e0, e1 = graph.part_edge_range
-        w_sp = weights[e0:e1].mean(1)  # [Σ K_o over splats]
-        kk = n_parts[obj]
-        slot = torch.arange(e1 - e0, device=dev) - (torch.cumsum(kk, 0) - kk).repeat_interleave(kk)
-        row = torch.arange(n, device=dev).repeat_interleave(kk)
-        w_ik = torch.zeros(n, MAX_PARTS, dtype=dt, device=dev).index_put((row, slot), w_sp)
+        w_sp = weights[e0:e1].mean(1)  # [Σ K_o over splats], splats in the spatial order
+        kk_p = n_parts[obj_p]
+        slot = torch.arange(e1 - e0, device=dev) - (torch.cumsum(kk_p, 0) - kk_p).repeat_interleave(kk_p)
+        row = torch.arange(n, device=dev).repeat_interleave(kk_p)
+        w_ik = torch.zeros(n, MAX_PARTS, dtype=dt, device=dev).index_put((row, slot), w_sp)[inv]  # original order
 
+        kk = n_parts[obj]
         action_q = _rotation_quat(batch.action_R) if batch.action_q is None else batch.action_q
         rot_q, trans = blend_part_twists(w_ik, part0[obj], kk, obj, twists, action_q, t_a)
         pivots = centers[obj]
@@ -545,12 +600,14 @@ class WorldModel(nn.Module):
         # aggregate is the kernel's value block 3:6 — the same function as the per-edge MLP, nothing [E, 32]
         ah = self.transport_dst.out_features
         we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
-        colour = torch.stack([rgb, torch.zeros_like(rgb), torch.zeros_like(rgb)], 1)  # [N, 3, 3]
-        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y, colour, self.transport_dst(phi_s),
+        rgb_p = rgb[perm]
+        colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
+        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y_p, colour, self.transport_dst(phi_s),
                                   self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
-                                  need_weights=False, check_graph=False)
-        rgb_tilde = t_out[:, 0, 3:6]
-        raw = self.appearance_head(phi_s)
+                                  need_weights=False, check_graph=False, colour_only=True,
+                                  out_buffer=None if buf is None else buf[:n])
+        rgb_tilde = t_out[:, 0, 3:6][inv]
+        raw = self.appearance_head(phi_s)[inv]
         bnd = APPEARANCE_BOUNDS
         lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])
         beta = bnd["beta"] * torch.tanh(raw[:, 3:4])
