@@ -1,6 +1,7 @@
 """The world model W: SE(3) equivariance (fp64), identity at init == the rigid step, splat-order invariance,
 K = 1 objects move rigidly, the paper's constants, a differentiable engine step, bad input, checkpoints."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -346,3 +347,19 @@ def test_segment_mix_equals_the_per_head_gate_sum():
         inv = out[:, :, 12:].mean(1)
         first, second = (z[:, 9:19], z[:, 19:]) if t % 2 == 0 else (z[:, 19:], z[:, 9:19])
         assert torch.allclose(first, inv, atol=1e-12) and torch.all(second == 0)
+
+
+def test_frozen_model_passes_gradients_to_its_inputs():
+    """A frozen W (e.g. the shipped checkpoint, ``requires_grad_(False)``) in eval mode on inputs that need a
+    gradient: the layers and the colour transport must not reuse the inference output buffer (autograd keeps the
+    edge kernel's output), and the gradients reach the splats' means and log-scales."""
+    m = _model(3).requires_grad_(False)
+    bt = _batch()
+    means = bt.means.clone().requires_grad_(True)
+    log_scales = bt.log_scales.clone().requires_grad_(True)
+    out = m(dataclasses.replace(bt, means=means, log_scales=log_scales))
+    (out.means.square().sum() + out.sh_dc.sum()).backward()
+    assert means.grad.abs().max() > 0 and log_scales.grad.abs().max() > 0
+    with torch.no_grad():
+        ref = m(bt)
+    assert torch.allclose(out.means.detach(), ref.means, atol=1e-12)

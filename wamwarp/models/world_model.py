@@ -386,10 +386,10 @@ class TypedTensorLayer(nn.Module):
         output buffer (inference, :func:`kernels.edge_attention.edge_attention`)."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
-        out, weights = edge_attention(graph.offsets, graph.dst, graph.src, q, V, self.attn_dst(phi),
-                                      self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
-                                      self.attn_out.bias, need_weights=need_weights, check_graph=False,
-                                      out_buffer=out_buffer if self._inference(phi, V) else None)  # out [S, M, 22]
+        kernel_in = (q, V, self.attn_dst(phi), self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
+                     self.attn_out.bias)
+        out, weights = edge_attention(graph.offsets, graph.dst, graph.src, *kernel_in, need_weights=need_weights,
+                                      check_graph=False, out_buffer=_unless_grad(out_buffer, kernel_in))  # [S, M, 22]
         c = V.shape[1]
         n, p = graph.n_splats, graph.n_parts
         # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
@@ -414,12 +414,6 @@ class TypedTensorLayer(nn.Module):
         rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
         V = V + self.scale_vec * dv / rms
         return phi, V, weights
-
-    def _inference(self, phi, V) -> bool:
-        """Nothing of the edge kernel's inputs needs a gradient (its output buffer may then be reused)."""
-        return not (torch.is_grad_enabled() and any(x.requires_grad for x in (
-            phi, V, self.attn_dst.weight, self.attn_dst.bias, self.attn_src.weight, self.attn_edge.weight,
-            self.attn_out.weight, self.attn_out.bias)))
 
     INFERENCE_ROWS = 2048
     """Rows per block and torch thread of the inference scalar update (its [rows, 2·hidden] intermediates stay in
@@ -451,6 +445,14 @@ class TypedTensorLayer(nn.Module):
                 act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
                 torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
         return new
+
+def _unless_grad(buffer: torch.Tensor | None, inputs) -> torch.Tensor | None:
+    """``buffer`` for an edge-attention call whose ``inputs`` record no gradient, else None: autograd keeps the
+    output, so it must be a fresh tensor (:func:`kernels.edge_attention.edge_attention` refuses a buffer then)."""
+    if buffer is None or (torch.is_grad_enabled() and any(x.requires_grad for x in inputs)):
+        return None
+    return buffer
+
 
 def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
     """``[P, 3, 3]`` right-handed frames (columns u1, u2, u3) from two equivariant vectors of each part:
@@ -556,8 +558,7 @@ class WorldModel(nn.Module):
         weights = None
         # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
         # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
-        buf = None if torch.is_grad_enabled() and any(p_.requires_grad for p_ in self.parameters()) else \
-            torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
+        buf = None if self.training else torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
             phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
@@ -602,10 +603,10 @@ class WorldModel(nn.Module):
         we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
         rgb_p = rgb[perm]
         colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
-        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, y_p, colour, self.transport_dst(phi_s),
-                                  self.transport_src(phi_s), we, self.transport_out.weight, self.transport_out.bias,
-                                  need_weights=False, check_graph=False, colour_only=True,
-                                  out_buffer=None if buf is None else buf[:n])
+        colour_in = (y_p, colour, self.transport_dst(phi_s), self.transport_src(phi_s), we, self.transport_out.weight,
+                     self.transport_out.bias)
+        t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, *colour_in, need_weights=False, check_graph=False,
+                                  colour_only=True, out_buffer=_unless_grad(None if buf is None else buf[:n], colour_in))
         rgb_tilde = t_out[:, 0, 3:6][inv]
         raw = self.appearance_head(phi_s)[inv]
         bnd = APPEARANCE_BOUNDS
