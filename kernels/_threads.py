@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["run_parallel", "split_range"]
+__all__ = ["run_parallel", "split_range", "split_by_cost"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
@@ -36,3 +36,23 @@ def split_range(n: int, parts: int) -> list[tuple[int, int]]:
     """[0, n) as ``parts`` contiguous (begin, end) ranges, empty ones dropped."""
     bounds = [round(n * p / parts) for p in range(parts + 1)]
     return [(bounds[p], bounds[p + 1]) for p in range(parts) if bounds[p + 1] > bounds[p]]
+
+
+def split_by_cost(cumulative, parts: int) -> list[tuple[int, int]]:
+    """Items 0…n−1 as at most ``parts`` contiguous (begin, end) ranges of about equal cost, empty ones dropped.
+
+    ``cumulative`` ``[n + 1]`` (a torch tensor) is the running cost with a leading 0, e.g. CSR offsets (cost =
+    edges per segment); range k starts at the first item whose running cost reaches k/parts of the total."""
+    import torch
+
+    n = cumulative.shape[0] - 1
+    if n <= 0:
+        return []
+    if parts <= 1 or n == 1:
+        return [(0, n)]
+    cum = cumulative.detach().to("cpu", torch.float64)
+    step = float(cum[-1]) / parts
+    targets = torch.tensor([k * step for k in range(1, parts)], dtype=torch.float64)
+    cuts = torch.searchsorted(cum, targets, side="left").tolist()
+    bounds = [0, *sorted({min(max(c, 0), n) for c in cuts}), n]
+    return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]

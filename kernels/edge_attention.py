@@ -49,13 +49,12 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
 import torch
 import warp as wp
 
 from wamwarp import _warp
 
-from ._threads import run_parallel
+from ._threads import run_parallel, split_by_cost
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -588,13 +587,7 @@ def _wp(t, dtype=None):
 def _segment_ranges(offsets: torch.Tensor, threads: int) -> list[tuple[int, int]]:
     """``threads`` contiguous segment ranges ``[(s_begin, s_end)]`` holding about equal numbers of edges (empty
     ranges dropped; a segment is never split, so each range's outputs are disjoint from the others')."""
-    s = offsets.shape[0] - 1
-    if threads <= 1 or s <= 1:
-        return [(0, s)] if s else []
-    off = offsets.cpu().numpy()
-    cuts = np.searchsorted(off, np.linspace(0, int(off[-1]), threads + 1)[1:-1], side="left")
-    bounds = [0, *sorted({int(min(max(c, 0), s)) for c in cuts}), s]
-    return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]
+    return split_by_cost(offsets, threads)
 
 
 TIMINGS: dict | None = None
@@ -648,14 +641,7 @@ def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]
     """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
     longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
     cost = lane_count.reshape(-1, LANES).long().amax(1) * LANES + 1
-    n = cost.shape[0]
-    if threads <= 1 or n <= 1:
-        cuts = [0, n]
-    else:
-        cum = torch.cumsum(cost, 0)
-        inner = torch.searchsorted(cum, torch.linspace(0, float(cum[-1]), threads + 1)[1:-1].to(cum.dtype))
-        cuts = [0, *sorted({int(min(max(c, 0), n)) for c in inner}), n]
-    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    return split_by_cost(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
 
 
 def _launch_jobs(jobs, head, tail, device) -> None:
