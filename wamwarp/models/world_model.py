@@ -402,9 +402,8 @@ class TypedTensorLayer(nn.Module):
         dv = z[:, :3 * c].reshape(-1, c, 3)
         agg = z[:, 3 * c:]  # [Nn, 20]
         gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
-        if self.training or (torch.is_grad_enabled() and any(
-                x.requires_grad for x in (phi, agg, gamma, beta, self.scale_phi, self.norm.weight,
-                                          *self.swiglu.parameters()))):
+        if self.training or _records_grad((phi, agg, gamma, beta, self.scale_phi, self.norm.weight,
+                                           *self.swiglu.parameters())):
             upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
                 + beta[node_obj]
             phi = phi + self.scale_phi * upd
@@ -446,12 +445,15 @@ class TypedTensorLayer(nn.Module):
                 torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
         return new
 
+def _records_grad(tensors) -> bool:
+    """Autograd would record an op on ``tensors`` (grad mode is on and one of them requires a gradient)."""
+    return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
+
+
 def _unless_grad(buffer: torch.Tensor | None, inputs) -> torch.Tensor | None:
     """``buffer`` for an edge-attention call whose ``inputs`` record no gradient, else None: autograd keeps the
     output, so it must be a fresh tensor (:func:`kernels.edge_attention.edge_attention` refuses a buffer then)."""
-    if buffer is None or (torch.is_grad_enabled() and any(x.requires_grad for x in inputs)):
-        return None
-    return buffer
+    return None if buffer is None or _records_grad(inputs) else buffer
 
 
 def _part_frames(Vk: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
