@@ -94,6 +94,48 @@ def test_objects_and_parts(seq):
         assert np.ptp(rel[:, 0, 0]) > 1e-3  # wheels spin
 
 
+def test_part_image_names_the_part_whose_motion_is_the_flow(seq):
+    """Every object pixel names one of its object's parts, and that part's exact motion n → n+1 carries the
+    pixel's surface point onto the exact flow; the frame's (part 0) motion does not for the limbs (so a wrong
+    or shifted part index fails)."""
+    assert seq.part is not None and seq.part.shape == seq.depth.shape
+    np.testing.assert_array_equal(seq.part >= 0, seq.instance >= 0)
+    by_track = {o.track_id: o for o in seq.objects}
+    fx, fy, cx, cy = seq.K[0, 0], seq.K[1, 1], seq.K[0, 2], seq.K[1, 2]
+    worst, limb_gap, n_limb = 0.0, 0.0, 0
+    for n in range(F - 1):
+        cam_next_from_world = np.linalg.inv(seq.world_from_cam[n + 1])
+        for tid in np.unique(seq.instance[n][seq.instance[n] >= 0]):
+            o = by_track[int(tid)]
+            ii, jj = np.nonzero((seq.instance[n] == tid) & seq.flow_valid[n])
+            parts = seq.part[n][ii, jj]
+            assert parts.max() < len(o.part_names)
+            z = seq.depth[n][ii, jj].astype(np.float64)
+            X = np.stack([(jj + 0.5 - cx) / fx * z, (ii + 0.5 - cy) / fy * z, z, np.ones_like(z)], 1)
+            Xw = X @ seq.world_from_cam[n].T
+
+            def flow_by(part_of_pixel):
+                M = o.world_from_part[n + 1][part_of_pixel] @ np.linalg.inv(o.world_from_part[n][part_of_pixel])
+                P = np.einsum("ij,njk,nk->ni", cam_next_from_world, M, Xw)
+                return np.stack([fx * P[:, 0] / P[:, 2] + cx - (jj + 0.5), fy * P[:, 1] / P[:, 2] + cy - (ii + 0.5)], 1)
+
+            measured = seq.flow[n][ii, jj]
+            worst = max(worst, float(np.abs(flow_by(parts) - measured).max(initial=0.0)))
+            limbs = parts > 0
+            if limbs.any():
+                gap = np.abs(flow_by(np.zeros_like(parts)) - measured)[limbs].max()
+                limb_gap, n_limb = max(limb_gap, float(gap)), n_limb + int(limbs.sum())
+    assert worst < 2e-3, worst
+    assert n_limb > 20 and limb_gap > 0.05, (n_limb, limb_gap)
+
+
+def test_part_images_read_back(seq, written):
+    for f in (0, F - 1):
+        png = cv2.imread(str(written / "parts" / "0000" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert png.dtype == np.uint8
+        np.testing.assert_array_equal(png, np.where(seq.part[f] >= 0, seq.part[f], syn.PART_NONE))
+
+
 def test_depth_agrees_with_3d_boxes(seq):
     """Every pixel of an object's segment, unprojected with its depth, lies inside that object's 3D box."""
     K = seq.K

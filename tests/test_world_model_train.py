@@ -163,6 +163,51 @@ def test_wheel_splats_follow_the_hub_not_the_spin():
     assert [symmetric_target_part(seq, 4, k) for k in range(2)] == [0, 1]
 
 
+def test_part_images_label_every_articulated_splat_exactly(synth_dir):
+    """With the rendered part images the splats of an articulated object get their block's part (q = 1 for all
+    but blocks on a part boundary), and that label agrees with the flow match wherever both are unambiguous;
+    without them (a folder written before part images) the flow match leaves many splats ambiguous."""
+    from training.world_data import _part_labels, category_group, load_sequences, make_prefix
+
+    seq = load_sequences(synth_dir)[0]
+    assert seq.part_image is not None and seq.part_image.shape == seq.folder.depth.shape
+    pre = make_prefix(seq, 1, (1,), stride=2)
+    exact = _part_labels(seq, pre.state, 1, 2)
+    images, seq.part_image = seq.part_image, None
+    by_flow = _part_labels(seq, pre.state, 1, 2)
+    seq.part_image = images
+    n_art = n_sure = n_flow_sure = 0
+    for o in pre.state.objects:
+        if category_group(o.category) == "vehicle":
+            continue
+        (label, q), (flow_label, flow_q) = exact[o.id], by_flow[o.id]
+        both = (flow_q == 1) & (q == 1)
+        assert (label[both] == flow_label[both]).all()
+        n_art, n_sure, n_flow_sure = n_art + len(q), n_sure + int((q == 1).sum()), n_flow_sure + int((flow_q == 1).sum())
+    print("articulated splats", n_art, "unambiguous: part images", n_sure, "flow match", n_flow_sure)
+    assert n_art > 0 and n_sure > 1.5 * n_flow_sure
+
+
+def test_block_parts_takes_the_majority_of_the_splats_own_block():
+    from training.world_data import _block_parts
+
+    part = np.array([[0, 0, 1, 1, 2, 2],
+                     [0, 0, 1, 2, 2, 2],
+                     [3, 3, -1, -1, 1, 1],
+                     [3, 0, -1, -1, 1, 1]], np.int16)
+    own = np.ones(part.shape, bool)
+    own[2:, 4:] = False  # another object in front
+    # the lift's stride-2 block centres are pixel corners: (bx + 0.5)·2, (by + 0.5)·2
+    uv = np.array([[1.0, 1.0], [3.0, 1.0], [5.0, 1.0], [1.0, 3.0], [3.0, 3.0], [5.0, 3.0]])
+    label, q = _block_parts(part, own, uv, 2, 4)
+    np.testing.assert_array_equal(label, [0, 1, 2, 3, -1, -1])
+    np.testing.assert_array_equal(q, [1.0, 0.5, 1.0, 0.5, 1.0, 1.0])
+    label, q = _block_parts(part, own, uv, 2, 3)  # a part index beyond the object's parts is not a vote
+    np.testing.assert_array_equal(label[3], 0)
+    label, q = _block_parts(part, own, np.array([[0.4, 0.2], [5.9, 3.9]]), 1, 4)  # stride 1: the pixel itself
+    np.testing.assert_array_equal(label, [0, -1])
+
+
 def test_teacher_action_moves_rigid_bodies_exactly_and_geometry_only_loss(synth_dir):
     from training.train_world import LOSS_WEIGHTS, prefix_loss
     from training.world_data import category_group, load_sequences, make_prefix

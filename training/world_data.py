@@ -11,10 +11,14 @@ example holds (paper appendix "Training Objectives"):
   turn; for a turning one it moves c by (R − I)(c − c_box) less than the body does, an error rigid transport
   and W would both inherit — on the held-out seeds it was 0.046 m of the vehicles' 0.046 m rigid EPE at h = 3);
 * **3D correspondences** ``x_j → x_j + f_j`` for every object splat with confidence ``q_j``: each splat of an
-  articulated object is assigned to the rigid part (``synth_meta/SSSS_poses.npz``, ``world_from_part``) whose
-  motion t → t+1 reproduces the exact optical flow (``flow_gt``) at the splat's pixel best, and is carried by
-  that part's exact motion ``T_p(t+h)·T_p(t)⁻¹``; vehicles move with their body. ``q_j = 1`` where the flow
-  match is unambiguous (best part ≥ 0.25 px better than the second, or a single-part object), else 0.5;
+  articulated object is assigned to a rigid part (``synth_meta/SSSS_poses.npz``, ``world_from_part``) and
+  carried by that part's exact motion ``T_p(t+h)·T_p(t)⁻¹``; vehicles move with their body. The part is the
+  one the rendered part image (``parts/``) shows on most of the splat's pixel block at t, ``q_j = 1`` where the
+  whole block shows it, 0.5 on a part boundary. Folders written before part images (and splats whose block
+  shows no part of their object) fall back to the part whose motion t → t+1 reproduces the exact optical flow
+  (``flow_gt``) best, ``q_j = 1`` where that is unambiguous (≥ 0.25 px better than the second), else 0.5 —
+  on the fifth session's data that left 12–26 % of a walker's splats on a wrong limb (measured against the
+  part images: dest off by 2–21 mm on average, against a rigid endpoint error of 17–60 mm);
 * **wheels** (parts named ``wheel*``: rotationally symmetric tyres with a 4-fold spoke cross) are supervised
   modulo their spin: their splats are carried by the hub's motion, which is the frame's (part 0; the axle is
   fixed in it). The spin (4–5 rad in 0.3 s) is invisible in the images, aliased by the spokes' symmetry and far
@@ -57,6 +61,7 @@ class SequenceData:
     parts: dict  # track id → world_from_part [F, P, 4, 4]
     categories: dict  # track id → category
     part_names: dict | None = None  # track id → names of its parts (synth_meta), e.g. "frame", "wheel_front"
+    part_image: np.ndarray | None = None  # [F, H, W] int16 part index seen (parts/), −1 none; None: not written
 
     @property
     def frames(self) -> int:
@@ -98,7 +103,27 @@ def load_sequences(root, *, frames: int | None = None) -> list[SequenceData]:
         parts = {int(o["track_id"]): poses[f"world_from_part_{o['track_id']}"][:n_frames] for o in meta["objects"]}
         cats = {int(o["track_id"]): o["category"] for o in meta["objects"]}
         names = {int(o["track_id"]): list(o.get("part_names", [])) for o in meta["objects"]}
-        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats, names))
+        out.append(SequenceData(sid, base, folder, np.stack(flow), parts, cats, names,
+                                _read_part_images(base, sid, n_frames, folder.depth.shape[1:])))
+    return out
+
+
+def _read_part_images(base: Path, sid: str, n_frames: int, hw) -> np.ndarray | None:
+    """``parts/SSSS/*.png`` as ``[F, H, W] int16`` (−1 = no part), or None for a folder written before them."""
+    import cv2
+
+    from wamwarp.data.synthetic import PART_NONE
+
+    folder = base / "parts" / sid
+    if not folder.is_dir() or not any(folder.iterdir()):
+        return None
+    out = np.empty((n_frames, *hw), np.int16)
+    for f in range(n_frames):
+        path = folder / f"{f:06d}.png"
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None or img.shape != tuple(hw) or img.dtype != np.uint8:
+            raise UsageError(f"--data: {path} is missing or not a {hw[1]}×{hw[0]} 8-bit part image")
+        out[f] = np.where(img == PART_NONE, -1, img)
     return out
 
 
@@ -130,8 +155,15 @@ class Prefix:
     targets: list  # list[Target]
 
 
-def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Per object id: part index ``[n]`` and confidence ``[n]`` of its splats (by the flow t → t+1)."""
+def _part_labels(seq: SequenceData, state, t: int, stride: int = 1) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per object id: part index ``[n]`` and confidence ``[n]`` of its splats.
+
+    With the rendered part images (``parts/``): a splat of an articulated object is lifted from one
+    ``stride × stride`` pixel block of frame t (centred on its projection); it takes the part most of that
+    block's pixels show, q = 1 where they all show the same part, 0.5 where the block straddles a part
+    boundary. A splat whose block shows no part of its own object, and every splat of a folder written before
+    part images: the part whose motion t → t+1 reproduces the exact flow best, q = 1 where that is unambiguous
+    (≥ 0.25 px better than the second part), else 0.5."""
     from wamwarp.camera import Camera
 
     f = seq.folder
@@ -158,8 +190,35 @@ def _part_labels(seq: SequenceData, state, t: int) -> dict[int, tuple[np.ndarray
         order = np.sort(err, 1)
         label = np.argmin(err, 1)
         conf = np.where(order[:, 1] - order[:, 0] >= 0.25, 1.0, 0.5)
+        if seq.part_image is not None:
+            block_label, block_conf = _block_parts(seq.part_image[t], seq.folder.instance[t] == o.id, uv0,
+                                                   stride, P.shape[1])
+            own = block_label >= 0
+            label = np.where(own, block_label, label)
+            conf = np.where(own, block_conf, conf)
         out[o.id] = (label, conf)
     return out
+
+
+def _block_parts(part_image: np.ndarray, own: np.ndarray, uv: np.ndarray, stride: int, n_parts: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Majority part among the ``stride × stride`` pixels centred on each ``uv`` ``[n, 2]`` that show the object
+    (``own`` ``[H, W]``): label ``[n]`` (−1: none of them does) and q ``[n]`` (1 unanimous, 0.5 mixed)."""
+    H, W = part_image.shape
+    offs = np.arange(stride) - stride / 2.0 + 0.5  # pixel-centre offsets of the block around uv
+    du, dv = np.meshgrid(offs, offs)
+    cols = np.floor(uv[:, :1] + du.reshape(1, -1)).astype(np.int64)
+    rows = np.floor(uv[:, 1:] + dv.reshape(1, -1)).astype(np.int64)
+    inside = (cols >= 0) & (cols < W) & (rows >= 0) & (rows < H)
+    cols, rows = np.clip(cols, 0, W - 1), np.clip(rows, 0, H - 1)
+    part = part_image[rows, cols].astype(np.int64)
+    valid = inside & own[rows, cols] & (part >= 0) & (part < n_parts)
+    votes = np.zeros((len(uv), n_parts + 1), np.int64)
+    np.add.at(votes, (np.repeat(np.arange(len(uv)), part.shape[1]), np.where(valid, part, n_parts).reshape(-1)), 1)
+    votes = votes[:, :n_parts]
+    label = np.where(votes.sum(1) > 0, votes.argmax(1), -1)
+    conf = np.where(votes.max(1) == votes.sum(1), 1.0, 0.5)
+    return label, conf
 
 
 def symmetric_target_part(seq: SequenceData, track_id: int, part: int) -> int:
@@ -197,7 +256,7 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
         dyn = GaussianState.concat(blocks) if blocks else GaussianState.empty()
         state = state.evolve(dynamic=dyn, objects=tuple(objs),
                              trajectories={o.id: state.trajectories[o.id] for o in keep})
-    labels = _part_labels(seq, state, t)
+    labels = _part_labels(seq, state, t, stride)
     pivots = _object_pivots(state)  # [n_objects, 3] float64, exactly the engine's rotation centres
     obj_k = {o.id: k for k, o in enumerate(state.objects)}
     f = seq.folder

@@ -178,6 +178,9 @@ class SynthSequence:
             image) at n+1.
         objects: the :class:`SynthObject` list (every generated actor, visible or not).
         ego_profile: the ego's motion profile; timings: seconds spent building, compiling and rendering.
+        part: ``[F, H, W] int16`` index of the object part seen (into its ``SynthObject.part_names``), −1 for
+            static scenery and sky: the exact splat → part assignment that the correspondences need (a flow
+            match cannot tell a small walker's limbs apart over one frame).
     """
 
     config: SynthConfig
@@ -193,6 +196,7 @@ class SynthSequence:
     objects: list[SynthObject]
     ego_profile: str = ""
     timings: dict = field(default_factory=dict)
+    part: np.ndarray | None = None
 
     @property
     def frame_count(self) -> int:
@@ -616,6 +620,8 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     body_of_pixel = np.where(hit, shape_body[np.maximum(shape_idx, 0)], -1)
     depth = np.where(hit, depth, 0.0).astype(np.float32)
     instance = body_track[np.where(body_of_pixel >= 0, body_of_pixel, len(body_owner))].astype(np.int32)
+    body_part = np.array([pi for _, pi in body_owner] + [-1], dtype=np.int16)
+    part = body_part[np.where(body_of_pixel >= 0, body_of_pixel, len(body_owner))]
 
     flow, flow_valid = _exact_flow(K, road_from_cam, body_poses, depth, body_of_pixel, instance)
 
@@ -628,7 +634,7 @@ def generate_sequence(config: SynthConfig | None = None, *, progress=None) -> Sy
     timings = {"build_s": t_build, "first_frame_s": t_first, "render_s": t_render,
                "frames_per_s": F / max(t_render, 1e-9), "total_s": time.perf_counter() - t_start}
     return SynthSequence(cfg, K, BASELINE_M, world_from_cam, rgb, rgb_r, depth, instance, flow, flow_valid,
-                         objects, ego_profile, timings)
+                         objects, ego_profile, timings, part=part)
 
 
 def _unpack_rgb(packed: np.ndarray) -> np.ndarray:
@@ -699,7 +705,9 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
     Files (see docs/synthetic.md): ``image_02/SSSS/NNNNNN.png``, ``image_03/...``, ``label_02/SSSS.txt``,
     ``calib/SSSS.txt``, ``poses/SSSS.txt``, ``instances/SSSS/NNNNNN.png``, ``instances_txt/SSSS.txt``,
     ``depth_gt/SSSS/NNNNNN.png`` (uint16, metres × 256, 0 = no surface or > 255.99 m), ``flow_gt/SSSS/NNNNNN.png``
-    (KITTI flow png for n→n+1, F−1 files), ``synth_meta/SSSS.json`` + ``synth_meta/SSSS_poses.npz``.
+    (KITTI flow png for n→n+1, F−1 files), ``parts/SSSS/NNNNNN.png`` (uint8 index of the object part seen, into
+    the object's ``part_names``; 255 = static scenery or sky), ``synth_meta/SSSS.json`` +
+    ``synth_meta/SSSS_poses.npz``.
 
     MOTS masks (``instances/``, ``instances_txt/``) hold exactly the objects that have a label row in that frame:
     an object seen on fewer than ``_MIN_LABEL_PIXELS`` pixels gets no label row, and its pixels are left as
@@ -756,6 +764,8 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
             mots[m] = cid * 1000 + int(tid)
             mots_rows.append(f"{f} {cid * 1000 + int(tid)} {cid} {H} {W} {encode_rle(m)}")
         imwrite(stage / "instances" / sid / name, mots)
+        if seq.part is not None:
+            imwrite(stage / "parts" / sid / name, np.where(seq.part[f] >= 0, seq.part[f], PART_NONE).astype(np.uint8))
         if f < F - 1:
             fl = np.clip(seq.flow[f].astype(np.float64) * 64.0 + 32768.0, 0, 65535)
             v = seq.flow_valid[f]
@@ -789,7 +799,9 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
 
 # Where a sequence's files live in the split folder: per-frame folders, then single files (labels last: a
 # sequence with labels reads as complete).
-SEQUENCE_DIRS = ("image_02", "image_03", "instances", "depth_gt", "flow_gt")
+SEQUENCE_DIRS = ("image_02", "image_03", "instances", "depth_gt", "flow_gt", "parts")
+PART_NONE = 255
+"""``parts/`` png value of a pixel that shows no object part."""
 SEQUENCE_FILES = (("instances_txt", "{sid}.txt"), ("poses", "{sid}.txt"), ("synth_meta", "{sid}_poses.npz"),
                   ("synth_meta", "{sid}.json"), ("calib", "{sid}.txt"), ("label_02", "{sid}.txt"))
 
