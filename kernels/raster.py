@@ -107,6 +107,10 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 # without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
 # of the AVX2 bodies compares the two), only slower.
 ROW8 = True
+# project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET; without a pose
+# gradient). False runs the scalar Warp kernel everywhere: the same gradients, bit for bit (tested).
+PROJECT8 = True
+_PROJECT8_COMPILED = None  # whether the 8-lane body is compiled in on this CPU (known after its first launch)
 # the shared launch pool (kernels._threads); module-level names so that examples/raster_ab.py can wrap them
 _run_parallel = run_parallel
 _split = split_range
@@ -678,10 +682,27 @@ def rasterize_backward(
               W, H, saved.radius, saved.color, grad2d, 2, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
-    _run_parallel([
-        (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
-        for b, e in _split(n, nthreads)
-    ])
+    global _PROJECT8_COMPILED
+    ranges = _split(n, nthreads)
+    if PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and not pose_grad and _PROJECT8_COMPILED is not False:
+        done = POOL.take(tmp, "pbwd8_done", 1, wp.int32, dev, zero=True)
+        ins8 = inputs[:-1]  # without pose_grad
+        outs8 = outs[:5] + [done]
+        _run_parallel([
+            (lambda b=b, e=e: _launch(K.project_bwd8, dim=(e - b + 7) // 8, inputs=ins8 + [b, e], outputs=outs8,
+                                      device=dev))
+            for b, e in ranges
+        ])
+        if _PROJECT8_COMPILED is None:
+            _PROJECT8_COMPILED = bool(done.numpy()[0])
+        use_scalar = not _PROJECT8_COMPILED
+    else:
+        use_scalar = True
+    if use_scalar:
+        _run_parallel([
+            (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
+            for b, e in ranges
+        ])
     if pose_grad:
         grads["rot_cw"] = wp.to_torch(v_rot).sum(0)
         grads["trans_cw"] = wp.to_torch(v_trans).sum(0)

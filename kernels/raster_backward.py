@@ -8,7 +8,7 @@ import warp as wp
 
 from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, MERGE_STOLEN, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, STOLEN_DONE, TILE_SIZE, TILE_TAKE_BWD, ZERO_SLOTS, common, stage_module
 
-__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
+__all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "PROJECT_BWD8_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
 # The backward of raster_composite.COMPOSITE_PAIR_SNIPPET for one (Gaussian, tile) pair, back to front: the same
 # footprint test and α per lane (EXP_LANE), the lanes of a 16-pixel tile row at once (masked SIMD), the pair's
@@ -264,6 +264,323 @@ EXP8
         gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
     }
     return 1;
+"""
+
+
+# project_bwd for 8 Gaussians at a time on AVX2 CPUs (ROW8_COND, float32, no pose gradient): the same chain as the
+# Warp kernel project_bwd below, each operation on an 8-lane vector of Gaussians, written operation for operation as
+# Warp compiles the scalar code (no FMA contraction in these builds; wp::mul of two matrices sums with fmaf from 0;
+# wp::dot / wp::length from the first product (vec3) or from 0 (vec4); wp::max/min with their NaN rule; wp::exp
+# lane by lane): so the same bits (tests/test_raster_stages.py compares the two). The Gaussians' fields are
+# gathered into lanes and the gradients scattered back (lanes past ``end`` repeat the last Gaussian and store
+# nothing); culled lanes (radius 0) store zeros. Returns 0 where it is not compiled in (the caller then runs
+# project_bwd).
+PROJECT_BWD8_SNIPPET = r"""
+#if WW_ROW8
+    typedef float f8 __attribute__((vector_size(32)));
+    typedef int i8 __attribute__((vector_size(32)));
+    typedef float f8u __attribute__((vector_size(32), aligned(4)));
+    const f8 zero = {};
+    const f8 one = zero + 1.0f;
+    // wp::max / wp::min on the CPU: (a >= b) ? a : ((b == b) ? b : a), (a <= b) ? a : ((b == b) ? b : a)
+    auto sel = [](i8 m, f8 a, f8 b) { return __builtin_ia32_blendvps256(b, a, (f8)m); };
+    auto wmax = [&](f8 a, f8 b) { return sel(a >= b, a, sel(b == b, b, a)); };
+    auto wmin = [&](f8 a, f8 b) { return sel(a <= b, a, sel(b == b, b, a)); };
+    auto fma8 = [](f8 a, f8 b, f8 c) { return __builtin_elementwise_fma(a, b, c); };  // muladd<float>: fmaf
+    // one 3×3 matrix of 8-lane entries; mat-mat products as wp::mul (sum = fmaf(a_ik, b_kj, sum) from 0)
+    struct M3 { f8 m[3][3]; };
+    auto matmul = [&](const M3& a, const M3& b) {
+        M3 t;
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) {
+                f8 s = zero;
+                for (int k = 0; k < 3; ++k) s = fma8(a.m[i][k], b.m[k][j], s);
+                t.m[i][j] = s;
+            }
+        return t;
+    };
+    auto transp = [](const M3& a) {
+        M3 t;
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) t.m[i][j] = a.m[j][i];
+        return t;
+    };
+    // wp::mul(mat, vec): r = col0·v0, r += col1·v1, r += col2·v2
+    auto matvec = [](const M3& a, const f8* v, f8* r) {
+        for (int i = 0; i < 3; ++i) r[i] = a.m[i][0] * v[0];
+        for (int i = 0; i < 3; ++i) r[i] = r[i] + a.m[i][1] * v[1];
+        for (int i = 0; i < 3; ++i) r[i] = r[i] + a.m[i][2] * v[2];
+    };
+    auto dot3 = [](const f8* a, const f8* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; };
+    auto uni = [&](const wp::mat_t<3, 3, float>& a) {
+        M3 t;
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) t.m[i][j] = zero + a.data[i][j];
+        return t;
+    };
+
+    const int cnt = end - i0 < 8 ? end - i0 : 8;
+    int idx[8];
+    for (int l = 0; l < 8; ++l) idx[l] = i0 + (l < cnt ? l : cnt - 1);  // lanes past the end repeat the last one
+    float buf[8];
+#define WW_GATHER(dst, expr) { for (int l = 0; l < 8; ++l) { const int i = idx[l]; buf[l] = (expr); } \
+        dst = *(const f8u*)buf; }
+#define WW_SCATTER(src, lhs) { *(f8u*)buf = (src); for (int l = 0; l < cnt; ++l) { const int i = idx[l]; \
+        lhs = buf[l]; } }
+    const int N = radius.shape[0];
+    f8 rad;
+    WW_GATHER(rad, radius.data[i]);
+    const i8 culled = rad <= zero;
+    const int any_live = __builtin_ia32_movmskps256((f8)~culled);
+    const int K = v_sh.shape[1];
+    const f8 v_zero = zero;
+    if (!any_live) {
+        for (int l = 0; l < cnt; ++l) {
+            const int i = idx[l];
+            float* vs = (float*)((char*)v_sh.data + (long long)i * v_sh.strides[0]);
+            for (int j = 0; j < 3 * K; ++j) vs[j] = 0.0f;
+            float* vm = (float*)(v_means.data + i); vm[0] = vm[1] = vm[2] = 0.0f;
+            float* vq = (float*)(v_quats.data + i); vq[0] = vq[1] = vq[2] = vq[3] = 0.0f;
+            float* vl = (float*)(v_log_scales.data + i); vl[0] = vl[1] = vl[2] = 0.0f;
+            v_opacity_logits.data[i] = 0.0f;
+        }
+        return 1;
+    }
+    // the 2D gradient: the slices' sums, in order (gr = grad2d[i]; gr = gr + grad2d[s·N + i])
+    f8 gr[10];
+    for (int j = 0; j < 10; ++j) {
+        WW_GATHER(gr[j], ((const float*)(grad2d.data + i))[j]);
+        for (int s = 1; s < slices; ++s) {
+            f8 t;
+            WW_GATHER(t, ((const float*)(grad2d.data + (long long)s * N + i))[j]);
+            gr[j] = gr[j] + t;
+        }
+    }
+    const f8 v_u = gr[0], v_v = gr[1], v_ca = gr[2], v_cb = gr[3], v_cc = gr[4], v_o = gr[5], v_z = gr[9];
+    const f8 v_col[3] = {gr[6], gr[7], gr[8]};
+    f8 m[3], q[4], ls[3], logit;
+    for (int c = 0; c < 3; ++c) WW_GATHER(m[c], means.data[i].c[c]);
+    for (int c = 0; c < 4; ++c) WW_GATHER(q[c], quats.data[i].c[c]);
+    for (int c = 0; c < 3; ++c) WW_GATHER(ls[c], log_scales.data[i].c[c]);
+    WW_GATHER(logit, opacity_logits.data[i]);
+
+    // -- opacity (wp::exp is ::expf, lane by lane)
+    f8 e_neg;
+    WW_GATHER(e_neg, wp::exp(-opacity_logits.data[i]));
+    const f8 o = one / (one + e_neg);
+    const f8 v_logit = v_o * o * (one - o);
+
+    // -- colour (SH); the clamp at 0 stops the gradient
+    f8 dvec[3];
+    for (int c = 0; c < 3; ++c) dvec[c] = m[c] - campos.c[c];
+    // wp::length: sqrt of the squares summed from the first (Compute = float)
+    const f8 len = __builtin_elementwise_sqrt(dvec[0] * dvec[0] + dvec[1] * dvec[1] + dvec[2] * dvec[2]);
+    const f8 dn = wmax(len, zero + 1.0e-12f);
+    f8 d[3];
+    for (int c = 0; c < 3; ++c) d[c] = dvec[c] / dn;
+    f8 v_raw[3];
+    for (int c = 0; c < 3; ++c) {
+        f8 colc;
+        WW_GATHER(colc, color.data[i].c[c]);
+        v_raw[c] = sel(colc > zero, v_col[c], zero);
+    }
+    f8 v_d[3] = {zero, zero, zero};
+    const f8 x = d[0], y = d[1], zd = d[2];
+    const f8 ov = zero;
+    for (int k = 0; k < 16; ++k) {
+        if (k >= sh_count) break;
+        f8 yb[4];
+        switch (k) {  // sh_basis(k, x, y, z), operation for operation
+        case 0: { yb[0] = zero + (float)0.28209479177387814; yb[1] = ov; yb[2] = ov; yb[3] = ov; break; }
+        case 1: { const float c = (float)-0.4886025119029199; yb[0] = c * y; yb[1] = ov; yb[2] = zero + c; yb[3] = ov; break; }
+        case 2: { const float c = (float)0.4886025119029199; yb[0] = c * zd; yb[1] = ov; yb[2] = ov; yb[3] = zero + c; break; }
+        case 3: { const float c = (float)-0.4886025119029199; yb[0] = c * x; yb[1] = zero + c; yb[2] = ov; yb[3] = ov; break; }
+        case 4: { const float c = (float)1.0925484305920792; yb[0] = c * x * y; yb[1] = c * y; yb[2] = c * x; yb[3] = ov; break; }
+        case 5: { const float c = (float)-1.0925484305920792; yb[0] = c * y * zd; yb[1] = ov; yb[2] = c * zd; yb[3] = c * y; break; }
+        case 6: { const float c = (float)0.31539156525252005;
+            yb[0] = c * (2.0f * zd * zd - x * x - y * y); yb[1] = (-2.0f * c) * x; yb[2] = (-2.0f * c) * y;
+            yb[3] = (4.0f * c) * zd; break; }
+        case 7: { const float c = (float)-1.0925484305920792; yb[0] = c * x * zd; yb[1] = c * zd; yb[2] = ov; yb[3] = c * x; break; }
+        case 8: { const float c = (float)0.5462742152960396;
+            yb[0] = c * (x * x - y * y); yb[1] = (2.0f * c) * x; yb[2] = (-2.0f * c) * y; yb[3] = ov; break; }
+        case 9: { const float c = (float)-0.5900435899266435;
+            yb[0] = c * y * (3.0f * x * x - y * y); yb[1] = (6.0f * c) * x * y;
+            yb[2] = c * (3.0f * x * x - 3.0f * y * y); yb[3] = ov; break; }
+        case 10: { const float c = (float)2.890611442640554;
+            yb[0] = c * x * y * zd; yb[1] = c * y * zd; yb[2] = c * x * zd; yb[3] = c * x * y; break; }
+        case 11: { const float c = (float)-0.4570457994644658;
+            yb[0] = c * y * (4.0f * zd * zd - x * x - y * y); yb[1] = (-2.0f * c) * x * y;
+            yb[2] = c * (4.0f * zd * zd - x * x - 3.0f * y * y); yb[3] = (8.0f * c) * y * zd; break; }
+        case 12: { const float c = (float)0.3731763325901154;
+            yb[0] = c * zd * (2.0f * zd * zd - 3.0f * x * x - 3.0f * y * y);
+            yb[1] = (-6.0f * c) * x * zd; yb[2] = (-6.0f * c) * y * zd;
+            yb[3] = c * (6.0f * zd * zd - 3.0f * x * x - 3.0f * y * y); break; }
+        case 13: { const float c = (float)-0.4570457994644658;
+            yb[0] = c * x * (4.0f * zd * zd - x * x - y * y);
+            yb[1] = c * (4.0f * zd * zd - 3.0f * x * x - y * y); yb[2] = (-2.0f * c) * x * y;
+            yb[3] = (8.0f * c) * x * zd; break; }
+        case 14: { const float c = (float)1.445305721320277;
+            yb[0] = c * zd * (x * x - y * y); yb[1] = (2.0f * c) * x * zd; yb[2] = (-2.0f * c) * y * zd;
+            yb[3] = c * (x * x - y * y); break; }
+        default: { const float c = (float)-0.5900435899266435;
+            yb[0] = c * x * (x * x - 3.0f * y * y); yb[1] = c * (3.0f * x * x - 3.0f * y * y);
+            yb[2] = (-6.0f * c) * x * y; yb[3] = ov; break; }
+        }
+        f8 shk[3];
+        for (int c = 0; c < 3; ++c)
+            WW_GATHER(shk[c], ((const float*)((const char*)sh.data + (long long)i * sh.strides[0]
+                                               + (long long)k * sh.strides[1]))[c]);
+        for (int c = 0; c < 3; ++c)
+            WW_SCATTER(sel(culled, v_zero, yb[0] * v_raw[c]),
+                       ((float*)((char*)v_sh.data + (long long)i * v_sh.strides[0] + (long long)k * v_sh.strides[1]))[c]);
+        const f8 s_dot = shk[0] * v_raw[0] + shk[1] * v_raw[1] + shk[2] * v_raw[2];
+        for (int c = 0; c < 3; ++c) v_d[c] = v_d[c] + s_dot * yb[1 + c];
+    }
+    for (int l = 0; l < cnt; ++l) {  // the coefficients past sh_count (and every one of a culled Gaussian)
+        const int i = idx[l];
+        float* vs = (float*)((char*)v_sh.data + (long long)i * v_sh.strides[0]);
+        const int from = sh_count < K ? sh_count : K;
+        for (int j = 3 * from; j < 3 * K; ++j) vs[j] = 0.0f;
+    }
+    const f8 dd = dot3(d, v_d);
+    f8 v_dvec[3];
+    for (int c = 0; c < 3; ++c) v_dvec[c] = (v_d[c] - d[c] * dd) / dn;
+
+    // -- recompute the projection
+    const M3 R = uni(rot_cw);
+    f8 pc[3];
+    matvec(R, m, pc);
+    for (int c = 0; c < 3; ++c) pc[c] = pc[c] + trans_cw.c[c];
+    const f8 z = pc[2];
+    const f8 qn2 = ((zero + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2] + q[3] * q[3];
+    const f8 qnorm = __builtin_elementwise_sqrt(qn2);
+    f8 qn[4];
+    for (int c = 0; c < 4; ++c) qn[c] = q[c] / qnorm;
+    M3 rg;
+    {
+        const f8 w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
+        rg.m[0][0] = one - 2.0f * (qy * qy + qz * qz); rg.m[0][1] = 2.0f * (qx * qy - w * qz);
+        rg.m[0][2] = 2.0f * (qx * qz + w * qy);
+        rg.m[1][0] = 2.0f * (qx * qy + w * qz); rg.m[1][1] = one - 2.0f * (qx * qx + qz * qz);
+        rg.m[1][2] = 2.0f * (qy * qz - w * qx);
+        rg.m[2][0] = 2.0f * (qx * qz - w * qy); rg.m[2][1] = 2.0f * (qy * qz + w * qx);
+        rg.m[2][2] = one - 2.0f * (qx * qx + qy * qy);
+    }
+    f8 sc[3];
+    for (int c = 0; c < 3; ++c) WW_GATHER(sc[c], wp::exp(log_scales.data[i].c[c]));
+    M3 mm;
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) mm.m[r][c] = rg.m[r][c] * sc[c];
+    const M3 cov_w = matmul(mm, transp(mm));
+    const M3 cov_c = matmul(matmul(R, cov_w), transp(R));
+    // ewa_project
+    const f8 rz = one / z;
+    const float tan_x = 0.5f * (float)width / fx;
+    const float tan_y = 0.5f * (float)height / fy;
+    const float lim_x_pos = ((float)width - cx) / fx + (float)0.3 * tan_x;
+    const float lim_x_neg = cx / fx + (float)0.3 * tan_x;
+    const float lim_y_pos = ((float)height - cy) / fy + (float)0.3 * tan_y;
+    const float lim_y_neg = cy / fy + (float)0.3 * tan_y;
+    const f8 xr = pc[0] * rz, yr = pc[1] * rz;
+    const i8 x_free = (xr >= -lim_x_neg) & (xr <= lim_x_pos);
+    const i8 y_free = (yr >= -lim_y_neg) & (yr <= lim_y_pos);
+    const f8 tx = z * wmin(zero + lim_x_pos, wmax(zero - lim_x_neg, xr));
+    const f8 ty = z * wmin(zero + lim_y_pos, wmax(zero - lim_y_neg, yr));
+    const f8 j0[3] = {fx * rz, zero, -fx * tx * rz * rz};
+    const f8 j1[3] = {zero, fy * rz, -fy * ty * rz * rz};
+    f8 t0[3], t1[3];
+    matvec(cov_c, j0, t0);
+    matvec(cov_c, j1, t1);
+    const float eps2d = (float)0.3;
+    const f8 a = dot3(j0, t0) + eps2d;
+    const f8 b = dot3(j0, t1);
+    const f8 c = dot3(j1, t1) + eps2d;
+    const f8 det = a * c - b * b;
+    const f8 ia = c / det, ib = -b / det, ic = a / det;
+
+    // -- conic → 2D covariance entries
+    const f8 v_a = -ia * ia * v_ca - ia * ib * v_cb - ib * ib * v_cc;
+    const f8 v_b = -2.0f * ia * ib * v_ca - (ia * ic + ib * ib) * v_cb - 2.0f * ib * ic * v_cc;
+    const f8 v_c = -ib * ib * v_ca - ib * ic * v_cb - ic * ic * v_cc;
+
+    // -- a = j0ᵀ Σc j0, b = j0ᵀ Σc j1, c = j1ᵀ Σc j1
+    const M3 cov_c_t = transp(cov_c);
+    M3 cs;
+    for (int r = 0; r < 3; ++r)
+        for (int k = 0; k < 3; ++k) cs.m[r][k] = cov_c.m[r][k] + cov_c_t.m[r][k];
+    f8 s0[3], s1[3], u0[3], u1[3];
+    matvec(cs, j0, s0);
+    matvec(cov_c, j1, u0);
+    matvec(cs, j1, s1);
+    matvec(cov_c_t, j0, u1);
+    f8 v_j0[3], v_j1[3];
+    for (int k = 0; k < 3; ++k) {
+        v_j0[k] = v_a * s0[k] + v_b * u0[k];
+        v_j1[k] = v_c * s1[k] + v_b * u1[k];
+    }
+    M3 v_cov_c;
+    for (int r = 0; r < 3; ++r)
+        for (int k = 0; k < 3; ++k)
+            v_cov_c.m[r][k] = v_a * (j0[r] * j0[k]) + v_b * (j0[r] * j1[k]) + v_c * (j1[r] * j1[k]);
+    const M3 v_cov_w = matmul(matmul(transp(R), v_cov_c), R);
+    M3 vsym;
+    for (int r = 0; r < 3; ++r)
+        for (int k = 0; k < 3; ++k) vsym.m[r][k] = v_cov_w.m[r][k] + v_cov_w.m[k][r];
+    const M3 v_mm = matmul(vsym, mm);
+    M3 v_rg;
+    for (int r = 0; r < 3; ++r)
+        for (int k = 0; k < 3; ++k) v_rg.m[r][k] = v_mm.m[r][k] * sc[k];
+    f8 v_ls[3];
+    for (int cj = 0; cj < 3; ++cj) {
+        f8 acc = zero;
+        for (int ri = 0; ri < 3; ++ri) acc = acc + v_mm.m[ri][cj] * rg.m[ri][cj];
+        v_ls[cj] = acc * sc[cj];
+    }
+    f8 v_q[4];
+    {
+        const f8 w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
+        const float two = 2.0f;
+#define VR(r, k) v_rg.m[r][k]
+        const f8 g_w = two * (-qz * VR(0, 1) + qy * VR(0, 2) + qz * VR(1, 0) - qx * VR(1, 2) - qy * VR(2, 0)
+                              + qx * VR(2, 1));
+        const f8 g_x = two * (qy * VR(0, 1) + qz * VR(0, 2) + qy * VR(1, 0) - two * qx * VR(1, 1) - w * VR(1, 2)
+                              + qz * VR(2, 0) + w * VR(2, 1) - two * qx * VR(2, 2));
+        const f8 g_y = two * (-two * qy * VR(0, 0) + qx * VR(0, 1) + w * VR(0, 2) + qx * VR(1, 0) + qz * VR(1, 2)
+                              - w * VR(2, 0) + qz * VR(2, 1) - two * qy * VR(2, 2));
+        const f8 g_z = two * (-two * qz * VR(0, 0) - w * VR(0, 1) + qx * VR(0, 2) + w * VR(1, 0)
+                              - two * qz * VR(1, 1) + qy * VR(1, 2) + qx * VR(2, 0) + qy * VR(2, 1));
+#undef VR
+        const f8 g[4] = {g_w, g_x, g_y, g_z};
+        const f8 qd = (((zero + qn[0] * g[0]) + qn[1] * g[1]) + qn[2] * g[2]) + qn[3] * g[3];
+        for (int k = 0; k < 4; ++k) v_q[k] = (g[k] - qn[k] * qd) / qnorm;
+    }
+
+    // -- J (with the FOV clamp) and the projected mean → camera point
+    f8 v_pc[3] = {zero, zero, v_z};
+    const f8 rz2 = rz * rz;
+    const f8 rz3 = rz2 * rz;
+    v_pc[2] = v_pc[2] - fx * rz2 * v_j0[0] - fy * rz2 * v_j1[1];
+    v_pc[0] = sel(x_free, v_pc[0] - fx * rz2 * v_j0[2], v_pc[0]);
+    v_pc[2] = sel(x_free, v_pc[2] + 2.0f * fx * tx * rz3 * v_j0[2], v_pc[2] + fx * tx * rz3 * v_j0[2]);
+    v_pc[1] = sel(y_free, v_pc[1] - fy * rz2 * v_j1[2], v_pc[1]);
+    v_pc[2] = sel(y_free, v_pc[2] + 2.0f * fy * ty * rz3 * v_j1[2], v_pc[2] + fy * ty * rz3 * v_j1[2]);
+    v_pc[0] = v_pc[0] + fx * rz * v_u;
+    v_pc[1] = v_pc[1] + fy * rz * v_v;
+    v_pc[2] = v_pc[2] - fx * pc[0] * rz2 * v_u - fy * pc[1] * rz2 * v_v;
+    f8 v_m[3];
+    matvec(transp(R), v_pc, v_m);
+    for (int k = 0; k < 3; ++k) v_m[k] = v_dvec[k] + v_m[k];
+
+    for (int k = 0; k < 3; ++k) WW_SCATTER(sel(culled, v_zero, v_m[k]), v_means.data[i].c[k]);
+    for (int k = 0; k < 4; ++k) WW_SCATTER(sel(culled, v_zero, v_q[k]), v_quats.data[i].c[k]);
+    for (int k = 0; k < 3; ++k) WW_SCATTER(sel(culled, v_zero, v_ls[k]), v_log_scales.data[i].c[k]);
+    WW_SCATTER(sel(culled, v_zero, v_logit), v_opacity_logits.data[i]);
+#undef WW_GATHER
+#undef WW_SCATTER
+    return 1;
+#else
+    return 0;
+#endif
 """
 
 
@@ -667,4 +984,39 @@ def build(real) -> SimpleNamespace:
             v_campos[i] = -v_dvec
 
 
-    return SimpleNamespace(composite_bwd=composite_bwd, merge_stolen=merge_stolen, project_bwd=project_bwd)
+    project_bwd8 = None
+    if real == wp.float32:
+        @wp.func_native(PROJECT_BWD8_SNIPPET.replace("WW_ROW8", ROW8_COND))
+        def project_bwd8_block(
+            means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+            opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
+            rot_cw: mat33, trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int,
+            height: int, radius: wp.array(dtype=real), color: wp.array(dtype=vec3), grad2d: wp.array(dtype=vec10),
+            slices: int, i0: int, end: int, v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4),
+            v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
+            v_sh: wp.array2d(dtype=vec3)) -> int:
+            """project_bwd of Gaussians i0 … min(i0 + 8, end) − 1 (see PROJECT_BWD8_SNIPPET). Returns 1, or 0 where
+            the AVX2 body is not compiled in (nothing written)."""
+            ...
+
+        @wp.kernel(module=module)
+        def project_bwd8(
+            means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+            opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
+            rot_cw: mat33, trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int,
+            height: int, radius: wp.array(dtype=real), color: wp.array(dtype=vec3), grad2d: wp.array(dtype=vec10),
+            slices: int, begin: int, end: int, v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4),
+            v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
+            v_sh: wp.array2d(dtype=vec3), done: wp.array(dtype=wp.int32)):
+            """dim ⌈(end − begin)/8⌉: project_bwd (no pose gradient) of Gaussians [begin, end), 8 per thread (AVX2 CPUs);
+            done[0] = 1 when the 8-lane body ran (0: not compiled in here, run project_bwd instead)."""
+            t = wp.tid()
+            ran = project_bwd8_block(means, quats, log_scales, opacity_logits, sh, sh_count, rot_cw, trans_cw, campos,
+                                     fx, fy, cx, cy, width, height, radius, color, grad2d, slices, begin + 8 * t,
+                                     end, v_means, v_quats, v_log_scales, v_opacity_logits, v_sh)
+            if t == 0:
+                done[0] = ran
+
+
+    return SimpleNamespace(composite_bwd=composite_bwd, merge_stolen=merge_stolen, project_bwd=project_bwd,
+                           project_bwd8=project_bwd8)

@@ -311,6 +311,51 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
         assert torch.equal(a, b)
 
 
+def _cpu_flags() -> set:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), set())
+    except OSError:
+        return set()
+
+
+@pytest.mark.parametrize("seed,kind,deg,n,threads", [(101, "mixed", 3, 1501, 2), (102, "aniso", 2, 1003, 1),
+                                                     (103, "offscreen", 0, 997, 2), (104, "overlap", 1, 1500, 3)])
+def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads):
+    """project_bwd 8 Gaussians at a time (``kernels.raster.PROJECT8``; float32 on AVX2 CPUs without AVX-512, no
+    pose gradient) against the scalar Warp kernel: bit-identical gradients of every input, with culled Gaussians
+    (behind the camera, off-screen) in the 8-lane groups, Gaussian counts that leave a partial group at the end of
+    each thread's range, and SH degrees 0–3. On an AVX2 CPU without AVX-512 the 8-lane body must have run (else
+    both runs take the scalar kernel and the test checks only determinism)."""
+    import kernels.raster as kr
+
+    scene, cam = make_scene(n, seed, kind=kind, sh_degree=deg, width=77, height=53)
+    runs = []
+    for project8 in (True, False):
+        monkeypatch.setattr(kr, "PROJECT8", project8)
+        leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+        out = wamwarp.render(leaves, cam, threads=threads)
+        g = torch.Generator().manual_seed(seed)
+        loss = sum((x * torch.randn(x.shape, generator=g)).sum() for x in (out.rgb, out.alpha, out.depth_sum))
+        (loss + 0.01 * out.depth.sum()).backward()
+        runs.append([leaves[k].grad for k in PARAMS])
+        if project8:
+            culled = int((wp_radius(out) <= 0).sum())
+            assert 0 < culled < n or kind == "overlap"
+    assert all(g.abs().sum() > 0 for g in runs[0])
+    for k, a, b in zip(PARAMS, *runs):
+        assert torch.equal(a, b), k
+    flags = _cpu_flags()
+    if "avx2" in flags and "avx512f" not in flags:
+        assert kr._PROJECT8_COMPILED is True
+
+
+def wp_radius(out):
+    import warp as wp
+
+    return wp.to_torch(out._saved.radius)
+
+
 @pytest.mark.parametrize("binning", ["scatter", "radix"])
 def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning):
     """composite_bwd's schedule: tiles of even / odd index summed by their owner job into the class's buffer in tile
