@@ -384,6 +384,47 @@ PROJECT_BWD8_SNIPPET = r"""
         WW_GATHER(colc, color.data[i].c[c]);
         v_raw[c] = sel(colc > zero, v_col[c], zero);
     }
+    // 16 coefficients of contiguous vec3 (the usual [N, 16, 3] at degree 3, or a lower degree in its storage): each
+    // Gaussian's 48 floats as six 8-float loads, transposed 8×8 into one vector per float across the 8 lanes (the
+    // same values as the lane-by-lane gather, far fewer instructions); the SH gradient goes back the same way
+    const bool rows16 = K == 16 && sh.shape[1] == 16 && sh.strides[1] == 12 && v_sh.strides[1] == 12;
+    // 8×8 transpose of r[0..7] (unpack, shuffle, 128-bit lane swap): r[j][l] becomes the old r[l][j]
+    auto tr8 = [](f8* r) {
+        f8 t[8], u[8];
+        for (int p = 0; p < 4; ++p) {
+            t[2 * p] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 0, 8, 1, 9, 4, 12, 5, 13);
+            t[2 * p + 1] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 2, 10, 3, 11, 6, 14, 7, 15);
+        }
+        for (int p = 0; p < 2; ++p) {
+            const int o4 = 4 * p;
+            u[o4 + 0] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 0, 1, 8, 9, 4, 5, 12, 13);
+            u[o4 + 1] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 2, 3, 10, 11, 6, 7, 14, 15);
+            u[o4 + 2] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 0, 1, 8, 9, 4, 5, 12, 13);
+            u[o4 + 3] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 2, 3, 10, 11, 6, 7, 14, 15);
+        }
+        for (int j = 0; j < 4; ++j) {
+            r[j] = __builtin_shufflevector(u[j], u[j + 4], 0, 1, 2, 3, 8, 9, 10, 11);
+            r[j + 4] = __builtin_shufflevector(u[j], u[j + 4], 4, 5, 6, 7, 12, 13, 14, 15);
+        }
+    };
+    f8 shT[48], vshT[48];
+    // the SH gradient is written once and read by the optimizer much later: streaming stores (no read for
+    // ownership of the lines) where the rows are 32-byte aligned (192-byte rows from an aligned base)
+    const bool nt_ok = rows16 && ((unsigned long long)v_sh.data & 31) == 0 && (v_sh.strides[0] & 31) == 0;
+    if (rows16) {
+        for (int l = 0; l < 8; ++l) {  // the next groups' rows
+            const int ahead = i0 + 16 + l < end ? i0 + 16 + l : end - 1;
+            const char* pr = (const char*)sh.data + (long long)ahead * sh.strides[0];
+            __builtin_prefetch(pr, 0, 0); __builtin_prefetch(pr + 64, 0, 0); __builtin_prefetch(pr + 128, 0, 0);
+        }
+        for (int blk = 0; blk < 6; ++blk) {
+            f8 r[8];
+            for (int l = 0; l < 8; ++l)
+                r[l] = *(const f8u*)((const float*)((const char*)sh.data + (long long)idx[l] * sh.strides[0]) + 8 * blk);
+            tr8(r);
+            for (int j = 0; j < 8; ++j) shT[8 * blk + j] = r[j];
+        }
+    }
     f8 v_d[3] = {zero, zero, zero};
     const f8 x = d[0], y = d[1], zd = d[2];
     const f8 ov = zero;
@@ -427,20 +468,42 @@ PROJECT_BWD8_SNIPPET = r"""
             yb[2] = (-6.0f * c) * x * y; yb[3] = ov; break; }
         }
         f8 shk[3];
-        for (int c = 0; c < 3; ++c)
-            WW_GATHER(shk[c], ((const float*)((const char*)sh.data + (long long)i * sh.strides[0]
-                                               + (long long)k * sh.strides[1]))[c]);
-        for (int c = 0; c < 3; ++c)
-            WW_SCATTER(sel(culled, v_zero, yb[0] * v_raw[c]),
-                       ((float*)((char*)v_sh.data + (long long)i * v_sh.strides[0] + (long long)k * v_sh.strides[1]))[c]);
+        if (rows16) {
+            for (int c = 0; c < 3; ++c) {
+                shk[c] = shT[3 * k + c];
+                vshT[3 * k + c] = sel(culled, v_zero, yb[0] * v_raw[c]);
+            }
+        } else {
+            for (int c = 0; c < 3; ++c)
+                WW_GATHER(shk[c], ((const float*)((const char*)sh.data + (long long)i * sh.strides[0]
+                                                   + (long long)k * sh.strides[1]))[c]);
+            for (int c = 0; c < 3; ++c)
+                WW_SCATTER(sel(culled, v_zero, yb[0] * v_raw[c]),
+                           ((float*)((char*)v_sh.data + (long long)i * v_sh.strides[0]
+                                     + (long long)k * v_sh.strides[1]))[c]);
+        }
         const f8 s_dot = shk[0] * v_raw[0] + shk[1] * v_raw[1] + shk[2] * v_raw[2];
         for (int c = 0; c < 3; ++c) v_d[c] = v_d[c] + s_dot * yb[1 + c];
     }
-    for (int l = 0; l < cnt; ++l) {  // the coefficients past sh_count (and every one of a culled Gaussian)
-        const int i = idx[l];
-        float* vs = (float*)((char*)v_sh.data + (long long)i * v_sh.strides[0]);
-        const int from = sh_count < K ? sh_count : K;
-        for (int j = 3 * from; j < 3 * K; ++j) vs[j] = 0.0f;
+    if (rows16) {  // the coefficients past sh_count are zero; back to one row per Gaussian, six 8×8 blocks
+        for (int j = 3 * sh_count; j < 48; ++j) vshT[j] = v_zero;
+        for (int blk = 0; blk < 6; ++blk) {
+            f8 r[8];
+            for (int j = 0; j < 8; ++j) r[j] = vshT[8 * blk + j];
+            tr8(r);
+            for (int l = 0; l < cnt; ++l) {
+                f8* dst = (f8*)((float*)((char*)v_sh.data + (long long)idx[l] * v_sh.strides[0]) + 8 * blk);
+                if (nt_ok) __builtin_nontemporal_store(r[l], dst);
+                else *(f8u*)dst = r[l];
+            }
+        }
+    } else {
+        for (int l = 0; l < cnt; ++l) {  // the coefficients past sh_count
+            const int i = idx[l];
+            float* vs = (float*)((char*)v_sh.data + (long long)i * v_sh.strides[0]);
+            const int from = sh_count < K ? sh_count : K;
+            for (int j = 3 * from; j < 3 * K; ++j) vs[j] = 0.0f;
+        }
     }
     const f8 dd = dot3(d, v_d);
     f8 v_dvec[3];
