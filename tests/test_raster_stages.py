@@ -319,13 +319,15 @@ def _cpu_flags() -> set:
         return set()
 
 
-@pytest.mark.parametrize("seed,kind,deg,n,threads", [(101, "mixed", 3, 1501, 2), (102, "aniso", 2, 1003, 1),
-                                                     (103, "offscreen", 0, 997, 2), (104, "overlap", 1, 1500, 3)])
-def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads):
+@pytest.mark.parametrize("seed,kind,deg,n,threads,render_deg", [
+    (101, "mixed", 3, 1501, 2, None), (102, "aniso", 2, 1003, 1, None), (103, "offscreen", 0, 997, 2, None),
+    (104, "overlap", 1, 1500, 3, None), (105, "mixed", 3, 1203, 2, 1)])
+def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads, render_deg):
     """project_bwd 8 Gaussians at a time (``kernels.raster.PROJECT8``; float32 on AVX2 CPUs without AVX-512, no
     pose gradient) against the scalar Warp kernel: bit-identical gradients of every input, with culled Gaussians
     (behind the camera, off-screen) in the 8-lane groups, Gaussian counts that leave a partial group at the end of
-    each thread's range, and SH degrees 0–3. On an AVX2 CPU without AVX-512 the 8-lane body must have run (else
+    each thread's range, SH degrees 0–3, and degree-3 storage rendered at degree 1 (the transposed 16-coefficient
+    rows with zero gradients past the used ones). On an AVX2 CPU without AVX-512 the 8-lane body must have run (else
     both runs take the scalar kernel and the test checks only determinism)."""
     import kernels.raster as kr
 
@@ -334,7 +336,7 @@ def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg,
     for project8 in (True, False):
         monkeypatch.setattr(kr, "PROJECT8", project8)
         leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
-        out = wamwarp.render(leaves, cam, threads=threads)
+        out = wamwarp.render(leaves, cam, threads=threads, sh_degree=render_deg)
         g = torch.Generator().manual_seed(seed)
         loss = sum((x * torch.randn(x.shape, generator=g)).sum() for x in (out.rgb, out.alpha, out.depth_sum))
         (loss + 0.01 * out.depth.sum()).backward()
