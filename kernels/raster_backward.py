@@ -180,8 +180,18 @@ ROW8_TYPES
         any |= live16;
     }
     if (!any) return 0;
-    // one window of the row: the ten per-lane sums of lanes s..s+7 in A
-    auto window = [&](int s, int py, f8* A) {
+    // one window of the row (lanes s..s+7): which lanes take part
+    auto live_of = [&](int s, int py) {
+        const int ry = py - y0;
+        const float dy = (float)py + 0.5f - v;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
+        const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + c * dy * dy) - b * dy * *(const f8u*)(dxs + s);
+        return *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
+    };
+    // its ten terms into T (masked: idle lanes hold +0, which leaves a sum that started at +0 unchanged, bit for
+    // bit) and the row's T and S planes updated. No branch: two calls in one block let the compiler interleave two
+    // windows' exp / division chains (each a long dependency chain)
+    auto terms = [&](int s, int py, const float* fa_row, f8* T) {
         const int ry = py - y0;
         const float dy = (float)py + 0.5f - v;
         float* q = state.data + base + ry * 16 + s;
@@ -191,7 +201,6 @@ ROW8_TYPES
         const f8 dx = *(const f8u*)(dxs + s);
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
         const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
-        if (!__builtin_ia32_movmskps256((f8)live)) return;
 EXP8
         const f8 raw = o * G;
         const i8 unclamped = raw < alpha_max;
@@ -203,58 +212,96 @@ EXP8
         const f8 inv_one_minus = 1.0f / one_minus;
         const f8 t = t_behind * inv_one_minus;
         const f8 w = al * t;
-        const f8 fv = c0 * vr + c1 * vg + c2 * vb + z * vd + *(const f8u*)(fa + s);
+        const f8 fv = c0 * vr + c1 * vg + c2 * vb + z * vd + *(const f8u*)(fa_row + s);
         const f8 v_al = t * (fv - behind) + tfv * inv_one_minus;
         const f8 s_new = al * fv + one_minus * behind;
         const f8 livef = (f8)live;
         *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(t_behind, t, livef);
         *(f8u*)(q + 1280) = __builtin_ia32_blendvps256(behind, s_new, livef);
         const f8 wv = (f8)((i8)w & live);
-        A[6] += (f8)((i8)(wv * vr) & live);  // selects, not products: idle lanes may hold anything
-        A[7] += (f8)((i8)(wv * vg) & live);
-        A[8] += (f8)((i8)(wv * vb) & live);
-        A[9] += (f8)((i8)(wv * vd) & live);
+        T[6] = (f8)((i8)(wv * vr) & live);  // selects, not products: idle lanes may hold anything
+        T[7] = (f8)((i8)(wv * vg) & live);
+        T[8] = (f8)((i8)(wv * vb) & live);
+        T[9] = (f8)((i8)(wv * vd) & live);
         const i8 lu = live & unclamped;
         const f8 v_pow = (f8)((i8)(al * v_al) & lu);
-        A[5] += (f8)((i8)(G * v_al) & lu);
-        A[2] -= *(const f8u*)(hdx2 + s) * v_pow;
-        A[3] -= dx * dy * v_pow;
-        A[4] -= 0.5f * dy * dy * v_pow;
-        A[0] += (*(const f8u*)(adx + s) + bdy) * v_pow;
-        A[1] += (*(const f8u*)(bdx + s) + c * dy) * v_pow;
+        T[5] = (f8)((i8)(G * v_al) & lu);
+        T[2] = *(const f8u*)(hdx2 + s) * v_pow;
+        T[3] = dx * dy * v_pow;
+        T[4] = 0.5f * dy * dy * v_pow;
+        T[0] = (*(const f8u*)(adx + s) + bdy) * v_pow;
+        T[1] = (*(const f8u*)(bdx + s) + c * dy) * v_pow;
     };
-    auto load_fa = [&](int py) {
+    auto add_terms = [](f8* A, const f8* T) {
+        A[0] += T[0]; A[1] += T[1]; A[2] -= T[2]; A[3] -= T[3]; A[4] -= T[4];
+        A[5] += T[5]; A[6] += T[6]; A[7] += T[7]; A[8] += T[8]; A[9] += T[9];
+    };
+    float fa2[16];
+    for (int l = 0; l < 16; ++l) fa2[l] = 0.0f;
+    auto load_fa = [&](int py, float* dst) {
         if (sg >= 0) {
             const float* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
-            for (int l = 0; l < nx; ++l) fa[l] = ap[l];
+            for (int l = 0; l < nx; ++l) dst[l] = ap[l];
         }
     };
+    auto lanes = [](i8 m) { return __builtin_ia32_movmskps256((f8)m); };
     // the sums of the 16 lanes, pairwise 16 → 8 → 4 → 2 → 1 as in the 16-lane code: the first step adds lane l + 8
-    // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window
+    // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window. Each lane's
+    // rows are added in ascending order (two windows computed side by side, then added in that order)
     typedef float f4 __attribute__((vector_size(16)));
     f8 S[10];
     const int first = __builtin_ctz(any), last = 31 - __builtin_clz(any);
     if (last - first < 8) {
         const int s = first < 8 ? first : 8;
         f8 A[10] = {};
-        for (int py = py_lo; py <= py_hi; ++py) {
-            if (!rmask[py - y0]) continue;
-            load_fa(py);
-            window(s, py, A);
+        int rows_l[16], nr = 0;
+        for (int py = py_lo; py <= py_hi; ++py)
+            if (rmask[py - y0]) rows_l[nr++] = py;
+        int t = 0;
+        while (t < nr) {
+            const int pa = rows_l[t];
+            const bool la = lanes(live_of(s, pa)) != 0;
+            if (la && t + 1 < nr && lanes(live_of(s, rows_l[t + 1]))) {
+                const int pb = rows_l[t + 1];
+                f8 T1[10], T2[10];
+                load_fa(pa, fa);
+                load_fa(pb, fa2);
+                terms(s, pa, fa, T1);
+                terms(s, pb, fa2, T2);
+                add_terms(A, T1);
+                add_terms(A, T2);
+                t += 2;
+                continue;
+            }
+            if (la) {
+                f8 T1[10];
+                load_fa(pa, fa);
+                terms(s, pa, fa, T1);
+                add_terms(A, T1);
+            }
+            t += 1;
         }
         const i8 rot = ((i8){0, 1, 2, 3, 4, 5, 6, 7} - s) & 7;
         for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
-    } else {  // both halves, one pass over the rows each (each lane's rows in the same order; ten sums at a time)
+    } else {  // both halves: a row's two windows side by side (each lane's rows in ascending order)
         f8 A[10] = {}, B[10] = {};
         for (int py = py_lo; py <= py_hi; ++py) {
-            if (!(rmask[py - y0] & 255)) continue;
-            load_fa(py);
-            window(0, py, A);
-        }
-        for (int py = py_lo; py <= py_hi; ++py) {
-            if (!(rmask[py - y0] >> 8)) continue;
-            load_fa(py);
-            window(8, py, B);
+            const int rm = rmask[py - y0];
+            if (!rm) continue;
+            load_fa(py, fa);
+            f8 T1[10], T2[10];
+            if ((rm & 255) && (rm >> 8)) {
+                terms(0, py, fa, T1);
+                terms(8, py, fa, T2);
+                add_terms(A, T1);
+                add_terms(B, T2);
+            } else if (rm & 255) {
+                terms(0, py, fa, T1);
+                add_terms(A, T1);
+            } else {
+                terms(8, py, fa, T2);
+                add_terms(B, T2);
+            }
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
