@@ -72,7 +72,7 @@ from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT
 __all__ = [
     "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0",
     "get_kernels", "RasterPlan", "rasterize_forward", "rasterize_backward", "Rasterize",
-    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS",
+    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS", "OUTPUTS",
 ]
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -207,6 +207,10 @@ class TensorPool:
 
 
 GRADIENTS = TensorPool()
+# the forward's output images (rgb, alpha, depth_sum, depth, trans, attribution), on the same rule: a training loop
+# drops last iteration's images, and fresh ones faulted in ~1000 pages per forward on scene (b) (~3 ms of system
+# time, on the serial path of the compositing section's first writes)
+OUTPUTS = TensorPool()
 
 
 class SavedForward(SimpleNamespace):
@@ -535,11 +539,11 @@ def rasterize_forward(
     # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
     # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
     # the jobs end together even when one thread loses its core for a while
-    rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
-    alpha = torch.empty((H, W), dtype=dtype, device=tdev)
-    depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
-    trans_t = torch.empty((H, W), dtype=dtype, device=tdev)
-    attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
+    rgb = OUTPUTS.take("rgb", (H, W, 3), dtype, tdev)
+    alpha = OUTPUTS.take("alpha", (H, W), dtype, tdev)
+    depth_sum = OUTPUTS.take("depth_sum", (H, W), dtype, tdev)
+    trans_t = OUTPUTS.take("trans", (H, W), dtype, tdev)
+    attribution = OUTPUTS.take("attribution", (plan.attr_count, H, W), dtype, tdev)
     stop = take(keep, "stop", P, wp.int32)
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
@@ -548,7 +552,7 @@ def rasterize_forward(
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
-    depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
+    depth_n = OUTPUTS.take("depth", (H, W), dtype, tdev)
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))

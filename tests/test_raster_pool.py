@@ -108,3 +108,31 @@ def test_warp_view_of_a_non_contiguous_tensor_owns_its_copy():
     gc.collect()
     _scratch = [torch.full((3000, 4), -1.0) for _ in range(8)]  # reuse whatever memory was freed
     np.testing.assert_array_equal(arr.numpy(), src.contiguous().numpy())
+
+
+def test_output_images_reused_only_when_released():
+    """The forward's output images reuse memory the caller has dropped, never memory it still holds: images kept
+    from one render keep their values through renders of another scene, and once dropped their memory is handed out
+    again with every pixel rewritten (the same images as before, attribution included)."""
+    from kernels.raster import OUTPUTS
+
+    OUTPUTS.clear()
+    scene_a, cam = make_scene(700, 74, sh_degree=1, n_objects=2)
+    scene_b, _ = make_scene(900, 75, sh_degree=2, n_objects=2)
+    fields = ("rgb", "alpha", "depth_sum", "depth", "attribution")
+    out_a = wamwarp.render(scene_a, cam, attribution_ids=[-1, 0, 1])
+    kept = {k: getattr(out_a, k).clone() for k in fields}
+    ptr_a = out_a.rgb.data_ptr()
+    for _ in range(3):  # A's images are held: never written by these
+        out_b = wamwarp.render(scene_b, cam, attribution_ids=[-1, 0, 1])
+        assert out_b.rgb.data_ptr() != ptr_a
+    for k in fields:
+        assert torch.equal(getattr(out_a, k), kept[k]), k
+    want_b = {k: getattr(out_b, k).clone() for k in fields}
+    ptr_b = out_b.rgb.data_ptr()
+    del out_a, out_b
+    again = wamwarp.render(scene_b, cam, attribution_ids=[-1, 0, 1])  # into memory that held A's or B's images
+    assert again.rgb.data_ptr() in (ptr_a, ptr_b)
+    for k in fields:
+        assert torch.equal(getattr(again, k), want_b[k]), k
+    OUTPUTS.clear()
