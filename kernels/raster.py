@@ -53,6 +53,7 @@ accumulates per-Gaussian 2D gradients into one buffer per tile class (even / odd
 at a time: no races), summed in ``project_bwd``; its tile schedule is dynamic (stealing) and deterministic.
 """
 
+import math
 import threading
 import weakref
 from dataclasses import dataclass, field
@@ -207,10 +208,13 @@ class TensorPool:
 
 
 GRADIENTS = TensorPool()
-# the forward's output images (rgb, alpha, depth_sum, depth, trans, attribution), on the same rule: a training loop
-# drops last iteration's images, and fresh ones faulted in ~1000 pages per forward on scene (b) (~3 ms of system
-# time, on the serial path of the compositing section's first writes)
+# the forward's large output images (rgb, alpha, depth_sum, depth, trans, attribution of ≥ OUTPUTS_MIN_BYTES), on
+# the same rule: a training loop drops last iteration's images, and glibc serves an allocation as large as the
+# largest one freed with fresh pages (mmap) every time: ~1000 page faults per forward on scene (b) (~3 ms of system
+# time, in the compositing jobs' first writes). Smaller images come from malloc's free lists without faults, and
+# pooling those measured no gain on scene (a) (its freshly reused heap memory is warmer in the caches)
 OUTPUTS = TensorPool()
+OUTPUTS_MIN_BYTES = 4 << 20
 
 
 class SavedForward(SimpleNamespace):
@@ -372,6 +376,13 @@ def _launch(kernel, dim, inputs, outputs=(), device=None):
     """``wp.launch`` that never records on an active ``wp.Tape``: the internal kernels' adjoints are not used
     (the hand-written backward is recorded as one ``Tape.record_func`` entry by :func:`wamwarp.render_warp`)."""
     wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(outputs), device=device, record_tape=False)
+
+
+def _output(name: str, shape, dtype: torch.dtype, device) -> torch.Tensor:
+    """An uninitialised output image: from :data:`OUTPUTS` when it is at least ``OUTPUTS_MIN_BYTES``."""
+    if math.prod(shape) * dtype.itemsize >= OUTPUTS_MIN_BYTES:
+        return OUTPUTS.take(name, shape, dtype, device)
+    return torch.empty(shape, dtype=dtype, device=device)
 
 
 def rasterize_forward(
@@ -539,11 +550,11 @@ def rasterize_forward(
     # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
     # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
     # the jobs end together even when one thread loses its core for a while
-    rgb = OUTPUTS.take("rgb", (H, W, 3), dtype, tdev)
-    alpha = OUTPUTS.take("alpha", (H, W), dtype, tdev)
-    depth_sum = OUTPUTS.take("depth_sum", (H, W), dtype, tdev)
-    trans_t = OUTPUTS.take("trans", (H, W), dtype, tdev)
-    attribution = OUTPUTS.take("attribution", (plan.attr_count, H, W), dtype, tdev)
+    rgb = _output("rgb", (H, W, 3), dtype, tdev)
+    alpha = _output("alpha", (H, W), dtype, tdev)
+    depth_sum = _output("depth_sum", (H, W), dtype, tdev)
+    trans_t = _output("trans", (H, W), dtype, tdev)
+    attribution = _output("attribution", (plan.attr_count, H, W), dtype, tdev)
     stop = take(keep, "stop", P, wp.int32)
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
@@ -552,7 +563,7 @@ def rasterize_forward(
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
-    depth_n = OUTPUTS.take("depth", (H, W), dtype, tdev)
+    depth_n = _output("depth", (H, W), dtype, tdev)
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))

@@ -110,12 +110,14 @@ def test_warp_view_of_a_non_contiguous_tensor_owns_its_copy():
     np.testing.assert_array_equal(arr.numpy(), src.contiguous().numpy())
 
 
-def test_output_images_reused_only_when_released():
+def test_output_images_reused_only_when_released(monkeypatch):
     """The forward's output images reuse memory the caller has dropped, never memory it still holds: images kept
     from one render keep their values through renders of another scene, and once dropped their memory is handed out
     again with every pixel rewritten (the same images as before, attribution included)."""
+    import kernels.raster as kr
     from kernels.raster import OUTPUTS
 
+    monkeypatch.setattr(kr, "OUTPUTS_MIN_BYTES", 0)  # every image from the pool (by default only large ones)
     OUTPUTS.clear()
     scene_a, cam = make_scene(700, 74, sh_degree=1, n_objects=2)
     scene_b, _ = make_scene(900, 75, sh_degree=2, n_objects=2)
