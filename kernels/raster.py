@@ -699,7 +699,8 @@ def rasterize_backward(
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     global _PROJECT8_COMPILED
     ranges = _split(n, nthreads)
-    if PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and not pose_grad and _PROJECT8_COMPILED is not False:
+    simd = PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and not pose_grad
+    if simd and _PROJECT8_COMPILED is not False:
         done = POOL.take(tmp, "pbwd8_done", 1, wp.int32, dev, zero=True)
         ins8 = inputs[:-1]  # without pose_grad
         outs8 = outs[:5] + [done]
