@@ -108,8 +108,8 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 # without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
 # of the AVX2 bodies compares the two), only slower.
 ROW8 = True
-# project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET; without a pose
-# gradient). False runs the scalar Warp kernel everywhere: the same gradients, bit for bit (tested).
+# project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET). False runs the
+# scalar Warp kernel everywhere: the same gradients, bit for bit (tested).
 PROJECT8 = True
 _PROJECT8_COMPILED = None  # whether the 8-lane body is compiled in on this CPU (known after its first launch)
 # the shared launch pool (kernels._threads); module-level names so that examples/raster_ab.py can wrap them
@@ -699,14 +699,11 @@ def rasterize_backward(
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
     global _PROJECT8_COMPILED
     ranges = _split(n, nthreads)
-    simd = PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and not pose_grad
-    if simd and _PROJECT8_COMPILED is not False:
+    if PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and _PROJECT8_COMPILED is not False:
         done = POOL.take(tmp, "pbwd8_done", 1, wp.int32, dev, zero=True)
-        ins8 = inputs[:-1]  # without pose_grad
-        outs8 = outs[:5] + [done]
         _run_parallel([
-            (lambda b=b, e=e: _launch(K.project_bwd8, dim=(e - b + 7) // 8, inputs=ins8 + [b, e], outputs=outs8,
-                                      device=dev))
+            (lambda b=b, e=e: _launch(K.project_bwd8, dim=(e - b + 7) // 8, inputs=inputs + [b, e],
+                                      outputs=outs + [done], device=dev))
             for b, e in ranges
         ])
         if _PROJECT8_COMPILED is None:

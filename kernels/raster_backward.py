@@ -314,7 +314,7 @@ EXP8
 """
 
 
-# project_bwd for 8 Gaussians at a time on AVX2 CPUs (ROW8_COND, float32, no pose gradient): the same chain as the
+# project_bwd for 8 Gaussians at a time on AVX2 CPUs (ROW8_COND, float32): the same chain as the
 # Warp kernel project_bwd below, each operation on an 8-lane vector of Gaussians, written operation for operation as
 # Warp compiles the scalar code (no FMA contraction in these builds; wp::mul of two matrices sums with fmaf from 0;
 # wp::dot / wp::length from the first product (vec3) or from 0 (vec4); wp::max/min with their NaN rule; wp::exp
@@ -681,6 +681,17 @@ PROJECT_BWD8_SNIPPET = r"""
     matvec(transp(R), v_pc, v_m);
     for (int k = 0; k < 3; ++k) v_m[k] = v_dvec[k] + v_m[k];
 
+    if (pose_grad != 0) {  // Σc = R Σ Rᵀ, p = R μ + t: the per-Gaussian camera-gradient terms (culled lanes: 0)
+        const M3 r1 = matmul(matmul(v_cov_c, R), transp(cov_w));
+        const M3 r2 = matmul(matmul(transp(v_cov_c), R), cov_w);
+        for (int r = 0; r < 3; ++r)
+            for (int k = 0; k < 3; ++k)
+                WW_SCATTER(sel(culled, v_zero, (r1.m[r][k] + r2.m[r][k]) + v_pc[r] * m[k]), v_rot_cw.data[i].data[r][k]);
+        for (int k = 0; k < 3; ++k) {
+            WW_SCATTER(sel(culled, v_zero, v_pc[k]), v_trans_cw.data[i].c[k]);
+            WW_SCATTER(sel(culled, v_zero, -v_dvec[k]), v_campos.data[i].c[k]);
+        }
+    }
     for (int k = 0; k < 3; ++k) WW_SCATTER(sel(culled, v_zero, v_m[k]), v_means.data[i].c[k]);
     for (int k = 0; k < 4; ++k) WW_SCATTER(sel(culled, v_zero, v_q[k]), v_quats.data[i].c[k]);
     for (int k = 0; k < 3; ++k) WW_SCATTER(sel(culled, v_zero, v_ls[k]), v_log_scales.data[i].c[k]);
@@ -1102,9 +1113,10 @@ def build(real) -> SimpleNamespace:
             opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
             rot_cw: mat33, trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int,
             height: int, radius: wp.array(dtype=real), color: wp.array(dtype=vec3), grad2d: wp.array(dtype=vec10),
-            slices: int, i0: int, end: int, v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4),
-            v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
-            v_sh: wp.array2d(dtype=vec3)) -> int:
+            slices: int, pose_grad: int, i0: int, end: int, v_means: wp.array(dtype=vec3),
+            v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
+            v_sh: wp.array2d(dtype=vec3), v_rot_cw: wp.array(dtype=mat33), v_trans_cw: wp.array(dtype=vec3),
+            v_campos: wp.array(dtype=vec3)) -> int:
             """project_bwd of Gaussians i0 … min(i0 + 8, end) − 1 (see PROJECT_BWD8_SNIPPET). Returns 1, or 0 where
             the AVX2 body is not compiled in (nothing written)."""
             ...
@@ -1115,15 +1127,17 @@ def build(real) -> SimpleNamespace:
             opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,
             rot_cw: mat33, trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int,
             height: int, radius: wp.array(dtype=real), color: wp.array(dtype=vec3), grad2d: wp.array(dtype=vec10),
-            slices: int, begin: int, end: int, v_means: wp.array(dtype=vec3), v_quats: wp.array(dtype=vec4),
-            v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
-            v_sh: wp.array2d(dtype=vec3), done: wp.array(dtype=wp.int32)):
-            """dim ⌈(end − begin)/8⌉: project_bwd (no pose gradient) of Gaussians [begin, end), 8 per thread (AVX2 CPUs);
+            slices: int, pose_grad: int, begin: int, end: int, v_means: wp.array(dtype=vec3),
+            v_quats: wp.array(dtype=vec4), v_log_scales: wp.array(dtype=vec3), v_opacity_logits: wp.array(dtype=real),
+            v_sh: wp.array2d(dtype=vec3), v_rot_cw: wp.array(dtype=mat33), v_trans_cw: wp.array(dtype=vec3),
+            v_campos: wp.array(dtype=vec3), done: wp.array(dtype=wp.int32)):
+            """dim ⌈(end − begin)/8⌉: project_bwd of Gaussians [begin, end), 8 per thread (AVX2 CPUs);
             done[0] = 1 when the 8-lane body ran (0: not compiled in here, run project_bwd instead)."""
             t = wp.tid()
             ran = project_bwd8_block(means, quats, log_scales, opacity_logits, sh, sh_count, rot_cw, trans_cw, campos,
-                                     fx, fy, cx, cy, width, height, radius, color, grad2d, slices, begin + 8 * t,
-                                     end, v_means, v_quats, v_log_scales, v_opacity_logits, v_sh)
+                                     fx, fy, cx, cy, width, height, radius, color, grad2d, slices, pose_grad,
+                                     begin + 8 * t, end, v_means, v_quats, v_log_scales, v_opacity_logits, v_sh,
+                                     v_rot_cw, v_trans_cw, v_campos)
             if t == 0:
                 done[0] = ran
 

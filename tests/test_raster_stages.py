@@ -319,13 +319,14 @@ def _cpu_flags() -> set:
         return set()
 
 
-@pytest.mark.parametrize("seed,kind,deg,n,threads,render_deg", [
-    (101, "mixed", 3, 1501, 2, None), (102, "aniso", 2, 1003, 1, None), (103, "offscreen", 0, 997, 2, None),
-    (104, "overlap", 1, 1500, 3, None), (105, "mixed", 3, 1203, 2, 1)])
-def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads, render_deg):
-    """project_bwd 8 Gaussians at a time (``kernels.raster.PROJECT8``; float32 on AVX2 CPUs without AVX-512, no
-    pose gradient) against the scalar Warp kernel: bit-identical gradients of every input, with culled Gaussians
-    (behind the camera, off-screen) in the 8-lane groups, Gaussian counts that leave a partial group at the end of
+@pytest.mark.parametrize("seed,kind,deg,n,threads,render_deg,pose", [
+    (101, "mixed", 3, 1501, 2, None, False), (102, "aniso", 2, 1003, 1, None, True),
+    (103, "offscreen", 0, 997, 2, None, False), (104, "overlap", 1, 1500, 3, None, True),
+    (105, "mixed", 3, 1203, 2, 1, False), (106, "mixed", 3, 1499, 2, None, True)])
+def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads, render_deg, pose):
+    """project_bwd 8 Gaussians at a time (``kernels.raster.PROJECT8``; float32 on AVX2 CPUs without AVX-512, with a
+    pose gradient or not) against the scalar Warp kernel: bit-identical gradients of every input and of the pose,
+    with culled Gaussians (behind the camera, off-screen) in the 8-lane groups, Gaussian counts that leave a partial group at the end of
     each thread's range, SH degrees 0–3, and degree-3 storage rendered at degree 1 (the transposed 16-coefficient
     rows with zero gradients past the used ones). On an AVX2 CPU without AVX-512 the 8-lane body must have run (else
     both runs take the scalar kernel and the test checks only determinism)."""
@@ -336,16 +337,17 @@ def test_project_bwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg,
     for project8 in (True, False):
         monkeypatch.setattr(kr, "PROJECT8", project8)
         leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
-        out = wamwarp.render(leaves, cam, threads=threads, sh_degree=render_deg)
+        world = torch.tensor(cam.world_from_cam, dtype=torch.float32, requires_grad=True) if pose else None
+        out = wamwarp.render(leaves, cam, threads=threads, sh_degree=render_deg, world_from_cam=world)
         g = torch.Generator().manual_seed(seed)
         loss = sum((x * torch.randn(x.shape, generator=g)).sum() for x in (out.rgb, out.alpha, out.depth_sum))
         (loss + 0.01 * out.depth.sum()).backward()
-        runs.append([leaves[k].grad for k in PARAMS])
+        runs.append([leaves[k].grad for k in PARAMS] + ([world.grad] if pose else []))
         if project8:
             culled = int((wp_radius(out) <= 0).sum())
             assert 0 < culled < n or kind == "overlap"
     assert all(g.abs().sum() > 0 for g in runs[0])
-    for k, a, b in zip(PARAMS, *runs):
+    for k, a, b in zip(PARAMS + ("pose",), *runs):
         assert torch.equal(a, b), k
     flags = _cpu_flags()
     if "avx2" in flags and "avx512f" not in flags:
