@@ -53,6 +53,7 @@ accumulates per-Gaussian 2D gradients into one buffer per tile class (even / odd
 at a time: no races), summed in ``project_bwd``; its tile schedule is dynamic (stealing) and deterministic.
 """
 
+import math
 import threading
 import weakref
 from dataclasses import dataclass, field
@@ -72,7 +73,7 @@ from .raster_common import (ALPHA_MAX, ALPHA_MIN, COV2D_EPS, SH_C0, SIGMA_EXTENT
 __all__ = [
     "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0",
     "get_kernels", "RasterPlan", "rasterize_forward", "rasterize_backward", "Rasterize",
-    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS",
+    "plain_composite_forward", "ArrayPool", "POOL", "TensorPool", "GRADIENTS", "OUTPUTS",
 ]
 
 # ---------------------------------------------------------------------------------------------- kernels
@@ -107,6 +108,10 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 # without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
 # of the AVX2 bodies compares the two), only slower.
 ROW8 = True
+# project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET). False runs the
+# scalar Warp kernel everywhere: the same gradients, bit for bit (tested).
+PROJECT8 = True
+_PROJECT8_COMPILED = None  # whether the 8-lane body is compiled in on this CPU (known after its first launch)
 # the shared launch pool (kernels._threads); module-level names so that examples/raster_ab.py can wrap them
 _run_parallel = run_parallel
 _split = split_range
@@ -203,6 +208,13 @@ class TensorPool:
 
 
 GRADIENTS = TensorPool()
+# the forward's large output images (rgb, alpha, depth_sum, depth, trans, attribution of ≥ OUTPUTS_MIN_BYTES), on
+# the same rule: a training loop drops last iteration's images, and glibc serves an allocation as large as the
+# largest one freed with fresh pages (mmap) every time: ~1000 page faults per forward on scene (b) (~3 ms of system
+# time, in the compositing jobs' first writes). Smaller images come from malloc's free lists without faults, and
+# pooling those measured no gain on scene (a) (its freshly reused heap memory is warmer in the caches)
+OUTPUTS = TensorPool()
+OUTPUTS_MIN_BYTES = 4 << 20
 
 
 class SavedForward(SimpleNamespace):
@@ -364,6 +376,13 @@ def _launch(kernel, dim, inputs, outputs=(), device=None):
     """``wp.launch`` that never records on an active ``wp.Tape``: the internal kernels' adjoints are not used
     (the hand-written backward is recorded as one ``Tape.record_func`` entry by :func:`wamwarp.render_warp`)."""
     wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(outputs), device=device, record_tape=False)
+
+
+def _output(name: str, shape, dtype: torch.dtype, device) -> torch.Tensor:
+    """An uninitialised output image: from :data:`OUTPUTS` when it is at least ``OUTPUTS_MIN_BYTES``."""
+    if math.prod(shape) * dtype.itemsize >= OUTPUTS_MIN_BYTES:
+        return OUTPUTS.take(name, shape, dtype, device)
+    return torch.empty(shape, dtype=dtype, device=device)
 
 
 def rasterize_forward(
@@ -531,11 +550,11 @@ def rasterize_forward(
     # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
     # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):
     # the jobs end together even when one thread loses its core for a while
-    rgb = torch.empty((H, W, 3), dtype=dtype, device=tdev)
-    alpha = torch.empty((H, W), dtype=dtype, device=tdev)
-    depth_sum = torch.empty((H, W), dtype=dtype, device=tdev)
-    trans_t = torch.empty((H, W), dtype=dtype, device=tdev)
-    attribution = torch.empty((plan.attr_count, H, W), dtype=dtype, device=tdev)
+    rgb = _output("rgb", (H, W, 3), dtype, tdev)
+    alpha = _output("alpha", (H, W), dtype, tdev)
+    depth_sum = _output("depth_sum", (H, W), dtype, tdev)
+    trans_t = _output("trans", (H, W), dtype, tdev)
+    attribution = _output("attribution", (plan.attr_count, H, W), dtype, tdev)
     stop = take(keep, "stop", P, wp.int32)
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
@@ -544,7 +563,7 @@ def rasterize_forward(
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
-    depth_n = torch.empty((H, W), dtype=dtype, device=tdev)
+    depth_n = _output("depth", (H, W), dtype, tdev)
     w_rgb, w_alpha, w_depth, w_trans = _wp(rgb.view(P, 3), K.vec3), _wp(alpha.view(P)), _wp(depth_sum.view(P)), \
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))
@@ -678,10 +697,25 @@ def rasterize_backward(
               W, H, saved.radius, saved.color, grad2d, 2, int(pose_grad)]
     outs = [_wp(grads["means"], K.vec3), _wp(grads["quats"], K.vec4), _wp(grads["log_scales"], K.vec3),
             _wp(grads["opacity_logits"]), _wp(grads["sh"], K.vec3), v_rot, v_trans, v_campos]
-    _run_parallel([
-        (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
-        for b, e in _split(n, nthreads)
-    ])
+    global _PROJECT8_COMPILED
+    ranges = _split(n, nthreads)
+    if PROJECT8 and K.project_bwd8 is not None and not dev.is_cuda and _PROJECT8_COMPILED is not False:
+        done = POOL.take(tmp, "pbwd8_done", 1, wp.int32, dev, zero=True)
+        _run_parallel([
+            (lambda b=b, e=e: _launch(K.project_bwd8, dim=(e - b + 7) // 8, inputs=inputs + [b, e],
+                                      outputs=outs + [done], device=dev))
+            for b, e in ranges
+        ])
+        if _PROJECT8_COMPILED is None:
+            _PROJECT8_COMPILED = bool(done.numpy()[0])
+        use_scalar = not _PROJECT8_COMPILED
+    else:
+        use_scalar = True
+    if use_scalar:
+        _run_parallel([
+            (lambda b=b, e=e: _launch(K.project_bwd, dim=e - b, inputs=inputs + [b], outputs=outs, device=dev))
+            for b, e in ranges
+        ])
     if pose_grad:
         grads["rot_cw"] = wp.to_torch(v_rot).sum(0)
         grads["trans_cw"] = wp.to_torch(v_trans).sum(0)
