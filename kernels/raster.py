@@ -109,9 +109,12 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 # of the AVX2 bodies compares the two), only slower.
 ROW8 = True
 # project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET). False runs the
-# scalar Warp kernel everywhere: the same gradients, bit for bit (tested).
+# scalar Warp kernel everywhere: the same gradients, bit for bit (tested). It also switches project_fwd's 8-lane body
+# (kernels.raster_project.PROJECT_FWD8_SNIPPET: the same outputs, bit for bit, tested).
 PROJECT8 = True
 _PROJECT8_COMPILED = None  # whether the 8-lane body is compiled in on this CPU (known after its first launch)
+_PROJECT8_FWD_COMPILED = None  # the same for project_fwd8 (kernels.raster_project.PROJECT_FWD8_SNIPPET)
+_FWD8_DONE = {}  # device → project_fwd8's done flag (1 element; read after the first launch only)
 # the shared launch pool (kernels._threads); module-level names so that examples/raster_ab.py can wrap them
 _run_parallel = run_parallel
 _split = split_range
@@ -385,6 +388,24 @@ def _output(name: str, shape, dtype: torch.dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
+def _project_fwd(K, dev, common, outs, b, e, m, w_slot) -> None:
+    """project_fwd of Gaussians [b, e): 8 at a time where the AVX2 body is compiled in (PROJECT8), else the scalar
+    kernel (the same outputs, bit for bit)."""
+    global _PROJECT8_FWD_COMPILED
+    if PROJECT8 and K.project_fwd8 is not None and not dev.is_cuda and _PROJECT8_FWD_COMPILED is not False:
+        done = _FWD8_DONE.get(str(dev))
+        if done is None:
+            done = _FWD8_DONE.setdefault(str(dev), wp.zeros(1, dtype=wp.int32, device=dev))
+        _launch(K.project_fwd8, dim=(e - b + 7) // 8, inputs=common + [b, e, m, w_slot], outputs=outs + [done],
+                device=dev)
+        if _PROJECT8_FWD_COMPILED is None:
+            _PROJECT8_FWD_COMPILED = bool(done.numpy()[0])
+            if not _PROJECT8_FWD_COMPILED:  # nothing written: the scalar kernel does this range
+                _launch(K.project_fwd, dim=e - b, inputs=common + [b, m, w_slot], outputs=outs, device=dev)
+        return
+    _launch(K.project_fwd, dim=e - b, inputs=common + [b, m, w_slot], outputs=outs, device=dev)
+
+
 def rasterize_forward(
     plan: RasterPlan,
     means: torch.Tensor,  # [N, 3]
@@ -472,8 +493,7 @@ def rasterize_forward(
 
         def project_job(r, b, e):
             counts = tile_counts[r * (T + 1):(r + 1) * (T + 1)]
-            timer.step("project", lambda: _launch(K.project_fwd, dim=e - b, inputs=common + [b, m, w_slot], outputs=outs,
-                                                  device=dev))
+            timer.step("project", lambda: _project_fwd(K, dev, common, outs, b, e, m, w_slot))
 
             def count():
                 counts.zero_()

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from .raster_common import EXP8, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, MERGE_STOLEN, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, STOLEN_DONE, TILE_SIZE, TILE_TAKE_BWD, ZERO_SLOTS, common, stage_module
+from .raster_common import EXP8, project8_snippet, EXP_LANE, LIST_PREFETCH, ROW8_COND, ROW8_TYPES, MERGE_STOLEN, PREFETCH_ENTRY, PREFETCH_GRAD_OF_ENTRY, STOLEN_DONE, TILE_SIZE, TILE_TAKE_BWD, ZERO_SLOTS, common, stage_module
 
 __all__ = ["build", "COMPOSITE_PAIR_BWD_SNIPPET", "PROJECT_BWD8_SNIPPET", "TILE_SETUP_BWD_SNIPPET"]
 
@@ -324,56 +324,7 @@ EXP8
 # project_bwd).
 PROJECT_BWD8_SNIPPET = r"""
 #if WW_ROW8
-    typedef float f8 __attribute__((vector_size(32)));
-    typedef int i8 __attribute__((vector_size(32)));
-    typedef float f8u __attribute__((vector_size(32), aligned(4)));
-    const f8 zero = {};
-    const f8 one = zero + 1.0f;
-    // wp::max / wp::min on the CPU: (a >= b) ? a : ((b == b) ? b : a), (a <= b) ? a : ((b == b) ? b : a)
-    auto sel = [](i8 m, f8 a, f8 b) { return __builtin_ia32_blendvps256(b, a, (f8)m); };
-    auto wmax = [&](f8 a, f8 b) { return sel(a >= b, a, sel(b == b, b, a)); };
-    auto wmin = [&](f8 a, f8 b) { return sel(a <= b, a, sel(b == b, b, a)); };
-    auto fma8 = [](f8 a, f8 b, f8 c) { return __builtin_elementwise_fma(a, b, c); };  // muladd<float>: fmaf
-    // one 3×3 matrix of 8-lane entries; mat-mat products as wp::mul (sum = fmaf(a_ik, b_kj, sum) from 0)
-    struct M3 { f8 m[3][3]; };
-    auto matmul = [&](const M3& a, const M3& b) {
-        M3 t;
-        for (int i = 0; i < 3; ++i)
-            for (int j = 0; j < 3; ++j) {
-                f8 s = zero;
-                for (int k = 0; k < 3; ++k) s = fma8(a.m[i][k], b.m[k][j], s);
-                t.m[i][j] = s;
-            }
-        return t;
-    };
-    auto transp = [](const M3& a) {
-        M3 t;
-        for (int i = 0; i < 3; ++i)
-            for (int j = 0; j < 3; ++j) t.m[i][j] = a.m[j][i];
-        return t;
-    };
-    // wp::mul(mat, vec): r = col0·v0, r += col1·v1, r += col2·v2
-    auto matvec = [](const M3& a, const f8* v, f8* r) {
-        for (int i = 0; i < 3; ++i) r[i] = a.m[i][0] * v[0];
-        for (int i = 0; i < 3; ++i) r[i] = r[i] + a.m[i][1] * v[1];
-        for (int i = 0; i < 3; ++i) r[i] = r[i] + a.m[i][2] * v[2];
-    };
-    auto dot3 = [](const f8* a, const f8* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; };
-    auto uni = [&](const wp::mat_t<3, 3, float>& a) {
-        M3 t;
-        for (int i = 0; i < 3; ++i)
-            for (int j = 0; j < 3; ++j) t.m[i][j] = zero + a.data[i][j];
-        return t;
-    };
-
-    const int cnt = end - i0 < 8 ? end - i0 : 8;
-    int idx[8];
-    for (int l = 0; l < 8; ++l) idx[l] = i0 + (l < cnt ? l : cnt - 1);  // lanes past the end repeat the last one
-    float buf[8];
-#define WW_GATHER(dst, expr) { for (int l = 0; l < 8; ++l) { const int i = idx[l]; buf[l] = (expr); } \
-        dst = *(const f8u*)buf; }
-#define WW_SCATTER(src, lhs) { *(f8u*)buf = (src); for (int l = 0; l < cnt; ++l) { const int i = idx[l]; \
-        lhs = buf[l]; } }
+WW_PROJECT8_HELPERS
     const int N = radius.shape[0];
     f8 rad;
     WW_GATHER(rad, radius.data[i]);
@@ -435,43 +386,11 @@ PROJECT_BWD8_SNIPPET = r"""
     // Gaussian's 48 floats as six 8-float loads, transposed 8×8 into one vector per float across the 8 lanes (the
     // same values as the lane-by-lane gather, far fewer instructions); the SH gradient goes back the same way
     const bool rows16 = K == 16 && sh.shape[1] == 16 && sh.strides[1] == 12 && v_sh.strides[1] == 12;
-    // 8×8 transpose of r[0..7] (unpack, shuffle, 128-bit lane swap): r[j][l] becomes the old r[l][j]
-    auto tr8 = [](f8* r) {
-        f8 t[8], u[8];
-        for (int p = 0; p < 4; ++p) {
-            t[2 * p] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 0, 8, 1, 9, 4, 12, 5, 13);
-            t[2 * p + 1] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 2, 10, 3, 11, 6, 14, 7, 15);
-        }
-        for (int p = 0; p < 2; ++p) {
-            const int o4 = 4 * p;
-            u[o4 + 0] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 0, 1, 8, 9, 4, 5, 12, 13);
-            u[o4 + 1] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 2, 3, 10, 11, 6, 7, 14, 15);
-            u[o4 + 2] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 0, 1, 8, 9, 4, 5, 12, 13);
-            u[o4 + 3] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 2, 3, 10, 11, 6, 7, 14, 15);
-        }
-        for (int j = 0; j < 4; ++j) {
-            r[j] = __builtin_shufflevector(u[j], u[j + 4], 0, 1, 2, 3, 8, 9, 10, 11);
-            r[j + 4] = __builtin_shufflevector(u[j], u[j + 4], 4, 5, 6, 7, 12, 13, 14, 15);
-        }
-    };
     f8 shT[48], vshT[48];
     // the SH gradient is written once and read by the optimizer much later: streaming stores (no read for
     // ownership of the lines) where the rows are 32-byte aligned (192-byte rows from an aligned base)
     const bool nt_ok = rows16 && ((unsigned long long)v_sh.data & 31) == 0 && (v_sh.strides[0] & 31) == 0;
-    if (rows16) {
-        for (int l = 0; l < 8; ++l) {  // the next groups' rows
-            const int ahead = i0 + 16 + l < end ? i0 + 16 + l : end - 1;
-            const char* pr = (const char*)sh.data + (long long)ahead * sh.strides[0];
-            __builtin_prefetch(pr, 0, 0); __builtin_prefetch(pr + 64, 0, 0); __builtin_prefetch(pr + 128, 0, 0);
-        }
-        for (int blk = 0; blk < 6; ++blk) {
-            f8 r[8];
-            for (int l = 0; l < 8; ++l)
-                r[l] = *(const f8u*)((const float*)((const char*)sh.data + (long long)idx[l] * sh.strides[0]) + 8 * blk);
-            tr8(r);
-            for (int j = 0; j < 8; ++j) shT[8 * blk + j] = r[j];
-        }
-    }
+WW_SH_ROWS16
     f8 v_d[3] = {zero, zero, zero};
     const f8 x = d[0], y = d[1], zd = d[2];
     const f8 ov = zero;
@@ -1107,7 +1026,7 @@ def build(real) -> SimpleNamespace:
 
     project_bwd8 = None
     if real == wp.float32:
-        @wp.func_native(PROJECT_BWD8_SNIPPET.replace("WW_ROW8", ROW8_COND))
+        @wp.func_native(project8_snippet(PROJECT_BWD8_SNIPPET))
         def project_bwd8_block(
             means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
             opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int,

@@ -5,9 +5,223 @@ from types import SimpleNamespace
 import warp as wp
 
 from .raster_common import DEPTH_KEY_CULLED as _DEPTH_KEY_CULLED
-from .raster_common import TILE_SIZE, common, stage_module  # noqa: F401
+from .raster_common import ALPHA_MIN, ROW8_COND, SIGMA_EXTENT, TILE_SIZE, common, project8_snippet, stage_module  # noqa: F401
 
-__all__ = ["build"]
+__all__ = ["build", "PROJECT_FWD8_SNIPPET"]
+
+
+# project_fwd for 8 Gaussians at a time on AVX2 CPUs (ROW8_COND, float32): the chain of the Warp kernel project_fwd
+# above up to the 2D covariance (view direction, SH colour, camera point, Σ = M Mᵀ, Σc = R Σ Rᵀ, EWA with the FOV
+# clamp, the projected mean) on 8-lane vectors of Gaussians, written operation for operation as Warp compiles the
+# scalar code (see PROJECT8_HELPERS and PROJECT_BWD8_SNIPPET: no FMA contraction, wp::exp lane by lane, divisions
+# stay divisions), then each Gaussian's checks, culling, box and outputs lane by lane with the scalar kernel's own
+# wp:: functions in its order. So every output (and the bad-input flags) has the scalar kernel's bits
+# (tests/test_raster_stages.py compares the two). Lanes past ``end`` repeat the last Gaussian and store nothing; a
+# lane whose inputs are bad computes garbage in the vector part, which its scalar checks then drop. Returns 0 where
+# it is not compiled in (the caller then runs project_fwd).
+PROJECT_FWD8_SNIPPET = r"""
+#if WW_ROW8
+WW_PROJECT8_HELPERS
+    f8 m[3], q[4], logit;
+    for (int c = 0; c < 3; ++c) WW_GATHER(m[c], means.data[i].c[c]);
+    for (int c = 0; c < 4; ++c) WW_GATHER(q[c], quats.data[i].c[c]);
+    WW_GATHER(logit, opacity_logits.data[i]);
+    // -- view direction (view_dir) and the SH colour (sh_color_raw)
+    f8 dvec[3];
+    for (int c = 0; c < 3; ++c) dvec[c] = m[c] - campos.c[c];
+    const f8 len = __builtin_elementwise_sqrt(dvec[0] * dvec[0] + dvec[1] * dvec[1] + dvec[2] * dvec[2]);
+    const f8 dn = wmax(len, zero + 1.0e-12f);
+    const f8 x = dvec[0] / dn, y = dvec[1] / dn, zd = dvec[2] / dn;
+    const bool rows16 = sh.shape[1] == 16 && sh.strides[1] == 12;
+    f8 shT[48];
+WW_SH_ROWS16
+    // coefficient k, channel c: from the transposed rows, or gathered lane by lane
+    auto coef = [&](int k, int c) {
+        if (rows16) return shT[3 * k + c];
+        f8 v;
+        WW_GATHER(v, ((const float*)((const char*)sh.data + (long long)i * sh.strides[0]
+                                     + (long long)k * sh.strides[1]))[c]);
+        return v;
+    };
+    f8 col[3];
+    const float c0 = (float)0.28209479177387814;
+    for (int c = 0; c < 3; ++c) col[c] = (zero + 0.5f) + c0 * coef(0, c);
+    if (sh_count > 1) {
+        const float c1 = (float)0.4886025119029199;
+        const f8 b1 = c1 * y, b2 = c1 * zd, b3 = c1 * x;
+        for (int c = 0; c < 3; ++c) col[c] = ((col[c] - b1 * coef(1, c)) + b2 * coef(2, c)) - b3 * coef(3, c);
+    }
+    if (sh_count > 4) {
+        const f8 xx = x * x, yy = y * y, zz = zd * zd;
+        f8 bk[12];
+        bk[0] = (float)1.0925484305920792 * x * y;
+        bk[1] = (float)-1.0925484305920792 * y * zd;
+        bk[2] = (float)0.31539156525252005 * (2.0f * zz - xx - yy);
+        bk[3] = (float)-1.0925484305920792 * x * zd;
+        bk[4] = (float)0.5462742152960396 * (xx - yy);
+        int top = 9;
+        if (sh_count > 9) {
+            top = 16;
+            bk[5] = (float)-0.5900435899266435 * y * (3.0f * xx - yy);
+            bk[6] = (float)2.890611442640554 * x * y * zd;
+            bk[7] = (float)-0.4570457994644658 * y * (4.0f * zz - xx - yy);
+            bk[8] = (float)0.3731763325901154 * zd * (2.0f * zz - 3.0f * xx - 3.0f * yy);
+            bk[9] = (float)-0.4570457994644658 * x * (4.0f * zz - xx - yy);
+            bk[10] = (float)1.445305721320277 * zd * (xx - yy);
+            bk[11] = (float)-0.5900435899266435 * x * (xx - 3.0f * yy);
+        }
+        for (int k = 4; k < top; ++k)
+            for (int c = 0; c < 3; ++c) col[c] = col[c] + bk[k - 4] * coef(k, c);
+    }
+    // -- camera point and the 3D / camera covariance (covariance_world; rot_cw * cov_w * transpose(rot_cw))
+    const M3 R = uni(rot_cw);
+    f8 pc[3];
+    matvec(R, m, pc);
+    for (int c = 0; c < 3; ++c) pc[c] = pc[c] + trans_cw.c[c];
+    const f8 z = pc[2];
+    const f8 qn2 = (((zero + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3];
+    const f8 qnorm = __builtin_elementwise_sqrt(qn2);
+    f8 qn[4];
+    for (int c = 0; c < 4; ++c) qn[c] = q[c] / qnorm;
+    M3 rg;
+    {
+        const f8 w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
+        rg.m[0][0] = one - 2.0f * (qy * qy + qz * qz); rg.m[0][1] = 2.0f * (qx * qy - w * qz);
+        rg.m[0][2] = 2.0f * (qx * qz + w * qy);
+        rg.m[1][0] = 2.0f * (qx * qy + w * qz); rg.m[1][1] = one - 2.0f * (qx * qx + qz * qz);
+        rg.m[1][2] = 2.0f * (qy * qz - w * qx);
+        rg.m[2][0] = 2.0f * (qx * qz - w * qy); rg.m[2][1] = 2.0f * (qy * qz + w * qx);
+        rg.m[2][2] = one - 2.0f * (qx * qx + qy * qy);
+    }
+    f8 sc[3];
+    for (int c = 0; c < 3; ++c) WW_GATHER(sc[c], wp::exp(log_scales.data[i].c[c]));
+    M3 mm;
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) mm.m[r][c] = rg.m[r][c] * sc[c];
+    const M3 cov_c = matmul(matmul(R, matmul(mm, transp(mm))), transp(R));
+    // -- ewa_project (a, b, c), det, the projected mean
+    const f8 rz = one / z;
+    const float tan_x = 0.5f * (float)width / fx;
+    const float tan_y = 0.5f * (float)height / fy;
+    const float lim_x_pos = ((float)width - cx) / fx + (float)0.3 * tan_x;
+    const float lim_x_neg = cx / fx + (float)0.3 * tan_x;
+    const float lim_y_pos = ((float)height - cy) / fy + (float)0.3 * tan_y;
+    const float lim_y_neg = cy / fy + (float)0.3 * tan_y;
+    const f8 xr = pc[0] * rz, yr = pc[1] * rz;
+    const f8 tx = z * wmin(zero + lim_x_pos, wmax(zero - lim_x_neg, xr));
+    const f8 ty = z * wmin(zero + lim_y_pos, wmax(zero - lim_y_neg, yr));
+    const f8 j0[3] = {fx * rz, zero, -fx * tx * rz * rz};
+    const f8 j1[3] = {zero, fy * rz, -fy * ty * rz * rz};
+    f8 t0[3], t1[3];
+    matvec(cov_c, j0, t0);
+    matvec(cov_c, j1, t1);
+    const float eps2d = (float)0.3;
+    const f8 a = dot3(j0, t0) + eps2d;
+    const f8 b = dot3(j0, t1);
+    const f8 c = dot3(j1, t1) + eps2d;
+    const f8 det = a * c - b * b;
+    // -- opacity, extent, box and tile rectangle (the scalar kernel's expressions; garbage in lanes it drops)
+    f8 e_neg;
+    WW_GATHER(e_neg, wp::exp(-opacity_logits.data[i]));
+    const f8 o = one / (one + e_neg);
+    const f8 u = fx * pc[0] * rz + cx;
+    const f8 v = fy * pc[1] * rz + cy;
+    const f8 half_tr = 0.5f * (a + c);
+    const f8 lam = half_tr + __builtin_elementwise_sqrt(wmax(zero + 0.01f, half_tr * half_tr - det));
+    f8 lg;  // 2 ln(255 o) is τ; the scalar kernel takes the same logarithm twice
+    {
+        const f8 o255 = 255.0f * o;
+        float ob[8];
+        *(f8u*)ob = o255;
+        for (int l = 0; l < 8; ++l) buf[l] = wp::log(ob[l]);
+        lg = *(const f8u*)buf;
+    }
+    const f8 ext = wmin(zero + (float)WW_EXTENT, __builtin_elementwise_sqrt(wmax(zero, 2.0f * lg)));
+    const f8 r = ext * __builtin_elementwise_sqrt(lam);
+    const f8 tau = 2.0f * lg;
+    const f8 rx = wmin(r, __builtin_elementwise_sqrt(tau * a) + 0.01f);
+    const f8 ry = wmin(r, __builtin_elementwise_sqrt(tau * c) + 0.01f);
+    const float ts = (float)WW_TILE;
+    const f8 txs = zero + (float)tiles_x, tys = zero + (float)tiles_y;
+    auto clampf = [&](f8 x, f8 hi) { return wmin(wmax(zero, x), hi); };  // wp::clamp(x, 0, hi)
+    const i8 x0 = __builtin_convertvector(clampf(__builtin_elementwise_floor((u - rx - 0.5f) / ts), txs), i8);
+    const i8 x1 = __builtin_convertvector(clampf(__builtin_elementwise_floor((u + rx - 0.5f) / ts) + one, txs), i8);
+    const i8 y0 = __builtin_convertvector(clampf(__builtin_elementwise_floor((v - ry - 0.5f) / ts), tys), i8);
+    const i8 y1 = __builtin_convertvector(clampf(__builtin_elementwise_floor((v + ry - 0.5f) / ts) + one, tys), i8);
+    const f8 cn0 = c / det, cn1 = -b / det, cn2 = a / det;
+    const f8 y_ext = __builtin_elementwise_sqrt(wmax(tau, zero) * cn0 / (cn0 * cn2 - cn1 * cn1));
+    f8 colc[3];
+    for (int k = 0; k < 3; ++k) colc[k] = wmax(col[k], zero);
+    float L[20][8];
+    const f8 outs[16] = {col[0], col[1], col[2], z, det, o, u, v, r, tau, cn0, cn1, cn2, y_ext, qn2, colc[0]};
+    for (int j = 0; j < 16; ++j) *(f8u*)L[j] = outs[j];
+    *(f8u*)L[16] = colc[1]; *(f8u*)L[17] = colc[2];
+    typedef int i8u __attribute__((vector_size(32), aligned(4)));
+    int I[4][8];
+    *(i8u*)I[0] = x0; *(i8u*)I[1] = y0; *(i8u*)I[2] = x1; *(i8u*)I[3] = y1;
+
+    // -- lane by lane: the scalar kernel's checks and stores, in its order
+    const float c_alpha_min = (float)WW_ALPHA_MIN;
+    for (int l = 0; l < cnt; ++l) {
+        const int i = idx[l];
+        const int key_at = i >= key_split ? i + key_split : i;
+        tile_count.data[i] = 0;
+        radius.data[i] = 0.0f;
+        rect.data[i] = wp::vec_t<4, wp::int32>(0, 0, 0, 0);
+        depth_key.data[key_at] = (float)WW_KEY_CULLED;
+        order.data[key_at] = i;
+        auto& sp = splat_g.data[i];
+        __builtin_memset(&sp, 0, sizeof(sp));
+        sp.gid = i;
+        if (!(wp::isfinite(means.data[i]) && wp::isfinite(quats.data[i]) && wp::isfinite(log_scales.data[i])
+              && wp::isfinite(opacity_logits.data[i]))) {
+            bad.data[0] = i + 1;
+            continue;
+        }
+        if (L[14][l] == 0.0f) {
+            bad.data[1] = i + 1;
+            continue;
+        }
+        if (!(wp::isfinite(L[0][l]) && wp::isfinite(L[1][l]) && wp::isfinite(L[2][l]))) {
+            bad.data[0] = i + 1;
+            continue;
+        }
+        const wp::vec_t<3, float> col_c(L[15][l], L[16][l], L[17][l]);
+        color.data[i] = col_c;
+        const float zl = L[3][l], detl = L[4][l], ol = L[5][l], ul = L[6][l], vl = L[7][l], rl = L[8][l];
+        if (zl < near || zl > far) continue;
+        if (!(detl > 0.0f) || !wp::isfinite(detl)) continue;
+        if (ol < c_alpha_min) continue;
+        if (!(wp::isfinite(ul) && wp::isfinite(vl) && wp::isfinite(rl))) continue;
+        const int X0 = I[0][l], Y0 = I[1][l], X1 = I[2][l], Y1 = I[3][l];
+        if (X1 <= X0 || Y1 <= Y0) continue;
+        const wp::vec_t<3, float> cn(L[10][l], L[11][l], L[12][l]);
+        mean2d.data[i] = wp::vec_t<2, float>(ul, vl);
+        conic.data[i] = cn;
+        opacity.data[i] = ol;
+        depth.data[i] = zl;
+        radius.data[i] = rl;
+        rect.data[i] = wp::vec_t<4, wp::int32>(X0, Y0, X1, Y1);
+        tile_count.data[i] = (X1 - X0) * (Y1 - Y0);
+        depth_key.data[key_at] = zl;
+        depth_key_q.data[i] = wp::int64(wp::float64(zl) * far_key_scale);
+        sp.radius = rl;
+        sp.uv = wp::vec_t<2, float>(ul, vl);
+        sp.conic = cn;
+        sp.opacity = ol;
+        sp.tau = L[9][l];
+        sp.y_extent = L[13][l];
+        sp.color = col_c;
+        sp.depth = zl;
+        sp.slot = slot.data[i];
+    }
+#undef WW_GATHER
+#undef WW_SCATTER
+    return 1;
+#else
+    return 0;
+#endif
+"""
 
 
 def build(real) -> SimpleNamespace:
@@ -152,4 +366,49 @@ def build(real) -> SimpleNamespace:
         splat_g[i] = sp
 
 
-    return SimpleNamespace(project_fwd=project_fwd)
+    project_fwd8 = None
+    if real == wp.float32:
+        snippet = (project8_snippet(PROJECT_FWD8_SNIPPET).replace("WW_ALPHA_MIN", repr(float(ALPHA_MIN)))
+                   .replace("WW_EXTENT", repr(float(SIGMA_EXTENT))).replace("WW_TILE", str(TILE_SIZE))
+                   .replace("WW_KEY_CULLED", repr(float(_DEPTH_KEY_CULLED))))
+
+        @wp.func_native(snippet)
+        def project_fwd8_block(
+        means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
+        trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+        near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, i0: int, end: int,
+        key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
+        opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
+        radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
+        depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
+        depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat)) -> int:
+            """project_fwd of Gaussians i0 … min(i0 + 8, end) − 1 (see PROJECT_FWD8_SNIPPET). Returns 1, or 0 where
+            the AVX2 body is not compiled in (nothing written)."""
+            ...
+
+        @wp.kernel(module=module)
+        def project_fwd8(
+        means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
+        trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+        near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, begin: int, end: int,
+        key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
+        opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
+        radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
+        depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
+        depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat),
+            done: wp.array(dtype=wp.int32),
+        ):
+            """dim ⌈(end − begin)/8⌉: project_fwd of Gaussians [begin, end), 8 per thread (AVX2 CPUs); the
+            arguments are project_fwd's with ``end`` after ``begin``; done[0] = 1 when the 8-lane body ran (0: not
+            compiled in here, run project_fwd instead)."""
+            t = wp.tid()
+            ran = project_fwd8_block(means, quats, log_scales, opacity_logits, sh, sh_count, rot_cw, trans_cw, campos,
+                                     fx, fy, cx, cy, width, height, near, far, tiles_x, tiles_y, far_key_scale,
+                                     begin + 8 * t, end, key_split, slot, mean2d, conic, opacity, color, depth,
+                                     radius, rect, tile_count, depth_key, order, depth_key_q, bad, splat_g)
+            if t == 0:
+                done[0] = ran
+
+    return SimpleNamespace(project_fwd=project_fwd, project_fwd8=project_fwd8)

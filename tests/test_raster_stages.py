@@ -417,3 +417,68 @@ def test_backward_bits_do_not_depend_on_threads_or_schedule(monkeypatch, binning
         if sequential:  # job 0: all of class 0 as owner (1), then all of class 1 stolen (2)
             c = wp.to_torch(claims[-1])
             assert (c[0::2] == 1).all() and (c[1::2] == 2).all()
+
+
+def _bytes_of(arr):
+    import numpy as np
+
+    return arr.numpy().view(np.uint8).reshape(-1).copy()
+
+
+def _fresh_like(arr, pattern: int):
+    """A new Warp array of ``arr``'s type and shape, every byte ``pattern`` (so unwritten entries show)."""
+    import numpy as np
+    import warp as wp
+
+    out = wp.empty(arr.shape, dtype=arr.dtype, device=arr.device)
+    out.numpy().view(np.uint8).reshape(-1)[:] = pattern
+    return out
+
+
+@pytest.mark.parametrize("seed,kind,deg,n,threads,render_deg,poison", [
+    (201, "mixed", 3, 1501, 2, None, False), (202, "aniso", 2, 1003, 1, None, True),
+    (203, "offscreen", 0, 997, 2, None, False), (204, "overlap", 1, 1500, 3, None, True),
+    (205, "mixed", 3, 1203, 2, 1, True), (206, "mixed", 3, 1499, 1, None, True)])
+def test_project_fwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg, n, threads, render_deg, poison):
+    """project_fwd 8 Gaussians at a time (``kernels.raster.PROJECT8``; float32 on AVX2 CPUs without AVX-512) against
+    the scalar Warp kernel on the renderer's own launch arguments: every output array byte for byte (the packed
+    Splats, sort keys and bad-input flags too, each handed out with every byte set, so an entry one path leaves
+    unwritten and the other writes shows), with culled Gaussians (behind, near the camera, off-screen, faint) in
+    the groups, thread ranges that leave partial groups, SH degrees 0–3 (16-coefficient rows transposed, others
+    gathered), degree-3 storage rendered at degree 1, and (``poison``) a NaN mean, an infinite SH coefficient and
+    a zero quaternion in the groups. On an AVX2 CPU without AVX-512 the 8-lane body must have run."""
+    import warp as wp
+
+    import kernels.raster as kr
+
+    scene, cam = make_scene(n, seed, kind=kind, sh_degree=deg, width=77, height=53)
+    calls = []
+    real_project = kr._project_fwd
+    monkeypatch.setattr(kr, "_project_fwd", lambda *a: (calls.append(a), real_project(*a)))
+    monkeypatch.setattr(kr, "PROJECT8", True)
+    leaves = {k: scene[k].clone() for k in PARAMS}
+    wamwarp.render(leaves, cam, threads=threads, sh_degree=render_deg)
+    checked = 0
+    for K, dev, common, outs, b, e, m, w_slot in calls:
+        common = list(common)
+        if poison:  # copies of the inputs with bad entries in the first groups
+            means, quats, sh = (wp.clone(common[j]) for j in (0, 1, 4))
+            means.numpy()[b + 3] = float("nan")
+            quats.numpy()[b + 9] = 0.0
+            sh.numpy()[b + 12, 0] = float("inf")
+            common[0], common[1], common[4] = means, quats, sh
+        results = []
+        for project8 in (True, False):
+            fresh = [_fresh_like(o, 0xA5) for o in outs]
+            monkeypatch.setattr(kr, "PROJECT8", project8)
+            real_project(K, dev, common, fresh, b, e, m, w_slot)
+            results.append([_bytes_of(o) for o in fresh])
+        for j, (x, y) in enumerate(zip(*results)):
+            assert (x == y).all(), f"output {j} of the range [{b}, {e})"
+        checked += 1
+    assert checked
+    r = wp.to_torch(calls[0][3][5])  # radius: culled and drawn Gaussians in the scene
+    assert (r > 0).any() and ((r <= 0).any() or kind == "overlap")
+    flags = _cpu_flags()
+    if "avx2" in flags and "avx512f" not in flags:
+        assert kr._PROJECT8_FWD_COMPILED is True
