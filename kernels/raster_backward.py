@@ -306,7 +306,23 @@ EXP8
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
     }
     float* gp = (float*)grad.data + (long long)grad_index * 10;
-    for (int j = 0; j < 10; ++j) {
+    // sums 0-7 side by side: h = lanes l + (l + 4) of two sums in one vector, then (h0 + h2, h1 + h3) of four, then
+    // the two halves of eight: each sum's additions are those of the per-sum code below (the same bits), in ~20
+    // shuffles and adds instead of ~60 extracts and scalar adds; gp[0..7] in one 8-float load, add and store
+    auto h2 = [](f8 x, f8 y) {  // (x0 + x4, …, x3 + x7, y0 + y4, …, y3 + y7)
+        return __builtin_shufflevector(x, y, 0, 1, 2, 3, 8, 9, 10, 11)
+            + __builtin_shufflevector(x, y, 4, 5, 6, 7, 12, 13, 14, 15);
+    };
+    auto g4 = [&](int j) {  // sums j … j + 3: (h_j0 + h_j2, h_j1 + h_j3, h_(j+1)0 + …, …)
+        const f8 xa = h2(S[j], S[j + 2]), xb = h2(S[j + 1], S[j + 3]);  // (h_j | h_(j+2)), (h_(j+1) | h_(j+3))
+        return __builtin_shufflevector(xa, xb, 0, 1, 8, 9, 4, 5, 12, 13)
+            + __builtin_shufflevector(xa, xb, 2, 3, 10, 11, 6, 7, 14, 15);
+    };
+    const f8 ga = g4(0), gb = g4(4);
+    const f8 r8 = __builtin_shufflevector(ga, gb, 0, 2, 4, 6, 8, 10, 12, 14)
+        + __builtin_shufflevector(ga, gb, 1, 3, 5, 7, 9, 11, 13, 15);
+    *(f8u*)gp = *(const f8u*)gp + r8;
+    for (int j = 8; j < 10; ++j) {
         const f4 s4 = __builtin_shufflevector(S[j], S[j], 0, 1, 2, 3) + __builtin_shufflevector(S[j], S[j], 4, 5, 6, 7);
         gp[j] += (s4[0] + s4[2]) + (s4[1] + s4[3]);
     }
