@@ -188,28 +188,41 @@ ROW8_TYPES
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + c * dy * dy) - b * dy * *(const f8u*)(dxs + s);
         return *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
     };
-    // its ten terms into T (masked: idle lanes hold +0, which leaves a sum that started at +0 unchanged, bit for
-    // bit) and the row's T and S planes updated. No branch: two calls in one block let the compiler interleave two
-    // windows' exp / division chains (each a long dependency chain)
-    auto terms = [&](int s, int py, const float* fa_row, f8* T) {
-        const int ry = py - y0;
+    // one window's geometry-only part: its α and 1 / (1 − α) (no state: the windows of an entry touch different
+    // pixels, so the entry's windows all do this first, independent of one another, and the core overlaps their
+    // long exp and division chains; then each window's state part below)
+    struct Win { f8 G, al, inv; i8 live, lu; };
+    auto pre = [&](int s, int py, i8 live, Win& W) {
         const float dy = (float)py + 0.5f - v;
-        float* q = state.data + base + ry * 16 + s;
-        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
         const float cdy = c * dy * dy;
         const float bdy = b * dy;
         const f8 dx = *(const f8u*)(dxs + s);
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
-        const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
 EXP8
         const f8 raw = o * G;
         const i8 unclamped = raw < alpha_max;
         const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, raw, (f8)unclamped);
         const f8 one_minus = 1.0f - al;
+        W.G = G;
+        W.al = al;
+        W.inv = 1.0f / one_minus;
+        W.live = live;
+        W.lu = live & unclamped;
+    };
+    // its ten terms into T (masked: idle lanes hold +0, which leaves a sum that started at +0 unchanged, bit for
+    // bit) and the row's T and S planes updated
+    auto terms = [&](int s, int py, const float* fa_row, const Win& W, f8* T) {
+        const int ry = py - y0;
+        const float dy = (float)py + 0.5f - v;
+        float* q = state.data + base + ry * 16 + s;
+        const float bdy = b * dy;
+        const f8 dx = *(const f8u*)(dxs + s);
+        const i8 live = W.live;
+        const f8 G = W.G, al = W.al, inv_one_minus = W.inv;
+        const f8 one_minus = 1.0f - al;
         const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
             vd = *(const f8u*)(q + 768);
         const f8 t_behind = *(const f8u*)(q + 1024), behind = *(const f8u*)(q + 1280), tfv = *(const f8u*)(q + 1536);
-        const f8 inv_one_minus = 1.0f / one_minus;
         const f8 t = t_behind * inv_one_minus;
         const f8 w = al * t;
         const f8 fv = c0 * vr + c1 * vg + c2 * vb + z * vd + *(const f8u*)(fa_row + s);
@@ -223,7 +236,7 @@ EXP8
         T[7] = (f8)((i8)(wv * vg) & live);
         T[8] = (f8)((i8)(wv * vb) & live);
         T[9] = (f8)((i8)(wv * vd) & live);
-        const i8 lu = live & unclamped;
+        const i8 lu = W.lu;
         const f8 v_pow = (f8)((i8)(al * v_al) & lu);
         T[5] = (f8)((i8)(G * v_al) & lu);
         T[2] = *(const f8u*)(hdx2 + s) * v_pow;
@@ -247,60 +260,48 @@ EXP8
     auto lanes = [](i8 m) { return __builtin_ia32_movmskps256((f8)m); };
     // the sums of the 16 lanes, pairwise 16 → 8 → 4 → 2 → 1 as in the 16-lane code: the first step adds lane l + 8
     // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window. Each lane's
-    // rows are added in ascending order (two windows computed side by side, then added in that order)
+    // rows are added in ascending order (all windows' α first, see pre, then their terms in that order)
     typedef float f4 __attribute__((vector_size(16)));
     f8 S[10];
     const int first = __builtin_ctz(any), last = 31 - __builtin_clz(any);
-    if (last - first < 8) {
+    Win Wb[32];
+    int wrow[32];
+    int nw = 0;
+    if (last - first < 8) {  // one window per row, at s
         const int s = first < 8 ? first : 8;
         f8 A[10] = {};
-        int rows_l[16], nr = 0;
-        for (int py = py_lo; py <= py_hi; ++py)
-            if (rmask[py - y0]) rows_l[nr++] = py;
-        int t = 0;
-        while (t < nr) {
-            const int pa = rows_l[t];
-            const bool la = lanes(live_of(s, pa)) != 0;
-            if (la && t + 1 < nr && lanes(live_of(s, rows_l[t + 1]))) {
-                const int pb = rows_l[t + 1];
-                f8 T1[10], T2[10];
-                load_fa(pa, fa);
-                load_fa(pb, fa2);
-                terms(s, pa, fa, T1);
-                terms(s, pb, fa2, T2);
-                add_terms(A, T1);
-                add_terms(A, T2);
-                t += 2;
-                continue;
-            }
-            if (la) {
-                f8 T1[10];
-                load_fa(pa, fa);
-                terms(s, pa, fa, T1);
-                add_terms(A, T1);
-            }
-            t += 1;
+        for (int py = py_lo; py <= py_hi; ++py) {
+            if (!rmask[py - y0]) continue;
+            const i8 lv = live_of(s, py);
+            if (!lanes(lv)) continue;
+            pre(s, py, lv, Wb[nw]);
+            wrow[nw++] = py;
+        }
+        for (int w = 0; w < nw; ++w) {
+            f8 T1[10];
+            load_fa(wrow[w], fa);
+            terms(s, wrow[w], fa, Wb[w], T1);
+            add_terms(A, T1);
         }
         const i8 rot = ((i8){0, 1, 2, 3, 4, 5, 6, 7} - s) & 7;
         for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
-    } else {  // both halves: a row's two windows side by side (each lane's rows in ascending order)
+    } else {  // both halves: each lane's rows in ascending order
         f8 A[10] = {}, B[10] = {};
         for (int py = py_lo; py <= py_hi; ++py) {
             const int rm = rmask[py - y0];
-            if (!rm) continue;
-            load_fa(py, fa);
-            f8 T1[10], T2[10];
-            if ((rm & 255) && (rm >> 8)) {
-                terms(0, py, fa, T1);
-                terms(8, py, fa, T2);
-                add_terms(A, T1);
-                add_terms(B, T2);
-            } else if (rm & 255) {
-                terms(0, py, fa, T1);
+            if (rm & 255) { pre(0, py, live_of(0, py), Wb[nw]); wrow[nw++] = py; }
+            if (rm >> 8) { pre(8, py, live_of(8, py), Wb[nw]); wrow[nw++] = py + 1024; }
+        }
+        for (int w = 0; w < nw; ++w) {
+            const int py = wrow[w] & 1023;
+            if (w == 0 || py != (wrow[w - 1] & 1023)) load_fa(py, fa);
+            f8 T1[10];
+            if (wrow[w] < 1024) {
+                terms(0, py, fa, Wb[w], T1);
                 add_terms(A, T1);
             } else {
-                terms(8, py, fa, T2);
-                add_terms(B, T2);
+                terms(8, py, fa, Wb[w], T1);
+                add_terms(B, T1);
             }
         }
         for (int j = 0; j < 10; ++j) S[j] = A[j] + B[j];
