@@ -180,24 +180,19 @@ ROW8_TYPES
         any |= live16;
     }
     if (!any) return 0;
-    // one window of the row (lanes s..s+7): which lanes take part
-    auto live_of = [&](int s, int py) {
-        const int ry = py - y0;
-        const float dy = (float)py + 0.5f - v;
-        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
-        const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + c * dy * dy) - b * dy * *(const f8u*)(dxs + s);
-        return *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
-    };
     // one window's geometry-only part: its α and 1 / (1 − α) (no state: the windows of an entry touch different
     // pixels, so the entry's windows all do this first, independent of one another, and the core overlaps their
     // long exp and division chains; then each window's state part below)
     struct Win { f8 G, al, inv; i8 live, lu; };
-    auto pre = [&](int s, int py, i8 live, Win& W) {
+    auto pre = [&](int s, int py, Win& W) {  // returns whether a lane of the window takes part
+        const int ry = py - y0;
         const float dy = (float)py + 0.5f - v;
         const float cdy = c * dy * dy;
         const float bdy = b * dy;
+        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
         const f8 dx = *(const f8u*)(dxs + s);
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
+        const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
 EXP8
         const f8 raw = o * G;
         const i8 unclamped = raw < alpha_max;
@@ -208,6 +203,7 @@ EXP8
         W.inv = 1.0f / one_minus;
         W.live = live;
         W.lu = live & unclamped;
+        return __builtin_ia32_movmskps256((f8)live) != 0;
     };
     // its ten terms into T (masked: idle lanes hold +0, which leaves a sum that started at +0 unchanged, bit for
     // bit) and the row's T and S planes updated
@@ -257,7 +253,6 @@ EXP8
             for (int l = 0; l < nx; ++l) dst[l] = ap[l];
         }
     };
-    auto lanes = [](i8 m) { return __builtin_ia32_movmskps256((f8)m); };
     // the sums of the 16 lanes, pairwise 16 → 8 → 4 → 2 → 1 as in the 16-lane code: the first step adds lane l + 8
     // to lane l; with one window at s (the other lanes zero) that is lane (l − s) mod 8 of the window. Each lane's
     // rows are added in ascending order (all windows' α first, see pre, then their terms in that order)
@@ -271,11 +266,7 @@ EXP8
         const int s = first < 8 ? first : 8;
         f8 A[10] = {};
         for (int py = py_lo; py <= py_hi; ++py) {
-            if (!rmask[py - y0]) continue;
-            const i8 lv = live_of(s, py);
-            if (!lanes(lv)) continue;
-            pre(s, py, lv, Wb[nw]);
-            wrow[nw++] = py;
+            if (rmask[py - y0] && pre(s, py, Wb[nw])) wrow[nw++] = py;
         }
         for (int w = 0; w < nw; ++w) {
             f8 T1[10];
@@ -289,8 +280,8 @@ EXP8
         f8 A[10] = {}, B[10] = {};
         for (int py = py_lo; py <= py_hi; ++py) {
             const int rm = rmask[py - y0];
-            if (rm & 255) { pre(0, py, live_of(0, py), Wb[nw]); wrow[nw++] = py; }
-            if (rm >> 8) { pre(8, py, live_of(8, py), Wb[nw]); wrow[nw++] = py + 1024; }
+            if (rm & 255) { pre(0, py, Wb[nw]); wrow[nw++] = py; }
+            if (rm >> 8) { pre(8, py, Wb[nw]); wrow[nw++] = py + 1024; }
         }
         for (int w = 0; w < nw; ++w) {
             const int py = wrow[w] & 1023;
