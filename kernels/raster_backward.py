@@ -245,8 +245,6 @@ EXP8
         A[0] += T[0]; A[1] += T[1]; A[2] -= T[2]; A[3] -= T[3]; A[4] -= T[4];
         A[5] += T[5]; A[6] += T[6]; A[7] += T[7]; A[8] += T[8]; A[9] += T[9];
     };
-    float fa2[16];
-    for (int l = 0; l < 16; ++l) fa2[l] = 0.0f;
     auto load_fa = [&](int py, float* dst) {
         if (sg >= 0) {
             const float* ap = v_attr.data + (long long)sg * v_attr.shape[1] + py * width + x0;
