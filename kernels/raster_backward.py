@@ -482,55 +482,7 @@ WW_SH_ROWS16
     for (int c = 0; c < 3; ++c) v_dvec[c] = (v_d[c] - d[c] * dd) / dn;
 
     // -- recompute the projection
-    const M3 R = uni(rot_cw);
-    f8 pc[3];
-    matvec(R, m, pc);
-    for (int c = 0; c < 3; ++c) pc[c] = pc[c] + trans_cw.c[c];
-    const f8 z = pc[2];
-    const f8 qn2 = ((zero + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2] + q[3] * q[3];
-    const f8 qnorm = __builtin_elementwise_sqrt(qn2);
-    f8 qn[4];
-    for (int c = 0; c < 4; ++c) qn[c] = q[c] / qnorm;
-    M3 rg;
-    {
-        const f8 w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
-        rg.m[0][0] = one - 2.0f * (qy * qy + qz * qz); rg.m[0][1] = 2.0f * (qx * qy - w * qz);
-        rg.m[0][2] = 2.0f * (qx * qz + w * qy);
-        rg.m[1][0] = 2.0f * (qx * qy + w * qz); rg.m[1][1] = one - 2.0f * (qx * qx + qz * qz);
-        rg.m[1][2] = 2.0f * (qy * qz - w * qx);
-        rg.m[2][0] = 2.0f * (qx * qz - w * qy); rg.m[2][1] = 2.0f * (qy * qz + w * qx);
-        rg.m[2][2] = one - 2.0f * (qx * qx + qy * qy);
-    }
-    f8 sc[3];
-    for (int c = 0; c < 3; ++c) WW_GATHER(sc[c], wp::exp(log_scales.data[i].c[c]));
-    M3 mm;
-    for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) mm.m[r][c] = rg.m[r][c] * sc[c];
-    const M3 cov_w = matmul(mm, transp(mm));
-    const M3 cov_c = matmul(matmul(R, cov_w), transp(R));
-    // ewa_project
-    const f8 rz = one / z;
-    const float tan_x = 0.5f * (float)width / fx;
-    const float tan_y = 0.5f * (float)height / fy;
-    const float lim_x_pos = ((float)width - cx) / fx + (float)0.3 * tan_x;
-    const float lim_x_neg = cx / fx + (float)0.3 * tan_x;
-    const float lim_y_pos = ((float)height - cy) / fy + (float)0.3 * tan_y;
-    const float lim_y_neg = cy / fy + (float)0.3 * tan_y;
-    const f8 xr = pc[0] * rz, yr = pc[1] * rz;
-    const i8 x_free = (xr >= -lim_x_neg) & (xr <= lim_x_pos);
-    const i8 y_free = (yr >= -lim_y_neg) & (yr <= lim_y_pos);
-    const f8 tx = z * wmin(zero + lim_x_pos, wmax(zero - lim_x_neg, xr));
-    const f8 ty = z * wmin(zero + lim_y_pos, wmax(zero - lim_y_neg, yr));
-    const f8 j0[3] = {fx * rz, zero, -fx * tx * rz * rz};
-    const f8 j1[3] = {zero, fy * rz, -fy * ty * rz * rz};
-    f8 t0[3], t1[3];
-    matvec(cov_c, j0, t0);
-    matvec(cov_c, j1, t1);
-    const float eps2d = (float)0.3;
-    const f8 a = dot3(j0, t0) + eps2d;
-    const f8 b = dot3(j0, t1);
-    const f8 c = dot3(j1, t1) + eps2d;
-    const f8 det = a * c - b * b;
+WW_PROJECTION
     const f8 ia = c / det, ib = -b / det, ic = a / det;
 
     // -- conic → 2D covariance entries

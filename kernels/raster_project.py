@@ -5,7 +5,8 @@ from types import SimpleNamespace
 import warp as wp
 
 from .raster_common import DEPTH_KEY_CULLED as _DEPTH_KEY_CULLED
-from .raster_common import ALPHA_MIN, ROW8_COND, SIGMA_EXTENT, TILE_SIZE, common, project8_snippet, stage_module  # noqa: F401
+from .raster_common import (ALPHA_MIN, SIGMA_EXTENT, TILE_SIZE, common,  # noqa: F401
+                            project8_snippet, stage_module)
 
 __all__ = ["build", "PROJECT_FWD8_SNIPPET"]
 
@@ -73,53 +74,8 @@ WW_SH_ROWS16
         for (int k = 4; k < top; ++k)
             for (int c = 0; c < 3; ++c) col[c] = col[c] + bk[k - 4] * coef(k, c);
     }
-    // -- camera point and the 3D / camera covariance (covariance_world; rot_cw * cov_w * transpose(rot_cw))
-    const M3 R = uni(rot_cw);
-    f8 pc[3];
-    matvec(R, m, pc);
-    for (int c = 0; c < 3; ++c) pc[c] = pc[c] + trans_cw.c[c];
-    const f8 z = pc[2];
-    const f8 qn2 = (((zero + q[0] * q[0]) + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3];
-    const f8 qnorm = __builtin_elementwise_sqrt(qn2);
-    f8 qn[4];
-    for (int c = 0; c < 4; ++c) qn[c] = q[c] / qnorm;
-    M3 rg;
-    {
-        const f8 w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
-        rg.m[0][0] = one - 2.0f * (qy * qy + qz * qz); rg.m[0][1] = 2.0f * (qx * qy - w * qz);
-        rg.m[0][2] = 2.0f * (qx * qz + w * qy);
-        rg.m[1][0] = 2.0f * (qx * qy + w * qz); rg.m[1][1] = one - 2.0f * (qx * qx + qz * qz);
-        rg.m[1][2] = 2.0f * (qy * qz - w * qx);
-        rg.m[2][0] = 2.0f * (qx * qz - w * qy); rg.m[2][1] = 2.0f * (qy * qz + w * qx);
-        rg.m[2][2] = one - 2.0f * (qx * qx + qy * qy);
-    }
-    f8 sc[3];
-    for (int c = 0; c < 3; ++c) WW_GATHER(sc[c], wp::exp(log_scales.data[i].c[c]));
-    M3 mm;
-    for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) mm.m[r][c] = rg.m[r][c] * sc[c];
-    const M3 cov_c = matmul(matmul(R, matmul(mm, transp(mm))), transp(R));
-    // -- ewa_project (a, b, c), det, the projected mean
-    const f8 rz = one / z;
-    const float tan_x = 0.5f * (float)width / fx;
-    const float tan_y = 0.5f * (float)height / fy;
-    const float lim_x_pos = ((float)width - cx) / fx + (float)0.3 * tan_x;
-    const float lim_x_neg = cx / fx + (float)0.3 * tan_x;
-    const float lim_y_pos = ((float)height - cy) / fy + (float)0.3 * tan_y;
-    const float lim_y_neg = cy / fy + (float)0.3 * tan_y;
-    const f8 xr = pc[0] * rz, yr = pc[1] * rz;
-    const f8 tx = z * wmin(zero + lim_x_pos, wmax(zero - lim_x_neg, xr));
-    const f8 ty = z * wmin(zero + lim_y_pos, wmax(zero - lim_y_neg, yr));
-    const f8 j0[3] = {fx * rz, zero, -fx * tx * rz * rz};
-    const f8 j1[3] = {zero, fy * rz, -fy * ty * rz * rz};
-    f8 t0[3], t1[3];
-    matvec(cov_c, j0, t0);
-    matvec(cov_c, j1, t1);
-    const float eps2d = (float)0.3;
-    const f8 a = dot3(j0, t0) + eps2d;
-    const f8 b = dot3(j0, t1);
-    const f8 c = dot3(j1, t1) + eps2d;
-    const f8 det = a * c - b * b;
+    // -- camera point, Σ = M Mᵀ, Σc = R Σ Rᵀ, ewa_project (a, b, c) and det (PROJECT8_PROJECTION)
+WW_PROJECTION
     // -- opacity, extent, box and tile rectangle (the scalar kernel's expressions; garbage in lanes it drops)
     f8 e_neg;
     WW_GATHER(e_neg, wp::exp(-opacity_logits.data[i]));
@@ -374,30 +330,31 @@ def build(real) -> SimpleNamespace:
 
         @wp.func_native(snippet)
         def project_fwd8_block(
-        means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
-        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
-        trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
-        near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, i0: int, end: int,
-        key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
-        opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
-        radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
-        depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
-        depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat)) -> int:
+            means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+            opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
+            trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+            near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, i0: int, end: int,
+            key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
+            opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
+            radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
+            depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
+            depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat),
+        ) -> int:
             """project_fwd of Gaussians i0 … min(i0 + 8, end) − 1 (see PROJECT_FWD8_SNIPPET). Returns 1, or 0 where
             the AVX2 body is not compiled in (nothing written)."""
             ...
 
         @wp.kernel(module=module)
         def project_fwd8(
-        means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
-        opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
-        trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
-        near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, begin: int, end: int,
-        key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
-        opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
-        radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
-        depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
-        depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat),
+            means: wp.array(dtype=vec3), quats: wp.array(dtype=vec4), log_scales: wp.array(dtype=vec3),
+            opacity_logits: wp.array(dtype=real), sh: wp.array2d(dtype=vec3), sh_count: int, rot_cw: mat33,
+            trans_cw: vec3, campos: vec3, fx: real, fy: real, cx: real, cy: real, width: int, height: int,
+            near: real, far: real, tiles_x: int, tiles_y: int, far_key_scale: wp.float64, begin: int, end: int,
+            key_split: int, slot: wp.array(dtype=wp.int32), mean2d: wp.array(dtype=vec2), conic: wp.array(dtype=vec3),
+            opacity: wp.array(dtype=real), color: wp.array(dtype=vec3), depth: wp.array(dtype=real),
+            radius: wp.array(dtype=real), rect: wp.array(dtype=wp.vec4i), tile_count: wp.array(dtype=wp.int32),
+            depth_key: wp.array(dtype=wp.float32), order: wp.array(dtype=wp.int32),
+            depth_key_q: wp.array(dtype=wp.int64), bad: wp.array(dtype=wp.int32), splat_g: wp.array(dtype=Splat),
             done: wp.array(dtype=wp.int32),
         ):
             """dim ⌈(end − begin)/8⌉: project_fwd of Gaussians [begin, end), 8 per thread (AVX2 CPUs); the
