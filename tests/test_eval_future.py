@@ -243,7 +243,7 @@ def test_pipeline_uses_the_engine_world_model_for_wamwarp_only(synth_folder, cv_
     assert state.dynamic.count > 0
     policy = PolicyModel.load(cv_policy)
     args = (state, 2, src.camera_pose(5), src.image(3))
-    rigid = FuturePipeline(policy).predict(*args)
+    rigid = FuturePipeline(policy, engine=Engine(world_model=None)).predict(*args)
     assert rigid["wamwarp"].image is rigid["wamwarp_rigid"].image  # W is rigid transport: one prediction
     learned = FuturePipeline(policy, engine=Engine(world_model=_ShiftAllSplats())).predict(*args)
     assert np.allclose(learned["wamwarp_rigid"].image, rigid["wamwarp_rigid"].image)

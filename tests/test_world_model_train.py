@@ -133,6 +133,23 @@ def test_cli_bad_input(tmp_path):
                  "--horizons", "0"]) == 2
     assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
                  "--anchor-weight", "-1"]) == 2
+    assert main(["train-world", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"),
+                 "--center-weight", "nan"]) == 2
+
+
+def test_center_weight_scales_only_the_centre_term(synth_dir):
+    from training.train_world import LOSS_WEIGHTS, prefix_loss
+    from training.world_data import load_sequences, make_prefix
+
+    pre = make_prefix(load_sequences(synth_dir)[0], 1, (2,), stride=2)
+    torch.manual_seed(0)
+    model = WorldModel().eval()  # no dropout: the two evaluations see the same function
+    with torch.no_grad():
+        model.twist_mlp[-1].bias.fill_(0.5)  # non-zero part twists: the articulated objects' centres move off t_a
+    loss, terms = prefix_loss(model, pre, photometric=False)
+    loss0, terms0 = prefix_loss(model, pre, photometric=False, center_weight=0.0)
+    assert terms["center"] > 1e-3 and terms0 == terms
+    assert abs(float(loss - loss0) - LOSS_WEIGHTS["center"] * terms["center"]) < 1e-6
 
 
 def test_splat_loss_weights_each_object_equally():

@@ -69,6 +69,10 @@ def add_arguments(p) -> None:
                    help="stop (resumably, at the end of the epoch that reaches it) after this many optimiser steps")
     p.add_argument("--anchor-weight", type=float, default=LOSS_WEIGHTS["anchor"],
                    help="weight of L_anchor = Σ ||θ − θ₀||² over the geometry parameters (paper: 0.05)")
+    p.add_argument("--center-weight", type=float, default=LOSS_WEIGHTS["center"],
+                   help="weight of L_center (paper: 0.5). Its ρ_W (ε = 1e-6) has a kink where an object's mean "
+                        "displacement equals t_a, i.e. at rigid transport: it holds W's part twists at zero (see "
+                        "docs/world_model.md, sixth session)")
     p.add_argument("--geometry-only", action="store_true",
                    help="train on L_splat, L_center and L_anchor only: no rendering, so no L_photo/L_miss, and the "
                         "appearance branch keeps its identity initialisation (a CPU-budget mode)")
@@ -115,10 +119,11 @@ def splat_loss(pred: torch.Tensor, dest: torch.Tensor, conf: torch.Tensor, splat
     return (num[has] / den[has]).mean()
 
 
-def prefix_loss(model, prefix, *, engine=None, photometric: bool = True, splat_eps: float = EPS
-                ) -> tuple[torch.Tensor, dict]:
+def prefix_loss(model, prefix, *, engine=None, photometric: bool = True, splat_eps: float = EPS,
+                center_weight: float = LOSS_WEIGHTS["center"]) -> tuple[torch.Tensor, dict]:
     """L_W of one prefix (module docstring); returns the loss and its terms (floats). ``photometric=False``
-    leaves out L_photo and L_miss (no rendering); ``splat_eps`` is L_splat's Charbonnier ε (m)."""
+    leaves out L_photo and L_miss (no rendering); ``splat_eps`` is L_splat's Charbonnier ε (m);
+    ``center_weight`` L_center's weight (the paper's 0.5 unless given)."""
     from wamwarp import Engine
 
     engine = engine or Engine(world_model=model)
@@ -144,7 +149,7 @@ def prefix_loss(model, prefix, *, engine=None, photometric: bool = True, splat_e
             weights.append(o.confidence)
         w = torch.tensor(weights, dtype=torch.float32)
         l_center = (w * torch.stack(centre_terms)).sum() / w.sum().clamp(min=1e-12)
-        lw = LOSS_WEIGHTS
+        lw = {**LOSS_WEIGHTS, "center": center_weight}
         if not photometric:
             total = total + lw["splat"] * l_splat + lw["center"] * l_center
             for name, v in (("splat", l_splat), ("center", l_center)):
@@ -216,6 +221,8 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
               else {}),
            **({"local_attention": args.local_attention} if getattr(args, "local_attention", 0.0) else {}),
            **({"splat_eps": args.splat_eps} if getattr(args, "splat_eps", EPS) != EPS else {}),
+           **({"center_weight": args.center_weight}
+              if getattr(args, "center_weight", LOSS_WEIGHTS["center"]) != LOSS_WEIGHTS["center"] else {}),
            **({"one_horizon": True} if getattr(args, "one_horizon", False) else {})}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -284,6 +291,8 @@ def run(args) -> int:
             raise UsageError(f"--{name.replace('_', '-')}: must be ≥ 1, got {getattr(args, name)}")
     if not (args.anchor_weight >= 0 and math.isfinite(args.anchor_weight)):
         raise UsageError(f"--anchor-weight: must be a finite number ≥ 0, got {args.anchor_weight}")
+    if not (args.center_weight >= 0 and math.isfinite(args.center_weight)):
+        raise UsageError(f"--center-weight: must be a finite number ≥ 0, got {args.center_weight}")
     if not (args.splat_eps > 0 and math.isfinite(args.splat_eps)):
         raise UsageError(f"--splat-eps: must be a finite number > 0, got {args.splat_eps}")
     if not (args.lr > 0 and math.isfinite(args.lr)) or not args.clip > 0:
@@ -345,7 +354,7 @@ def run(args) -> int:
                     pick = np.random.default_rng([args.seed, step, int(i)]).integers(len(pf.targets))
                     pf = dataclasses.replace(pf, targets=[pf.targets[pick]])
                 loss, terms = prefix_loss(model, pf, engine=engine, photometric=not args.geometry_only,
-                                          splat_eps=args.splat_eps)
+                                          splat_eps=args.splat_eps, center_weight=args.center_weight)
                 (loss / len(batch)).backward()
                 local = local + float(loss.detach())
                 for k, v in terms.items():
@@ -398,7 +407,8 @@ def run(args) -> int:
                              "stride": args.stride, "every": args.every, "max_object_splats": args.max_object_splats,
                              "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
                              "anchor_weight": args.anchor_weight, "local_attention": args.local_attention,
-                             "splat_eps": args.splat_eps, "one_horizon": args.one_horizon,
+                             "splat_eps": args.splat_eps, "center_weight": args.center_weight,
+                             "one_horizon": args.one_horizon,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
         model.eval()
