@@ -380,10 +380,12 @@ class TypedTensorLayer(nn.Module):
         self.scale_vec = nn.Parameter(torch.full((), 0.1))
 
     def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True,
-                out_buffer: torch.Tensor | None = None):
+                out_buffer: torch.Tensor | None = None, in_place: bool = False):
         """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota_obj [B, 3] (ι_a per object), node_obj [Nn]
         → (phi', V', weights [E, M], or None when ``need_weights`` is False); ``out_buffer``: the edge kernel's
-        output buffer (inference, :func:`kernels.edge_attention.edge_attention`)."""
+        output buffer (inference, :func:`kernels.edge_attention.edge_attention`); ``in_place``: on the inference
+        path (no autograd graph recorded) phi' and V' overwrite ``phi`` and ``V`` (the caller owns them: no fresh
+        [Nn, w] output per layer, whose page faults cost ~30 ms at 50k splats); ignored when a gradient is recorded."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         kernel_in = (q, V, self.attn_dst(phi), self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
@@ -397,52 +399,58 @@ class TypedTensorLayer(nn.Module):
         # ΔV = Σ_m a^m_τ ⊙ out_Δ + b^m_τ ⊙ out_V and agg = [head mean of out_e (first type); (second type)]
         flat = out.reshape(out.shape[0], -1)
         mix = _segment_mix(self.gate_a, self.gate_b)  # [4 types, M·22, 3C + 20]
+        mix = F.pad(mix, (0, (-mix.shape[2]) % 8))  # zero columns to a multiple of 8: MKL's GEMM is ×1.4 faster
         z = torch.cat([torch.addmm(flat[:n] @ mix[0], flat[n:2 * n], mix[1]),
                        torch.addmm(flat[2 * n:2 * n + p] @ mix[2], flat[2 * n + p:], mix[3])])  # [Nn, 3C + 20]
         dv = z[:, :3 * c].reshape(-1, c, 3)
-        agg = z[:, 3 * c:]  # [Nn, 20]
+        agg = z[:, 3 * c:3 * c + 2 * N_INVARIANTS]  # [Nn, 20]
         gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
-        if self.training or _records_grad((phi, agg, gamma, beta, self.scale_phi, self.norm.weight,
-                                           *self.swiglu.parameters())):
+        rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
+        if self.training or _records_grad((phi, V, agg, dv, gamma, beta, self.scale_phi, self.scale_vec,
+                                           self.norm.weight, *self.swiglu.parameters())):
             upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
                 + beta[node_obj]
             phi = phi + self.scale_phi * upd
+            V = V + self.scale_vec * dv / rms
         else:
             phi = self._scalar_update_inference(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta,
-                                                node_obj)
-        rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
-        V = V + self.scale_vec * dv / rms
+                                                node_obj, out=phi if in_place else None)
+            V = V.addcmul_(dv, self.scale_vec / rms) if in_place else V + self.scale_vec * dv / rms
         return phi, V, weights
 
     INFERENCE_ROWS = 2048
     """Rows per block and torch thread of the inference scalar update (its [rows, 2·hidden] intermediates stay in
     cache; with more threads, fewer and larger blocks: each op's thread start-up is paid once per block)."""
 
-    def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
+    def _scalar_update_inference(self, phi, agg, gain, shift, node_obj, out=None):
         """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
         ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks within
         runs of nodes of one object: ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same
         function as the training path, rearranged: the RMSNorm gain is folded into SwiGLU's first weights and
-        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each block's
-        object's gain and shift broadcast (no per-row gathers)."""
+        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each object's
+        gain into the down projection's weights and bias (with the shift: φ + c_o + act @ (W_down ⊙ gain_o), no
+        per-row gathers or broadcasts). ``out`` ``[Nn, w]``: where to write (may be ``phi`` itself: each block's
+        rows are read before they are written); default a fresh tensor."""
         sw, norm = self.swiglu, self.norm
         hidden = sw.down.in_features
         w = phi.shape[1]
         w_phi = (sw.gate_up.weight[:, :w] * norm.weight).T  # [w, 2·hidden]
         w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
-        w_down = sw.down.weight.T
-        new = torch.empty_like(phi)
+        w_down = sw.down.weight.T  # [hidden, w]
+        new = torch.empty_like(phi) if out is None else out
         rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
         cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
         for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
             o = int(node_obj[a])
+            w_down_o = w_down * gain[o]  # [hidden, w]
+            shift_o = torch.addcmul(shift[o], sw.down.bias, gain[o])  # [w]
             for r0 in range(a, b, rows):
                 sl = slice(r0, min(r0 + rows, b))
                 x = phi[sl]
                 h = torch.addmm(sw.gate_up.bias, agg[sl], w_agg)
                 h.addcmul_(x @ w_phi, torch.rsqrt((x * x).mean(-1, keepdim=True) + norm.eps))
                 act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
-                torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
+                torch.add(x, shift_o, out=new[sl]).addmm_(act, w_down_o)
         return new
 
 def _records_grad(tensors) -> bool:
@@ -564,7 +572,7 @@ class WorldModel(nn.Module):
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
             phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
-                                    out_buffer=buf)
+                                    out_buffer=buf, in_place=True)  # phi, V: this forward's own tensors
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
