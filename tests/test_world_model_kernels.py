@@ -103,3 +103,50 @@ def test_appearance_transport_softmax_and_gradients(device):
     assert torch.allclose(T, Tr.reshape(-1)) and torch.allclose(out, (Tr[..., None] * rgb[nbr.to(device)]).sum(1))
     assert torch.autograd.gradcheck(lambda lg, c: appearance_transport(offsets, lg, source, c), (logits, rgb),
                                     eps=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("heads", [4, 3])
+def test_node_mix_update_equals_the_segment_product(heads):
+    # the inference kernel against the training path's form: z = out[s] @ mix[τ] per segment, summed over a node's
+    # two segments, then V + s_V ΔV / RMS(ΔV) and agg = z[:, 9:29]; fp64, random rows (unused heads hold noise
+    # the kernel must ignore), splats and parts, and the launch split over 1 or 3 threads
+    from kernels.node_mix import node_mix_update
+    from wamwarp.models.world_model import _segment_mix
+
+    g = torch.Generator().manual_seed(3)
+    n, p = 11, 4
+    out = torch.randn(2 * n + 2 * p, 4, 22, generator=g, dtype=torch.float64)
+    a, b = (torch.randn(4, heads, 3, generator=g, dtype=torch.float64) for _ in range(2))
+    V = torch.randn(n + p, 3, 3, generator=g, dtype=torch.float64)
+    s_v = torch.tensor(0.37, dtype=torch.float64)
+    mix = _segment_mix(a, b)
+    flat = out[:, :heads].reshape(out.shape[0], -1)
+    z = torch.cat([flat[:n] @ mix[0] + flat[n:2 * n] @ mix[1], flat[2 * n:2 * n + p] @ mix[2] + flat[2 * n + p:] @ mix[3]])
+    dv = z[:, :9].reshape(-1, 3, 3)
+    want_v = V + s_v * dv / torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]
+    for threads in (1, 3):
+        got_v = V.clone()
+        agg = node_mix_update(out, a, b, s_v, got_v, n, p, threads=threads)
+        assert float((agg - z[:, 9:29]).abs().max()) < 1e-13
+        assert float((got_v - want_v).abs().max()) < 1e-13
+        assert float((got_v - V).abs().max()) > 1e-3  # V was updated in place
+    f32 = V.float().clone()
+    agg32 = node_mix_update(out.float(), a.float(), b.float(), s_v.float(), f32, n, p)
+    assert torch.allclose(agg32.double(), z[:, 9:29], atol=1e-5) and torch.allclose(f32.double(), want_v, atol=1e-5)
+
+
+def test_node_mix_update_bad_arguments():
+    from kernels.node_mix import node_mix_update
+
+    out, a, V, s = torch.zeros(6, 4, 22), torch.zeros(4, 4, 3), torch.zeros(3, 3, 3), torch.tensor(0.1)
+    node_mix_update(out, a, a, s, V, 2, 1)
+    with pytest.raises(ValueError, match="out: expected"):
+        node_mix_update(out[:5], a, a, s, V, 2, 1)
+    with pytest.raises(ValueError, match="gate_a"):
+        node_mix_update(out, torch.zeros(4, 5, 3), torch.zeros(4, 5, 3), s, V, 2, 1)
+    with pytest.raises(ValueError, match="V: expected"):
+        node_mix_update(out, a, a, s, torch.zeros(4, 3, 3), 2, 1)
+    with pytest.raises(ValueError, match="dtype"):
+        node_mix_update(out.double(), a, a, s, V, 2, 1)
+    with pytest.raises(ValueError, match="inference only"):
+        node_mix_update(out, a.clone().requires_grad_(True), a, s, V, 2, 1)

@@ -56,6 +56,7 @@ from torch import nn
 from kernels.blend import MAX_PARTS, blend_part_twists
 from kernels.edge_attention import edge_attention
 from kernels.knn_graph import knn_graph
+from kernels.node_mix import node_mix_update
 from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
@@ -394,6 +395,17 @@ class TypedTensorLayer(nn.Module):
                                       check_graph=False, out_buffer=_unless_grad(out_buffer, kernel_in))  # [S, M, 22]
         c = V.shape[1]
         n, p = graph.n_splats, graph.n_parts
+        gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
+        infer = not self.training and not _records_grad((phi, V, out, gamma, beta, self.gate_a, self.gate_b,
+                                                         self.scale_phi, self.scale_vec, self.norm.weight,
+                                                         *self.swiglu.parameters()))
+        if infer and in_place and out.is_contiguous() and c == 3:
+            # inference: ΔV, its RMS, the V update and the pooled invariants in one pass over the segment rows
+            # (kernels.node_mix; the same function as the products below, ~25× fewer multiply-adds)
+            agg = node_mix_update(out, self.gate_a, self.gate_b, self.scale_vec, V, n, p)
+            phi = self._scalar_update_inference(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta,
+                                                node_obj, out=phi)
+            return phi, V, weights
         # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
         # splats, parts) as one product per segment block with a [M·22, 3C + 20] matrix built from the gates:
         # ΔV = Σ_m a^m_τ ⊙ out_Δ + b^m_τ ⊙ out_V and agg = [head mean of out_e (first type); (second type)]
@@ -404,10 +416,8 @@ class TypedTensorLayer(nn.Module):
                        torch.addmm(flat[2 * n:2 * n + p] @ mix[2], flat[2 * n + p:], mix[3])])  # [Nn, 3C + 20]
         dv = z[:, :3 * c].reshape(-1, c, 3)
         agg = z[:, 3 * c:3 * c + 2 * N_INVARIANTS]  # [Nn, 20]
-        gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
         rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
-        if self.training or _records_grad((phi, V, agg, dv, gamma, beta, self.scale_phi, self.scale_vec,
-                                           self.norm.weight, *self.swiglu.parameters())):
+        if not infer:
             upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
                 + beta[node_obj]
             phi = phi + self.scale_phi * upd
