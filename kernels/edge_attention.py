@@ -47,6 +47,7 @@ generic over float32/float64.
 from __future__ import annotations
 
 import time
+import weakref
 from typing import Any
 
 import torch
@@ -637,6 +638,22 @@ def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return tuple(t.to(torch.int32).contiguous() for t in tables)
 
 
+_LAST_TABLES: list = [None, None, None]
+"""``[weakref to the offsets tensor, its version, its tables]`` of the last forward call: W's layers call the
+kernel with one graph four times, so the tables (and the launch split) are built once per step."""
+
+
+def _cached_lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """:func:`_lane_tables` of ``offsets``, reused when the same tensor object, unmodified (its version counter
+    unchanged), was the last call's."""
+    ref, version, tables = _LAST_TABLES
+    if ref is not None and ref() is offsets and version == offsets._version:
+        return tables
+    tables = _lane_tables(offsets)
+    _LAST_TABLES[:] = [weakref.ref(offsets), offsets._version, tables]
+    return tables
+
+
 def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
     """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
     longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
@@ -679,7 +696,7 @@ class _EdgeAttention(torch.autograd.Function):
             acc0 = torch.zeros(1, 4 * N_VALUES, LANES, dtype=q.dtype, device=q.device)
             pd0 = torch.zeros(1, HIDDEN, LANES, dtype=q.dtype, device=q.device)
             w_out = _wp(weights) if keep else wp.zeros((1, 4), dtype=_TYPES_SCALAR[q.dtype], device=device)
-            tables = _lane_tables(offsets)
+            tables = _cached_lane_tables(offsets)
             head = [int(keep), int(full), int(heads), *(_wp(t) for t in tables)]
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]

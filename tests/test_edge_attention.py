@@ -143,3 +143,27 @@ def test_out_buffer_is_written_and_checked():
             edge_attention(off, dst, src, *xs, out_buffer=torch.empty(30, 4, 22))
     with pytest.raises(ValueError, match="out_buffer: only without a gradient"):
         edge_attention(off, dst, src, *xs, out_buffer=buf)
+
+
+def test_lane_tables_are_reused_only_for_the_same_unmodified_offsets():
+    # the forward keeps the last call's lane tables for the same offsets tensor; changing the offsets in place (a
+    # different segmentation of the same edges) must rebuild them: the result equals the twin's on the new graph
+    import kernels.edge_attention as ea
+
+    (off, dst, src), xs = _graph(n_nodes=9, hidden=8, heads=4, seed=21)
+    off = off.to(torch.int32)
+    with torch.no_grad():
+        xs = [x.detach() for x in xs]
+        a, _ = edge_attention(off, dst, src, *xs)
+        assert ea._LAST_TABLES[0]() is off
+        b, _ = edge_attention(off, dst, src, *xs)  # reused
+        assert torch.equal(a, b)
+        keep = off.clone()
+        # merge segments 0 and 1 (node 1's edges now read as node 0's segment: dst must match, so rebuild dst)
+        off[1] = off[2]
+        dst2 = torch.repeat_interleave(torch.arange(off.shape[0] - 1), (off[1:] - off[:-1]).long())
+        c, _ = edge_attention(off, dst2, src, *xs)
+        ref, _ = edge_attention_reference(off, dst2, src, *xs)
+        assert torch.allclose(c, ref, atol=1e-12) and not torch.allclose(c, a, atol=1e-6)
+        off.copy_(keep)
+        assert torch.allclose(edge_attention(off, dst, src, *xs)[0], a, atol=0)
