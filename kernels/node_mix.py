@@ -31,13 +31,34 @@ N_VALUES = 22  # per head: Δ (3), V_j (3·3), e (10)
 N_INV = 10
 
 
+@wp.func
+def _segment_dv(out: wp.array2d(dtype=Any), s: int, heads: int, gate_a: wp.array3d(dtype=Any),
+                gate_b: wp.array3d(dtype=Any), t: int, dv: Any):
+    """``dv`` (9) + Σ_m a^m_tc out_m,d + b^m_tc out_m,3+3c+d of segment row ``s`` (``out`` [S, 4·22])."""
+    for m in range(heads):
+        o = m * 22
+        d0 = out[s, o + 0]
+        d1 = out[s, o + 1]
+        d2 = out[s, o + 2]
+        a0 = gate_a[t, m, 0]
+        a1 = gate_a[t, m, 1]
+        a2 = gate_a[t, m, 2]
+        b0 = gate_b[t, m, 0]
+        b1 = gate_b[t, m, 1]
+        b2 = gate_b[t, m, 2]
+        dv = dv + type(dv)(a0 * d0 + b0 * out[s, o + 3], a0 * d1 + b0 * out[s, o + 4], a0 * d2 + b0 * out[s, o + 5],
+                           a1 * d0 + b1 * out[s, o + 6], a1 * d1 + b1 * out[s, o + 7], a1 * d2 + b1 * out[s, o + 8],
+                           a2 * d0 + b2 * out[s, o + 9], a2 * d1 + b2 * out[s, o + 10], a2 * d2 + b2 * out[s, o + 11])
+    return dv
+
+
 @wp.kernel(enable_backward=False)
 def _node_mix_kernel(
     i_begin: int,  # first node of this launch
     n: int,  # splats (nodes 0 … n−1); parts are nodes n … n + p − 1
     p: int,
     heads: int,  # M ≤ 4
-    out: wp.array3d(dtype=Any),  # [2n + 2p, 4, 22] the edge kernel's segment outputs
+    out: wp.array2d(dtype=Any),  # [2n + 2p, 4·22] the edge kernel's segment outputs
     gate_a: wp.array3d(dtype=Any),  # [4 types, M, 3]
     gate_b: wp.array3d(dtype=Any),  # [4 types, M, 3]
     scale: wp.array(dtype=Any),  # [1] s_V
@@ -53,37 +74,25 @@ def _node_mix_kernel(
         s2 = n + p + i
         t1 = 2
     zero = scale[0] * type(scale[0])(0.0)
-    inv_m = type(scale[0])(1.0) / type(scale[0])(float(heads))
+    inv_m = type(zero)(1.0) / type(zero)(heads)
     dv = wp.vector(zero, zero, zero, zero, zero, zero, zero, zero, zero)
-    for half in range(2):
-        s = s1
-        t = t1
-        if half == 1:
-            s = s2
-            t = t1 + 1
-        for k in range(N_INV):
-            acc = zero
-            for m in range(heads):
-                acc = acc + out[s, m, 12 + k]
-            agg[i, half * N_INV + k] = acc * inv_m
-        for m in range(heads):
-            d0 = out[s, m, 0]
-            d1 = out[s, m, 1]
-            d2 = out[s, m, 2]
-            for c in range(3):
-                a = gate_a[t, m, c]
-                b = gate_b[t, m, c]
-                dv[3 * c + 0] = dv[3 * c + 0] + a * d0 + b * out[s, m, 3 + 3 * c + 0]
-                dv[3 * c + 1] = dv[3 * c + 1] + a * d1 + b * out[s, m, 3 + 3 * c + 1]
-                dv[3 * c + 2] = dv[3 * c + 2] + a * d2 + b * out[s, m, 3 + 3 * c + 2]
-    r = wp.sqrt(wp.dot(dv, dv) / type(zero)(3.0) + type(zero)(1e-12))
-    f = scale[0] / r
+    dv = _segment_dv(out, s1, heads, gate_a, gate_b, t1, dv)
+    dv = _segment_dv(out, s2, heads, gate_a, gate_b, t1 + 1, dv)
+    for k in range(N_INV):
+        e1 = out[s1, 12 + k]
+        e2 = out[s2, 12 + k]
+        for m in range(1, heads):
+            e1 = e1 + out[s1, m * 22 + 12 + k]
+            e2 = e2 + out[s2, m * 22 + 12 + k]
+        agg[i, k] = e1 * inv_m
+        agg[i, N_INV + k] = e2 * inv_m
+    f = scale[0] / wp.sqrt(wp.dot(dv, dv) / type(zero)(3.0) + type(zero)(1e-12))
     for e in range(9):
         V[i, e] = V[i, e] + f * dv[e]
 
 
 for _s in (wp.float32, wp.float64):
-    wp.overload(_node_mix_kernel, {"i_begin": int, "n": int, "p": int, "heads": int, "out": wp.array3d(dtype=_s),
+    wp.overload(_node_mix_kernel, {"i_begin": int, "n": int, "p": int, "heads": int, "out": wp.array2d(dtype=_s),
                                    "gate_a": wp.array3d(dtype=_s), "gate_b": wp.array3d(dtype=_s),
                                    "scale": wp.array(dtype=_s), "V": wp.array2d(dtype=_s),
                                    "agg": wp.array2d(dtype=_s)})
@@ -121,7 +130,7 @@ def node_mix_update(out: torch.Tensor, gate_a: torch.Tensor, gate_b: torch.Tenso
     device = _warp.device_of(out)
     wp.load_module(_node_mix_kernel.module, device=device)  # before the launch threads race to load it
     f = lambda x: wp.from_torch(x.detach().contiguous(), requires_grad=False)  # noqa: E731
-    args = [int(n), int(p), int(m), f(out), f(gate_a), f(gate_b), f(scale.reshape(1)), f(V.reshape(nn_, 9)), f(agg)]
+    args = [int(n), int(p), int(m), f(out.reshape(2 * nn_, 4 * N_VALUES)), f(gate_a), f(gate_b), f(scale.reshape(1)), f(V.reshape(nn_, 9)), f(agg)]
     run_parallel([(lambda b=b, e=e: wp.launch(_node_mix_kernel, dim=e - b, inputs=[b, *args], device=device,
                                               record_tape=False))
                   for b, e in split_range(nn_, 1 if device.is_cuda else threads)])
