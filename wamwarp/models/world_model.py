@@ -284,8 +284,12 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     nbr = knn_graph(y, obj, k=k, tie_key=tie_key)  # ties: by tie_key (default the index)
     valid = nbr >= 0
     cnt0 = valid.sum(1)
-    dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
-    src0 = nbr[valid]
+    if bool(valid[:, -1].all()):  # every row full (objects of > k splats): no mask, no per-row counts
+        dst0 = torch.arange(n, device=dev)[:, None].expand(n, nbr.shape[1]).reshape(-1)
+        src0 = nbr.reshape(-1)
+    else:
+        dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
+        src0 = nbr[valid]
     # splat ← part: every part of the splat's object
     kk = n_parts.long()[obj]
     dst1 = torch.arange(n, device=dev).repeat_interleave(kk)
