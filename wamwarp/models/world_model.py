@@ -566,10 +566,10 @@ class WorldModel(nn.Module):
         inv = torch.empty_like(perm)
         inv[perm] = torch.arange(n, device=dev)
         obj_p, y_p = obj[perm], y[perm]
-        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm])
+        splat_in = torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm]
         part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
                              h_obj[part_object]], 1)
-        phi = torch.cat([phi_splat, self.embed(part_in)])
+        phi = self.embed(torch.cat([splat_in, part_in]))  # one product on the 8 inputs, not a cat of [Nn, w]
         t_a, w_a = batch.action_t, omega
         V = torch.cat([torch.stack([y_p, t_a[obj_p], w_a[obj_p]], 1),
                        torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
