@@ -36,7 +36,9 @@ The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`ker
 node projections, the MLP weights and through the weights w),
 :func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
 :func:`kernels.transport.transport_splats` (mean/rotation update); the colour transport T_ij runs through
-the edge kernel too (distance-only logits, the colour as the value). torch does the per-node MLPs.
+the edge kernel too (distance-only logits, the colour as the value); at inference
+:func:`kernels.node_mix.node_mix_update` combines each node's two segment rows into ΔV, the V update and the
+pooled invariants (training: the same function as dense products through autograd). torch does the per-node MLPs.
 """
 
 from __future__ import annotations
