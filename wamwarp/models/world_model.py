@@ -251,10 +251,12 @@ def spatial_order(y: torch.Tensor, splat_object: torch.Tensor, bits: int = 10) -
         0, obj[:, None].expand(-1, 3), yd, reduce="amax")
     cells = (1 << bits) - 1
     u = ((yd - lo[obj]) / (hi - lo).clamp(min=1e-12)[obj] * cells).round().clamp(0, cells).long()  # [N, 3]
-    code = torch.zeros(n, dtype=torch.long, device=yd.device)
+    # bit b of axis d goes to bit 3b + d: each axis's bits spread by a table of the 2^bits cell indices
+    v = torch.arange(cells + 1, device=yd.device)
+    spread = torch.zeros_like(v)
     for bit in range(bits):
-        for d in range(3):
-            code |= ((u[:, d] >> bit) & 1) << (3 * bit + d)
+        spread |= ((v >> bit) & 1) << (3 * bit)
+    code = spread[u[:, 0]] | (spread[u[:, 1]] << 1) | (spread[u[:, 2]] << 2)
     return torch.argsort(obj * (1 << (3 * bits)) + code, stable=True)
 
 
