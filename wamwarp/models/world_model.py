@@ -280,7 +280,9 @@ class TypedGraph:
 
 def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: torch.Tensor,
                       part0: torch.Tensor, n_parts: torch.Tensor, k: int,
-                      tie_key: torch.Tensor | None = None) -> TypedGraph:
+                      tie_key: torch.Tensor | None = None, index_dtype: torch.dtype = torch.long) -> TypedGraph:
+    """The typed graph of :class:`TypedGraph` (splats grouped by object); ``offsets``, ``dst`` and ``src`` of
+    ``index_dtype`` (W passes int32, the kernels' index type: no int64 copy of the ~1 M edges to convert)."""
     dev = y.device
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
@@ -289,7 +291,7 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     valid = nbr >= 0
     cnt0 = valid.sum(1)
     if bool(valid[:, -1].all()):  # every row full (objects of > k splats): no mask, no per-row counts
-        dst0 = torch.arange(n, device=dev)[:, None].expand(n, nbr.shape[1]).reshape(-1)
+        dst0 = torch.arange(n, device=dev, dtype=index_dtype)[:, None].expand(n, nbr.shape[1]).reshape(-1)
         src0 = nbr.reshape(-1)
     else:
         dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
@@ -320,10 +322,11 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     cnt3 = kp - 1
 
     counts = torch.cat([cnt0, kk, cnt2, cnt3])
-    offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)]).to(index_dtype)
     seg_type = torch.cat([torch.full((n,), 0), torch.full((n,), 1), torch.full((p,), 2), torch.full((p,), 3)]).to(dev)
     e0, e1 = int(cnt0.sum()), int(cnt0.sum() + kk.sum())
-    return TypedGraph(offsets=offsets, dst=torch.cat([dst0, dst1, dst2, dst3]), src=torch.cat([src0, src1, src2, src3]),
+    cat = lambda xs: torch.cat([x.to(index_dtype) for x in xs])  # noqa: E731
+    return TypedGraph(offsets=offsets, dst=cat([dst0, dst1, dst2, dst3]), src=cat([src0, src1, src2, src3]),
                       seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0, part_edge_range=(e0, e1))
 
 
@@ -580,9 +583,8 @@ class WorldModel(nn.Module):
         q = torch.cat([y_p, seed_pos])
         node_obj = torch.cat([obj_p, part_object])
 
-        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm)
-        graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
-                                    src=graph.src.to(torch.int32))  # the kernels' index type, converted once
+        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm,
+                                  index_dtype=torch.int32)  # the kernels' index type
         weights = None
         # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
         # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
