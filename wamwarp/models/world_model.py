@@ -397,7 +397,7 @@ class TypedTensorLayer(nn.Module):
         → (phi', V', weights [E, M], or None when ``need_weights`` is False); ``out_buffer``: the edge kernel's
         output buffer (inference, :func:`kernels.edge_attention.edge_attention`); ``in_place``: on the inference
         path (no autograd graph recorded) phi' and V' overwrite ``phi`` and ``V`` (the caller owns them: no fresh
-        [Nn, w] output per layer, whose page faults cost ~30 ms at 50k splats); ignored when a gradient is recorded."""
+        [Nn, w] output per layer, whose page faults cost ~20 ms at 50k splats); ignored when a gradient is recorded."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         kernel_in = (q, V, self.attn_dst(phi), self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
