@@ -36,7 +36,9 @@ The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`ker
 node projections, the MLP weights and through the weights w),
 :func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
 :func:`kernels.transport.transport_splats` (mean/rotation update); the colour transport T_ij runs through
-the edge kernel too (distance-only logits, the colour as the value). torch does the per-node MLPs.
+the edge kernel too (distance-only logits, the colour as the value); at inference
+:func:`kernels.node_mix.node_mix_update` combines each node's two segment rows into ΔV, the V update and the
+pooled invariants (training: the same function as dense products through autograd). torch does the per-node MLPs.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from torch import nn
 from kernels.blend import MAX_PARTS, blend_part_twists
 from kernels.edge_attention import edge_attention
 from kernels.knn_graph import knn_graph
+from kernels.node_mix import node_mix_update
 from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
@@ -248,10 +251,12 @@ def spatial_order(y: torch.Tensor, splat_object: torch.Tensor, bits: int = 10) -
         0, obj[:, None].expand(-1, 3), yd, reduce="amax")
     cells = (1 << bits) - 1
     u = ((yd - lo[obj]) / (hi - lo).clamp(min=1e-12)[obj] * cells).round().clamp(0, cells).long()  # [N, 3]
-    code = torch.zeros(n, dtype=torch.long, device=yd.device)
+    # bit b of axis d goes to bit 3b + d: each axis's bits spread by a table of the 2^bits cell indices
+    v = torch.arange(cells + 1, device=yd.device)
+    spread = torch.zeros_like(v)
     for bit in range(bits):
-        for d in range(3):
-            code |= ((u[:, d] >> bit) & 1) << (3 * bit + d)
+        spread |= ((v >> bit) & 1) << (3 * bit)
+    code = spread[u[:, 0]] | (spread[u[:, 1]] << 1) | (spread[u[:, 2]] << 2)
     return torch.argsort(obj * (1 << (3 * bits)) + code, stable=True)
 
 
@@ -275,7 +280,9 @@ class TypedGraph:
 
 def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: torch.Tensor,
                       part0: torch.Tensor, n_parts: torch.Tensor, k: int,
-                      tie_key: torch.Tensor | None = None) -> TypedGraph:
+                      tie_key: torch.Tensor | None = None, index_dtype: torch.dtype = torch.long) -> TypedGraph:
+    """The typed graph of :class:`TypedGraph` (splats grouped by object); ``offsets``, ``dst`` and ``src`` of
+    ``index_dtype`` (W passes int32, the kernels' index type: no int64 copy of the ~1 M edges to convert)."""
     dev = y.device
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
@@ -283,8 +290,12 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     nbr = knn_graph(y, obj, k=k, tie_key=tie_key)  # ties: by tie_key (default the index)
     valid = nbr >= 0
     cnt0 = valid.sum(1)
-    dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
-    src0 = nbr[valid]
+    if bool(valid[:, -1].all()):  # every row full (objects of > k splats): no mask, no per-row counts
+        dst0 = torch.arange(n, device=dev, dtype=index_dtype)[:, None].expand(n, nbr.shape[1]).reshape(-1)
+        src0 = nbr.reshape(-1)
+    else:
+        dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
+        src0 = nbr[valid]
     # splat ← part: every part of the splat's object
     kk = n_parts.long()[obj]
     dst1 = torch.arange(n, device=dev).repeat_interleave(kk)
@@ -311,10 +322,11 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     cnt3 = kp - 1
 
     counts = torch.cat([cnt0, kk, cnt2, cnt3])
-    offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)]).to(index_dtype)
     seg_type = torch.cat([torch.full((n,), 0), torch.full((n,), 1), torch.full((p,), 2), torch.full((p,), 3)]).to(dev)
     e0, e1 = int(cnt0.sum()), int(cnt0.sum() + kk.sum())
-    return TypedGraph(offsets=offsets, dst=torch.cat([dst0, dst1, dst2, dst3]), src=torch.cat([src0, src1, src2, src3]),
+    cat = lambda xs: torch.cat([x.to(index_dtype) for x in xs])  # noqa: E731
+    return TypedGraph(offsets=offsets, dst=cat([dst0, dst1, dst2, dst3]), src=cat([src0, src1, src2, src3]),
                       seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0, part_edge_range=(e0, e1))
 
 
@@ -380,10 +392,12 @@ class TypedTensorLayer(nn.Module):
         self.scale_vec = nn.Parameter(torch.full((), 0.1))
 
     def forward(self, phi, V, q, iota_obj, node_obj, graph: TypedGraph, need_weights: bool = True,
-                out_buffer: torch.Tensor | None = None):
+                out_buffer: torch.Tensor | None = None, in_place: bool = False):
         """phi [Nn, w], V [Nn, C, 3], q [Nn, 3] node positions, iota_obj [B, 3] (ι_a per object), node_obj [Nn]
         → (phi', V', weights [E, M], or None when ``need_weights`` is False); ``out_buffer``: the edge kernel's
-        output buffer (inference, :func:`kernels.edge_attention.edge_attention`)."""
+        output buffer (inference, :func:`kernels.edge_attention.edge_attention`); ``in_place``: on the inference
+        path (no autograd graph recorded) phi' and V' overwrite ``phi`` and ``V`` (the caller owns them: no fresh
+        [Nn, w] output per layer, whose page faults cost ~20 ms at 50k splats); ignored when a gradient is recorded."""
         # per edge: invariants, MLP_attn, softmax per segment and the weighted [Δ; V_j; e_ij] — one fused Warp
         # kernel (kernels.edge_attention), nothing of size [E, width] materialised
         kernel_in = (q, V, self.attn_dst(phi), self.attn_src(phi), self.attn_edge.weight, self.attn_out.weight,
@@ -392,57 +406,72 @@ class TypedTensorLayer(nn.Module):
                                       check_graph=False, out_buffer=_unless_grad(out_buffer, kernel_in))  # [S, M, 22]
         c = V.shape[1]
         n, p = graph.n_splats, graph.n_parts
+        gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
+        infer = not self.training and not _records_grad((phi, V, out, gamma, beta, self.gate_a, self.gate_b,
+                                                         self.scale_phi, self.scale_vec, self.norm.weight,
+                                                         *self.swiglu.parameters()))
+        if infer and in_place and out.is_contiguous() and c == 3:
+            # inference: ΔV, its RMS, the V update and the pooled invariants in one pass over the segment rows
+            # (kernels.node_mix; the same function as the products below, ~25× fewer multiply-adds)
+            agg = node_mix_update(out, self.gate_a, self.gate_b, self.scale_vec, V, n, p)
+            phi = self._scalar_update_inference(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta,
+                                                node_obj, out=phi)
+            return phi, V, weights
         # gated vector update and pooled invariants of each node's two segments (splats: kNN, parts; parts:
         # splats, parts) as one product per segment block with a [M·22, 3C + 20] matrix built from the gates:
         # ΔV = Σ_m a^m_τ ⊙ out_Δ + b^m_τ ⊙ out_V and agg = [head mean of out_e (first type); (second type)]
         flat = out.reshape(out.shape[0], -1)
         mix = _segment_mix(self.gate_a, self.gate_b)  # [4 types, M·22, 3C + 20]
+        mix = F.pad(mix, (0, (-mix.shape[2]) % 8))  # zero columns to a multiple of 8: MKL's GEMM is ×1.4 faster
         z = torch.cat([torch.addmm(flat[:n] @ mix[0], flat[n:2 * n], mix[1]),
                        torch.addmm(flat[2 * n:2 * n + p] @ mix[2], flat[2 * n + p:], mix[3])])  # [Nn, 3C + 20]
         dv = z[:, :3 * c].reshape(-1, c, 3)
-        agg = z[:, 3 * c:]  # [Nn, 20]
-        gamma, beta = self.film(iota_obj).chunk(2, -1)  # per object [B, w]: ι_a is the object's
-        if self.training or _records_grad((phi, agg, gamma, beta, self.scale_phi, self.norm.weight,
-                                           *self.swiglu.parameters())):
+        agg = z[:, 3 * c:3 * c + 2 * N_INVARIANTS]  # [Nn, 20]
+        rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
+        if not infer:
             upd = (1 + gamma[node_obj]) * self.dropout(self.swiglu(torch.cat([self.norm(phi), agg], 1))) \
                 + beta[node_obj]
             phi = phi + self.scale_phi * upd
+            V = V + self.scale_vec * dv / rms
         else:
             phi = self._scalar_update_inference(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta,
-                                                node_obj)
-        rms = torch.sqrt(dv.pow(2).sum(-1).mean(-1, keepdim=True) + 1e-12)[..., None]  # [Nn, 1, 1]
-        V = V + self.scale_vec * dv / rms
+                                                node_obj, out=phi if in_place else None)
+            V = V.addcmul_(dv, self.scale_vec / rms) if in_place else V + self.scale_vec * dv / rms
         return phi, V, weights
 
     INFERENCE_ROWS = 2048
     """Rows per block and torch thread of the inference scalar update (its [rows, 2·hidden] intermediates stay in
     cache; with more threads, fewer and larger blocks: each op's thread start-up is paid once per block)."""
 
-    def _scalar_update_inference(self, phi, agg, gain, shift, node_obj):
+    def _scalar_update_inference(self, phi, agg, gain, shift, node_obj, out=None):
         """φ + s_φ·[(1 + γ) ⊙ SwiGLU([RMSNorm φ; agg]) + β] without an autograd graph (eval, dropout off; under
         ``torch.no_grad()`` or with nothing requiring a gradient, e.g. a frozen checkpoint), in row blocks within
         runs of nodes of one object: ``gain`` = s_φ(1 + γ), ``shift`` = s_φ β per object ``[B, w]``. The same
         function as the training path, rearranged: the RMSNorm gain is folded into SwiGLU's first weights and
-        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each block's
-        object's gain and shift broadcast (no per-row gathers)."""
+        the rows' 1 / rms applied after the product (no normalised copy, no concatenation), and each object's
+        gain into the down projection's weights and bias (with the shift: φ + c_o + act @ (W_down ⊙ gain_o), no
+        per-row gathers or broadcasts). ``out`` ``[Nn, w]``: where to write (may be ``phi`` itself: each block's
+        rows are read before they are written); default a fresh tensor."""
         sw, norm = self.swiglu, self.norm
         hidden = sw.down.in_features
         w = phi.shape[1]
         w_phi = (sw.gate_up.weight[:, :w] * norm.weight).T  # [w, 2·hidden]
         w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
-        w_down = sw.down.weight.T
-        new = torch.empty_like(phi)
+        w_down = sw.down.weight.T  # [hidden, w]
+        new = torch.empty_like(phi) if out is None else out
         rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
         cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
         for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
             o = int(node_obj[a])
+            w_down_o = w_down * gain[o]  # [hidden, w]
+            shift_o = torch.addcmul(shift[o], sw.down.bias, gain[o])  # [w]
             for r0 in range(a, b, rows):
                 sl = slice(r0, min(r0 + rows, b))
                 x = phi[sl]
                 h = torch.addmm(sw.gate_up.bias, agg[sl], w_agg)
                 h.addcmul_(x @ w_phi, torch.rsqrt((x * x).mean(-1, keepdim=True) + norm.eps))
                 act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
-                torch.addcmul(x + shift[o], torch.addmm(sw.down.bias, act, w_down), gain[o], out=new[sl])
+                torch.add(x, shift_o, out=new[sl]).addmm_(act, w_down_o)
         return new
 
 def _records_grad(tensors) -> bool:
@@ -544,19 +573,18 @@ class WorldModel(nn.Module):
         inv = torch.empty_like(perm)
         inv[perm] = torch.arange(n, device=dev)
         obj_p, y_p = obj[perm], y[perm]
-        phi_splat = self.embed(torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm])
+        splat_in = torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm]
         part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
                              h_obj[part_object]], 1)
-        phi = torch.cat([phi_splat, self.embed(part_in)])
+        phi = self.embed(torch.cat([splat_in, part_in]))  # one product on the 8 inputs, not a cat of [Nn, w]
         t_a, w_a = batch.action_t, omega
         V = torch.cat([torch.stack([y_p, t_a[obj_p], w_a[obj_p]], 1),
                        torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
         q = torch.cat([y_p, seed_pos])
         node_obj = torch.cat([obj_p, part_object])
 
-        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm)
-        graph = dataclasses.replace(graph, offsets=graph.offsets.to(torch.int32), dst=graph.dst.to(torch.int32),
-                                    src=graph.src.to(torch.int32))  # the kernels' index type, converted once
+        graph = build_typed_graph(y_p, obj_p, part_object, part0, n_parts, self.config.knn_k, tie_key=perm,
+                                  index_dtype=torch.int32)  # the kernels' index type
         weights = None
         # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
         # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
@@ -564,7 +592,7 @@ class WorldModel(nn.Module):
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
             phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
-                                    out_buffer=buf)
+                                    out_buffer=buf, in_place=True)  # phi, V: this forward's own tensors
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
