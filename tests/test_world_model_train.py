@@ -309,3 +309,28 @@ def test_splat_eps_and_one_horizon_options(synth_dir, tmp_path):
     assert log["training"]["local_attention"] == 10
     with pytest.raises(UsageError):
         run(_args(synth_dir, tmp_path / "bad", splat_eps=0))
+
+
+def test_init_starts_from_a_checkpoint_and_is_part_of_the_job(synth_dir, tmp_path):
+    from training.train_world import run
+
+    torch.manual_seed(3)
+    start = WorldModel()
+    with torch.no_grad():
+        start.twist_mlp[-1].bias.fill_(0.05)
+    start.save(tmp_path / "start.safetensors")
+    run(_args(synth_dir, tmp_path / "ft", geometry_only=True, init=tmp_path / "start.safetensors", lr=1e-12))
+    tuned = _weights(tmp_path / "ft" / "world_model.safetensors")
+    for k, v in start.state_dict().items():  # a vanishing learning rate: the start's weights, not a fresh W's
+        assert torch.allclose(tuned[k], v, atol=1e-6), k
+    log = json.loads((tmp_path / "ft" / "train_log.json").read_text())
+    assert log["training"]["init"] == str(tmp_path / "start.safetensors")
+    # resuming the job from another starting checkpoint is another job: refused
+    with torch.no_grad():
+        start.twist_mlp[-1].bias.fill_(0.06)
+    start.save(tmp_path / "start.safetensors")
+    with pytest.raises(UsageError, match="another job"):
+        run(_args(synth_dir, tmp_path / "ft", geometry_only=True, init=tmp_path / "start.safetensors", lr=1e-12,
+                  resume=True))
+    with pytest.raises(UsageError, match="--init"):
+        run(_args(synth_dir, tmp_path / "bad", init=tmp_path / "missing.safetensors"))

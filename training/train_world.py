@@ -85,6 +85,9 @@ def add_arguments(p) -> None:
     p.add_argument("--one-horizon", action="store_true",
                    help="each step, each prefix is trained on one of its --horizons drawn at random (seeded by step "
                         "and example) instead of all of them: 1/len(horizons) of the CPU time per step")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from this world-model checkpoint's weights and config (fine-tuning, e.g. on more "
+                        "horizons); --local-attention is then not applied")
     p.add_argument("--resume", action="store_true", help="continue from --out/state.safetensors")
 
 
@@ -210,6 +213,25 @@ def _anchor(model, anchor: dict) -> torch.Tensor:
     return sum(((p - anchor[n]) ** 2).sum() for n, p in model.geometry_parameters())
 
 
+def _initial_model(args) -> "WorldModel":
+    """A fresh W (with ``--local-attention``), or the weights and config of ``--init``."""
+    from wamwarp.models.world_model import WorldModel
+
+    if args.init is None:
+        model = WorldModel()
+        localise_attention(model, args.local_attention)
+        return model
+    try:
+        return WorldModel.load(args.init).requires_grad_(True)
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        raise UsageError(f"--init: {exc}") from None
+
+
+def _init_digest(path) -> str | None:
+    """SHA-256 of the ``--init`` checkpoint's weights (a resumed run must start from the same ones)."""
+    return None if path is None else hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def _fingerprint(args, prefixes, world_size: int) -> str:
     job = {"data": [str(Path(args.data).resolve())] + ([str(Path(args.extra_data).resolve())] if args.extra_data else []),
            "prefixes": [(p.sid, p.t, p.state.dynamic.count) for p in prefixes], "epochs": args.epochs,
@@ -223,7 +245,8 @@ def _fingerprint(args, prefixes, world_size: int) -> str:
            **({"splat_eps": args.splat_eps} if getattr(args, "splat_eps", EPS) != EPS else {}),
            **({"center_weight": args.center_weight}
               if getattr(args, "center_weight", LOSS_WEIGHTS["center"]) != LOSS_WEIGHTS["center"] else {}),
-           **({"one_horizon": True} if getattr(args, "one_horizon", False) else {})}
+           **({"one_horizon": True} if getattr(args, "one_horizon", False) else {}),
+           **({"init": _init_digest(args.init)} if getattr(args, "init", None) else {})}
     return hashlib.sha256(json.dumps(job, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -316,8 +339,7 @@ def run(args) -> int:
     t_data = time.time() - t_start
 
     torch.manual_seed(args.seed)
-    model = WorldModel()
-    localise_attention(model, args.local_attention)
+    model = _initial_model(args)
     model.train()
     anchor = {n: p.detach().clone() for n, p in model.geometry_parameters()}
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -408,6 +430,7 @@ def run(args) -> int:
                              "seed": args.seed, "world_size": world, "geometry_only": args.geometry_only,
                              "anchor_weight": args.anchor_weight, "local_attention": args.local_attention,
                              "splat_eps": args.splat_eps, "center_weight": args.center_weight,
+                             "init": None if args.init is None else str(args.init),
                              "one_horizon": args.one_horizon,
                              "train_wall_s": round(time.time() - t_train, 1), "parameters": n_params,
                              "data": [str(args.data)] + ([str(args.extra_data)] if args.extra_data else [])}}
