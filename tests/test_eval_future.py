@@ -65,7 +65,10 @@ def test_run_writes_predictions_grids_recording_and_summary(run_dir):
     s = json.loads((run_dir / "summary.json").read_text())
     assert s == json.loads((run_dir / "copy.json").read_text())
     assert s["prediction_points"] == [2, 4, 6] and s["state_source"].startswith("ground-truth lift")
-    assert s["underlay"] == "none" and "rigid" in s["world_model"]
+    from wamwarp.models.world_model import DEFAULT_WORLD_MODEL_PATH
+
+    shipped = DEFAULT_WORLD_MODEL_PATH.is_file()  # Engine() runs the shipped W when there is one
+    assert s["underlay"] == "none" and s["world_model"].startswith("WorldModel (" if shipped else "rigid")
     for t, hs in ((2, (1, 3)), (4, (1, 3)), (6, (1,))):
         for h in hs:
             assert (run_dir / "grids" / f"t{t:06d}_h{h}.png").is_file()

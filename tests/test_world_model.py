@@ -363,3 +363,30 @@ def test_frozen_model_passes_gradients_to_its_inputs():
     with torch.no_grad():
         ref = m(bt)
     assert torch.allclose(out.means.detach(), ref.means, atol=1e-12)
+
+
+def test_shipped_world_model_articulates_people_and_keeps_vehicles_rigid():
+    """The checkpoint in wamwarp/assets/world_model/ is what Engine() runs: a trained W (people's splats move off
+    the rigid step, within the twist bound) that keeps K = 1 objects exactly rigid, frozen for inference."""
+    from wamwarp.models.world_model import DEFAULT_WORLD_MODEL_PATH, load_default_world_model
+
+    model = load_default_world_model()
+    if model is None:
+        pytest.skip(f"no world-model checkpoint shipped at {DEFAULT_WORLD_MODEL_PATH}")
+    assert not model.training and not any(p.requires_grad for p in model.parameters())
+    engine = Engine()
+    assert isinstance(engine.world_model, WorldModel)
+    s = random_scene(n_objects=3, splats_per_object=60, seed=4)
+    objs = tuple(dataclasses.replace(o, category=c) for o, c in zip(s.objects, ("Car", "Pedestrian", "Cyclist")))
+    s = s.evolve(objects=objs)
+    acts = {o.id: np.array([0.4, 0.0, 0.9, 0.0, 0.0, 0.0]) for o in objs}
+    nxt = engine.step(s, acts, 3).dynamic.means.numpy()
+    rigid = Engine(world_model=None).step(s, acts, 3).dynamic.means.numpy()
+    assert np.isfinite(nxt).all() and "dynamic_torch" not in engine.step(s, acts, 3).meta
+    car, person = objs[0], objs[1]
+    sl = lambda o: slice(o.splat_start, o.splat_start + o.splat_count)  # noqa: E731
+    np.testing.assert_allclose(nxt[sl(car)], rigid[sl(car)], atol=1e-5)
+    moved = np.linalg.norm(nxt[sl(person)] - rigid[sl(person)], axis=1)
+    assert moved.max() > 1e-3  # trained: the person's parts twist
+    extent = np.linalg.norm(rigid[sl(person)] - rigid[sl(person)].mean(0), axis=1).max()
+    assert moved.max() <= 0.2 * (1 + extent) * 1.8  # |δ| ≤ 0.2 per component: rotation + translation bound

@@ -3,8 +3,8 @@ predicted camera, and the baselines that see the same prefix.
 
 Methods (every one renders at the *given* future camera unless named otherwise):
 
-* ``wamwarp`` — π's actions, stepped by ``Engine()`` (its default world model W; rigid transport until the
-  learned W lands, which :attr:`FuturePipeline.world_model` reports);
+* ``wamwarp`` — π's actions, stepped by ``Engine()`` (its default world model: the W shipped in
+  ``wamwarp/assets/world_model/``, rigid transport without one; :attr:`FuturePipeline.world_model` reports which);
 * ``wamwarp_predicted_camera`` — the same state rendered at the camera π predicts for the ego;
 * ``wamwarp_rigid`` — π's actions, ``Engine(world_model=None)`` (rigid transport);
 * ``constant_velocity`` — constant-velocity actions for every actor (the policy's prior with a zero residual),
@@ -106,7 +106,10 @@ class FuturePipeline:
     @property
     def world_model(self) -> str:
         wm = self.engine.world_model
-        return "rigid transport (Engine default; no learned W yet)" if wm is None else type(wm).__name__
+        if wm is None:
+            return "rigid transport (no world model)"
+        n = sum(p.numel() for p in wm.parameters()) if hasattr(wm, "parameters") else None
+        return type(wm).__name__ + (f" ({n} parameters)" if n else "")
 
     def _timed(self, key: str, fn, *args):
         t0 = time.perf_counter()
