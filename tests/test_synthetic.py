@@ -129,11 +129,21 @@ def test_part_image_names_the_part_whose_motion_is_the_flow(seq):
     assert n_limb > 20 and limb_gap > 0.05, (n_limb, limb_gap)
 
 
-def test_part_images_read_back(seq, written):
+def test_part_images_read_back(seq, written, tmp_path):
+    from wamwarp.data.kitti import read_part_png
+
     for f in (0, F - 1):
-        png = cv2.imread(str(written / "parts" / "0000" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+        path = written / "parts" / "0000" / f"{f:06d}.png"
+        png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         assert png.dtype == np.uint8
         np.testing.assert_array_equal(png, np.where(seq.part[f] >= 0, seq.part[f], syn.PART_NONE))
+        np.testing.assert_array_equal(read_part_png(path), seq.part[f])
+    bad = tmp_path / "depth_not_parts.png"
+    cv2.imwrite(str(bad), np.zeros((4, 4), np.uint16))
+    with pytest.raises(ValueError, match="depth_not_parts.png"):
+        read_part_png(bad)
+    with pytest.raises(FileNotFoundError):
+        read_part_png(tmp_path / "missing.png")
 
 
 def test_depth_agrees_with_3d_boxes(seq):

@@ -110,20 +110,21 @@ def load_sequences(root, *, frames: int | None = None) -> list[SequenceData]:
 
 def _read_part_images(base: Path, sid: str, n_frames: int, hw) -> np.ndarray | None:
     """``parts/SSSS/*.png`` as ``[F, H, W] int16`` (−1 = no part), or None for a folder written before them."""
-    import cv2
-
-    from wamwarp.data.synthetic import PART_NONE
+    from wamwarp.data.kitti import read_part_png
 
     folder = base / "parts" / sid
     if not folder.is_dir() or not any(folder.iterdir()):
         return None
     out = np.empty((n_frames, *hw), np.int16)
     for f in range(n_frames):
-        path = folder / f"{f:06d}.png"
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None or img.shape != tuple(hw) or img.dtype != np.uint8:
-            raise UsageError(f"--data: {path} is missing or not a {hw[1]}×{hw[0]} 8-bit part image")
-        out[f] = np.where(img == PART_NONE, -1, img)
+        try:
+            img = read_part_png(folder / f"{f:06d}.png")
+        except (FileNotFoundError, ValueError) as exc:
+            raise UsageError(f"--data: {exc}") from None
+        if img.shape != tuple(hw):
+            raise UsageError(f"--data: {folder / f'{f:06d}.png'} is {img.shape[1]}×{img.shape[0]}, the frames "
+                             f"{hw[1]}×{hw[0]}")
+        out[f] = img
     return out
 
 
@@ -179,25 +180,32 @@ def _part_labels(seq: SequenceData, state, t: int, stride: int = 1) -> dict[int,
             out[o.id] = (np.zeros(len(x), np.int64), np.ones(len(x)))
             continue
         uv0, _ = cam0.project(x)
-        px = np.clip(np.floor(uv0).astype(np.int64), [0, 0], [W - 1, H - 1])
-        measured = uv0 + seq.flow[t][px[:, 1], px[:, 0]]
-        err = []
-        for p in range(P.shape[1]):
-            M = P[t + 1, p] @ np.linalg.inv(P[t, p])
-            uv1, _ = cam1.project(x @ M[:3, :3].T + M[:3, 3])
-            err.append(np.linalg.norm(uv1 - measured, axis=1))
-        err = np.stack(err, 1)
-        order = np.sort(err, 1)
-        label = np.argmin(err, 1)
-        conf = np.where(order[:, 1] - order[:, 0] >= 0.25, 1.0, 0.5)
+        label, conf = np.full(len(x), -1, np.int64), np.ones(len(x))
         if seq.part_image is not None:
-            block_label, block_conf = _block_parts(seq.part_image[t], seq.folder.instance[t] == o.id, uv0,
-                                                   stride, P.shape[1])
-            own = block_label >= 0
-            label = np.where(own, block_label, label)
-            conf = np.where(own, block_conf, conf)
+            label, conf = _block_parts(seq.part_image[t], f.instance[t] == o.id, uv0, stride, P.shape[1])
+        rest = label < 0  # no part image, or its block shows no part of this object: the flow match
+        if rest.any():
+            label[rest], conf[rest] = _flow_match(seq.flow[t], cam1, P[t], P[t + 1], x[rest], uv0[rest])
         out[o.id] = (label, conf)
     return out
+
+
+def _flow_match(flow: np.ndarray, cam1, parts_t: np.ndarray, parts_t1: np.ndarray, x: np.ndarray, uv0: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The part whose motion t → t+1 (``parts_t``, ``parts_t1`` ``[P, 4, 4]``) carries the points ``x`` ``[n, 3]``
+    (seen at ``uv0``) closest to the exact flow ``[H, W, 2]`` there: label ``[n]``, q ``[n]`` (1 where the best
+    part is ≥ 0.25 px better than the second, else 0.5)."""
+    H, W = flow.shape[:2]
+    px = np.clip(np.floor(uv0).astype(np.int64), [0, 0], [W - 1, H - 1])
+    measured = uv0 + flow[px[:, 1], px[:, 0]]
+    err = []
+    for p in range(len(parts_t)):
+        M = parts_t1[p] @ np.linalg.inv(parts_t[p])
+        uv1, _ = cam1.project(x @ M[:3, :3].T + M[:3, 3])
+        err.append(np.linalg.norm(uv1 - measured, axis=1))
+    err = np.stack(err, 1)
+    order = np.sort(err, 1)
+    return np.argmin(err, 1), np.where(order[:, 1] - order[:, 0] >= 0.25, 1.0, 0.5)
 
 
 def _block_parts(part_image: np.ndarray, own: np.ndarray, uv: np.ndarray, stride: int, n_parts: int
@@ -213,9 +221,9 @@ def _block_parts(part_image: np.ndarray, own: np.ndarray, uv: np.ndarray, stride
     cols, rows = np.clip(cols, 0, W - 1), np.clip(rows, 0, H - 1)
     part = part_image[rows, cols].astype(np.int64)
     valid = inside & own[rows, cols] & (part >= 0) & (part < n_parts)
-    votes = np.zeros((len(uv), n_parts + 1), np.int64)
-    np.add.at(votes, (np.repeat(np.arange(len(uv)), part.shape[1]), np.where(valid, part, n_parts).reshape(-1)), 1)
-    votes = votes[:, :n_parts]
+    # one bin per (splat, part) plus a discard bin per splat for the pixels that do not vote
+    bins = np.arange(len(uv))[:, None] * (n_parts + 1) + np.where(valid, part, n_parts)
+    votes = np.bincount(bins.reshape(-1), minlength=len(uv) * (n_parts + 1)).reshape(len(uv), n_parts + 1)[:, :n_parts]
     label = np.where(votes.sum(1) > 0, votes.argmax(1), -1)
     conf = np.where(votes.max(1) == votes.sum(1), 1.0, 0.5)
     return label, conf

@@ -338,6 +338,22 @@ def read_flow_png(path) -> tuple[np.ndarray, np.ndarray]:
     return flow, f[..., 0] > 0
 
 
+PART_NONE = 255
+"""Value of a part-png pixel (the synthetic ``parts/``) that shows no object part."""
+
+
+def read_part_png(path) -> np.ndarray:
+    """Synthetic part png (uint8 index of the object part seen, ``PART_NONE`` = none; ``parts/``) →
+    int16 ``[H, W]``, −1 where no part is seen."""
+    import cv2
+
+    p = require_file(path, "part png")
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f"{p}: expected a single-channel uint8 part png")
+    return np.where(img == PART_NONE, -1, img.astype(np.int16)).astype(np.int16)
+
+
 def read_image(path) -> np.ndarray:
     """Image file → float32 ``[H, W, 3]`` RGB in [0, 1] (grey images are expanded to 3 channels)."""
     import cv2

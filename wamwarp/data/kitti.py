@@ -39,8 +39,8 @@ import numpy as np
 from ._kitti_raw import KittiRaw, RawCalib, RawDrive, read_raw_calib
 from ._mots import MotsMasks, decode_rle, encode_rle, read_mots_png, read_mots_png_folder, read_mots_txt
 from ._readers import (
-    Oxts, TrackingCalib, oxts_to_poses, read_depth_png, read_flow_png, read_image, read_oxts, read_pose_file,
-    read_tracking_calib, read_velodyne,
+    PART_NONE, Oxts, TrackingCalib, oxts_to_poses, read_depth_png, read_flow_png, read_image, read_oxts,
+    read_part_png, read_pose_file, read_tracking_calib, read_velodyne,
 )
 from ._text import numbered_files, parse_floats, parse_int, read_lines
 
@@ -57,6 +57,8 @@ __all__ = [
     "read_image",
     "read_depth_png",
     "read_flow_png",
+    "read_part_png",
+    "PART_NONE",
     "KittiTracking",
     "TrackingSequence",
     "KITTI_CLASSES",

@@ -40,7 +40,7 @@ import numpy as np
 from .._io import atomic_write_text, check_writable_dir
 from . import _synth_scene as sc
 from ._mots import encode_rle
-from .kitti import incomplete_marker
+from .kitti import PART_NONE, incomplete_marker
 
 __all__ = [
     "SynthConfig",
@@ -800,8 +800,6 @@ def write_sequence(seq: SynthSequence, out_dir, sequence_id: int, *, split: str 
 # Where a sequence's files live in the split folder: per-frame folders, then single files (labels last: a
 # sequence with labels reads as complete).
 SEQUENCE_DIRS = ("image_02", "image_03", "instances", "depth_gt", "flow_gt", "parts")
-PART_NONE = 255
-"""``parts/`` png value of a pixel that shows no object part."""
 SEQUENCE_FILES = (("instances_txt", "{sid}.txt"), ("poses", "{sid}.txt"), ("synth_meta", "{sid}_poses.npz"),
                   ("synth_meta", "{sid}.json"), ("calib", "{sid}.txt"), ("label_02", "{sid}.txt"))
 
