@@ -42,6 +42,7 @@ def test_demo_writes_grids_metrics_and_recording(demo_run):
         assert (out / f"grid_h{h}.png").stat().st_size > 1000
     m = json.loads((out / "metrics.json").read_text())
     assert m["frame"] == 3 and m["size"] == [160, 48]
+    assert sum(m["state"]["object_categories"].values()) == m["state"]["objects"] > 0
     for h in ("1", "2"):
         methods = m["horizons"][h]["metrics"]
         assert set(methods) == {"wamwarp", "wamwarp_predicted_camera", "wamwarp_rigid", "constant_velocity",
@@ -90,6 +91,7 @@ def test_demo_rigid_transport_beats_copy_last_frame(demo_run):
     (["--size", "10x10"], "--size"),
     (["--frame", "0"], "--frame"),
     (["--iterations", "-1"], "--iterations"),
+    (["--min-object-pixels", "0"], "--min-object-pixels"),
     (["--frame", "99990"], "at most"),  # would render 99,994 synthetic frames: refused, not hours of rendering
     (["--data", "/nonexistent/folder"], "--data"),
     (["--lpips-weights", "/nonexistent.safetensors"], "--lpips-weights"),

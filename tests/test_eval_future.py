@@ -152,6 +152,7 @@ def test_a_resumed_run_records_every_point_in_one_recording(tmp_path, synth_fold
     (("--frames", "5-2"), "--frames"),
     (("--frames", "0-40"), "has 9 frames"),
     (("--size", "64x32"), "--size"),
+    (("--min-object-pixels", "0"), "--min-object-pixels"),
     (("--lpips-weights", "/nonexistent.safetensors"), "--lpips-weights"),
     (("--lpips-weights", __file__), "--lpips-weights: "),  # exists, but is no weights file
 ])
@@ -326,6 +327,21 @@ def test_reconstruction_source_streams_the_reconstructor(synth_folder):
     centres = src.object_centers(1)
     assert all(c.shape == (3,) and np.isfinite(c).all() for c in centres.values())
     assert src.camera_pose(4).shape == (4, 4) and src.image(4).shape == (48, 128, 3)
+
+
+def test_min_object_pixels_decides_which_instances_become_objects(synth_folder):
+    from wamwarp.evaluation.reconstruction_source import open_reconstruction_source, reconstruction_available
+
+    if not reconstruction_available():
+        pytest.skip("wamwarp.reconstruction is not in this checkout")
+    counts = {}
+    for n in (1, 10**6):  # every mask an object / no mask large enough: everything stays in the static bank
+        src = open_reconstruction_source(synth_folder, sequence="0000", frames=(0, 1), iterations=0,
+                                         min_object_pixels=n)
+        assert src.config.min_object_pixels == n
+        src.observe(0)
+        counts[n] = len(src.state(0).objects)
+    assert counts[1] > 0 and counts[10**6] == 0
 
 
 def test_a_resumed_reconstruction_restarts_from_its_checkpoint_not_the_first_frame(tmp_path, synth_folder,

@@ -25,6 +25,7 @@ import argparse
 import os
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,9 @@ from ._io import atomic_write_bytes, atomic_write_json, check_writable_dir
 from .errors import UsageError
 
 DEFAULT_OUT = Path("out/demo")
+# With the reconstruction's 150 px the default scene kept only its 6 largest cars (pedestrians and the cyclist
+# stayed static, so W had nothing to act on); 40 px keeps all 12 instances of frame 7 (seventh session).
+DEMO_MIN_OBJECT_PIXELS = 40
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "estimated ones (stereo depth, motion segmentation, DIS flow)")
     p.add_argument("--iterations", type=int, default=120,
                    help="reconstruction refinement iterations before the prediction (default 120)")
+    p.add_argument("--min-object-pixels", type=int, default=DEMO_MIN_OBJECT_PIXELS,
+                   help="reconstruction: an instance mask with fewer pixels stays in the static bank (default "
+                        f"{DEMO_MIN_OBJECT_PIXELS}: the default scene's pedestrians and cyclist cover 30–150 px at "
+                        "621x188, and W only acts on objects; eval-future's default is 150)")
     p.add_argument("--policy", type=Path, help="policy checkpoint (default: the shipped one)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
@@ -232,6 +240,8 @@ def _check_args(args) -> _Job:
         raise UsageError(f"--stride: must be in 1…16, got {args.stride}")
     if args.iterations < 0:
         raise UsageError(f"--iterations: must be ≥ 0, got {args.iterations}")
+    if args.min_object_pixels < 1:
+        raise UsageError(f"--min-object-pixels: must be ≥ 1, got {args.min_object_pixels}")
     out = Path(args.out)
     check_writable_dir(out)
     if args.data is not None and not Path(args.data).is_dir():
@@ -320,7 +330,8 @@ def _reconstruction_source(job: _Job, seq, truth, prog: _Progress):
     seq_obs = open_sequence(root, sequence=sid, frames=(0, job.frames_needed - 1), cues=args.cues,
                             causal_masks=True)  # frame t's masks never read a later frame
     rec = ReconstructionSource(seq_obs, iterations=args.iterations,
-                               config=streaming_config(stride=max(2, args.stride)))
+                               config=streaming_config(stride=max(2, args.stride),
+                                                      min_object_pixels=args.min_object_pixels))
     return ScoredAgainstTruth(rec, truth)
 
 
@@ -369,7 +380,9 @@ def _results(job: _Job, loaded: _Loaded, state, recon_scores: dict, record: dict
                "size": [src.width, src.height], "world_model": loaded.pipeline.world_model,
                "underlay": loaded.pipeline.underlay, "lpips": loaded.lpips_info,
                "state": {"static_gaussians": state.static.count, "object_gaussians": state.dynamic.count,
-                          "objects": len(state.objects)},
+                          "objects": len(state.objects),
+                          # W acts on articulated categories only: which ones the state holds
+                          "object_categories": dict(Counter(o.category for o in state.objects))},
                "providers": dict(src.providers, policy=loaded.policy),
                "reconstruction_at_t": recon_scores, "horizons": {}}
     secs = record["seconds"]
@@ -391,7 +404,8 @@ def _results(job: _Job, loaded: _Loaded, state, recon_scores: dict, record: dict
 def _report(job: _Job, results: dict) -> None:
     print(f"\nwamwarp demo — {results['source']}, observed frame t={job.t}, "
           f"{results['state']['static_gaussians']} static + {results['state']['object_gaussians']} object "
-          f"Gaussians in {results['state']['objects']} objects")
+          f"Gaussians in {results['state']['objects']} objects "
+          f"({', '.join(f'{n} {c}' for c, n in sorted(results['state']['object_categories'].items()))})")
     print(f"state: {results['state_source']}; W: {results['world_model']}; underlay: {results['underlay']}")
     rt = results["reconstruction_at_t"]
     print(f"render of the state at t: PSNR {rt['psnr']:.2f} dB, SSIM {rt['ssim']:.3f}")

@@ -170,9 +170,10 @@ class ReconstructionSource:
 
 
 def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=None, iterations=None,
-                               frame_iterations=0):
+                               frame_iterations=0, min_object_pixels=None):
     """Open the data with :func:`wamwarp.reconstruction.open_sequence` (clear errors for missing frames,
-    calibration, scans) and wrap it in a :class:`ReconstructionSource`."""
+    calibration, scans) and wrap it in a :class:`ReconstructionSource` (:func:`streaming_config`; its
+    ``min_object_pixels`` replaced when given)."""
     if not reconstruction_available():
         raise UsageError(f"--data {root}: real frames need the streaming reconstruction (wamwarp.reconstruction), "
                          "which this checkout does not have; a `wamwarp synth` folder (with depth_gt/) is evaluated "
@@ -185,7 +186,8 @@ def open_reconstruction_source(root, *, drive=None, sequence=None, frames, size=
         warnings.simplefilter("always")
         # causal: the masks of an observed frame never read a later one (the prediction at t sees frames ≤ t only)
         seq = open_sequence(root, drive=drive, sequence=sequence, frames=frames, size=size, causal_masks=True)
+    overrides = {} if min_object_pixels is None else {"min_object_pixels": int(min_object_pixels)}
     src = ReconstructionSource(seq, iterations=150 if iterations is None else iterations,
-                               frame_iterations=frame_iterations)
+                               frame_iterations=frame_iterations, config=streaming_config(**overrides))
     src.warnings = [str(w.message) for w in caught]
     return src
