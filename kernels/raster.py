@@ -580,6 +580,9 @@ def rasterize_forward(
     pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
     row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
     entry_live = take(keep, "entry_live", lists_len, wp.uint8)  # the backward skips the entries marked 0
+    # the AVX2 bodies' per-entry row blend masks (composite_fwd writes, composite_bwd reads; 32 bytes per entry)
+    row_masks = (take(keep, "row_masks", 16 * lists_len, wp.uint16) if ROW8 and dev.is_cpu and real == wp.float32
+                 and lists_len else _dummy_1d(wp.uint16, dev))
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))
@@ -603,7 +606,7 @@ def rasterize_forward(
         timer.step("composite", lambda: _launch(
             K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
-                     pixel_state, row_live, entry_live],
+                     pixel_state, row_live, entry_live, row_masks],
             device=dev))
 
     _run_parallel([(lambda j=j: composite_job(j)) for j in range(jobs_n)])
@@ -612,7 +615,8 @@ def rasterize_forward(
     saved = SavedForward(mean2d=mean2d, conic=conic, opacity=opacity, color=color, depth=depth, radius=radius,
                           tile_start=tile_start, lists=lists, stop=stop, splats=splats, order=order, n=n,
                           total=total, tile_stats=tile_stats, bg=bg, binning=plan.binning, trans=trans_t,
-                          viewmat=viewmat, camera=(rot, trans, campos), entry_live=entry_live)
+                          viewmat=viewmat, camera=(rot, trans, campos), entry_live=entry_live,
+                          row_masks=row_masks, row8=bool(ROW8 and row_masks.shape[0] > 1))
     weakref.finalize(saved, POOL.give, keep)
     outputs = dict(rgb=rgb, alpha=alpha, depth_sum=depth_sum, depth=depth_n, attribution=attribution, trans=trans_t)
     return outputs, saved
@@ -685,7 +689,7 @@ def rasterize_backward(
     w_trans = _wp(trans.reshape(P))
     head = [saved.tile_start, saved.lists, saved.splats, saved.entry_live, W, H, plan.tiles_x, T, queue, claims]
     tail = [n, stolen_at, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum, flags,
-            w_vattr] + scratch + [grad2d, int(ROW8)]
+            w_vattr] + scratch + [grad2d, int(ROW8 and saved.row8), saved.row_masks]
 
     def composite(own, steal):
         _launch(K.composite_bwd, dim=T, inputs=head + [own, steal] + tail, device=dev)

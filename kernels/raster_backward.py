@@ -132,8 +132,25 @@ EXP_LANE
 # pairwise reduction at the end sees the same numbers: the gradients are the same, bit for bit.
 COMPOSITE_PAIR_BWD_ROW8 = r"""
 ROW8_TYPES
+    // the pair's lanes that take part, per tile row, as composite_fwd's AVX2 body recorded them: bit l of
+    // row_masks[16·k + ry] is set where pixel l of the row blended this Gaussian (in its footprint, p ≥ −τ/2, and
+    // stopped after k), which is exactly "inside the footprint and k before the pixel's stop" here (the same dx, dy
+    // and p arithmetic, bit for bit): no first pass over the rows, and no window without a lane that takes part
+    typedef short s16v __attribute__((vector_size(32), aligned(2)));
+    typedef short s16a __attribute__((vector_size(32)));
+    const s16a mk = (s16a)*(const s16v*)(row_masks.data + 16 * (long long)k);
+    typedef char c32 __attribute__((vector_size(32)));
+    const int rows_nz = __builtin_ia32_pmovmskb256((c32)(mk != (s16a){})) & 0x55555555;  // bit 2·ry: row ry takes part
+    if (!rows_nz) return 0;
+    int any;
+    {
+        typedef short s8a __attribute__((vector_size(16)));
+        s8a o8 = __builtin_shufflevector(mk, mk, 0, 1, 2, 3, 4, 5, 6, 7) | __builtin_shufflevector(mk, mk, 8, 9, 10, 11, 12, 13, 14, 15);
+        o8 = o8 | __builtin_shufflevector(o8, o8, 4, 5, 6, 7, 0, 1, 2, 3);
+        o8 = o8 | __builtin_shufflevector(o8, o8, 2, 3, 0, 1, 2, 3, 0, 1);
+        any = (unsigned short)(o8[0] | o8[1]);
+    }
     float dxs[16], adx[16], adx2[16], hdx2[16], bdx[16], fa[16];
-    int colm[16], rmask[16];
     {
         const i8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
         for (int h = 0; h < 16; h += 8) {
@@ -145,54 +162,20 @@ ROW8_TYPES
             *(f8u*)(hdx2 + h) = 0.5f * dx * dx;
             *(f8u*)(bdx + h) = b * dx;
             *(f8u*)(fa + h) = (f8){};
-            const f8 dx_abs = (f8)((i8)dx & 0x7fffffff);
-            *(i8u*)(colm + h) = (lane + h < nx) & (dx_abs <= r);
         }
     }
-    const float half_tau = -0.5f * tau;
-    // when the box's columns in the tile span at most 8 lanes the window is known without the first pass: every row
-    // runs it, and a row without a lane that takes part leaves the window before the exp (it would add zeros)
-    const int colm16 = __builtin_ia32_movmskps256(*(const f8u*)colm)
-        | __builtin_ia32_movmskps256(*(const f8u*)(colm + 8)) << 8;
-    const bool narrow = colm16 != 0 && (31 - __builtin_clz(colm16)) - __builtin_ctz(colm16) < 8;
-    int any = 0;
-    for (int py = py_lo; py <= py_hi; ++py) {  // the first pass: the lanes of each row that take part
-        const int ry = py - y0;
-        rmask[ry] = 0;
-        if (k >= row_stop.data[row_base + ry]) continue;
-        const float dy = (float)py + 0.5f - v;
-        if ((dy < 0.0f ? -dy : dy) > r) continue;
-        if (narrow) {
-            rmask[ry] = colm16;
-            any |= colm16;
-            continue;
-        }
-        const int* sk = stop_tile.data + row_base * 16 + ry * 16;  // row_base·16 = tile·256
-        const float cdy = c * dy * dy;
-        const float bdy = b * dy;
-        int live16 = 0;
-        for (int h = 0; h < 16; h += 8) {
-            const f8 p = -0.5f * (*(const f8u*)(adx2 + h) + cdy) - bdy * *(const f8u*)(dxs + h);
-            const i8 in = *(const i8u*)(colm + h) & (p >= half_tau) & (k < *(const i8u*)(sk + h));
-            live16 |= __builtin_ia32_movmskps256((f8)in) << h;
-        }
-        rmask[ry] = live16;
-        any |= live16;
-    }
-    if (!any) return 0;
+    const i8 lane_bit = {1, 2, 4, 8, 16, 32, 64, 128};
     // one window's geometry-only part: its α and 1 / (1 − α) (no state: the windows of an entry touch different
     // pixels, so the entry's windows all do this first, independent of one another, and the core overlaps their
     // long exp and division chains; then each window's state part below)
     struct Win { f8 G, al, inv; i8 live, lu; };
-    auto pre = [&](int s, int py, Win& W) {  // returns whether a lane of the window takes part
-        const int ry = py - y0;
+    auto pre = [&](int s, int py, Win& W) {  // the window's live lanes: bits s … s + 7 of the row's mask
         const float dy = (float)py + 0.5f - v;
         const float cdy = c * dy * dy;
         const float bdy = b * dy;
-        const int* sk = stop_tile.data + row_base * 16 + ry * 16;
         const f8 dx = *(const f8u*)(dxs + s);
         const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
-        const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (k < *(const i8u*)(sk + s));
+        const i8 live = (((i8){} + ((int)(unsigned short)mk[py - y0] >> s)) & lane_bit) != 0;
 EXP8
         const f8 raw = o * G;
         const i8 unclamped = raw < alpha_max;
@@ -203,7 +186,6 @@ EXP8
         W.inv = 1.0f / one_minus;
         W.live = live;
         W.lu = live & unclamped;
-        return __builtin_ia32_movmskps256((f8)live) != 0;
     };
     // its ten terms into T (masked: idle lanes hold +0, which leaves a sum that started at +0 unchanged, bit for
     // bit) and the row's T and S planes updated
@@ -263,8 +245,10 @@ EXP8
     if (last - first < 8) {  // one window per row, at s
         const int s = first < 8 ? first : 8;
         f8 A[10] = {};
-        for (int py = py_lo; py <= py_hi; ++py) {
-            if (rmask[py - y0] && pre(s, py, Wb[nw])) wrow[nw++] = py;
+        for (int rz = rows_nz; rz; rz &= rz - 1) {
+            const int py = y0 + (__builtin_ctz(rz) >> 1);
+            pre(s, py, Wb[nw]);
+            wrow[nw++] = py;
         }
         for (int w = 0; w < nw; ++w) {
             f8 T1[10];
@@ -276,8 +260,9 @@ EXP8
         for (int j = 0; j < 10; ++j) S[j] = __builtin_ia32_permvarsf256(A[j], rot);
     } else {  // both halves: each lane's rows in ascending order
         f8 A[10] = {}, B[10] = {};
-        for (int py = py_lo; py <= py_hi; ++py) {
-            const int rm = rmask[py - y0];
+        for (int rz = rows_nz; rz; rz &= rz - 1) {
+            const int py = y0 + (__builtin_ctz(rz) >> 1);
+            const int rm = (unsigned short)mk[py - y0];
             if (rm & 255) { pre(0, py, Wb[nw]); wrow[nw++] = py; }
             if (rm >> 8) { pre(8, py, Wb[nw]); wrow[nw++] = py + 1024; }
         }
@@ -668,10 +653,13 @@ def build(real) -> SimpleNamespace:
                            width: int, k: int, x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                            u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                            c0: real, c1: real, c2: real, z: real, sg: int, alpha_max: real,
-                           grad: wp.array(dtype=vec10), grad_index: int, row8: int) -> int:
+                           grad: wp.array(dtype=vec10), grad_index: int, row8: int,
+                           row_masks: wp.array(dtype=wp.uint16)) -> int:
         """The backward of :func:`composite_pair` for one (Gaussian, tile) pair; adds the pair's 2D gradient
         (u, v, conic a, b, c, opacity, colour, depth) into ``grad[grad_index]``; ``row8`` ≠ 0 runs the AVX2 body where
-        it is compiled in (ROW8_COND). Returns 1 if it touched a pixel."""
+        it is compiled in (ROW8_COND), which reads the pair's row blend masks that composite_fwd's AVX2 body wrote
+        (``row_masks[16·k : 16·k + 16]``; the host passes row8 = 1 only when the forward wrote them). Returns 1 if
+        it touched a pixel."""
         ...
 
     @wp.func_native(TILE_SETUP_BWD_SNIPPET.replace("REAL", ctype))
@@ -760,6 +748,7 @@ def build(real) -> SimpleNamespace:
         grad2d: wp.array(dtype=vec10),  # [2·N + pairs] out: the two classes' buffers, by Gaussian: (u, v, conic a, b, c,
         #   opacity, rgb, depth), then the stolen tiles' slots by list entry
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
+        row_masks: wp.array(dtype=wp.uint16),  # [16·M] composite_fwd's row blend masks (read by the AVX2 body)
     ):
         """Back to front over the tile's list, mirroring composite_fwd's pixel walk (same footprint, same α).
 
@@ -822,7 +811,7 @@ def build(real) -> SimpleNamespace:
                 composite_pair_bwd(state, state_base, stop_tile, row_stop, row_base, v_attr, width, k, x_begin,
                                    y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0], sp.conic[1],
                                    sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2], sp.depth, sp.slot,
-                                   c_alpha_max, grad2d, dst, row8)
+                                   c_alpha_max, grad2d, dst, row8, row_masks)
         if stolen != 0:
             stolen_done(queue, tile)
 

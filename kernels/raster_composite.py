@@ -123,6 +123,9 @@ ROW8_TYPES
     if (!colm16) return 0;
     const int c_first = __builtin_ctz(colm16);
     const bool narrow = (31 - __builtin_clz(colm16)) - c_first < 8;
+    // the blend mask of each tile row (bit l: pixel l of the row blended this Gaussian, i.e. it is in the footprint
+    // and stops after k), for composite_bwd (row_masks[16·k + ry]; rows not visited stay 0)
+    unsigned short bm[16] = {};
     for (int py = py_lo; py <= py_hi; ++py) {
         const int ry = py - y0;
         if (row_live.data[row_live_base + ry] == 0) continue;
@@ -175,6 +178,7 @@ EXP8
             *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(__builtin_ia32_blendvps256(t, t_next, blend), -t, stop_here);
             n_eval += __builtin_popcount(__builtin_ia32_movmskps256((f8)live));
             stopped |= __builtin_ia32_movmskps256(stop_here) << s;
+            bm[ry] |= (unsigned short)(__builtin_ia32_movmskps256(blend) << s);
             if (sg >= 0) *(f8u*)(wl + s) = (f8)((i8)w & (i8)blend);
         }
         if (sg >= 0) {  // attribution: w into the object's channel (the window's lanes; the others add 0)
@@ -189,6 +193,10 @@ EXP8
             row_live.data[row_live_base + ry] -= 1;
             n_stop += 1;
         }
+    }
+    if (n_eval && row_masks.shape[0] > 1) {  // 32 bytes per list entry that the backward visits (entry_live 1)
+        typedef short s16v __attribute__((vector_size(32), aligned(2)));
+        *(s16v*)(row_masks.data + 16 * (long long)k) = *(const s16v*)bm;
     }
     return n_eval | (n_stop << 16);
 """
@@ -221,10 +229,12 @@ def build(real) -> SimpleNamespace:
                        x0: int, y0: int, nx: int, py_lo: int, py_hi: int,
                        u: real, v: real, a: real, b: real, c: real, o: real, r: real, tau: real,
                        c0: real, c1: real, c2: real, z: real, sg: int, attribution: wp.array2d(dtype=real),
-                       alpha_max: real, t_min: real, row8: int) -> int:
+                       alpha_max: real, t_min: real, row8: int, row_masks: wp.array(dtype=wp.uint16)) -> int:
         """Blend one Gaussian into the rows py_lo..py_hi of one tile (SoA running state r, g, b, depth_sum, T:
         planes of 256 at ``base + c·256``; ``row_live[row_live_base + ry]`` running pixels per row); ``row8`` ≠ 0
-        runs the AVX2 body where it is compiled in (ROW8_COND). Returns ``α evaluations | stopped pixels << 16``."""
+        runs the AVX2 body where it is compiled in (ROW8_COND), which also writes the pair's 16 row blend masks to
+        ``row_masks[16·k : 16·k + 16]`` when that array holds more than one element (for composite_bwd's AVX2
+        body). Returns ``α evaluations | stopped pixels << 16``."""
         ...
 
     @wp.func_native(PREFETCH_ENTRY)
@@ -263,6 +273,8 @@ def build(real) -> SimpleNamespace:
         row_live: wp.array(dtype=wp.int32),  # [T·16] scratch: running pixels of each tile row
         entry_live: wp.array(dtype=wp.uint8),  # [M] out: 1 where list entry k had a running pixel in its footprint
         #   (for every entry the walk reaches; composite_bwd skips the others, whose pairs change nothing)
+        row_masks: wp.array(dtype=wp.uint16),  # [16·M] out (the AVX2 body, where this holds more than one element):
+        #   per entry with entry_live 1, per tile row, the pixels that blended its Gaussian (read by composite_bwd)
     ):
         # launched with dim = tile_count by each job: every thread index takes one tile from the queue (its own
         # set's first, then what is left of the others), so a job that runs ahead takes over the tail of the
@@ -312,7 +324,7 @@ def build(real) -> SimpleNamespace:
                 packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
                                         y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
                                         sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
-                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8)
+                                        sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8, row_masks)
                 n_eval += packed & 65535
                 n_done += packed >> 16
                 if (packed & 65535) != 0:
