@@ -126,6 +126,16 @@ ROW8_TYPES
     // the blend mask of each tile row (bit l: pixel l of the row blended this Gaussian, i.e. it is in the footprint
     // and stops after k), for composite_bwd (row_masks[16·k + ry]; rows not visited stay 0)
     unsigned short bm[16] = {};
+    // three phases. First the windows whose footprint holds a running pixel (per row: at most two, the halves);
+    // then, two windows at a time in one branch-free block (so that the core runs their long exp chains side by
+    // side), everything that reads and writes only the window's own T: the exp, α, T·(1 − α), the stop test and
+    // T's update (the windows of a pair touch different pixels: independent of one another); then, per window that
+    // blended, the colour and depth planes, the stop indices and the attribution
+    struct Cand { f8 p, t; i8 live; };
+    struct Win { f8 w, blend; int ry, s, blend_bits, stop_bits; };
+    Cand Cb[32];
+    Win Wb[32];
+    int nc = 0;
     for (int py = py_lo; py <= py_hi; ++py) {
         const int ry = py - y0;
         if (row_live.data[row_live_base + ry] == 0) continue;
@@ -149,49 +159,73 @@ ROW8_TYPES
             s_lo = last - first < 8 ? (first < 8 ? first : 8) : 0;
             s_hi = last - first < 8 ? s_lo : 8;
         }
-        float wl[16];
-        int stopped = 0;
         for (int s = s_lo; s <= s_hi; s += 8) {
-            float* q = pr + s;
             const f8 dx = *(const f8u*)(dxs + s);
             const f8 p = -0.5f * (*(const f8u*)(adx2 + s) + cdy) - bdy * dx;
-            const f8 t = *(const f8u*)(q + 1024);
+            const f8 t = *(const f8u*)(pr + s + 1024);
             const i8 live = *(const i8u*)(colm + s) & (p >= half_tau) & (t > 0.0f);
-            if (!__builtin_ia32_movmskps256((f8)live)) {
-                if (sg >= 0) *(f8u*)(wl + s) = (f8){};
-                continue;
-            }
+            const int live_bits = __builtin_ia32_movmskps256((f8)live);
+            if (!live_bits) continue;
+            n_eval += __builtin_popcount(live_bits);
+            Cb[nc].p = p;
+            Cb[nc].t = t;
+            Cb[nc].live = live;
+            Wb[nc].ry = ry;
+            Wb[nc].s = s;
+            ++nc;
+        }
+    }
+    auto exp8 = [&](const f8 p) {
 EXP8
-            const f8 og = o * G;
-            const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, og, (f8)(og < alpha_max));
-            const f8 t_next = t * (1.0f - al);
-            const i8 ends = t_next <= t_min;
-            const f8 stop_here = (f8)(live & ends);
-            const f8 blend = (f8)(live & ~ends);
-            const f8 w = al * t;
-            const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
-                vd = *(const f8u*)(q + 768);
-            *(f8u*)q = __builtin_ia32_blendvps256(vr, vr + w * c0, blend);
-            *(f8u*)(q + 256) = __builtin_ia32_blendvps256(vg, vg + w * c1, blend);
-            *(f8u*)(q + 512) = __builtin_ia32_blendvps256(vb, vb + w * c2, blend);
-            *(f8u*)(q + 768) = __builtin_ia32_blendvps256(vd, vd + w * z, blend);
-            *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(__builtin_ia32_blendvps256(t, t_next, blend), -t, stop_here);
-            n_eval += __builtin_popcount(__builtin_ia32_movmskps256((f8)live));
-            stopped |= __builtin_ia32_movmskps256(stop_here) << s;
-            bm[ry] |= (unsigned short)(__builtin_ia32_movmskps256(blend) << s);
-            if (sg >= 0) *(f8u*)(wl + s) = (f8)((i8)w & (i8)blend);
-        }
-        if (sg >= 0) {  // attribution: w into the object's channel (the window's lanes; the others add 0)
-            float* ap = attribution.data + (long long)sg * attribution.shape[1] + py * width + x0;
-            const int l_end = s_hi + 8 < nx ? s_hi + 8 : nx;
-            for (int l = s_lo; l < l_end; ++l) ap[l] = ap[l] + wl[l];
-        }
-        while (stopped) {
-            const int l = __builtin_ctz(stopped);
-            stopped &= stopped - 1;
-            stop.data[py * width + x0 + l] = k;
+        return G;
+    };
+    auto window = [&](int i, f8 G) {  // T's part of window i (run twice for the same i: the same stores)
+        const f8 t = Cb[i].t;
+        const i8 live = Cb[i].live;
+        const f8 og = o * G;
+        const f8 al = __builtin_ia32_blendvps256((f8){} + alpha_max, og, (f8)(og < alpha_max));
+        const f8 t_next = t * (1.0f - al);
+        const i8 ends = t_next <= t_min;
+        const f8 stop_here = (f8)(live & ends);
+        const f8 blend = (f8)(live & ~ends);
+        float* q = state.data + base + Wb[i].ry * 16 + Wb[i].s;
+        *(f8u*)(q + 1024) = __builtin_ia32_blendvps256(__builtin_ia32_blendvps256(t, t_next, blend), -t, stop_here);
+        Wb[i].w = al * t;
+        Wb[i].blend = blend;
+        Wb[i].blend_bits = __builtin_ia32_movmskps256(blend);
+        Wb[i].stop_bits = __builtin_ia32_movmskps256(stop_here);
+    };
+    for (int i = 0; i < nc; i += 2) {
+        const int j = i + 1 < nc ? i + 1 : i;
+        const f8 G0 = exp8(Cb[i].p), G1 = exp8(Cb[j].p);
+        window(i, G0);
+        window(j, G1);
+    }
+    for (int i = 0; i < nc; ++i) {
+        const Win& W = Wb[i];
+        const int ry = W.ry;
+        for (int stopped = W.stop_bits << W.s; stopped; stopped &= stopped - 1) {
+            stop.data[(y0 + ry) * width + x0 + __builtin_ctz(stopped)] = k;
             row_live.data[row_live_base + ry] -= 1;
             n_stop += 1;
+        }
+        if (!W.blend_bits) continue;
+        bm[ry] |= (unsigned short)(W.blend_bits << W.s);
+        float* q = state.data + base + ry * 16 + W.s;
+        const f8 w = W.w, blend = W.blend;
+        const f8 vr = *(const f8u*)q, vg = *(const f8u*)(q + 256), vb = *(const f8u*)(q + 512),
+            vd = *(const f8u*)(q + 768);
+        *(f8u*)q = __builtin_ia32_blendvps256(vr, vr + w * c0, blend);
+        *(f8u*)(q + 256) = __builtin_ia32_blendvps256(vg, vg + w * c1, blend);
+        *(f8u*)(q + 512) = __builtin_ia32_blendvps256(vb, vb + w * c2, blend);
+        *(f8u*)(q + 768) = __builtin_ia32_blendvps256(vd, vd + w * z, blend);
+        if (sg >= 0) {  // attribution: w into the object's channel (the window's blended lanes; attribution, a sum
+            // of w ≥ 0 from +0, is never −0, so leaving out the +0 of the other lanes changes no bit)
+            float wl[8];
+            *(f8u*)wl = (f8)((i8)w & (i8)blend);
+            float* ap = attribution.data + (long long)sg * attribution.shape[1] + (y0 + ry) * width + x0 + W.s;
+            const int l_end = W.s + 8 < nx ? 8 : nx - W.s;
+            for (int l = 0; l < l_end; ++l) ap[l] = ap[l] + wl[l];
         }
     }
     if (n_eval && row_masks.shape[0] > 1) {  // 32 bytes per list entry that the backward visits (entry_live 1)
