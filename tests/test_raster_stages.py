@@ -482,3 +482,60 @@ def test_project_fwd_8_lanes_gives_the_scalar_bits(monkeypatch, seed, kind, deg,
     flags = _cpu_flags()
     if "avx2" in flags and "avx512f" not in flags:
         assert kr._PROJECT8_FWD_COMPILED is True
+
+
+@pytest.mark.parametrize("seed,kind,threads", [(111, "mixed", 2), (112, "overlap", 1), (113, "aniso", 2)])
+def test_row_masks_are_the_pixels_that_blended(monkeypatch, seed, kind, threads):
+    """composite_fwd's AVX2 body records, per list entry that touched a pixel and per tile row, which pixels of the
+    row blended the entry's Gaussian (``row_masks``); composite_bwd's AVX2 body takes its live lanes from them
+    instead of recomputing them. Against the definition, in float32 numpy with the kernels' operation order: bit l
+    of row ry is set exactly where the pixel lies in the footprint (lane < width, |dx|, |dy| ≤ r, power ≥ −τ/2,
+    rows within the entry's ellipse rows) and its stop index lies after k; every other row is 0. Skipped where the
+    AVX2 bodies are not compiled in."""
+    import warp as wp
+
+    import kernels.raster as kr
+
+    flags = _cpu_flags()
+    if "avx2" not in flags or "avx512f" in flags:
+        pytest.skip("the AVX2 compositing bodies run only on AVX2 CPUs without AVX-512")
+    monkeypatch.setattr(kr, "ROW8", True)
+    scene, cam = make_scene(1500, seed, kind=kind, sh_degree=1, width=61, height=45)
+    out = wamwarp.render(scene, cam, threads=threads)
+    sv = out._saved
+    total = sv.total
+    assert sv.row8 and total > 0
+    masks = sv.row_masks.numpy()[: 16 * total].reshape(total, 16).astype(np.int64)
+    live = sv.entry_live.numpy()[:total] == 1
+    lists = sv.lists.numpy()[:total]
+    starts = sv.tile_start.numpy()
+    stop = sv.stop.numpy()
+    sp = sv.splats.numpy()[lists]
+    f = np.float32
+    W, H, tiles_x = cam.width, cam.height, (cam.width + 15) // 16
+    tile = np.searchsorted(starts, np.arange(total), side="right") - 1
+    x0, y0 = (tile % tiles_x) * 16, (tile // tiles_x) * 16
+    nx, ny = np.minimum(x0 + 16, W) - x0, np.minimum(y0 + 16, H) - y0
+    u, v = sp["uv"][:, 0], sp["uv"][:, 1]
+    a, b, c = sp["conic"][:, 0], sp["conic"][:, 1], sp["conic"][:, 2]
+    r, tau, y_ext = sp["radius"], sp["tau"], sp["y_extent"]
+    ry = np.minimum(r, y_ext) + f(0.01)
+    py_lo = np.ceil(np.clip(v - ry - f(0.5), y0.astype(f), (y0 + ny).astype(f))).astype(np.int64)
+    py_hi = np.floor(np.clip(v + ry - f(0.5), (y0 - 1).astype(f), (y0 + ny - 1).astype(f))).astype(np.int64)
+    lane = np.arange(16)
+    py = y0[:, None] + lane[None, :]  # [E, 16] rows
+    dx = (x0[:, None] + lane[None, :]).astype(f) + f(0.5) - u[:, None]  # [E, 16] columns
+    dy = py.astype(f) + f(0.5) - v[:, None]
+    adx2 = (a[:, None] * dx) * dx
+    cdy = (c[:, None] * dy) * dy
+    bdy = b[:, None] * dy
+    p = f(-0.5) * (adx2[:, None, :] + cdy[:, :, None]) - bdy[:, :, None] * dx[:, None, :]  # [E, row, lane]
+    inside = ((np.abs(dx) <= r[:, None])[:, None, :] & (np.abs(dy) <= r[:, None])[:, :, None]
+              & (p >= (f(-0.5) * tau)[:, None, None]) & (lane[None, None, :] < nx[:, None, None])
+              & ((py >= py_lo[:, None]) & (py <= py_hi[:, None]) & (lane[None, :] < ny[:, None]))[:, :, None])
+    pix = np.clip(py, 0, H - 1)[:, :, None] * W + np.clip(x0[:, None] + lane[None, :], 0, W - 1)[:, None, :]
+    blended = inside & (np.arange(total)[:, None, None] < stop[pix])
+    want = (blended.astype(np.int64) << lane[None, None, :]).sum(-1)  # [E, 16]
+    assert live.sum() > 100 and want[live].any()
+    np.testing.assert_array_equal(masks[live], want[live])
+    assert not want[~live].any()  # an entry that touched nothing blended nothing
