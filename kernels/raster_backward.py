@@ -125,8 +125,9 @@ EXP_LANE
 
 
 # COMPOSITE_PAIR_BWD_SNIPPET's body on AVX2 (ROW8_COND, float32): the same per-lane arithmetic on 8-lane vectors.
-# Per pair, the per-column terms are computed once, and a first pass over the rows finds the lanes that take part
-# (inside the footprint, k before the pixel's stop; none of this changes during the pair). When they span at most
+# Per pair, the per-column terms are computed once, and the lanes that take part (inside the footprint, k before the
+# pixel's stop; none of this changes during the pair) come from the forward's row masks of the entry (composite_fwd's
+# AVX2 body writes them: the pixels that blended the entry's Gaussian, the same lanes). When they span at most
 # 8 columns, one 8-lane window at min(first, 8) does every row and the ten sums stay in registers; else both
 # halves do. Lane l's sums are lane l's of the 16-lane code (the lanes left out would have added zeros), so the
 # pairwise reduction at the end sees the same numbers: the gradients are the same, bit for bit.
@@ -145,7 +146,8 @@ ROW8_TYPES
     int any;
     {
         typedef short s8a __attribute__((vector_size(16)));
-        s8a o8 = __builtin_shufflevector(mk, mk, 0, 1, 2, 3, 4, 5, 6, 7) | __builtin_shufflevector(mk, mk, 8, 9, 10, 11, 12, 13, 14, 15);
+        s8a o8 = __builtin_shufflevector(mk, mk, 0, 1, 2, 3, 4, 5, 6, 7)
+            | __builtin_shufflevector(mk, mk, 8, 9, 10, 11, 12, 13, 14, 15);  // the OR of the 16 rows
         o8 = o8 | __builtin_shufflevector(o8, o8, 4, 5, 6, 7, 0, 1, 2, 3);
         o8 = o8 | __builtin_shufflevector(o8, o8, 2, 3, 0, 1, 2, 3, 0, 1);
         any = (unsigned short)(o8[0] | o8[1]);
