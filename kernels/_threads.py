@@ -6,10 +6,11 @@ from several Python threads use several cores. One persistent pool serves every 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["run_parallel", "split_range", "split_by_cost"]
+__all__ = ["run_parallel", "run_dynamic", "one_torch_thread", "split_range", "split_by_cost", "split_guided"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
@@ -30,6 +31,69 @@ def run_parallel(jobs) -> None:
     finally:
         for f in futures:
             f.result()
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run the block with one torch intra-op thread on the calling thread; yields the count it had before.
+
+    For code that parallelises its torch work itself (:func:`run_dynamic`): torch's OpenMP workers spin-wait
+    after every parallel op, and on a busy machine each of its barriers waits for a descheduled worker. torch's
+    thread count is an OpenMP / MKL setting of each thread (``torch.set_num_threads`` also sets the default that
+    threads started later take), restored on exit."""
+    import torch
+
+    before = torch.get_num_threads()
+    if before > 1:
+        torch.set_num_threads(1)
+    try:
+        yield before
+    finally:
+        if before > 1:
+            torch.set_num_threads(before)
+
+
+def _torch_single_threaded() -> None:
+    """Make this (pool) thread's torch ops single-threaded (a no-op once they are)."""
+    import torch
+
+    if torch.get_num_threads() > 1:
+        torch.set_num_threads(1)
+
+
+def run_dynamic(fn, items, workers: int) -> None:
+    """``fn(item)`` for every item of ``items``, by ``workers`` workers (this thread and ``workers − 1`` pool
+    threads) that each take the next item nobody has taken yet, until none is left: a worker slowed down (a
+    busy core) takes fewer items instead of holding the others up at the end. Each worker's torch ops run on
+    one intra-op thread (:func:`one_torch_thread`) in the caller's autograd mode. Which worker runs an item is not fixed, so ``fn`` must
+    write only its item's own outputs. An exception in ``fn`` is raised here once every worker has stopped."""
+    import torch
+
+    items = list(items)
+    if not items:
+        return
+    lock = threading.Lock()
+    pending = iter(items)
+    grad = torch.is_grad_enabled()  # autograd's mode is per thread: the pool threads take the caller's
+
+    def loop():
+        while True:
+            with lock:
+                item = next(pending, None)
+            if item is None:
+                return
+            fn(item)
+
+    def work():
+        _torch_single_threaded()
+        with torch.set_grad_enabled(grad):
+            loop()
+
+    def first():
+        with one_torch_thread():
+            loop()
+
+    run_parallel([first] + [work] * (min(int(workers), len(items)) - 1))
 
 
 def split_range(n: int, parts: int) -> list[tuple[int, int]]:
@@ -54,5 +118,31 @@ def split_by_cost(cumulative, parts: int) -> list[tuple[int, int]]:
     step = float(cum[-1]) / parts
     targets = torch.tensor([k * step for k in range(1, parts)], dtype=torch.float64)
     cuts = torch.searchsorted(cum, targets, side="left").tolist()
+    bounds = [0, *sorted({min(max(c, 0), n) for c in cuts}), n]
+    return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]
+
+
+def split_guided(cumulative, workers: int, min_share: float = 0.02) -> list[tuple[int, int]]:
+    """Items 0…n−1 as contiguous (begin, end) ranges for :func:`run_dynamic` with ``workers`` workers, by
+    running cost ``cumulative [n + 1]`` (leading 0): each range holds 1 / (2·workers) of the cost not yet
+    assigned, but at least ``min_share`` of the total ("guided" scheduling) — large ranges first, small ones
+    last, so the workers finish within about one small range of each other however their speeds differ.
+    ``workers`` 1 gives one range."""
+    import torch
+
+    n = cumulative.shape[0] - 1
+    if n <= 0:
+        return []
+    if workers <= 1 or n == 1:
+        return [(0, n)]
+    cum = cumulative.detach().to("cpu", torch.float64)
+    total = float(cum[-1])
+    targets, done = [], 0.0
+    while True:
+        done += max((total - done) / (2 * workers), min_share * total)
+        if done >= total * (1 - 1e-12):
+            break
+        targets.append(done)
+    cuts = torch.searchsorted(cum, torch.tensor(targets, dtype=torch.float64), side="left").tolist() if targets else []
     bounds = [0, *sorted({min(max(c, 0), n) for c in cuts}), n]
     return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]

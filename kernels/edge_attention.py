@@ -34,8 +34,9 @@ a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated
 lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
 inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
-CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into
-``threads`` ranges of about equal cost, one launch per range side by side (``kernels._threads``' pool). The
+CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into ranges
+of guided sizes by cost (large first), which ``threads`` launch threads take one after the other, each the next
+one free (``kernels._threads``' pool; a thread slowed by a busy core takes fewer). The
 backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
 adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
 0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
@@ -46,6 +47,7 @@ generic over float32/float64.
 
 from __future__ import annotations
 
+import threading
 import time
 import weakref
 from typing import Any
@@ -55,7 +57,7 @@ import warp as wp
 
 from wamwarp import _warp
 
-from ._threads import run_parallel, split_by_cost
+from ._threads import run_dynamic, run_parallel, split_by_cost, split_guided
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -655,28 +657,30 @@ def _cached_lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
-    """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
-    longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
+    """Contiguous ranges of the groups for ``threads`` launch threads, by estimated cost (LANES × the group's
+    longest lane, plus one): guided sizes (:func:`kernels._threads.split_guided`, large ranges first), taken by
+    whichever launch thread is free. Each group, so each segment, is evaluated by exactly one launch."""
     cost = lane_count.reshape(-1, LANES).long().amax(1) * LANES + 1
-    return split_by_cost(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
+    return split_guided(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
 
 
-def _launch_jobs(jobs, head, tail, device) -> None:
-    """The forward's launches, one per launch thread (``jobs``: group ranges), side by side; inputs
-    ``[g0, *head, *tail]``."""
+def _launch_jobs(jobs, threads, head, tail, device) -> None:
+    """The forward's launches (``jobs``: group ranges) on ``threads`` launch threads, each taking the next range
+    not yet taken (:func:`kernels._threads.run_dynamic`); inputs ``[g0, *head, *tail]``."""
     if len(jobs) > 1:
         wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
-    spent = [0.0] * len(jobs)
+    spent: dict[int, float] = {}
 
-    def job(r, g0, g1):
+    def job(j):
         t = time.thread_time()
-        wp.launch(_forward_kernel, dim=g1 - g0, inputs=[g0, *head, *tail], device=device, record_tape=False)
-        spent[r] = time.thread_time() - t
+        wp.launch(_forward_kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
+        me = threading.get_ident()
+        spent[me] = spent.get(me, 0.0) + time.thread_time() - t
 
-    run_parallel([(lambda r=r, j=j: job(r, *j)) for r, j in enumerate(jobs)])
+    run_dynamic(job, jobs, threads)
     if TIMINGS is not None and jobs:
-        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent)
-        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent)
+        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent.values())
+        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent.values())
 
 
 class _EdgeAttention(torch.autograd.Function):
@@ -700,7 +704,8 @@ class _EdgeAttention(torch.autograd.Function):
             head = [int(keep), int(full), int(heads), *(_wp(t) for t in tables)]
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
-            _launch_jobs(_work_ranges(tables[2], 1 if device.is_cuda else threads), head, tail, device)
+            threads = 1 if device.is_cuda else threads
+            _launch_jobs(_work_ranges(tables[2], threads), threads, head, tail, device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)

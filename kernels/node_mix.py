@@ -25,7 +25,7 @@ from wamwarp import _warp
 
 from ._threads import run_parallel, split_range
 
-__all__ = ["node_mix_update"]
+__all__ = ["node_mix_update", "node_mix_prepare"]
 
 N_VALUES = 22  # per head: Δ (3), V_j (3·3), e (10)
 N_INV = 10
@@ -110,6 +110,19 @@ def node_mix_update(out: torch.Tensor, gate_a: torch.Tensor, gate_b: torch.Tenso
 
     Returns ``agg [n + p, 20]``.
     """
+    agg, launch = node_mix_prepare(out, gate_a, gate_b, scale, V, n, p)
+    if n + p:
+        run_parallel([(lambda b=b, e=e: launch(b, e))
+                      for b, e in split_range(n + p, 1 if out.device.type == "cuda" else threads)])
+    return agg
+
+
+def node_mix_prepare(out: torch.Tensor, gate_a: torch.Tensor, gate_b: torch.Tensor, scale: torch.Tensor,
+                     V: torch.Tensor, n: int, p: int):
+    """:func:`node_mix_update` in pieces: checks the inputs (as it does) and returns ``(agg, launch)``, where
+    ``agg [n + p, 20]`` is the (not yet written) output and ``launch(begin, end)`` updates nodes begin…end−1 (V
+    rows in place, their agg rows) on the calling thread — for a caller that runs each node block's later work
+    right after its mix (W's inference layers); every node must be launched exactly once."""
     nn_ = n + p
     if out.dim() != 3 or tuple(out.shape) != (2 * nn_, 4, N_VALUES) or not out.is_contiguous():
         raise ValueError(f"out: expected a contiguous [{2 * nn_}, 4, {N_VALUES}] tensor, got {list(out.shape)}")
@@ -126,12 +139,17 @@ def node_mix_update(out: torch.Tensor, gate_a: torch.Tensor, gate_b: torch.Tenso
         raise ValueError("node_mix_update: inference only (no backward); use the product form with a gradient")
     agg = torch.empty(nn_, 2 * N_INV, dtype=out.dtype, device=out.device)
     if nn_ == 0:
-        return agg
+        return agg, lambda b, e: None
     device = _warp.device_of(out)
     wp.load_module(_node_mix_kernel.module, device=device)  # before the launch threads race to load it
     f = lambda x: wp.from_torch(x.detach().contiguous(), requires_grad=False)  # noqa: E731
-    args = [int(n), int(p), int(m), f(out.reshape(2 * nn_, 4 * N_VALUES)), f(gate_a), f(gate_b), f(scale.reshape(1)), f(V.reshape(nn_, 9)), f(agg)]
-    run_parallel([(lambda b=b, e=e: wp.launch(_node_mix_kernel, dim=e - b, inputs=[b, *args], device=device,
-                                              record_tape=False))
-                  for b, e in split_range(nn_, 1 if device.is_cuda else threads)])
-    return agg
+    args = [int(n), int(p), int(m), f(out.reshape(2 * nn_, 4 * N_VALUES)), f(gate_a), f(gate_b), f(scale.reshape(1)),
+            f(V.reshape(nn_, 9)), f(agg)]
+
+    def launch(b: int, e: int) -> None:
+        if not 0 <= b <= e <= nn_:
+            raise ValueError(f"node range [{b}, {e}) outside [0, {nn_})")
+        if e > b:
+            wp.launch(_node_mix_kernel, dim=e - b, inputs=[b, *args], device=device, record_tape=False)
+
+    return agg, launch

@@ -46,6 +46,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
@@ -58,7 +59,9 @@ from torch import nn
 from kernels.blend import MAX_PARTS, blend_part_twists
 from kernels.edge_attention import edge_attention
 from kernels.knn_graph import knn_graph
-from kernels.node_mix import node_mix_update
+from kernels._threads import one_torch_thread, run_dynamic, run_parallel, split_range
+from kernels.edge_attention import THREADS as EDGE_THREADS
+from kernels.node_mix import node_mix_prepare, node_mix_update
 from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
@@ -452,27 +455,103 @@ class TypedTensorLayer(nn.Module):
         gain into the down projection's weights and bias (with the shift: φ + c_o + act @ (W_down ⊙ gain_o), no
         per-row gathers or broadcasts). ``out`` ``[Nn, w]``: where to write (may be ``phi`` itself: each block's
         rows are read before they are written); default a fresh tensor."""
+        new = torch.empty_like(phi) if out is None else out
+        update = self._scalar_update_prepare(phi, agg, gain, shift, new)
+        rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
+        for a, b, o in _node_blocks(node_obj, phi.shape[0], rows):
+            update(a, b, o)
+        return new
+
+    def _scalar_update_prepare(self, phi, agg, gain, shift, out):
+        """:meth:`_scalar_update_inference` in pieces: returns ``update(a, b, o)``, which writes rows a…b−1
+        (all of object ``o``) of ``out`` from the same rows of ``phi`` and ``agg`` (``out`` may be ``phi``) on
+        the calling thread, so that a caller can run the row blocks on several threads."""
         sw, norm = self.swiglu, self.norm
         hidden = sw.down.in_features
         w = phi.shape[1]
         w_phi = (sw.gate_up.weight[:, :w] * norm.weight).T  # [w, 2·hidden]
         w_agg = sw.gate_up.weight[:, w:].T  # [20, 2·hidden]
-        w_down = sw.down.weight.T  # [hidden, w]
-        new = torch.empty_like(phi) if out is None else out
-        rows = self.INFERENCE_ROWS * max(1, torch.get_num_threads())
-        cuts = (torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()
-        for a, b in zip([0, *cuts], [*cuts, phi.shape[0]]):
-            o = int(node_obj[a])
-            w_down_o = w_down * gain[o]  # [hidden, w]
-            shift_o = torch.addcmul(shift[o], sw.down.bias, gain[o])  # [w]
-            for r0 in range(a, b, rows):
-                sl = slice(r0, min(r0 + rows, b))
-                x = phi[sl]
-                h = torch.addmm(sw.gate_up.bias, agg[sl], w_agg)
-                h.addcmul_(x @ w_phi, torch.rsqrt((x * x).mean(-1, keepdim=True) + norm.eps))
-                act = F.silu(h[:, :hidden]).mul_(h[:, hidden:])
-                torch.add(x, shift_o, out=new[sl]).addmm_(act, w_down_o)
-        return new
+        w_down = sw.down.weight.T * gain[:, None, :]  # [B, hidden, w]: each object's gain folded in
+        shift_o = torch.addcmul(shift, sw.down.bias, gain)  # [B, w]
+        bias, eps = sw.gate_up.bias, norm.eps
+
+        def update(a: int, b: int, o: int) -> None:
+            x = phi[a:b]
+            r = b - a
+            # the block's intermediates in this thread's scratch (no fresh MBs per block: their page faults)
+            h = torch.addmm(bias, agg[a:b], w_agg, out=_scratch("h", r, 2 * hidden, x.dtype, x.device))
+            xw = torch.mm(x, w_phi, out=_scratch("xw", r, 2 * hidden, x.dtype, x.device))
+            sq = torch.mul(x, x, out=_scratch("sq", r, w, x.dtype, x.device))
+            h.addcmul_(xw, torch.rsqrt(sq.mean(-1, keepdim=True) + eps))
+            g = F.silu(h[:, :hidden], inplace=True)
+            act = torch.mul(g, h[:, hidden:], out=_scratch("act", r, hidden, x.dtype, x.device))
+            torch.add(x, shift_o[o], out=out[a:b]).addmm_(act, w_down[o])
+
+        return update
+
+    def forward_inference(self, phi, V, q, pd, ps, iota_obj, graph: TypedGraph, blocks, workers: int,
+                          need_weights: bool, out_buffer: torch.Tensor, after=None):
+        """The layer on W's inference path (eval, nothing records a gradient): :meth:`forward`'s function with
+        ``phi`` and ``V`` updated in place and the node work fused per row block. ``pd``, ``ps`` ``[Nn, H]``:
+        this layer's attention projections of ``phi`` (the caller computed them); ``blocks``: ``(a, b, o)`` row
+        blocks of one object each (:func:`_node_blocks`); ``out_buffer`` ``[S, 4, 22]`` the edge kernel's output.
+        After the edge kernel, each block's segment mix and V update (:func:`kernels.node_mix.node_mix_prepare`),
+        its scalar update and then ``after(a, b)`` (e.g. the next layer's projections of the new rows) run one
+        after the other while the block is in cache; with ``workers`` > 1 the blocks are spread over that many
+        threads, each taking the next block free (:func:`kernels._threads.run_dynamic`, torch on one
+        intra-op thread each). Returns the weights ``[E, M]`` (``need_weights``) or None."""
+        kernel_in = (q, V, pd, ps, self.attn_edge.weight, self.attn_out.weight, self.attn_out.bias)
+        _, weights = edge_attention(graph.offsets, graph.dst, graph.src, *kernel_in, need_weights=need_weights,
+                                    check_graph=False, out_buffer=out_buffer)
+        gamma, beta = self.film(iota_obj).chunk(2, -1)
+        n, p = graph.n_splats, graph.n_parts
+        # the full buffer (all 4 kernel heads; node_mix reads the first M)
+        agg, mix = node_mix_prepare(out_buffer, self.gate_a, self.gate_b, self.scale_vec, V, n, p)
+        update = self._scalar_update_prepare(phi, agg, self.scale_phi * (1 + gamma), self.scale_phi * beta, phi)
+
+        def block(blk):
+            a, b, o = blk
+            if workers > 1:
+                mix(a, b)
+            update(a, b, o)
+            if after is not None:
+                after(a, b)
+
+        if workers > 1:
+            run_dynamic(block, blocks, workers)
+        else:  # torch on one thread: the mix still on the launch threads, then the blocks in order
+            run_parallel([(lambda b=b, e=e: mix(b, e)) for b, e in split_range(n + p, EDGE_THREADS)])
+            for blk in blocks:
+                block(blk)
+        return weights
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(name: str, rows: int, cols: int, dtype, device) -> torch.Tensor:
+    """``[rows, cols]`` scratch tensor ``name`` of the calling thread (contents undefined), grown as needed and
+    kept for the next call: the inference row blocks' intermediates, reused instead of allocated per block."""
+    store = _SCRATCH.__dict__
+    key = (name, cols, dtype, device)
+    t = store.get(key)
+    if t is None or t.shape[0] < rows:
+        t = store[key] = torch.empty(max(rows, TypedTensorLayer.INFERENCE_ROWS), cols, dtype=dtype, device=device)
+    return t[:rows]
+
+
+def _node_blocks(node_obj: torch.Tensor, n_splats: int, rows: int) -> list[tuple[int, int, int]]:
+    """``[(a, b, o)]``: nodes 0…Nn−1 as row blocks of at most ``rows`` nodes, each within one object's run of
+    ``node_obj`` and on one side of the splat / part boundary ``n_splats``."""
+    nn_ = node_obj.shape[0]
+    cuts = sorted(set((torch.nonzero(node_obj[1:] != node_obj[:-1]).reshape(-1) + 1).tolist()) | {n_splats} - {0, nn_})
+    objs = node_obj.tolist() if nn_ < 4096 else None
+    out = []
+    for a, b in zip([0, *cuts], [*cuts, nn_]):
+        o = objs[a] if objs is not None else int(node_obj[a])
+        out.extend((r, min(r + rows, b), o) for r in range(a, b, rows))
+    return out
+
 
 def _records_grad(tensors) -> bool:
     """Autograd would record an op on ``tensors`` (grad mode is on and one of them requires a gradient)."""
@@ -546,6 +625,19 @@ class WorldModel(nn.Module):
     # ------------------------------------------------------------------ the network
     def forward(self, batch: ObjectBatch) -> WorldOutput:
         batch.validate()
+        fields = (batch.means, batch.rotations, batch.log_scales, batch.opacity_logits, batch.sh_dc,
+                  batch.action_R, batch.action_t, batch.h)
+        if self.training or _records_grad((*self.parameters(), *fields)):
+            return self._forward(batch, None)
+        # inference: W parallelises its torch work itself (row blocks on the launch threads, torch on one
+        # intra-op thread each), so torch's own OpenMP workers are not spun up (their spin-waits take the core
+        # from the Warp launches; on a busy machine every barrier waits for a descheduled worker)
+        with one_torch_thread() as workers:
+            return self._forward(batch, workers)
+
+    def _forward(self, batch: ObjectBatch, workers: int | None) -> WorldOutput:
+        """The forward; ``workers`` None: the autograd path (training, or a gradient wanted), else the inference
+        path with that many threads for the torch work (the caller's torch thread count)."""
         dt, dev = batch.means.dtype, batch.means.device
         n, b = batch.means.shape[0], batch.action_t.shape[0]
         obj = batch.splat_object.long()
@@ -576,7 +668,8 @@ class WorldModel(nn.Module):
         splat_in = torch.cat([batch.log_scales, rgb, alpha, h_obj[obj]], 1)[perm]
         part_in = torch.cat([torch.zeros(p, 6, dtype=dt, device=dev), torch.ones(p, 1, dtype=dt, device=dev),
                              h_obj[part_object]], 1)
-        phi = self.embed(torch.cat([splat_in, part_in]))  # one product on the 8 inputs, not a cat of [Nn, w]
+        node_in = torch.cat([splat_in, part_in])
+        phi = self.embed(node_in) if workers is None else None  # one product on the 8 inputs, not a cat of [Nn, w]
         t_a, w_a = batch.action_t, omega
         V = torch.cat([torch.stack([y_p, t_a[obj_p], w_a[obj_p]], 1),
                        torch.stack([seed_pos, t_a[part_object], w_a[part_object]], 1)])  # [Nn, 3, 3]
@@ -589,10 +682,17 @@ class WorldModel(nn.Module):
         # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
         # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
         buf = None if self.training else torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
-        for li, layer in enumerate(self.layers):
-            # only the last layer's weights are read (w_ik); inference skips the others'
-            phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph, need_weights=li == len(self.layers) - 1,
-                                    out_buffer=buf, in_place=True)  # phi, V: this forward's own tensors
+        if workers is None:
+            for li, layer in enumerate(self.layers):
+                # only the last layer's weights are read (w_ik); inference skips the others'
+                phi, V, weights = layer(phi, V, q, iota_obj, node_obj, graph,
+                                        need_weights=li == len(self.layers) - 1, out_buffer=buf,
+                                        in_place=True)  # phi, V: this forward's own tensors
+            phi_s = phi[:n]
+            transport_pd, transport_ps, raw = self.transport_dst(phi_s), self.transport_src(phi_s), None
+        else:
+            phi, weights, transport_pd, transport_ps, raw = self._layers_inference(
+                node_in, V, q, iota_obj, node_obj, graph, buf, workers)
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
@@ -623,7 +723,6 @@ class WorldModel(nn.Module):
                                               rot_q, trans)
 
         # appearance: local colour transport on the kNN graph and the bounded residual head
-        phi_s = phi[:n]
         ke = graph.knn_edges
         dst, src = graph.dst[:ke], graph.src[:ke]
         # T_ij = softmax_j MLP_T([φ_i; φ_j; d_ij]) and rgb~_i = Σ_j T_ij rgb_j through the fused edge kernel: its
@@ -633,12 +732,11 @@ class WorldModel(nn.Module):
         we = torch.cat([self.transport_dist.weight, torch.zeros(ah, 9, dtype=dt, device=dev)], 1)
         rgb_p = rgb[perm]
         colour = torch.stack([rgb_p, torch.zeros_like(rgb_p), torch.zeros_like(rgb_p)], 1)  # [N, 3, 3]
-        colour_in = (y_p, colour, self.transport_dst(phi_s), self.transport_src(phi_s), we, self.transport_out.weight,
-                     self.transport_out.bias)
+        colour_in = (y_p, colour, transport_pd, transport_ps, we, self.transport_out.weight, self.transport_out.bias)
         t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, *colour_in, need_weights=False, check_graph=False,
                                   colour_only=True, out_buffer=_unless_grad(None if buf is None else buf[:n], colour_in))
         rgb_tilde = t_out[:, 0, 3:6][inv]
-        raw = self.appearance_head(phi_s)[inv]
+        raw = (self.appearance_head(phi[:n]) if raw is None else raw)[inv]
         bnd = APPEARANCE_BOUNDS
         lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])
         beta = bnd["beta"] * torch.tanh(raw[:, 3:4])
@@ -653,6 +751,57 @@ class WorldModel(nn.Module):
                            opacity_logits=opacity_new, sh_dc=sh_dc_new, rot_q=rot_q, trans=trans, pivots=pivots,
                            centers=centers, part_twists=twists, part_weights=w_ik, part_seeds=seed_pos,
                            part_object=part_object)
+
+    def _layers_inference(self, node_in, V, q, iota_obj, node_obj, graph: TypedGraph, buf, workers: int):
+        """The embedding, the layers and the appearance branch's per-splat products on the inference path (the
+        same function as the autograd path's modules): each row block's work runs while it is in cache and on
+        ``workers`` threads (:meth:`TypedTensorLayer.forward_inference`) — the embedding with the first layer's
+        attention projections, each layer's node update with the next layer's projections, the last with the
+        colour transport's projections and the appearance head. Updates ``V`` in place; returns
+        ``(phi [Nn, w], last layer's weights [E, M], transport pd, ps [N, H], appearance raw [N, 8])`` (splats
+        in the spatial order)."""
+        n = graph.n_splats
+        nn_, dt, dev = node_in.shape[0], node_in.dtype, node_in.device
+        blocks = _node_blocks(node_obj, n, TypedTensorLayer.INFERENCE_ROWS)
+        phi = torch.empty(nn_, self.config.width, dtype=dt, device=dev)
+        pd = torch.empty(nn_, self.config.attn_hidden, dtype=dt, device=dev)
+        ps = torch.empty_like(pd)
+        ah = self.config.appearance_hidden
+        t_pd, t_ps = torch.empty(n, ah, dtype=dt, device=dev), torch.empty(n, ah, dtype=dt, device=dev)
+        raw = torch.empty(n, self.appearance_head[-1].out_features, dtype=dt, device=dev)
+        head0, head1 = self.appearance_head[0], self.appearance_head[-1]
+
+        def projections(layer):
+            def after(a, b):
+                x = phi[a:b]
+                torch.addmm(layer.attn_dst.bias, x, layer.attn_dst.weight.T, out=pd[a:b])
+                torch.mm(x, layer.attn_src.weight.T, out=ps[a:b])
+            return after
+
+        def appearance(a, b):
+            if a >= n:
+                return
+            x = phi[a:b]
+            torch.addmm(self.transport_dst.bias, x, self.transport_dst.weight.T, out=t_pd[a:b])
+            torch.mm(x, self.transport_src.weight.T, out=t_ps[a:b])
+            torch.addmm(head1.bias, F.silu(torch.addmm(head0.bias, x, head0.weight.T)), head1.weight.T, out=raw[a:b])
+
+        first = projections(self.layers[0])
+
+        def embed(blk):
+            a, b, _ = blk
+            torch.addmm(self.embed.bias, node_in[a:b], self.embed.weight.T, out=phi[a:b])
+            first(a, b)
+
+        run_dynamic(embed, blocks, workers)
+        weights = None
+        last = len(self.layers) - 1
+        for li, layer in enumerate(self.layers):
+            # only the last layer's weights are read (w_ik); inference skips the others'
+            after = projections(self.layers[li + 1]) if li < last else appearance
+            weights = layer.forward_inference(phi, V, q, pd, ps, iota_obj, graph, blocks, workers,
+                                              need_weights=li == last, out_buffer=buf, after=after)
+        return phi, weights, t_pd, t_ps, raw
 
     # ------------------------------------------------------------------ the engine's adapter
     def batch_from_state(self, state, actions: Mapping, h: float, *, dtype=torch.float32) -> tuple[ObjectBatch, list]:
