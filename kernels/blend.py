@@ -23,6 +23,7 @@ import warp as wp
 
 from wamwarp import _warp
 
+from ._threads import run_parallel, split_range
 from .se3 import quat_wp_to_wxyz, quat_wxyz_to_wp, se3_exp_translation, so3_exp
 
 __all__ = ["MAX_PARTS", "blend_kernel", "blend_part_twists", "blend_part_twists_reference"]
@@ -71,6 +72,12 @@ for _s, _v3, _v4 in ((wp.float32, wp.vec3f, wp.vec4f), (wp.float64, wp.vec3d, wp
         "rot_out": wp.array(dtype=_v4), "trans_out": wp.array(dtype=_v3)})
 
 
+THREADS = 2
+"""CPU launch threads of the forward (splats split into contiguous ranges; the result does not depend on it)."""
+PARALLEL_MIN = 4096
+"""Fewer splats: one launch."""
+
+
 def _types(dtype):
     if dtype == torch.float32:
         return wp.float32, wp.vec3f, wp.vec4f
@@ -91,10 +98,19 @@ class _BlendPartTwists(torch.autograd.Function):
         rot = torch.empty(n, 4, dtype=weights.dtype, device=weights.device)
         trans = torch.empty(n, 3, dtype=weights.dtype, device=weights.device)
         if n:
-            wp.launch(blend_kernel, dim=n, inputs=[_wp(weights, s), _wp(part0, wp.int32), _wp(nparts, wp.int32),
-                                                   _wp(obj, wp.int32), _wp(part_twists, s), _wp(action_q, v4),
-                                                   _wp(action_t, v3)],
-                      outputs=[_wp(rot, v4), _wp(trans, v3)], device=_warp.device_of(weights))
+            device = _warp.device_of(weights)
+            shared = [_wp(part_twists, s), _wp(action_q, v4), _wp(action_t, v3)]
+
+            def launch(b, e):  # splats b…e−1: the per-splat arrays sliced (each splat is independent)
+                wp.launch(blend_kernel, dim=e - b, inputs=[_wp(weights[b:e], s), _wp(part0[b:e], wp.int32),
+                                                           _wp(nparts[b:e], wp.int32), _wp(obj[b:e], wp.int32),
+                                                           *shared],
+                          outputs=[_wp(rot[b:e], v4), _wp(trans[b:e], v3)], device=device)
+
+            ranges = split_range(n, 1 if device.is_cuda or n < PARALLEL_MIN else THREADS)
+            if len(ranges) > 1:
+                wp.load_module(blend_kernel.module, device=device)  # before the launch threads race to load it
+            run_parallel([(lambda b=b, e=e: launch(b, e)) for b, e in ranges])
         ctx.save_for_backward(weights, part0, nparts, obj, part_twists, action_q, action_t)
         return rot, trans
 

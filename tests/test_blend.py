@@ -30,6 +30,25 @@ def test_forward_equals_twin(device):
     assert torch.allclose(a[0], b[0], atol=1e-6) and torch.allclose(a[1], b[1], atol=1e-5)
 
 
+def test_forward_split_over_launch_threads_is_the_one_launch_result(monkeypatch):
+    # above PARALLEL_MIN splats the forward runs on THREADS launch threads over sliced splat ranges: the same
+    # numbers as one launch (a wrong slice offset breaks the second range) and as the twin
+    import kernels.blend as kb
+
+    w, p0, n, o, tw, q, t = _inputs()
+    reps = kb.PARALLEL_MIN // w.shape[0] + 2
+    big = [x.repeat(reps, *([1] * (x.dim() - 1))) for x in (w, p0, n, o)]
+    shuffle = torch.randperm(big[0].shape[0], generator=torch.Generator().manual_seed(1))  # not periodic
+    big = [x[shuffle].contiguous() for x in big]
+    split = blend_part_twists(*big, tw, q, t)
+    monkeypatch.setattr(kb, "THREADS", 1)
+    one = blend_part_twists(*big, tw, q, t)
+    ref = blend_part_twists_reference(*big, tw, q, t)
+    assert big[0].shape[0] >= kb.PARALLEL_MIN
+    for a, b, c in zip(split, one, ref):
+        assert torch.equal(a, b) and torch.allclose(a, c, atol=1e-12)
+
+
 def test_zero_residuals_return_the_action():
     w, p0, n, o, tw, q, t = _inputs()
     rot, trans = blend_part_twists(w, p0, n, o, torch.zeros_like(tw), q, t)

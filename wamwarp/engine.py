@@ -132,7 +132,6 @@ class Engine:
 
         # Per-object transform (R, t) about the current centre c.
         n_obj = len(state.objects)
-        pivots = _object_pivots(state)
         mats = np.tile(np.eye(4), (max(n_obj, 1), 1, 1))
         for k, o in enumerate(state.objects):
             if o.id in acts:
@@ -140,6 +139,7 @@ class Engine:
 
         meta = {k: v for k, v in state.meta.items() if k != "dynamic_torch"}
         if self.world_model is None:
+            pivots = _object_pivots(state)  # W computes its own (the same numbers)
             rot_q = se3.matrix_to_quat(mats[:, :3, :3])
             index = state.splat_object_index()
             new_dyn = _transport(dyn, index, pivots, rot_q, mats[:, :3, 3], device)

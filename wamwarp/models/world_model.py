@@ -526,6 +526,16 @@ class TypedTensorLayer(nn.Module):
         return weights
 
 
+def _workspace(ws: dict, name: str, shape: tuple, dtype, device) -> torch.Tensor:
+    """A contiguous tensor of ``shape`` (contents undefined) backed by the storage ``ws[name]``, which is grown
+    when too small and otherwise reused (W's inference buffers, kept between calls)."""
+    numel = math.prod(shape)
+    t = ws.get(name)
+    if t is None or t.numel() < numel or t.dtype != dtype or t.device != torch.device(device):
+        t = ws[name] = torch.empty(numel, dtype=dtype, device=device)
+    return t[:numel].view(shape)
+
+
 _SCRATCH = threading.local()
 
 
@@ -632,12 +642,19 @@ class WorldModel(nn.Module):
         # inference: W parallelises its torch work itself (row blocks on the launch threads, torch on one
         # intra-op thread each), so torch's own OpenMP workers are not spun up (their spin-waits take the core
         # from the Warp launches; on a busy machine every barrier waits for a descheduled worker)
-        with one_torch_thread() as workers:
-            return self._forward(batch, workers)
+        # its large per-step tensors live in a workspace kept between calls (taken out while a call runs, so a
+        # concurrent call gets its own): fresh ones cost a page fault per 4 KiB on every step (~80 MB at 50k)
+        ws = self.__dict__.pop("_inference_workspace", None) or {}
+        try:
+            with one_torch_thread() as workers:
+                return self._forward(batch, workers, ws)
+        finally:
+            self.__dict__["_inference_workspace"] = ws
 
-    def _forward(self, batch: ObjectBatch, workers: int | None) -> WorldOutput:
+    def _forward(self, batch: ObjectBatch, workers: int | None, ws: dict | None = None) -> WorldOutput:
         """The forward; ``workers`` None: the autograd path (training, or a gradient wanted), else the inference
-        path with that many threads for the torch work (the caller's torch thread count)."""
+        path with that many threads for the torch work (the caller's torch thread count) and its buffers in the
+        workspace ``ws`` (:func:`_workspace`)."""
         dt, dev = batch.means.dtype, batch.means.device
         n, b = batch.means.shape[0], batch.action_t.shape[0]
         obj = batch.splat_object.long()
@@ -681,7 +698,9 @@ class WorldModel(nn.Module):
         weights = None
         # inference: one edge-kernel output buffer for all layers and the colour transport (not a fresh 35 MB
         # per call at 50k splats, whose page faults cost as much as a tenth of the kernel)
-        buf = None if self.training else torch.empty(graph.offsets.shape[0] - 1, 4, 22, dtype=dt, device=dev)
+        n_seg = graph.offsets.shape[0] - 1
+        buf = None if self.training else (torch.empty(n_seg, 4, 22, dtype=dt, device=dev) if workers is None
+                                          else _workspace(ws, "edge_out", (n_seg, 4, 22), dt, dev))
         if workers is None:
             for li, layer in enumerate(self.layers):
                 # only the last layer's weights are read (w_ik); inference skips the others'
@@ -692,7 +711,7 @@ class WorldModel(nn.Module):
             transport_pd, transport_ps, raw = self.transport_dst(phi_s), self.transport_src(phi_s), None
         else:
             phi, weights, transport_pd, transport_ps, raw = self._layers_inference(
-                node_in, V, q, iota_obj, node_obj, graph, buf, workers)
+                node_in, V, q, iota_obj, node_obj, graph, buf, workers, ws)
 
         # part twists: decoder in each part's frame, output mapped back (SE(3)-equivariant)
         phi_k, V_k = phi[n:], V[n:]
@@ -738,10 +757,11 @@ class WorldModel(nn.Module):
         rgb_tilde = t_out[:, 0, 3:6][inv]
         raw = (self.appearance_head(phi[:n]) if raw is None else raw)[inv]
         bnd = APPEARANCE_BOUNDS
-        lam = bnd["lambda_rgb"] * torch.tanh(raw[:, 0:3])
-        beta = bnd["beta"] * torch.tanh(raw[:, 3:4])
-        d_alpha = bnd["opacity_logit"] * torch.tanh(raw[:, 4])
-        d_logsc = bnd["log_scale"] * torch.tanh(raw[:, 5:8])
+        th = torch.tanh(raw)  # one pass over the contiguous [N, 8] (a column slice's tanh is not vectorised)
+        lam = bnd["lambda_rgb"] * th[:, 0:3]
+        beta = bnd["beta"] * th[:, 3:4]
+        d_alpha = bnd["opacity_logit"] * th[:, 4]
+        d_logsc = bnd["log_scale"] * th[:, 5:8]
         d_rgb = (lam * rgb + beta * (rgb_tilde - rgb)).clamp(-bnd["rgb_residual"], bnd["rgb_residual"])
         rgb_new = (rgb + d_rgb).clamp(0, 1)
         sh_dc_new = batch.sh_dc + (rgb_new - rgb) / SH_C0  # exactly sh_dc when the residual is zero
@@ -752,23 +772,23 @@ class WorldModel(nn.Module):
                            centers=centers, part_twists=twists, part_weights=w_ik, part_seeds=seed_pos,
                            part_object=part_object)
 
-    def _layers_inference(self, node_in, V, q, iota_obj, node_obj, graph: TypedGraph, buf, workers: int):
+    def _layers_inference(self, node_in, V, q, iota_obj, node_obj, graph: TypedGraph, buf, workers: int, ws: dict):
         """The embedding, the layers and the appearance branch's per-splat products on the inference path (the
         same function as the autograd path's modules): each row block's work runs while it is in cache and on
         ``workers`` threads (:meth:`TypedTensorLayer.forward_inference`) — the embedding with the first layer's
         attention projections, each layer's node update with the next layer's projections, the last with the
         colour transport's projections and the appearance head. Updates ``V`` in place; returns
         ``(phi [Nn, w], last layer's weights [E, M], transport pd, ps [N, H], appearance raw [N, 8])`` (splats
-        in the spatial order)."""
+        in the spatial order; all but the weights are views of the workspace ``ws``, overwritten by the next call)."""
         n = graph.n_splats
         nn_, dt, dev = node_in.shape[0], node_in.dtype, node_in.device
         blocks = _node_blocks(node_obj, n, TypedTensorLayer.INFERENCE_ROWS)
-        phi = torch.empty(nn_, self.config.width, dtype=dt, device=dev)
-        pd = torch.empty(nn_, self.config.attn_hidden, dtype=dt, device=dev)
-        ps = torch.empty_like(pd)
+        phi = _workspace(ws, "phi", (nn_, self.config.width), dt, dev)
+        pd = _workspace(ws, "pd", (nn_, self.config.attn_hidden), dt, dev)
+        ps = _workspace(ws, "ps", (nn_, self.config.attn_hidden), dt, dev)
         ah = self.config.appearance_hidden
-        t_pd, t_ps = torch.empty(n, ah, dtype=dt, device=dev), torch.empty(n, ah, dtype=dt, device=dev)
-        raw = torch.empty(n, self.appearance_head[-1].out_features, dtype=dt, device=dev)
+        t_pd, t_ps = _workspace(ws, "t_pd", (n, ah), dt, dev), _workspace(ws, "t_ps", (n, ah), dt, dev)
+        raw = _workspace(ws, "raw", (n, self.appearance_head[-1].out_features), dt, dev)
         head0, head1 = self.appearance_head[0], self.appearance_head[-1]
 
         def projections(layer):
