@@ -688,11 +688,12 @@ class _EdgeAttention(torch.autograd.Function):
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf, vn=None):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
         keep = keep or grad  # the backward reads the normalised weights
-        vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
+        if vn is None:
+            vn = _channel_norms(V)  # [Nn, 3]
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
         out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device) if buf is None else buf  # all written
         if s:
@@ -732,7 +733,12 @@ class _EdgeAttention(torch.autograd.Function):
         for extra in sets[1:]:
             for g, x in zip(grads, extra):
                 g.add_(x)
-        return (None, None, None, *grads, None, None, None, None, None, None)
+        return (None, None, None, *grads, None, None, None, None, None, None, None)
+
+
+def _channel_norms(V: torch.Tensor) -> torch.Tensor:
+    """``[Nn, 3]`` norms of the three vector channels of ``V`` ``[Nn, 9]`` / ``[Nn, 3, 3]`` (no gradient)."""
+    return torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()
 
 
 def _finite(x: torch.Tensor) -> bool:
@@ -783,7 +789,8 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
                    bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
                    check_graph: bool = True, colour_only: bool = False,
-                   out_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   out_buffer: torch.Tensor | None = None,
+                   channel_norms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
@@ -802,6 +809,9 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         out_buffer: a contiguous ``[S, 4, 22]`` tensor of q's dtype and device that the kernel writes into (its
             contents are overwritten; the first output is a view of it), so that a caller evaluating several layers
             does not fault in a fresh output each time; only without a gradient.
+        channel_norms: ``[Nn, 3]`` the norms of V's three channels (``torch.linalg.vector_norm`` of each), when
+            the caller has them (W's inference computes them in its parallel node blocks); only without a
+            gradient. Default: computed here.
 
     Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
@@ -831,9 +841,17 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     full = not (colour_only and not grad)  # with a gradient the full form (its backward is the full one's)
     if out_buffer is not None and grad:
         raise ValueError("out_buffer: only without a gradient (autograd keeps the output)")
+    if channel_norms is not None:
+        if grad:
+            raise ValueError("channel_norms: only without a gradient (the backward recomputes nothing)")
+        if tuple(channel_norms.shape) != (q.shape[0], 3) or channel_norms.dtype != q.dtype \
+                or channel_norms.device != q.device or not channel_norms.is_contiguous():
+            raise ValueError(f"channel_norms: expected a contiguous [{q.shape[0]}, 3] {q.dtype} tensor on "
+                             f"{q.device}, got {list(channel_norms.shape)} {channel_norms.dtype}")
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer)
+                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer,
+                                        channel_norms)
     if pad:
         out = out[:, :m]
         weights = weights[:, :m]

@@ -86,8 +86,10 @@ def knn_graph(
     max_rounds: int = 24,
     threads: int = 2,
     tie_key: torch.Tensor | None = None,
+    index_dtype: torch.dtype = torch.long,
 ) -> torch.Tensor:
-    """``[N, k]`` int64 indices of each point's ``k`` nearest other points of its group (module docstring).
+    """``[N, k]`` indices (``index_dtype``: int64 by default, or int32 — the kernel's own, no conversion) of each
+    point's ``k`` nearest other points of its group (module docstring).
 
     The first radius of a group with ``n`` points spread over a box of diagonal ``L`` is ``L·(k / n)^(1/3)``
     (about ``k`` points of a uniform cloud), or the radius of a disc holding about ``k`` points when they are
@@ -106,8 +108,10 @@ def knn_graph(
     if not 1 <= int(k) <= KNN_MAX:
         raise ValueError(f"k: must be in 1…{KNN_MAX}, got {k}")
     k = int(k)
+    if index_dtype not in (torch.long, torch.int32):
+        raise ValueError(f"index_dtype: torch.long or torch.int32, got {index_dtype}")
     if n == 0:
-        return torch.zeros(0, k, dtype=torch.long, device=points.device)
+        return torch.zeros(0, k, dtype=index_dtype, device=points.device)
     pts = points.detach().to(torch.float32).contiguous()
     if not torch.isfinite(pts).all():
         raise ValueError("points: contains NaN or inf")
@@ -171,7 +175,7 @@ def knn_graph(
         todo = torch.nonzero(short).reshape(-1).to(torch.int32).contiguous()
     else:
         raise RuntimeError("knn_graph: rows still short of neighbours after the radius doublings")
-    return neighbours.long()
+    return neighbours if index_dtype == torch.int32 else neighbours.long()
 
 
 def knn_graph_reference(points: torch.Tensor, group: torch.Tensor, *, k: int = 16) -> torch.Tensor:

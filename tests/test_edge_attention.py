@@ -167,3 +167,20 @@ def test_lane_tables_are_reused_only_for_the_same_unmodified_offsets():
         assert torch.allclose(c, ref, atol=1e-12) and not torch.allclose(c, a, atol=1e-6)
         off.copy_(keep)
         assert torch.allclose(edge_attention(off, dst, src, *xs)[0], a, atol=0)
+
+
+def test_channel_norms_given_by_the_caller_are_used_and_checked():
+    # W's inference passes V's channel norms (computed in its node blocks): the same output as the kernel's own;
+    # other norms change the output (they are read), wrong shapes and a gradient are refused
+    (off, dst, src), xs = _graph(n_nodes=30, hidden=8, heads=4, seed=19)
+    with torch.no_grad():
+        ref, _ = edge_attention(off, dst, src, *xs, need_weights=False)
+        vn = torch.linalg.vector_norm(xs[1], dim=-1)
+        got, _ = edge_attention(off, dst, src, *xs, need_weights=False, channel_norms=vn)
+        assert torch.equal(got, ref)
+        off_norms, _ = edge_attention(off, dst, src, *xs, need_weights=False, channel_norms=2 * vn)
+        assert float((off_norms - ref).abs().max()) > 1e-3
+        with pytest.raises(ValueError, match="channel_norms"):
+            edge_attention(off, dst, src, *xs, channel_norms=vn[:, :2].contiguous())
+    with pytest.raises(ValueError, match="channel_norms: only without a gradient"):
+        edge_attention(off, dst, src, *xs, channel_norms=vn)

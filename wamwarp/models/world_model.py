@@ -290,13 +290,15 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
     # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
-    nbr = knn_graph(y, obj, k=k, tie_key=tie_key)  # ties: by tie_key (default the index)
-    valid = nbr >= 0
-    cnt0 = valid.sum(1)
-    if bool(valid[:, -1].all()):  # every row full (objects of > k splats): no mask, no per-row counts
-        dst0 = torch.arange(n, device=dev, dtype=index_dtype)[:, None].expand(n, nbr.shape[1]).reshape(-1)
-        src0 = nbr.reshape(-1)
+    nbr = knn_graph(y, obj, k=k, tie_key=tie_key, index_dtype=index_dtype if index_dtype == torch.int32
+                    else torch.long)  # ties: by tie_key (default the index)
+    full = bool((nbr[:, -1] >= 0).all())  # every row full (objects of > k splats): no mask, no per-row counts
+    if full:
+        cnt0 = torch.full((n,), nbr.shape[1], dtype=torch.long, device=dev)
+        dst0 = src0 = None  # written straight into the edge arrays below
     else:
+        valid = nbr >= 0
+        cnt0 = valid.sum(1)
         dst0 = torch.arange(n, device=dev).repeat_interleave(cnt0)
         src0 = nbr[valid]
     # splat ← part: every part of the splat's object
@@ -328,9 +330,18 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)]).to(index_dtype)
     seg_type = torch.cat([torch.full((n,), 0), torch.full((n,), 1), torch.full((p,), 2), torch.full((p,), 3)]).to(dev)
     e0, e1 = int(cnt0.sum()), int(cnt0.sum() + kk.sum())
-    cat = lambda xs: torch.cat([x.to(index_dtype) for x in xs])  # noqa: E731
-    return TypedGraph(offsets=offsets, dst=cat([dst0, dst1, dst2, dst3]), src=cat([src0, src1, src2, src3]),
-                      seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0, part_edge_range=(e0, e1))
+    if full:  # the kNN block (most of the edges) written in place: no int64 copy, no concatenation
+        rest_d, rest_s = (torch.cat([x.to(index_dtype) for x in xs]) for xs in ((dst1, dst2, dst3), (src1, src2, src3)))
+        dst = torch.empty(e0 + rest_d.shape[0], dtype=index_dtype, device=dev)
+        src = torch.empty_like(dst)
+        dst[:e0].view(n, -1).copy_(torch.arange(n, device=dev, dtype=index_dtype)[:, None].expand(n, nbr.shape[1]))
+        src[:e0].view(n, -1).copy_(nbr)
+        dst[e0:], src[e0:] = rest_d, rest_s
+    else:
+        cat = lambda xs: torch.cat([x.to(index_dtype) for x in xs])  # noqa: E731
+        dst, src = cat([dst0, dst1, dst2, dst3]), cat([src0, src1, src2, src3])
+    return TypedGraph(offsets=offsets, dst=dst, src=src, seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0,
+                      part_edge_range=(e0, e1))
 
 
 class SwiGLU(nn.Module):
@@ -490,11 +501,12 @@ class TypedTensorLayer(nn.Module):
         return update
 
     def forward_inference(self, phi, V, q, pd, ps, iota_obj, graph: TypedGraph, blocks, workers: int,
-                          need_weights: bool, out_buffer: torch.Tensor, after=None):
+                          need_weights: bool, out_buffer: torch.Tensor, after=None, vn: torch.Tensor | None = None):
         """The layer on W's inference path (eval, nothing records a gradient): :meth:`forward`'s function with
         ``phi`` and ``V`` updated in place and the node work fused per row block. ``pd``, ``ps`` ``[Nn, H]``:
         this layer's attention projections of ``phi`` (the caller computed them); ``blocks``: ``(a, b, o)`` row
-        blocks of one object each (:func:`_node_blocks`); ``out_buffer`` ``[S, 4, 22]`` the edge kernel's output.
+        blocks of one object each (:func:`_node_blocks`); ``out_buffer`` ``[S, 4, 22]`` the edge kernel's output;
+        ``vn`` ``[Nn, 3]``: V's channel norms (the kernel's input; updated with V for the next layer), or None.
         After the edge kernel, each block's segment mix and V update (:func:`kernels.node_mix.node_mix_prepare`),
         its scalar update and then ``after(a, b)`` (e.g. the next layer's projections of the new rows) run one
         after the other while the block is in cache; with ``workers`` > 1 the blocks are spread over that many
@@ -502,7 +514,7 @@ class TypedTensorLayer(nn.Module):
         intra-op thread each). Returns the weights ``[E, M]`` (``need_weights``) or None."""
         kernel_in = (q, V, pd, ps, self.attn_edge.weight, self.attn_out.weight, self.attn_out.bias)
         _, weights = edge_attention(graph.offsets, graph.dst, graph.src, *kernel_in, need_weights=need_weights,
-                                    check_graph=False, out_buffer=out_buffer)
+                                    check_graph=False, out_buffer=out_buffer, channel_norms=vn)
         gamma, beta = self.film(iota_obj).chunk(2, -1)
         n, p = graph.n_splats, graph.n_parts
         # the full buffer (all 4 kernel heads; node_mix reads the first M)
@@ -513,6 +525,8 @@ class TypedTensorLayer(nn.Module):
             a, b, o = blk
             if workers > 1:
                 mix(a, b)
+            if vn is not None:  # the next layer's kernel input, from the new V rows while they are in cache
+                torch.linalg.vector_norm(V[a:b], dim=-1, out=vn[a:b])
             update(a, b, o)
             if after is not None:
                 after(a, b)
@@ -808,9 +822,12 @@ class WorldModel(nn.Module):
 
         first = projections(self.layers[0])
 
+        vn = _workspace(ws, "vn", (nn_, 3), dt, dev)  # V's channel norms, the edge kernel's input
+
         def embed(blk):
             a, b, _ = blk
             torch.addmm(self.embed.bias, node_in[a:b], self.embed.weight.T, out=phi[a:b])
+            torch.linalg.vector_norm(V[a:b], dim=-1, out=vn[a:b])
             first(a, b)
 
         run_dynamic(embed, blocks, workers)
@@ -820,7 +837,8 @@ class WorldModel(nn.Module):
             # only the last layer's weights are read (w_ik); inference skips the others'
             after = projections(self.layers[li + 1]) if li < last else appearance
             weights = layer.forward_inference(phi, V, q, pd, ps, iota_obj, graph, blocks, workers,
-                                              need_weights=li == last, out_buffer=buf, after=after)
+                                              need_weights=li == last, out_buffer=buf, after=after,
+                                              vn=vn)
         return phi, weights, t_pd, t_ps, raw
 
     # ------------------------------------------------------------------ the engine's adapter
