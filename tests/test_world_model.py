@@ -256,7 +256,7 @@ def test_spatial_reordering_keeps_the_function_with_duplicate_splats(monkeypatch
         plain = m(bt)
         knn = wm.knn_graph
         monkeypatch.setattr(wm, "spatial_order", lambda y, obj: perm)
-        monkeypatch.setattr(wm, "knn_graph", lambda y, obj, k, tie_key=None: knn(y, obj, k=k))
+        monkeypatch.setattr(wm, "knn_graph", lambda y, obj, k, tie_key=None, **kw: knn(y, obj, k=k, **kw))
         untied = m(bt)
     for name in ("means", "rotations", "log_scales", "opacity_logits", "sh_dc", "part_twists", "part_weights"):
         assert float((getattr(fast, name) - getattr(plain, name)).abs().max()) < 1e-12, name
