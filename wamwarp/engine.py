@@ -37,6 +37,7 @@ from . import se3
 from .camera import Camera
 from .gaussians import GaussianState
 from .scene import EGO, SceneState
+from kernels._threads import one_torch_thread
 from kernels.transport import transport_kernel
 
 __all__ = ["Engine", "WorldModel", "validate_actions", "validate_horizon"]
@@ -145,7 +146,8 @@ class Engine:
             new_dyn = _transport(dyn, index, pivots, rot_q, mats[:, :3, 3], device)
         elif hasattr(self.world_model, "predict_state"):
             pred = self.world_model.predict_state(state, acts, hf)
-            new_dyn = dyn if pred is None else _apply_prediction(dyn, pred)
+            with one_torch_thread():  # detached copies: small ops, which torch's OpenMP workers only slow down
+                new_dyn = dyn if pred is None else _apply_prediction(dyn, pred)
             if pred is not None and pred.means.requires_grad:
                 sh = dyn.torch()["sh"]
                 sh = torch.cat([pred.sh_dc.to(sh.dtype)[:, None, :], sh[:, 1:]], 1)

@@ -648,10 +648,10 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------ the network
     def forward(self, batch: ObjectBatch) -> WorldOutput:
-        batch.validate()
         fields = (batch.means, batch.rotations, batch.log_scales, batch.opacity_logits, batch.sh_dc,
                   batch.action_R, batch.action_t, batch.h)
         if self.training or _records_grad((*self.parameters(), *fields)):
+            batch.validate()
             return self._forward(batch, None)
         # inference: W parallelises its torch work itself (row blocks on the launch threads, torch on one
         # intra-op thread each), so torch's own OpenMP workers are not spun up (their spin-waits take the core
@@ -661,6 +661,7 @@ class WorldModel(nn.Module):
         ws = self.__dict__.pop("_inference_workspace", None) or {}
         try:
             with one_torch_thread() as workers:
+                batch.validate()
                 return self._forward(batch, workers, ws)
         finally:
             self.__dict__["_inference_workspace"] = ws
