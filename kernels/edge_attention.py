@@ -640,20 +640,30 @@ def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return tuple(t.to(torch.int32).contiguous() for t in tables)
 
 
-_LAST_TABLES: list = [None, None, None]
-"""``[weakref to the offsets tensor, its version, its tables]`` of the last forward call: W's layers call the
+_LAST_TABLES: list = [None, None, None, {}]
+"""``[weakref to the offsets tensor, its version, its tables, their work ranges by thread count]`` of the last forward call: W's layers call the
 kernel with one graph four times, so the tables (and the launch split) are built once per step."""
 
 
 def _cached_lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """:func:`_lane_tables` of ``offsets``, reused when the same tensor object, unmodified (its version counter
     unchanged), was the last call's."""
-    ref, version, tables = _LAST_TABLES
+    ref, version, tables = _LAST_TABLES[:3]
     if ref is not None and ref() is offsets and version == offsets._version:
         return tables
     tables = _lane_tables(offsets)
-    _LAST_TABLES[:] = [weakref.ref(offsets), offsets._version, tables]
+    _LAST_TABLES[:] = [weakref.ref(offsets), offsets._version, tables, {}]
     return tables
+
+
+def _cached_work_ranges(tables: tuple[torch.Tensor, ...], threads: int) -> list[tuple[int, int]]:
+    """:func:`_work_ranges` of the lane tables, kept with them when they are :func:`_cached_lane_tables`' own."""
+    if len(_LAST_TABLES) < 4 or _LAST_TABLES[2] is not tables:
+        return _work_ranges(tables[2], threads)
+    ranges = _LAST_TABLES[3]
+    if threads not in ranges:
+        ranges[threads] = _work_ranges(tables[2], threads)
+    return ranges[threads]
 
 
 def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
@@ -706,7 +716,7 @@ class _EdgeAttention(torch.autograd.Function):
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
             threads = 1 if device.is_cuda else threads
-            _launch_jobs(_work_ranges(tables[2], threads), threads, head, tail, device)
+            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)

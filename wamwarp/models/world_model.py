@@ -540,6 +540,35 @@ class TypedTensorLayer(nn.Module):
         return weights
 
 
+def _apply_appearance_inference(batch: ObjectBatch, rgb, t_out, raw, inv, workers: int):
+    """The appearance residuals of :meth:`WorldModel._forward` (its autograd path's formulas, op for op) in row
+    blocks of the splats' original order on ``workers`` threads: ``t_out [N, ·, 22]`` the colour kernel's output
+    and ``raw [N, 8]`` the appearance head's, both in the spatial order (gathered by ``inv``); ``rgb [N, 3]``.
+    Returns fresh ``(sh_dc [N, 3], opacity_logits [N], log_scales [N, 3])``."""
+    n = rgb.shape[0]
+    sh_new, op_new, ls_new = (torch.empty_like(x) for x in (batch.sh_dc, batch.opacity_logits, batch.log_scales))
+    bnd = APPEARANCE_BOUNDS
+    lim = math.log(OPACITY_CLAMP / (1 - OPACITY_CLAMP))
+
+    def block(r):
+        a, b = r
+        idx = inv[a:b]
+        th = torch.tanh(raw[idx])
+        lam = bnd["lambda_rgb"] * th[:, 0:3]
+        beta = bnd["beta"] * th[:, 3:4]
+        d_alpha = bnd["opacity_logit"] * th[:, 4]
+        d_logsc = bnd["log_scale"] * th[:, 5:8]
+        c = rgb[a:b]
+        d_rgb = (lam * c + beta * (t_out[idx, 0, 3:6] - c)).clamp(-bnd["rgb_residual"], bnd["rgb_residual"])
+        rgb_new = (c + d_rgb).clamp(0, 1)
+        torch.add(batch.sh_dc[a:b], (rgb_new - c) / SH_C0, out=sh_new[a:b])
+        torch.add(batch.opacity_logits[a:b].clamp(lim, -lim), d_alpha, out=op_new[a:b])
+        torch.add(batch.log_scales[a:b], d_logsc, out=ls_new[a:b])
+
+    run_dynamic(block, split_range(n, max(1, n // TypedTensorLayer.INFERENCE_ROWS)), workers)
+    return sh_new, op_new, ls_new
+
+
 def _workspace(ws: dict, name: str, shape: tuple, dtype, device) -> torch.Tensor:
     """A contiguous tensor of ``shape`` (contents undefined) backed by the storage ``ws[name]``, which is grown
     when too small and otherwise reused (W's inference buffers, kept between calls)."""
@@ -769,6 +798,12 @@ class WorldModel(nn.Module):
         colour_in = (y_p, colour, transport_pd, transport_ps, we, self.transport_out.weight, self.transport_out.bias)
         t_out, _ = edge_attention(graph.offsets[:n + 1], dst, src, *colour_in, need_weights=False, check_graph=False,
                                   colour_only=True, out_buffer=_unless_grad(None if buf is None else buf[:n], colour_in))
+        if workers is not None:
+            sh_dc_new, opacity_new, log_scales_new = _apply_appearance_inference(batch, rgb, t_out, raw, inv, workers)
+            return WorldOutput(means=means_new, rotations=rot_new, log_scales=log_scales_new,
+                               opacity_logits=opacity_new, sh_dc=sh_dc_new, rot_q=rot_q, trans=trans, pivots=pivots,
+                               centers=centers, part_twists=twists, part_weights=w_ik, part_seeds=seed_pos,
+                               part_object=part_object)
         rgb_tilde = t_out[:, 0, 3:6][inv]
         raw = (self.appearance_head(phi[:n]) if raw is None else raw)[inv]
         bnd = APPEARANCE_BOUNDS
