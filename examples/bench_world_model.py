@@ -111,10 +111,20 @@ def stage_profile(times: dict):
         finally:
             in_layer.pop()
 
+    layer_inf = wm.TypedTensorLayer.forward_inference  # the inference path's layer (node work in row blocks)
+
+    def layer_inference(self, *a, **k):
+        in_layer.append(1)
+        try:
+            return layer_inf(self, *a, **k)
+        finally:
+            in_layer.pop()
+
     model_fwd = wm.WorldModel.forward
     for obj, name, label in patches:
         setattr(obj, name, timed(label, getattr(obj, name)))
     wm.TypedTensorLayer.forward = timed("layers: node MLPs and tensor work", layer)
+    wm.TypedTensorLayer.forward_inference = timed("layers: node MLPs and tensor work", layer_inference)
     wm.WorldModel.forward = timed("the rest (lifts, decoder, appearance head)", model_fwd)
     ea_mod.TIMINGS = times
     try:
@@ -122,6 +132,7 @@ def stage_profile(times: dict):
     finally:
         ea_mod.TIMINGS = None
         wm.TypedTensorLayer.forward = layer_fwd
+        wm.TypedTensorLayer.forward_inference = layer_inf
         wm.WorldModel.forward = model_fwd
         for obj, name, fn in saved:
             setattr(obj, name, fn)

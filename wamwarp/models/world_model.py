@@ -534,7 +534,8 @@ class TypedTensorLayer(nn.Module):
         if workers > 1:
             run_dynamic(block, blocks, workers)
         else:  # torch on one thread: the mix still on the launch threads, then the blocks in order
-            run_parallel([(lambda b=b, e=e: mix(b, e)) for b, e in split_range(n + p, EDGE_THREADS)])
+            launch_threads = EDGE_THREADS if out_buffer.device.type == "cpu" else 1
+            run_parallel([(lambda b=b, e=e: mix(b, e)) for b, e in split_range(n + p, launch_threads)])
             for blk in blocks:
                 block(blk)
         return weights
@@ -691,7 +692,7 @@ class WorldModel(nn.Module):
         try:
             with one_torch_thread() as workers:
                 batch.validate()
-                return self._forward(batch, workers, ws)
+                return self._forward(batch, workers if batch.means.device.type == "cpu" else 1, ws)
         finally:
             self.__dict__["_inference_workspace"] = ws
 
