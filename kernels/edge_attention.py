@@ -884,10 +884,11 @@ def edge_invariants(q, V, dst, src):
 
 def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo, *, need_weights: bool = True,
                              threads: int | None = None, check_graph: bool = True, colour_only: bool = False,
-                             out_buffer: torch.Tensor | None = None):
+                             out_buffer: torch.Tensor | None = None, channel_norms: torch.Tensor | None = None):
     """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors; the keywords as
     there: ``need_weights=False`` gives ``None`` weights; ``threads``, ``check_graph``, ``colour_only`` (all
-    values are computed) and ``out_buffer`` (a new tensor is returned) change nothing)."""
+    values are computed), ``out_buffer`` (a new tensor is returned) and ``channel_norms`` (the twin takes V's
+    norms from V) change nothing)."""
     from kernels.knn_attention import segment_attention_reference
 
     V3 = V.reshape(V.shape[0], 3, 3)
