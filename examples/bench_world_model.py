@@ -103,28 +103,22 @@ def stage_profile(times: dict):
                (wm.SwiGLU, "forward", "layers: SwiGLU")]
     saved = [(obj, name, getattr(obj, name)) for obj, name, _ in patches]
     layer_fwd = wm.TypedTensorLayer.forward
-
-    def layer(self, *a, **k):
-        in_layer.append(1)
-        try:
-            return layer_fwd(self, *a, **k)
-        finally:
-            in_layer.pop()
-
     layer_inf = wm.TypedTensorLayer.forward_inference  # the inference path's layer (node work in row blocks)
 
-    def layer_inference(self, *a, **k):
-        in_layer.append(1)
-        try:
-            return layer_inf(self, *a, **k)
-        finally:
-            in_layer.pop()
+    def in_layer_of(fn):
+        def run(self, *a, **k):
+            in_layer.append(1)
+            try:
+                return fn(self, *a, **k)
+            finally:
+                in_layer.pop()
+        return run
 
     model_fwd = wm.WorldModel.forward
     for obj, name, label in patches:
         setattr(obj, name, timed(label, getattr(obj, name)))
-    wm.TypedTensorLayer.forward = timed("layers: node MLPs and tensor work", layer)
-    wm.TypedTensorLayer.forward_inference = timed("layers: node MLPs and tensor work", layer_inference)
+    wm.TypedTensorLayer.forward = timed("layers: node MLPs and tensor work", in_layer_of(layer_fwd))
+    wm.TypedTensorLayer.forward_inference = timed("layers: node MLPs and tensor work", in_layer_of(layer_inf))
     wm.WorldModel.forward = timed("the rest (lifts, decoder, appearance head)", model_fwd)
     ea_mod.TIMINGS = times
     try:

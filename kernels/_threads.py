@@ -65,8 +65,9 @@ def run_dynamic(fn, items, workers: int) -> None:
     """``fn(item)`` for every item of ``items``, by ``workers`` workers (this thread and ``workers − 1`` pool
     threads) that each take the next item nobody has taken yet, until none is left: a worker slowed down (a
     busy core) takes fewer items instead of holding the others up at the end. Each worker's torch ops run on
-    one intra-op thread (:func:`one_torch_thread`) in the caller's autograd mode. Which worker runs an item is not fixed, so ``fn`` must
-    write only its item's own outputs. An exception in ``fn`` is raised here once every worker has stopped."""
+    one intra-op thread (:func:`one_torch_thread`) in the caller's autograd mode. Which worker runs an item is
+    not fixed, so ``fn`` must write only its item's own outputs. An exception in ``fn`` is raised here once
+    every worker has stopped."""
     import torch
 
     items = list(items)
@@ -107,19 +108,7 @@ def split_by_cost(cumulative, parts: int) -> list[tuple[int, int]]:
 
     ``cumulative`` ``[n + 1]`` (a torch tensor) is the running cost with a leading 0, e.g. CSR offsets (cost =
     edges per segment); range k starts at the first item whose running cost reaches k/parts of the total."""
-    import torch
-
-    n = cumulative.shape[0] - 1
-    if n <= 0:
-        return []
-    if parts <= 1 or n == 1:
-        return [(0, n)]
-    cum = cumulative.detach().to("cpu", torch.float64)
-    step = float(cum[-1]) / parts
-    targets = torch.tensor([k * step for k in range(1, parts)], dtype=torch.float64)
-    cuts = torch.searchsorted(cum, targets, side="left").tolist()
-    bounds = [0, *sorted({min(max(c, 0), n) for c in cuts}), n]
-    return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]
+    return _split_at_costs(cumulative, parts, lambda total: [k * total / parts for k in range(1, parts)])
 
 
 def split_guided(cumulative, workers: int, min_share: float = 0.02) -> list[tuple[int, int]]:
@@ -128,21 +117,30 @@ def split_guided(cumulative, workers: int, min_share: float = 0.02) -> list[tupl
     assigned, but at least ``min_share`` of the total ("guided" scheduling) — large ranges first, small ones
     last, so the workers finish within about one small range of each other however their speeds differ.
     ``workers`` 1 gives one range."""
+
+    def targets(total):
+        out, done = [], 0.0
+        while True:
+            done += max((total - done) / (2 * workers), min_share * total)
+            if done >= total * (1 - 1e-12):
+                return out
+            out.append(done)
+
+    return _split_at_costs(cumulative, workers, targets)
+
+
+def _split_at_costs(cumulative, parts: int, targets) -> list[tuple[int, int]]:
+    """The ranges that start at the first item whose running cost reaches each of ``targets(total)`` (rising);
+    one range when ``parts`` ≤ 1 or there is one item, none when there are none; empty ranges dropped."""
     import torch
 
     n = cumulative.shape[0] - 1
     if n <= 0:
         return []
-    if workers <= 1 or n == 1:
+    if parts <= 1 or n == 1:
         return [(0, n)]
     cum = cumulative.detach().to("cpu", torch.float64)
-    total = float(cum[-1])
-    targets, done = [], 0.0
-    while True:
-        done += max((total - done) / (2 * workers), min_share * total)
-        if done >= total * (1 - 1e-12):
-            break
-        targets.append(done)
-    cuts = torch.searchsorted(cum, torch.tensor(targets, dtype=torch.float64), side="left").tolist() if targets else []
+    at = targets(float(cum[-1]))
+    cuts = torch.searchsorted(cum, torch.tensor(at, dtype=torch.float64), side="left").tolist() if at else []
     bounds = [0, *sorted({min(max(c, 0), n) for c in cuts}), n]
     return [(b, e) for b, e in zip(bounds[:-1], bounds[1:]) if e > b]

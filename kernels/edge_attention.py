@@ -641,8 +641,9 @@ def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 _LAST_TABLES: list = [None, None, None, {}]
-"""``[weakref to the offsets tensor, its version, its tables, their work ranges by thread count]`` of the last forward call: W's layers call the
-kernel with one graph four times, so the tables (and the launch split) are built once per step."""
+"""``[weakref to the offsets tensor, its version, its tables, their work ranges by thread count]`` of the last
+forward call: W's layers call the kernel with one graph four times, so the tables (and the launch split) are
+built once per step."""
 
 
 def _cached_lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
