@@ -53,14 +53,6 @@ def one_torch_thread():
             torch.set_num_threads(before)
 
 
-def _torch_single_threaded() -> None:
-    """Make this (pool) thread's torch ops single-threaded (a no-op once they are)."""
-    import torch
-
-    if torch.get_num_threads() > 1:
-        torch.set_num_threads(1)
-
-
 def run_dynamic(fn, items, workers: int) -> None:
     """``fn(item)`` for every item of ``items``, by ``workers`` workers (this thread and ``workers − 1`` pool
     threads) that each take the next item nobody has taken yet, until none is left: a worker slowed down (a
@@ -85,9 +77,8 @@ def run_dynamic(fn, items, workers: int) -> None:
                 return
             fn(item)
 
-    def work():
-        _torch_single_threaded()
-        with torch.set_grad_enabled(grad):
+    def work():  # a pool thread: its torch settings restored afterwards (other ops' jobs run there too)
+        with one_torch_thread(), torch.set_grad_enabled(grad):
             loop()
 
     def first():
