@@ -34,8 +34,9 @@ a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated
 lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
 inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
-CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into
-``threads`` ranges of about equal cost, one launch per range side by side (``kernels._threads``' pool). The
+CPU threads: Warp runs a CPU launch on one thread and releases the GIL, so the groups are split into ranges
+of guided sizes by cost (large first), which ``threads`` launch threads take one after the other, each the next
+one free (``kernels._threads``' pool; a thread slowed by a busy core takes fewer). The
 backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
 adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
 0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
@@ -46,6 +47,7 @@ generic over float32/float64.
 
 from __future__ import annotations
 
+import threading
 import time
 import weakref
 from typing import Any
@@ -55,7 +57,7 @@ import warp as wp
 
 from wamwarp import _warp
 
-from ._threads import run_parallel, split_by_cost
+from ._threads import run_dynamic, run_parallel, split_by_cost, split_guided
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -638,45 +640,58 @@ def _lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return tuple(t.to(torch.int32).contiguous() for t in tables)
 
 
-_LAST_TABLES: list = [None, None, None]
-"""``[weakref to the offsets tensor, its version, its tables]`` of the last forward call: W's layers call the
-kernel with one graph four times, so the tables (and the launch split) are built once per step."""
+_LAST_TABLES: list = [None, None, None, {}]
+"""``[weakref to the offsets tensor, its version, its tables, their work ranges by thread count]`` of the last
+forward call: W's layers call the kernel with one graph four times, so the tables (and the launch split) are
+built once per step."""
 
 
 def _cached_lane_tables(offsets: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """:func:`_lane_tables` of ``offsets``, reused when the same tensor object, unmodified (its version counter
     unchanged), was the last call's."""
-    ref, version, tables = _LAST_TABLES
+    ref, version, tables = _LAST_TABLES[:3]
     if ref is not None and ref() is offsets and version == offsets._version:
         return tables
     tables = _lane_tables(offsets)
-    _LAST_TABLES[:] = [weakref.ref(offsets), offsets._version, tables]
+    _LAST_TABLES[:] = [weakref.ref(offsets), offsets._version, tables, {}]
     return tables
 
 
+def _cached_work_ranges(tables: tuple[torch.Tensor, ...], threads: int) -> list[tuple[int, int]]:
+    """:func:`_work_ranges` of the lane tables, kept with them when they are :func:`_cached_lane_tables`' own."""
+    if len(_LAST_TABLES) < 4 or _LAST_TABLES[2] is not tables:
+        return _work_ranges(tables[2], threads)
+    ranges = _LAST_TABLES[3]
+    if threads not in ranges:
+        ranges[threads] = _work_ranges(tables[2], threads)
+    return ranges[threads]
+
+
 def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]]:
-    """Per launch thread a contiguous range of the groups, cut so that their estimated costs (LANES × the group's
-    longest lane, plus one) are about equal. Each group, so each segment, is evaluated by exactly one launch."""
+    """Contiguous ranges of the groups for ``threads`` launch threads, by estimated cost (LANES × the group's
+    longest lane, plus one): guided sizes (:func:`kernels._threads.split_guided`, large ranges first), taken by
+    whichever launch thread is free. Each group, so each segment, is evaluated by exactly one launch."""
     cost = lane_count.reshape(-1, LANES).long().amax(1) * LANES + 1
-    return split_by_cost(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
+    return split_guided(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
 
 
-def _launch_jobs(jobs, head, tail, device) -> None:
-    """The forward's launches, one per launch thread (``jobs``: group ranges), side by side; inputs
-    ``[g0, *head, *tail]``."""
+def _launch_jobs(jobs, threads, head, tail, device) -> None:
+    """The forward's launches (``jobs``: group ranges) on ``threads`` launch threads, each taking the next range
+    not yet taken (:func:`kernels._threads.run_dynamic`); inputs ``[g0, *head, *tail]``."""
     if len(jobs) > 1:
         wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
-    spent = [0.0] * len(jobs)
+    spent: dict[int, float] = {}
 
-    def job(r, g0, g1):
+    def job(j):
         t = time.thread_time()
-        wp.launch(_forward_kernel, dim=g1 - g0, inputs=[g0, *head, *tail], device=device, record_tape=False)
-        spent[r] = time.thread_time() - t
+        wp.launch(_forward_kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
+        me = threading.get_ident()
+        spent[me] = spent.get(me, 0.0) + time.thread_time() - t
 
-    run_parallel([(lambda r=r, j=j: job(r, *j)) for r, j in enumerate(jobs)])
+    run_dynamic(job, jobs, threads)
     if TIMINGS is not None and jobs:
-        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent)
-        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent)
+        TIMINGS["forward cpu"] = TIMINGS.get("forward cpu", 0.0) + sum(spent.values())
+        TIMINGS["forward critical"] = TIMINGS.get("forward critical", 0.0) + max(spent.values())
 
 
 class _EdgeAttention(torch.autograd.Function):
@@ -684,11 +699,12 @@ class _EdgeAttention(torch.autograd.Function):
     ``keep`` is False and nothing needs a gradient: inference skips them)."""
 
     @staticmethod
-    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf):
+    def forward(ctx, offsets, dst, src, q, V, pd, ps, we, wo, bo, keep, threads, grad, full, heads, buf, vn=None):
         s, e = offsets.shape[0] - 1, dst.shape[0]
         device = _warp.device_of(q)  # starts Warp's runtime before any wp.from_torch
         keep = keep or grad  # the backward reads the normalised weights
-        vn = torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()  # [Nn, 3]
+        if vn is None:
+            vn = _channel_norms(V)  # [Nn, 3]
         weights = torch.empty(e if keep else 0, 4, dtype=q.dtype, device=q.device)
         out = torch.empty(s, 4, N_VALUES, dtype=q.dtype, device=q.device) if buf is None else buf  # all written
         if s:
@@ -700,7 +716,8 @@ class _EdgeAttention(torch.autograd.Function):
             head = [int(keep), int(full), int(heads), *(_wp(t) for t in tables)]
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
-            _launch_jobs(_work_ranges(tables[2], 1 if device.is_cuda else threads), head, tail, device)
+            threads = 1 if device.is_cuda else threads
+            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
@@ -727,7 +744,12 @@ class _EdgeAttention(torch.autograd.Function):
         for extra in sets[1:]:
             for g, x in zip(grads, extra):
                 g.add_(x)
-        return (None, None, None, *grads, None, None, None, None, None, None)
+        return (None, None, None, *grads, None, None, None, None, None, None, None)
+
+
+def _channel_norms(V: torch.Tensor) -> torch.Tensor:
+    """``[Nn, 3]`` norms of the three vector channels of ``V`` ``[Nn, 9]`` / ``[Nn, 3, 3]`` (no gradient)."""
+    return torch.linalg.vector_norm(V.detach().reshape(-1, 3, 3), dim=-1).contiguous()
 
 
 def _finite(x: torch.Tensor) -> bool:
@@ -778,7 +800,8 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
                    pd: torch.Tensor, ps: torch.Tensor, we: torch.Tensor, wo: torch.Tensor,
                    bo: torch.Tensor, *, need_weights: bool = True, threads: int | None = None,
                    check_graph: bool = True, colour_only: bool = False,
-                   out_buffer: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   out_buffer: torch.Tensor | None = None,
+                   channel_norms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The fused per-edge attention of one layer (module docstring).
 
     Args:
@@ -797,6 +820,9 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
         out_buffer: a contiguous ``[S, 4, 22]`` tensor of q's dtype and device that the kernel writes into (its
             contents are overwritten; the first output is a view of it), so that a caller evaluating several layers
             does not fault in a fresh output each time; only without a gradient.
+        channel_norms: ``[Nn, 3]`` the norms of V's three channels (``torch.linalg.vector_norm`` of each), when
+            the caller has them (W's inference computes them in its parallel node blocks); only without a
+            gradient. Default: computed here.
 
     Returns ``(out [S, M, 22], weights [E, M] or None)``, differentiable in q, V, pd, ps, we, wo and bo.
     """
@@ -826,9 +852,17 @@ def edge_attention(offsets: torch.Tensor, dst: torch.Tensor, src: torch.Tensor, 
     full = not (colour_only and not grad)  # with a gradient the full form (its backward is the full one's)
     if out_buffer is not None and grad:
         raise ValueError("out_buffer: only without a gradient (autograd keeps the output)")
+    if channel_norms is not None:
+        if grad:
+            raise ValueError("channel_norms: only without a gradient (the backward recomputes nothing)")
+        if tuple(channel_norms.shape) != (q.shape[0], 3) or channel_norms.dtype != q.dtype \
+                or channel_norms.device != q.device or not channel_norms.is_contiguous():
+            raise ValueError(f"channel_norms: expected a contiguous [{q.shape[0]}, 3] {q.dtype} tensor on "
+                             f"{q.device}, got {list(channel_norms.shape)} {channel_norms.dtype}")
     out, weights = _EdgeAttention.apply(i32(offsets), i32(dst), i32(src), q.contiguous(), V9.contiguous(),
                                         pd.contiguous(), ps.contiguous(), we.contiguous(), wo4.contiguous(),
-                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer)
+                                        bo4.contiguous(), bool(need_weights), threads, grad, full, m, out_buffer,
+                                        channel_norms)
     if pad:
         out = out[:, :m]
         weights = weights[:, :m]
@@ -851,10 +885,11 @@ def edge_invariants(q, V, dst, src):
 
 def edge_attention_reference(offsets, dst, src, q, V, pd, ps, we, wo, bo, *, need_weights: bool = True,
                              threads: int | None = None, check_graph: bool = True, colour_only: bool = False,
-                             out_buffer: torch.Tensor | None = None):
+                             out_buffer: torch.Tensor | None = None, channel_norms: torch.Tensor | None = None):
     """Pure-torch twin of :func:`edge_attention` (autograd; materialises the per-edge tensors; the keywords as
     there: ``need_weights=False`` gives ``None`` weights; ``threads``, ``check_graph``, ``colour_only`` (all
-    values are computed) and ``out_buffer`` (a new tensor is returned) change nothing)."""
+    values are computed), ``out_buffer`` (a new tensor is returned) and ``channel_norms`` (the twin takes V's
+    norms from V) change nothing)."""
     from kernels.knn_attention import segment_attention_reference
 
     V3 = V.reshape(V.shape[0], 3, 3)

@@ -37,6 +37,7 @@ from . import se3
 from .camera import Camera
 from .gaussians import GaussianState
 from .scene import EGO, SceneState
+from kernels._threads import one_torch_thread
 from kernels.transport import transport_kernel
 
 __all__ = ["Engine", "WorldModel", "validate_actions", "validate_horizon"]
@@ -132,7 +133,6 @@ class Engine:
 
         # Per-object transform (R, t) about the current centre c.
         n_obj = len(state.objects)
-        pivots = _object_pivots(state)
         mats = np.tile(np.eye(4), (max(n_obj, 1), 1, 1))
         for k, o in enumerate(state.objects):
             if o.id in acts:
@@ -140,12 +140,14 @@ class Engine:
 
         meta = {k: v for k, v in state.meta.items() if k != "dynamic_torch"}
         if self.world_model is None:
+            pivots = _object_pivots(state)  # W computes its own (the same numbers)
             rot_q = se3.matrix_to_quat(mats[:, :3, :3])
             index = state.splat_object_index()
             new_dyn = _transport(dyn, index, pivots, rot_q, mats[:, :3, 3], device)
         elif hasattr(self.world_model, "predict_state"):
             pred = self.world_model.predict_state(state, acts, hf)
-            new_dyn = dyn if pred is None else _apply_prediction(dyn, pred)
+            with one_torch_thread():  # detached copies: small ops, which torch's OpenMP workers only slow down
+                new_dyn = dyn if pred is None else _apply_prediction(dyn, pred)
             if pred is not None and pred.means.requires_grad:
                 sh = dyn.torch()["sh"]
                 sh = torch.cat([pred.sh_dc.to(sh.dtype)[:, None, :], sh[:, 1:]], 1)
