@@ -320,7 +320,7 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     for threads in (2, 1):
         plan = RasterPlan(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
                           near=cam.near, far=cam.far, sh_count=16, device=wamwarp._warp.resolve_device("cpu"),
-                          threads=threads)
+                          threads=threads, backward=False)  # no backward follows: no row masks, as in render
         _, saved = rasterize_forward(plan, *fields, cam.cam_from_world, torch.zeros(3), slot)
         plain_composite_forward(plan, saved)
         ours, plain = [], []

@@ -266,6 +266,10 @@ class RasterPlan:
     binning: str = "scatter"
     attr_count: int = 0
     timings: dict | None = field(default=None)  # when a dict, per-stage wall times (s) are written into it
+    # False: no backward will follow this plan's forward (inference): composite_fwd's AVX2 body then writes no
+    # per-entry row blend masks (32 bytes per live list entry, ~4 % of a forward); a backward run anyway takes
+    # its lanes from its own first pass (the 16-lane body: the same bits, slower)
+    backward: bool = True
 
     @property
     def tiles_x(self) -> int:
@@ -582,7 +586,7 @@ def rasterize_forward(
     entry_live = take(keep, "entry_live", lists_len, wp.uint8)  # the backward skips the entries marked 0
     # the AVX2 bodies' per-entry row blend masks (composite_fwd writes, composite_bwd reads; 32 bytes per entry)
     row_masks = (take(keep, "row_masks", 16 * lists_len, wp.uint16) if ROW8 and dev.is_cpu and real == wp.float32
-                 and lists_len else _dummy_1d(wp.uint16, dev))
+                 and lists_len and plan.backward else _dummy_1d(wp.uint16, dev))
     cursor = take(tmp, "cursor", T + 1, wp.int32) if scatter and total else None
     w_attr = (_wp(attribution.view(plan.attr_count, P)) if plan.attr_count
               else _dummy_2d(real, dev))

@@ -501,7 +501,7 @@ def test_row_masks_are_the_pixels_that_blended(monkeypatch, seed, kind, threads)
         pytest.skip("the AVX2 compositing bodies run only on AVX2 CPUs without AVX-512")
     monkeypatch.setattr(kr, "ROW8", True)
     scene, cam = make_scene(1500, seed, kind=kind, sh_degree=1, width=61, height=45)
-    out = wamwarp.render(scene, cam, threads=threads)
+    out = wamwarp.render(scene, cam, threads=threads, backward=True)  # (no input requires grad here)
     sv = out._saved
     total = sv.total
     assert sv.row8 and total > 0
@@ -539,3 +539,39 @@ def test_row_masks_are_the_pixels_that_blended(monkeypatch, seed, kind, threads)
     assert live.sum() > 100 and want[live].any()
     np.testing.assert_array_equal(masks[live], want[live])
     assert not want[~live].any()  # an entry that touched nothing blended nothing
+
+
+@pytest.mark.parametrize("seed,kind,threads", [(121, "mixed", 2), (122, "aniso", 1)])
+def test_forward_without_backward_writes_no_row_masks(monkeypatch, seed, kind, threads):
+    """``render(backward=False)`` (the default under ``torch.no_grad()`` or when no input requires grad) skips the
+    forward's per-entry row blend masks, which only composite_bwd's AVX2 body reads: the images are bit-identical
+    to a forward that writes them, and a backward run anyway (backward=False with inputs that require grad) falls
+    back to the 16-lane body and gives bit-identical gradients. The default follows grad mode and requires_grad."""
+    import kernels.raster as kr
+
+    monkeypatch.setattr(kr, "ROW8", True)
+    scene, cam = make_scene(1500, seed, kind=kind, sh_degree=2, n_objects=2, width=61, height=45)
+    runs = []
+    for backward in (True, False):
+        leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+        out = wamwarp.render(dict(leaves, object_id=scene["object_id"]), cam, attribution_ids=[0, 1],
+                             threads=threads, backward=backward)
+        sv = out._saved
+        assert sv.total > 0 and sv.row8 == (sv.row_masks.shape[0] > 1)
+        assert backward or not sv.row8
+        g = torch.Generator().manual_seed(seed)
+        loss = sum((x * torch.randn(x.shape, generator=g)).sum()
+                   for x in (out.rgb, out.alpha, out.depth_sum, out.attribution)) + 0.01 * out.depth.sum()
+        loss.backward()
+        runs.append([out.rgb, out.alpha, out.depth, out.depth_sum, out.attribution] + [leaves[k].grad for k in PARAMS])
+    assert runs[0][5].abs().sum() > 0
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+    # the default: masks only where a backward can follow
+    with torch.no_grad():
+        assert wamwarp.render(scene, cam, threads=threads)._saved.row_masks.shape[0] == 1
+    assert wamwarp.render(scene, cam, threads=threads)._saved.row_masks.shape[0] == 1  # nothing requires grad
+    flags = _cpu_flags()
+    if "avx2" in flags and "avx512f" not in flags:
+        leaves = {k: scene[k].clone().requires_grad_(k == "sh") for k in PARAMS}
+        assert wamwarp.render(leaves, cam, threads=threads)._saved.row8

@@ -118,6 +118,7 @@ def render(
     device=None,
     binning: str | None = None,
     timings: dict | None = None,
+    backward: bool | None = None,
 ) -> RenderOutput:
     """Render Gaussians with the Warp tile rasterizer.
 
@@ -140,6 +141,9 @@ def render(
         binning: ``"scatter"`` (depth sort + stable scatter, CPU default) or ``"radix"`` (tile|depth radix sort,
             CUDA default).
         timings: if a dict, per-stage wall times in seconds are accumulated into it.
+        backward: whether a backward may follow (default: grad mode is on and an input requires grad). False
+            skips what only the backward reads (the forward's per-entry row blend masks); a backward run anyway
+            still gives the same gradients, more slowly.
 
     Returns:
         :class:`RenderOutput`.
@@ -234,9 +238,13 @@ def render(
         binning = "radix" if wdev.is_cuda else "scatter"
     if int(threads) < 1:
         raise ValueError(f"threads: must be ≥ 1, got {threads}")
+    if backward is None:
+        backward = torch.is_grad_enabled() and any(
+            x.requires_grad for x in (means, quats, log_scales, opacity_logits, sh, viewmat, bg))
     plan = RasterPlan(width=camera.width, height=camera.height, fx=camera.fx, fy=camera.fy, cx=camera.cx,
                       cy=camera.cy, near=float(camera.near), far=float(camera.far), sh_count=sh_count, device=wdev,
-                      threads=int(threads), binning=binning, attr_count=attr_count, timings=timings)
+                      threads=int(threads), binning=binning, attr_count=attr_count, timings=timings,
+                      backward=bool(backward))
     rgb, alpha, depth_sum, depth, attribution = Rasterize.apply(plan, means, quats, log_scales, opacity_logits, sh,
                                                                 viewmat, bg, slot)
     saved, plan.saved = plan.saved, None  # no plan ↔ saved cycle: the pooled arrays go back as soon as it is freed
@@ -271,7 +279,7 @@ def render_warp(
              "opacity_logits": "opacity_logits", "sh": "sh"}
     tensors = gaussians.torch()
     out = render({k: tensors[k] for k in (*names, "object_id")}, camera, background=background,
-                 sh_degree=sh_degree, threads=threads)
+                 sh_degree=sh_degree, threads=threads, backward=tape is not None)
     plan = out._saved.plan
     images = {"rgb": out.rgb, "alpha": out.alpha, "depth_sum": out.depth_sum}
     arrays = {k: wp.from_torch(v, requires_grad=tape is not None) for k, v in images.items()}
