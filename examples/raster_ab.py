@@ -8,7 +8,9 @@ package ``kernels_base`` (its Warp modules renamed, so both builds coexist), and
 alternately, pair by pair, so that a machine's changing load hits both alike. Per pair and per side: the
 2-thread forward and backward (``loss.backward()``) in wall time and as critical paths in per-thread CPU time
 (the main thread's serial part plus each parallel section's slowest job, as ``bench_raster.py`` computes them),
-and the 1-thread forward and backward in wall and per-thread CPU time. Printed: medians per side and the median of
+and the 1-thread forward and backward in wall and per-thread CPU time. The forward alone runs as a forward that
+no backward follows (``RasterPlan(backward=False)`` where the revision has it: no row blend masks, as
+``wamwarp.render`` under ``no_grad``); the backward's forward writes them. Printed: medians per side and the median of
 the per-pair ratios new/base (robust to load drifting between pairs), and whether the gradients of the two
 sides are bit-identical. Wall figures mean something only on a quiet machine; the CPU ones hold under load.
 """
@@ -105,10 +107,13 @@ def main(argv=None):
         vm = torch.as_tensor(cam.cam_from_world, dtype=torch.float32)
         bg, slot = torch.zeros(3), torch.full((n,), -1, dtype=torch.int32)
 
-        def render(mod, src, threads):
+        def render(mod, src, threads, backward=True):
+            # a forward that no backward follows says so where the revision's plan can (no row masks then, as in
+            # wamwarp.render under no_grad)
+            extra = {} if "backward" not in getattr(mod.RasterPlan, "__dataclass_fields__", {}) else {"backward": backward}
             plan = mod.RasterPlan(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
                                   near=cam.near, far=cam.far, sh_count=scene["sh"].shape[1], device=dev,
-                                  threads=threads)
+                                  threads=threads, **extra)
             out = mod.Rasterize.apply(plan, *(src[k] for k in FIELDS), vm, bg, slot)
             plan.saved = None
             return out
@@ -132,13 +137,13 @@ def main(argv=None):
         for i in range(args.pairs):
             for name in (("base", "new") if i % 2 == 0 else ("new", "base")):
                 mod, r = sides[name], rows[name]
-                for part, prepare, timed in (("fwd", lambda: None, lambda _: render(mod, scene, 2)),
+                for part, prepare, timed in (("fwd", lambda: None, lambda _: render(mod, scene, 2, False)),
                                              ("bwd", lambda: loss(mod, 2), lambda lo: lo.backward())):
                     wall, crit, serial = _measure(mod, prepare, timed)
                     r[part + "_wall"].append(wall)
                     r[part + "_crit"].append(crit)
                     r[part + "_serial"].append(serial)
-                for part, prepare, timed in (("fwd", lambda: None, lambda _: render(mod, scene, 1)),
+                for part, prepare, timed in (("fwd", lambda: None, lambda _: render(mod, scene, 1, False)),
                                              ("bwd", lambda: loss(mod, 1), lambda lo: lo.backward())):
                     wall, cpu, _ = _measure(mod, prepare, timed)
                     r[part + "_1thread"].append(cpu)
