@@ -575,3 +575,46 @@ def test_forward_without_backward_writes_no_row_masks(monkeypatch, seed, kind, t
     if "avx2" in flags and "avx512f" not in flags:
         leaves = {k: scene[k].clone().requires_grad_(k == "sh") for k in PARAMS}
         assert wamwarp.render(leaves, cam, threads=threads)._saved.row8
+
+
+def test_pause_openmp_ends_torch_workers_and_run_parallel_calls_it(monkeypatch):
+    """``kernels._threads.pause_openmp`` (OpenMP 5's omp_pause_resource_all) ends the OpenMP worker that a parallel
+    torch op leaves spinning; torch's next parallel op starts it again and gives the same result; ``run_parallel``
+    pauses the pool before a multi-threaded section while ``PAUSE_OPENMP`` is set, and leaves it alone when not.
+    Skipped where torch's OpenMP runtime has no such call (or there is no /proc)."""
+    import os
+    import time
+
+    import kernels._threads as kt
+
+    if not os.path.isdir("/proc/self/task") or not kt.pause_openmp():
+        pytest.skip("no OpenMP runtime with omp_pause_resource_all among the loaded libraries")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+
+    def tasks():
+        return set(os.listdir("/proc/self/task"))
+
+    def gone(ids):  # a joined thread may stay listed for a moment
+        for _ in range(200):
+            if not ids & tasks():
+                return True
+            time.sleep(0.005)
+        return False
+
+    try:
+        x = torch.rand(400_000, generator=torch.Generator().manual_seed(0))
+        kt.run_parallel([lambda: None, lambda: None])  # the launch pool's thread exists from here on
+        for pause, ends in ((kt.pause_openmp, True), (lambda: kt.run_parallel([lambda: None] * 2), True),
+                            (lambda: kt.run_parallel([lambda: None] * 2), False)):
+            monkeypatch.setattr(kt, "PAUSE_OPENMP", ends)
+            kt.pause_openmp()  # no worker left from before
+            before = tasks()
+            y = x * 3.0  # a parallel op: it starts the worker, which then spins in the pool
+            workers = tasks() - before
+            assert workers, "the parallel op started no OpenMP worker"
+            pause()
+            assert gone(workers) == ends
+            assert torch.equal(x * 3.0, y)  # torch's next parallel op starts a worker again
+    finally:
+        torch.set_num_threads(threads)
