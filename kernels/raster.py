@@ -47,7 +47,7 @@ Conventions (identical in the torch twin, :mod:`kernels.raster_reference`):
   Gaussian centre, not normalised), ``attribution[k] = Σ_{i: slot_i = k} wᵢ`` with ``wᵢ = αᵢ Tᵢ``.
 
 CPU parallelism: Warp runs a CPU launch on one thread and releases the GIL, so each stage is launched on
-disjoint index ranges (Gaussians, depth ranks) or interleaved tile sets from ``threads`` Python threads, with
+disjoint index ranges (Gaussians, depth ranks) or tile sets (bands of tile rows) from ``threads`` Python threads, with
 the stages that need no barrier between them fused into one job (three parallel sections forward); the backward
 accumulates per-Gaussian 2D gradients into one buffer per tile class (even / odd tiles, each written by one job
 at a time: no races), summed in ``project_bwd``; its tile schedule is dynamic (stealing) and deterministic.
@@ -569,7 +569,7 @@ def rasterize_forward(
             ])
         timer.lap("pack")
 
-    # -- compositing: interleaved tile sets (tile t in set t mod jobs); on the scatter path each job first
+    # -- compositing: tile sets of whole tile rows (job j's band, see TILE_TAKE); on the scatter path each job first
     # scatters the lists of its own set (stable, in depth order), so no barrier separates the scatter from
     # compositing. Each job composites its own set and then takes over what is left of the others (a tile queue
     # with atomic counters; a tile's pixels are its own, so the images do not depend on who composites it):

@@ -120,26 +120,30 @@ def build(real) -> SimpleNamespace:
         count: int,
         tiles_x: int,
         tile_count: int,
-        tile_offset: int, tile_stride: int,  # tiles owned by this launch: t ≡ tile_offset (mod tile_stride)
+        tile_set: int, tile_sets: int,  # tiles owned by this launch: the band of tile rows
+        # [⌊tile_set·tiles_y / tile_sets⌋, ⌊(tile_set + 1)·tiles_y / tile_sets⌋) (TILE_TAKE's sets)
         tile_start: wp.array(dtype=wp.int32),  # [T + 1]
         cursor: wp.array(dtype=wp.int32),  # [T + 1] scratch: write position per tile (own tiles only)
         lists: wp.array(dtype=wp.int32),  # [M] out: splat slots (depth ranks) per tile, front to back
-        queue: wp.array(dtype=wp.int32),  # [2·tile_stride] compositing tile queue: set tile_offset marked ready
+        queue: wp.array(dtype=wp.int32),  # [2·tile_sets] compositing tile queue: set tile_set marked ready
     ):
         # Sequential in depth order: a stable counting-sort scatter (one launch of dim 1 per tile set; the
-        # same tile set as the compositing launch that follows it on the same thread).
-        for t in range(tile_offset, tile_count, tile_stride):
+        # same tile set as the compositing launch that follows it on the same thread). Each launch still reads
+        # every rectangle, but clamps its rows to the band (no per-tile ownership test), so it writes and walks
+        # only its own pairs.
+        tiles_y = tile_count / tiles_x
+        y0 = tile_set * tiles_y / tile_sets
+        y1 = (tile_set + 1) * tiles_y / tile_sets
+        for t in range(y0 * tiles_x, y1 * tiles_x):
             cursor[t] = tile_start[t]
         for j in range(count):
             rc = rect[j]
-            for ty in range(rc[1], rc[3]):
+            for ty in range(wp.max(rc[1], y0), wp.min(rc[3], y1)):
                 row = ty * tiles_x
-                t0 = row + rc[0]
-                first = t0 + (tile_offset - t0 % tile_stride + tile_stride) % tile_stride
-                for t in range(first, row + rc[2], tile_stride):
+                for t in range(row + rc[0], row + rc[2]):
                     lists[cursor[t]] = j  # splat slot j holds Gaussian g
                     cursor[t] = cursor[t] + 1
-        tile_set_ready(queue, tile_stride, tile_offset)
+        tile_set_ready(queue, tile_sets, tile_set)
 
     @wp.kernel(module=module)
     def emit_keys(

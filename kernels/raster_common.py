@@ -307,15 +307,19 @@ PREFETCH_GATHER = r"""
 """
 
 # C++ bodies of the forward compositing's tile queue (tiles are per-tile independent there, so which thread
-# composites a tile changes no value). Tile set p is the tiles p, p + sets, p + 2·sets, ... (the tiles whose
-# lists job p scattered); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
+# composites a tile changes no value). Tile set p is a band of whole tile rows, the tiles [b(p), b(p + 1)) with
+# b(p) = ⌊p·tiles_y / sets⌋·tiles_x (the tiles whose lists job p scattered: neighbouring tiles, which share
+# Gaussians, stay on one thread, and the scatter clamps a rectangle's rows to its band instead of stepping
+# through every other tile); queue[p] counts the tiles of set p handed out, queue[sets + p] is 1 once set p's
 # lists are complete. TILE_TAKE hands out the next tile of the caller's own set, then of the others whose lists
 # are complete (a job that finishes early takes over the rest of a slower job's tiles); −1 when none is left.
 # Real atomics on the CPU too (Warp's CPU atomic_add is a plain add: CPU launches normally run one at a time).
 TILE_TAKE = r"""
     for (int s = 0; s < sets; ++s) {
         const int p = (own + s) % sets;
-        const int n_p = (tile_count - p + sets - 1) / sets;
+        const int tiles_y = tile_count / tiles_x;
+        const int b_p = (p * tiles_y / sets) * tiles_x;
+        const int n_p = ((p + 1) * tiles_y / sets) * tiles_x - b_p;
 #if defined(__CUDA_ARCH__)
         if (s > 0 && atomicAdd(queue.data + sets + p, 0) == 0) continue;
         const int i = atomicAdd(queue.data + p, 1);
@@ -323,7 +327,7 @@ TILE_TAKE = r"""
         if (s > 0 && __atomic_load_n(queue.data + sets + p, __ATOMIC_ACQUIRE) == 0) continue;
         const int i = __atomic_fetch_add(queue.data + p, 1, __ATOMIC_RELAXED);
 #endif
-        if (i < n_p) return p + sets * i;
+        if (i < n_p) return b_p + i;
     }
     return -1;
 """

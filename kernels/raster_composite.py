@@ -278,7 +278,7 @@ def build(real) -> SimpleNamespace:
         ...
 
     @wp.func_native(TILE_TAKE)
-    def tile_take(queue: wp.array(dtype=wp.int32), own: int, sets: int, tile_count: int) -> int:
+    def tile_take(queue: wp.array(dtype=wp.int32), own: int, sets: int, tile_count: int, tiles_x: int) -> int:
         """The next tile to composite: of set ``own`` first, then of the sets whose lists are complete (see
         TILE_TAKE); −1 when every tile is taken."""
         ...
@@ -289,7 +289,7 @@ def build(real) -> SimpleNamespace:
         lists: wp.array(dtype=wp.int32),  # [M]
         splats: wp.array(dtype=Splat),  # [N] packed projected Gaussians
         width: int, height: int, tiles_x: int,
-        tile_set: int, tile_sets: int,  # this launch's own tile set (tiles ≡ tile_set mod tile_sets) and the count
+        tile_set: int, tile_sets: int,  # this launch's own tile set (a band of tile rows, see TILE_TAKE) and the count
         queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
         tile_count: int,
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
@@ -311,9 +311,9 @@ def build(real) -> SimpleNamespace:
         #   per entry with entry_live 1, per tile row, the pixels that blended its Gaussian (read by composite_bwd)
     ):
         # launched with dim = tile_count by each job: every thread index takes one tile from the queue (its own
-        # set's first, then what is left of the others), so a job that runs ahead takes over the tail of the
+        # band's first, then what is left of the others), so a job that runs ahead takes over the tail of the
         # slower one's set; the indices left once the queue is empty return at once
-        tile = tile_take(queue, tile_set, tile_sets, tile_count)
+        tile = tile_take(queue, tile_set, tile_sets, tile_count, tiles_x)
         if tile < 0:
             return
         ty = tile / tiles_x

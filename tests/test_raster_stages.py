@@ -213,7 +213,7 @@ def test_merge_of_sorted_halves_is_the_stable_sort(n, m):
 
 def test_thread_counts_give_identical_lists_and_images():
     """1, 2 and 3 threads (one sorted run; two halves sorted in the projection jobs; halves sorted in a section of
-    their own and merged in three ranges; each compositing job scattering its own interleaved tiles) give the same
+    their own and merged in three ranges; each compositing job scattering its own band of tile rows) give the same
     depth order, the same per-tile lists, every (Gaussian, tile) pair once, and bit-identical images."""
     import warp as wp
 
@@ -249,6 +249,25 @@ def test_thread_counts_give_identical_lists_and_images():
     listed = {g for g, _ in pairs}
     assert listed <= set(visible)
     assert {g for g in visible if 0 <= u[g] < cam.width and 0 <= v[g] < cam.height} <= listed
+
+
+@pytest.mark.parametrize("height,threads", [(14, 2), (14, 3), (40, 3), (40, 4), (61, 4)])
+def test_tile_row_bands_with_more_jobs_than_rows(height, threads):
+    """The scatter's and the tile queue's sets are bands of whole tile rows (⌊p·tiles_y / sets⌋ on): with more jobs
+    than tile rows (14 px: one row; 40 px: three) some bands are empty, and rows that do not divide evenly give
+    bands of unequal height; the lists and the images stay those of one thread, bit for bit."""
+    import warp as wp
+
+    scene, cam = make_scene(1500, 83, kind="overlap", sh_degree=1, width=70, height=height)
+    want = wamwarp.render(scene, cam, threads=1)
+    got = wamwarp.render(scene, cam, threads=threads)
+    s0, s1 = want._saved, got._saved
+    assert s1.total == s0.total > 0
+    assert torch.equal(wp.to_torch(s1.tile_start), wp.to_torch(s0.tile_start))
+    assert torch.equal(wp.to_torch(s1.lists)[:s0.total], wp.to_torch(s0.lists)[:s0.total])
+    for k in ("rgb", "alpha", "depth_sum", "depth"):
+        assert torch.equal(getattr(got, k), getattr(want, k)), k
+    assert torch.equal(_tile_stats(got), _tile_stats(want))
 
 
 @pytest.mark.parametrize("binning,order", [("radix", (0, 1)), ("scatter", (1, 0)), ("scatter", (0, 1))])
