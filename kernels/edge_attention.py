@@ -149,44 +149,8 @@ def _exp(x: wp.float64):
 
 
 @wp.func
-def _splat(z: Any, x: Any):
-    """The lane vector of type ``z`` with every lane ``x``."""
-    r = z
-    for l in range(LANES):
-        r[l] = x
-    return r
-
-
-_LANES_F32 = wp.types.vector(length=LANES, dtype=wp.float32)
-_LANES_F64 = wp.types.vector(length=LANES, dtype=wp.float64)
-
-
-@wp.func
-def _lanes_exp(x: _LANES_F32):
-    """Componentwise e^x of a float32 lane vector: :func:`_exp`'s arithmetic, bit for bit, written on whole lane
-    vectors (the per-lane form compiled to scalar code: 8 roundss per call), rint(t) as (t + 1.5·2^23) − 1.5·2^23
-    (the same rounding to nearest even for |t| < 2^22; |t| ≤ 127 here); only 2^n is built per lane."""
-    big = _splat(x, wp.float32(12582912.0))
-    xc = wp.min(wp.max(x, _splat(x, wp.float32(-87.0))), _splat(x, wp.float32(88.0)))
-    n = (xc * wp.float32(1.4426950408889634) + big) - big
-    f = xc - n * wp.float32(0.693145751953125)
-    f = f - n * wp.float32(1.4286067653301870e-06)
-    p = _splat(x, wp.float32(0.0013888889)) + f * wp.float32(0.0001984127)
-    p = _splat(x, wp.float32(0.008333334)) + wp.cw_mul(f, p)
-    p = _splat(x, wp.float32(0.041666668)) + wp.cw_mul(f, p)
-    p = _splat(x, wp.float32(0.16666667)) + wp.cw_mul(f, p)
-    p = _splat(x, wp.float32(0.5)) + wp.cw_mul(f, p)
-    p = _splat(x, wp.float32(1.0)) + wp.cw_mul(f, p)
-    p = _splat(x, wp.float32(1.0)) + wp.cw_mul(f, p)
-    r = x
-    for l in range(LANES):
-        r[l] = p[l] * wp.cast((wp.int32(n[l]) + 127) << 23, wp.float32)
-    return r
-
-
-@wp.func
-def _lanes_exp(x: _LANES_F64):
-    """Componentwise e^x of a float64 lane vector (libm)."""
+def _lanes_exp(x: Any):
+    """Componentwise e^x of a lane vector."""
     r = x
     for l in range(LANES):
         r[l] = _exp(x[l])
@@ -198,6 +162,15 @@ def _lanes_sqrt(x: Any):
     r = x
     for l in range(LANES):
         r[l] = wp.sqrt(x[l])
+    return r
+
+
+@wp.func
+def _splat(z: Any, x: Any):
+    """The lane vector of type ``z`` with every lane ``x``."""
+    r = z
+    for l in range(LANES):
+        r[l] = x
     return r
 
 

@@ -184,39 +184,3 @@ def test_channel_norms_given_by_the_caller_are_used_and_checked():
             edge_attention(off, dst, src, *xs, channel_norms=vn[:, :2].contiguous())
     with pytest.raises(ValueError, match="channel_norms: only without a gradient"):
         edge_attention(off, dst, src, *xs, channel_norms=vn)
-
-
-def test_lane_vector_exp_equals_the_scalar_exp_bit_for_bit():
-    """The float32 lane-vector e^x (whole-vector arithmetic, rint by the 1.5·2^23 shift) is the scalar `_exp`,
-    bit for bit, over the clamp's range and beyond (−87 / 88 clamps, ties of the rounding, 0 → 1 exactly)."""
-    import numpy as np
-    import warp as wp
-
-    import kernels.edge_attention as ea
-    from wamwarp import _warp
-
-    vec8 = ea._LANES_F32
-
-    @wp.kernel
-    def both(x: wp.array(dtype=vec8), lanes: wp.array(dtype=vec8), scalar: wp.array(dtype=vec8)):
-        i = wp.tid()
-        v = x[i]
-        lanes[i] = ea._lanes_exp(v)
-        r = v
-        for l in range(ea.LANES):
-            r[l] = ea._exp(v[l])
-        scalar[i] = r
-
-    device = _warp.device_of(torch.zeros(1))
-    rng = np.random.default_rng(0)
-    xs = np.concatenate([np.linspace(-100.0, 100.0, 40001), rng.normal(0.0, 3.0, 40000),
-                         (np.arange(-130, 130) + 0.5) * np.log(2.0), [0.0, -0.0, -87.0, 88.0, -1e30, 1e30]])
-    xs = np.resize(xs.astype(np.float32), (xs.shape[0] + 7) // 8 * 8).reshape(-1, 8)
-    x = wp.array(xs, dtype=vec8, device=device)
-    lanes, scalar = (wp.zeros(xs.shape[0], dtype=vec8, device=device) for _ in range(2))
-    wp.launch(both, dim=xs.shape[0], inputs=[x, lanes, scalar], device=device)
-    a, b = lanes.numpy(), scalar.numpy()
-    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
-    assert a[np.nonzero(xs == 0.0)].min() == 1.0
-    rel = np.abs(a.astype(np.float64) / np.exp(np.clip(xs, -87, 88).astype(np.float64)) - 1.0)
-    assert rel.max() < 1e-6
