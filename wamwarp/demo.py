@@ -35,8 +35,8 @@ from ._io import atomic_write_bytes, atomic_write_json, check_writable_dir
 from .errors import UsageError
 
 DEFAULT_OUT = Path("out/demo")
-# With the reconstruction's 150 px the default scene kept only its 6 largest cars (pedestrians and the cyclist
-# stayed static, so W had nothing to act on); 40 px keeps all 12 instances of frame 7 (seventh session).
+# With the reconstruction's 150 px the default scene kept only 6 cars (its pedestrians stayed in the static bank,
+# so W had nothing to act on); 40 px keeps 12 objects at frame 7: 8 cars, 4 pedestrians (seventh session).
 DEMO_MIN_OBJECT_PIXELS = 40
 
 
@@ -63,8 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="reconstruction refinement iterations before the prediction (default 120)")
     p.add_argument("--min-object-pixels", type=int, default=DEMO_MIN_OBJECT_PIXELS,
                    help="reconstruction: an instance mask with fewer pixels stays in the static bank (default "
-                        f"{DEMO_MIN_OBJECT_PIXELS}: the default scene's pedestrians and cyclist cover 30–150 px at "
-                        "621x188, and W only acts on objects; eval-future's default is 150)")
+                        f"{DEMO_MIN_OBJECT_PIXELS}: the default scene's pedestrians cover 30–150 px at 621x188, and W "
+                        "only acts on objects; eval-future keeps the reconstruction's own default)")
     p.add_argument("--policy", type=Path, help="policy checkpoint (default: the shipped one)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 

@@ -351,7 +351,7 @@ def read_part_png(path) -> np.ndarray:
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None or img.dtype != np.uint8 or img.ndim != 2:
         raise ValueError(f"{p}: expected a single-channel uint8 part png")
-    return np.where(img == PART_NONE, -1, img.astype(np.int16)).astype(np.int16)
+    return np.where(img == PART_NONE, -1, img.astype(np.int16))
 
 
 def read_image(path) -> np.ndarray:

@@ -290,8 +290,7 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
     # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
-    nbr = knn_graph(y, obj, k=k, tie_key=tie_key, index_dtype=index_dtype if index_dtype == torch.int32
-                    else torch.long)  # ties: by tie_key (default the index)
+    nbr = knn_graph(y, obj, k=k, tie_key=tie_key, index_dtype=index_dtype)  # ties: by tie_key (default the index)
     full = bool((nbr[:, -1] >= 0).all())  # every row full (objects of > k splats): no mask, no per-row counts
     if full:
         cnt0 = torch.full((n,), nbr.shape[1], dtype=torch.long, device=dev)
@@ -330,15 +329,17 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     offsets = torch.cat([torch.zeros(1, dtype=torch.long, device=dev), torch.cumsum(counts, 0)]).to(index_dtype)
     seg_type = torch.cat([torch.full((n,), 0), torch.full((n,), 1), torch.full((p,), 2), torch.full((p,), 3)]).to(dev)
     e0, e1 = int(cnt0.sum()), int(cnt0.sum() + kk.sum())
+    def cat(xs):  # the edge blocks in index_dtype, one after the other
+        return torch.cat([x.to(index_dtype) for x in xs])
+
     if full:  # the kNN block (most of the edges) written in place: no int64 copy, no concatenation
-        rest_d, rest_s = (torch.cat([x.to(index_dtype) for x in xs]) for xs in ((dst1, dst2, dst3), (src1, src2, src3)))
+        rest_d, rest_s = cat([dst1, dst2, dst3]), cat([src1, src2, src3])
         dst = torch.empty(e0 + rest_d.shape[0], dtype=index_dtype, device=dev)
         src = torch.empty_like(dst)
         dst[:e0].view(n, -1).copy_(torch.arange(n, device=dev, dtype=index_dtype)[:, None].expand(n, nbr.shape[1]))
         src[:e0].view(n, -1).copy_(nbr)
         dst[e0:], src[e0:] = rest_d, rest_s
     else:
-        cat = lambda xs: torch.cat([x.to(index_dtype) for x in xs])  # noqa: E731
         dst, src = cat([dst0, dst1, dst2, dst3]), cat([src0, src1, src2, src3])
     return TypedGraph(offsets=offsets, dst=dst, src=src, seg_type=seg_type, n_splats=n, n_parts=p, knn_edges=e0,
                       part_edge_range=(e0, e1))
