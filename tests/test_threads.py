@@ -49,3 +49,73 @@ def test_run_dynamic_raises_a_workers_exception():
 
     with pytest.raises(KeyError, match="item 5"):
         run_dynamic(fn, range(10), 2)
+
+
+def test_run_parallel_runs_every_job_once_and_nested_calls_get_their_own_threads():
+    from kernels._threads import run_parallel
+
+    seen, lock = [], threading.Lock()
+
+    def leaf(i):
+        with lock:
+            seen.append(i)
+
+    def outer(i):
+        leaf(i)
+        run_parallel([lambda i=i, k=k: leaf(100 * i + k) for k in range(1, 4)])  # from a launch thread too
+
+    for _ in range(20):  # posts to warm (spinning) and cold threads alike
+        seen.clear()
+        run_parallel([lambda i=i: outer(i) for i in range(1, 4)])
+        assert sorted(seen) == sorted([1, 2, 3] + [100 * i + k for i in range(1, 4) for k in range(1, 4)])
+
+
+def test_run_parallel_raises_the_first_error_after_every_job_has_finished():
+    from kernels._threads import run_parallel
+
+    finished = []
+
+    def slow():
+        threading.Event().wait(0.05)
+        finished.append("slow")
+
+    def bad():
+        raise ValueError("job 1")
+
+    with pytest.raises(ValueError, match="job 1"):
+        run_parallel([slow, bad])
+    assert finished == ["slow"]  # the caller's job was not abandoned
+    with pytest.raises(ValueError, match="job 1"):
+        run_parallel([bad, slow])
+    assert finished == ["slow", "slow"]
+
+
+def test_idle_launch_thread_spins_without_the_gil_and_then_sleeps(monkeypatch):
+    import time
+
+    import kernels._threads as T
+
+    if T._spin_kernel() is None:
+        pytest.skip("no native spin-wait on this CPU (x86 time-stamp counter only)")
+    monkeypatch.setattr(T, "SPIN_WAIT_S", 2.0)
+    worker = T._Worker()
+    flags_np = worker.flags_np
+    # the spin returns as soon as the flag moves, and the GIL is free meanwhile (this thread sets the flag)
+    returned = []
+    spinner = threading.Thread(target=lambda: (T._spin(worker.flags, 1, 0), returned.append(time.perf_counter())))
+    t0 = time.perf_counter()
+    spinner.start()
+    time.sleep(0.05)
+    flags_np[1] = 7
+    spinner.join(1.5)
+    assert returned and returned[0] - t0 < 1.0
+    flags_np[1] = 0
+    # a job posted after the spin has timed out wakes the sleeping thread
+    monkeypatch.setattr(T, "SPIN_WAIT_S", 0.01)
+    worker.post(lambda: None)
+    assert worker.wait() is None
+    time.sleep(0.1)
+    assert worker.sleeping
+    out = []
+    worker.post(lambda: out.append(1))
+    assert worker.wait() is None and out == [1]
