@@ -227,7 +227,25 @@ def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
     return 1e3 * min(out)
 
 
-def bench_scene(name, scene, cam, repeats: int) -> dict:
+def _paired_speedup(one, two, pairs: int) -> dict:
+    """2-thread speed-up from interleaved pairs: ``one()`` / ``two()`` return the seconds of one 1-thread /
+    2-thread call; they alternate (ABBA order), so that the machine's drifting speed (this VM's fixed work reads
+    up to 2× apart minutes apart) hits both alike. Returns the median of the per-pair ratios, the ratio of the
+    fastest calls and the medians, in ms."""
+    one(), two()  # warm-up
+    t1, t2 = [], []
+    for p in range(pairs):
+        if p % 2 == 0:
+            t1.append(one()), t2.append(two())
+        else:
+            t2.append(two()), t1.append(one())
+    return {"speedup_median_of_pairs": round(statistics.median(a / b for a, b in zip(t1, t2)), 3),
+            "speedup_of_fastest": round(min(t1) / min(t2), 3),
+            "ms_1thread": round(1e3 * statistics.median(t1), 2), "ms_2threads": round(1e3 * statistics.median(t2), 2),
+            "pairs": pairs}
+
+
+def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
     from kernels.raster import RasterPlan, plain_composite_forward, rasterize_forward
 
     res = {"name": name, "gaussians": int(scene["means"].shape[0]), "width": cam.width, "height": cam.height}
@@ -291,6 +309,15 @@ def bench_scene(name, scene, cam, repeats: int) -> dict:
     res["backward_stages_cpu_ms_1thread"] = {k: round(1e3 * min(r[k] for r in runs), 2)
                                              for k in ("composite_bwd", "project_bwd")}
     res["thread_speedup_backward"] = round(res["backward_1thread_ms"] / res["backward_ms"], 3)
+
+    def forward_s(threads):
+        t0 = time.perf_counter()
+        wamwarp.render(scene, cam, threads=threads)
+        return time.perf_counter() - t0
+
+    res["thread_speedup_forward_paired"] = _paired_speedup(lambda: forward_s(1), lambda: forward_s(2), pairs)
+    res["thread_speedup_backward_paired"] = _paired_speedup(lambda: backward_once(1)[0], lambda: backward_once(2)[0],
+                                                            pairs)
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
 
     def graph(threads):
@@ -463,6 +490,8 @@ def _bars(a: dict, b: dict, loop: dict | None) -> list[dict]:
         bars.append({"bar": f"{key}: 2-thread speed-up >= 1.7, forward and backward",
                      "figures": {"forward wall": r["thread_speedup_forward"],
                                  "backward wall": r["thread_speedup_backward"],
+                                 "forward wall, paired": r["thread_speedup_forward_paired"]["speedup_median_of_pairs"],
+                                 "backward wall, paired": r["thread_speedup_backward_paired"]["speedup_median_of_pairs"],
                                  "forward critical path": r["thread_speedup_forward_cpu"],
                                  "backward critical path": r["thread_speedup_backward_cpu"]},
                      "at_least": 1.7})
@@ -485,6 +514,8 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="smaller scenes (smoke run)")
+    ap.add_argument("--pairs", type=int, default=12,
+                    help="interleaved 1-thread / 2-thread pairs for the paired speed-ups (scene (b): half)")
     ap.add_argument("--train-iterations", type=int, default=100, help="iterations of the training-shaped loop")
     ap.add_argument("--twin-chunk", type=float, default=2e7,
                     help="N·pixels the dense twin evaluates at once (memory: ~60 bytes per element)")
@@ -507,7 +538,8 @@ def main(argv=None):
     for key, n, w, h in specs:
         scene, cam, source = build_scene(n, w, h)
         result["source"] = source
-        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(3, args.repeats // 2))
+        r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(3, args.repeats // 2),
+                        pairs=args.pairs if key == "a" else max(4, args.pairs // 2))
         result["scenes"][key] = r
         print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms wall / {r['forward_cpu_ms']:.1f} ms CPU "
               f"({r['forward_cores_used']:.2f} cores used); 1 thread {r['forward_1thread_ms']:.1f} ms "
@@ -531,6 +563,11 @@ def main(argv=None):
                   f"+ other {wb['other']:.1f} (GIL, faults); inside the critical path: serial {wb['serial']:.1f}, "
                   f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections; CPU of the process's "
                   f"other threads (torch's pool) {wb['other_threads_cpu']:.1f}")
+        for part in ("forward", "backward"):
+            pr = r[f"thread_speedup_{part}_paired"]
+            print(f"     {part}, {pr['pairs']} interleaved 1-/2-thread pairs: {pr['ms_1thread']} / {pr['ms_2threads']} ms "
+                  f"(medians); 2-thread speed-up ×{pr['speedup_median_of_pairs']:.2f} (median of the pairs' ratios), "
+                  f"×{pr['speedup_of_fastest']:.2f} (fastest calls)")
         print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
               f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")
