@@ -318,6 +318,8 @@ def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
     res["thread_speedup_forward_paired"] = _paired_speedup(lambda: forward_s(1), lambda: forward_s(2), pairs)
     res["thread_speedup_backward_paired"] = _paired_speedup(lambda: backward_once(1)[0], lambda: backward_once(2)[0],
                                                             pairs)
+    f2p, b2p = res["thread_speedup_forward_paired"]["ms_2threads"], res["thread_speedup_backward_paired"]["ms_2threads"]
+    res["fwd_plus_bwd_over_fwd_paired"] = round((f2p + b2p) / f2p, 3)  # the 2-thread medians of the pairs above
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
 
     def graph(threads):
@@ -484,7 +486,9 @@ def _bars(a: dict, b: dict, loop: dict | None) -> list[dict]:
              "at_least": 3.0}]
     for key, r in (("a", a), ("b", b)):
         bars.append({"bar": f"{key}: (forward + backward) / forward <= 2",
-                     "figures": {"wall": r["fwd_plus_bwd_over_fwd"], "1-thread CPU": r["fwd_plus_bwd_over_fwd_cpu"],
+                     "figures": {"wall": r["fwd_plus_bwd_over_fwd"],
+                                 "wall, paired runs' medians": r["fwd_plus_bwd_over_fwd_paired"],
+                                 "1-thread CPU": r["fwd_plus_bwd_over_fwd_cpu"],
                                  "critical path": r["fwd_plus_bwd_over_fwd_critical_path"]},
                      "at_most": 2.0})
         bars.append({"bar": f"{key}: 2-thread speed-up >= 1.7, forward and backward",
