@@ -1,8 +1,9 @@
-"""``wamwarp train-world``: train the world model W on synthetic Newton sequences (paper appendix
-"Training Objectives", implementation details).
+"""``wamwarp train-world``: train the world model W on synthetic Newton sequences and on real frames (paper
+appendix "Training Objectives", implementation details).
 
 One example = one observed prefix (sequence, frame t) with its horizons h ∈ ``--horizons`` (default 1,2,3;
-``training.world_data``). Per prefix, through the differentiable engine step and the rasterizer::
+``training.world_data``; on real frames the prefixes of a ``wamwarp world-data`` folder,
+``training.world_data_real``: reconstruction states, flow + depth correspondences). Per prefix, through the differentiable engine step and the rasterizer::
 
     L_W = E_h[ L_photo + 0.2·L_miss + 0.5·L_splat + 0.5·L_center ] + 0.05·L_anchor
 
@@ -51,8 +52,9 @@ EPS = 1e-6
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--data", required=True, help="folder written by `wamwarp synth --out` (training sequences)")
-    p.add_argument("--extra-data", default=None, help="a second such folder whose sequences are added")
+    p.add_argument("--data", required=True, help="folder written by `wamwarp synth --out` (training sequences) or "
+                                                  "by `wamwarp world-data --out` (real frames)")
+    p.add_argument("--extra-data", default=None, help="a second such folder whose prefixes are added")
     p.add_argument("--out", required=True, help="output folder (checkpoints, log)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=4, help="prefixes per optimiser step (all ranks together)")
@@ -302,6 +304,7 @@ def run(args) -> int:
     from wamwarp.models.world_model import WorldModel
 
     from .world_data import load_sequences, make_prefix
+    from .world_data_real import is_real_data, load_real_prefixes
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -328,12 +331,19 @@ def run(args) -> int:
             raise UsageError(f"--data: {d} is not a folder")
 
     t_start = time.time()
-    seqs = load_sequences(args.data) + (load_sequences(args.extra_data) if args.extra_data else [])
+    seqs, real = [], []
+    for d in [args.data] + ([args.extra_data] if args.extra_data else []):
+        if is_real_data(d):  # a `wamwarp world-data` folder: prefixes of real frames, built once
+            real += load_real_prefixes(d, horizons)
+        else:
+            seqs += load_sequences(d)
     wanted = [(s, t) for s in seqs for t in range(1, s.frames - max(horizons), args.every)]
     if args.max_prefixes:  # build only the prefixes that are used (each costs a lift and its targets)
         wanted = wanted[: args.max_prefixes]
     prefixes = [make_prefix(s, t, horizons, stride=args.stride, max_object_splats=args.max_object_splats)
-                for s, t in wanted]
+                for s, t in wanted] + real
+    if args.max_prefixes:
+        prefixes = prefixes[: args.max_prefixes]
     if not prefixes:
         raise UsageError(f"--data: no prefix fits horizons {horizons} (sequences need > {max(horizons) + 1} frames)")
     t_data = time.time() - t_start

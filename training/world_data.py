@@ -40,7 +40,7 @@ import numpy as np
 from wamwarp.errors import UsageError
 
 __all__ = ["SequenceData", "Prefix", "load_sequences", "make_prefix", "category_group", "teacher_action",
-           "symmetric_target_part"]
+           "symmetric_target_part", "keep_objects"]
 
 
 def category_group(category: str) -> str:
@@ -236,13 +236,33 @@ def symmetric_target_part(seq: SequenceData, track_id: int, part: int) -> int:
     return 0 if part < len(names) and names[part].startswith("wheel") else part
 
 
+def keep_objects(state, keep, cap: int | None, *, seed: list):
+    """``state`` with only the objects ``keep`` (a sub-list of ``state.objects``, in order), each larger than
+    ``cap`` splats reduced to a random subset of ``cap`` (seeded by ``seed + [object id]``, rows in order);
+    ``state`` itself when nothing changes."""
+    from wamwarp.gaussians import GaussianState
+
+    if len(keep) == len(state.objects) and (cap is None or all(o.splat_count <= cap for o in keep)):
+        return state
+    blocks, objs, start = [], [], 0
+    for o in keep:
+        rows = np.arange(o.splat_start, o.splat_start + o.splat_count)
+        if cap is not None and len(rows) > cap:
+            rows = np.sort(np.random.default_rng([*seed, o.id]).choice(rows, cap, replace=False))
+        blocks.append(state.dynamic.subset(rows))
+        objs.append(type(o)(o.id, o.category, o.confidence, start, len(rows)))
+        start += len(rows)
+    dyn = GaussianState.concat(blocks) if blocks else GaussianState.empty()
+    return state.evolve(dynamic=dyn, objects=tuple(objs),
+                        trajectories={o.id: state.trajectories[o.id] for o in keep if o.id in state.trajectories})
+
+
 def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 2, past: int = 2,
                 max_object_splats: int | None = None) -> Prefix:
     """The state at ``t`` and the targets at ``t + h`` (module docstring); objects with < 2 splats dropped.
 
     ``max_object_splats`` keeps a random subset (seeded by sequence, t and object) of each larger object's
     splats — a training-time economy: the vehicles' thousands of splats cost most of the CPU time."""
-    from wamwarp.gaussians import GaussianState
     from wamwarp.engine import _object_pivots
     from wamwarp.lift import _yaw_about_vertical, lift_ground_truth_state
 
@@ -250,20 +270,7 @@ def make_prefix(seq: SequenceData, t: int, horizons=(1, 2, 3), *, stride: int = 
         raise ValueError(f"t: frame {t} with horizons {tuple(horizons)} does not fit the {seq.frames} frames")
     state = lift_ground_truth_state(seq.folder, t, past=past, stride=stride)
     keep = [o for o in state.objects if o.splat_count >= 2 and o.id in seq.parts]
-    cap = max_object_splats
-    if len(keep) != len(state.objects) or (cap is not None and any(o.splat_count > cap for o in keep)):
-        blocks, objs, start = [], [], 0
-        for o in keep:
-            rows = np.arange(o.splat_start, o.splat_start + o.splat_count)
-            if cap is not None and len(rows) > cap:
-                rng = np.random.default_rng([int(seq.sid), t, o.id])
-                rows = np.sort(rng.choice(rows, cap, replace=False))
-            blocks.append(state.dynamic.subset(rows))
-            objs.append(type(o)(o.id, o.category, o.confidence, start, len(rows)))
-            start += len(rows)
-        dyn = GaussianState.concat(blocks) if blocks else GaussianState.empty()
-        state = state.evolve(dynamic=dyn, objects=tuple(objs),
-                             trajectories={o.id: state.trajectories[o.id] for o in keep})
+    state = keep_objects(state, keep, max_object_splats, seed=[int(seq.sid), t])
     labels = _part_labels(seq, state, t, stride)
     pivots = _object_pivots(state)  # [n_objects, 3] float64, exactly the engine's rotation centres
     obj_k = {o.id: k for k, o in enumerate(state.objects)}

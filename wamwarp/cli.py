@@ -25,7 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("wamwarp.data.synthetic", "generate synthetic KITTI-layout driving sequences with Newton"),
     "train-policy": ("training.train_policy", "train the actor policy on KITTI tracking trajectories"),
     "eval-policy": ("training.eval_policy", "evaluate the policy against zero / CV / CA baselines"),
-    "train-world": ("training.train_world", "train the world model W on synthetic Newton sequences"),
+    "train-world": ("training.train_world", "train the world model W on synthetic Newton sequences and real "
+                                            "world-data folders"),
+    "world-data": ("training.world_data_real", "world-model training examples from real frames: streamed "
+                                               "reconstruction states, flow + depth correspondences"),
     "eval-world": ("training.eval_world", "evaluate W against rigid transport (splat EPE, mask PSNR) per category"),
     "reconstruct": ("wamwarp.reconstruction.command", "past 4DGS reconstruction of observed frames (KITTI raw / "
                                                       "tracking / odometry / synth), batch or streaming"),
