@@ -204,6 +204,17 @@ def test_prefixes_teacher_save_load_and_train_world(tmp_path):
     with pytest.raises(UsageError, match="not a world-data folder"):
         save_real_prefixes(prefixes, tmp_path / "other", description={})
 
+    # eval-world scores it: the rigid patch's teacher is exact, so rigid transport (and W at init) land on the
+    # correspondences
+    from training.eval_world import evaluate
+    from wamwarp.models.world_model import WorldModel
+
+    res = evaluate(WorldModel(), out, (1, 3))["horizons"]
+    for h in ("1", "3"):
+        v = res[h]["vehicle"]
+        assert v["n_splats"] == 2 * 120 and v["rigid_epe_m"] < 1e-5 and v["world_model_epe_m"] < 1e-5
+        assert res[h]["person"]["n_splats"] == 0
+
     # train-world takes the folder as --data (one step, the photometric losses through the rasterizer)
     from training.train_world import add_arguments, run
 

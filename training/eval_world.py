@@ -33,7 +33,9 @@ GROUPS = ("vehicle", "two_wheeler", "person")
 
 def add_arguments(p) -> None:
     p.add_argument("--ckpt", required=True, help="world-model checkpoint (.safetensors or folder), or 'default'")
-    p.add_argument("--data", required=True, help="folder written by `wamwarp synth --out` (held-out seeds)")
+    p.add_argument("--data", required=True, help="folder written by `wamwarp synth --out` (held-out seeds) or by "
+                                                  "`wamwarp world-data --out` (real frames: the splats with a "
+                                                  "correspondence are scored)")
     p.add_argument("--horizons", default="1,3", help="comma-separated horizons, frames")
     p.add_argument("--json", required=True, help="output JSON file")
     p.add_argument("--stride", type=int, default=2, help="pixel block per lifted Gaussian")
@@ -57,58 +59,77 @@ def _psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
     return 10 * math.log10(1.0 / max(mse, 1e-10))
 
 
+def _prefixes(data, horizons, stride: int):
+    """(sequence names, prefixes): the prefixes of a `wamwarp world-data` folder, or those of every frame of a
+    `wamwarp synth` folder's sequences (built lazily)."""
+    from .world_data import load_sequences, make_prefix
+    from .world_data_real import is_real_data, load_real_prefixes
+
+    if is_real_data(data):
+        pres = load_real_prefixes(data, horizons)
+        return sorted({p.sid for p in pres}), pres
+    seqs = load_sequences(data)
+    return [s.sid for s in seqs], (make_prefix(s, t, horizons, stride=stride)
+                                   for s in seqs for t in range(1, s.frames - max(horizons)))
+
+
 def evaluate(model, data, horizons, *, stride: int = 2) -> dict:
-    """The metrics dict (module docstring) of ``model`` on the sequences under ``data``."""
+    """The metrics dict (module docstring) of ``model`` on the sequences under ``data`` (a `wamwarp synth` folder,
+    or a `wamwarp world-data` folder of real frames, where only the splats with a correspondence are scored)."""
     from wamwarp import Engine
 
-    from .world_data import category_group, load_sequences, make_prefix
+    from .world_data import category_group
+    from .world_data_real import is_real_data
 
-    seqs = load_sequences(data)
+    real = is_real_data(data)
+    sids, prefixes = _prefixes(data, horizons, stride)
     model.eval()
     rigid, world = Engine(world_model=None), Engine(world_model=model)
     acc = {h: {g: {"w": [], "r": [], "wp": [], "rp": [], "wc": [], "rc": [], "n_obj": 0} for g in GROUPS}
            for h in horizons}
     step_s = []
-    for s in seqs:
-        for t in range(1, s.frames - max(horizons)):
-            pre = make_prefix(s, t, horizons, stride=stride)
-            st = pre.state
-            if not st.objects:
-                continue
-            bg = torch.tensor(st.meta["background"], dtype=torch.float32)
-            groups = np.empty(st.dynamic.count, dtype=object)
+    for pre in prefixes:
+        st = pre.state
+        if not st.objects:
+            continue
+        bg = torch.tensor(st.meta.get("background", [0, 0, 0]), dtype=torch.float32)  # as train-world
+        groups = np.empty(st.dynamic.count, dtype=object)
+        for o in st.objects:
+            groups[o.splat_start:o.splat_start + o.splat_count] = category_group(o.category)
+        for tg in pre.targets:
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                sw = world.step(st, tg.actions, tg.h)
+                step_s.append(time.perf_counter() - t0)
+                sr = rigid.step(st, tg.actions, tg.h)
+                cam = st.camera_at(tg.world_from_cam)
+                iw = world.render(sw, cam, background=bg).rgb.numpy()
+                ir = rigid.render(sr, cam, background=bg).rgb.numpy()
+            mw, mr = sw.dynamic.means.numpy().astype(np.float64), sr.dynamic.means.numpy().astype(np.float64)
+            ew, er = np.linalg.norm(mw - tg.dest, axis=1), np.linalg.norm(mr - tg.dest, axis=1)
+            # real frames: only the splats with a correspondence (q > 0) are scored; synthetic ones all are
+            scored = tg.conf > 0 if real else np.ones(len(tg.conf), bool)
+            a = acc[tg.h]
+            for g in GROUPS:
+                sel = (groups == g) & scored
+                if not sel.any():
+                    continue
+                a[g]["w"].append(ew[sel]); a[g]["r"].append(er[sel])
+                ids = [o.id for o in st.objects if category_group(o.category) == g]
+                mask = np.isin(tg.instance, ids)
+                if mask.any():
+                    a[g]["wp"].append(_psnr(iw, tg.image, mask)); a[g]["rp"].append(_psnr(ir, tg.image, mask))
             for o in st.objects:
-                groups[o.splat_start:o.splat_start + o.splat_count] = category_group(o.category)
-            src = st.dynamic.means.numpy().astype(np.float64)
-            for tg in pre.targets:
-                with torch.no_grad():
-                    t0 = time.perf_counter()
-                    sw = world.step(st, tg.actions, tg.h)
-                    step_s.append(time.perf_counter() - t0)
-                    sr = rigid.step(st, tg.actions, tg.h)
-                    cam = st.camera_at(tg.world_from_cam)
-                    iw = world.render(sw, cam, background=bg).rgb.numpy()
-                    ir = rigid.render(sr, cam, background=bg).rgb.numpy()
-                mw, mr = sw.dynamic.means.numpy().astype(np.float64), sr.dynamic.means.numpy().astype(np.float64)
-                ew, er = np.linalg.norm(mw - tg.dest, axis=1), np.linalg.norm(mr - tg.dest, axis=1)
-                a = acc[tg.h]
-                for g in GROUPS:
-                    sel = groups == g
-                    if not sel.any():
-                        continue
-                    a[g]["w"].append(ew[sel]); a[g]["r"].append(er[sel])
-                    ids = [o.id for o in st.objects if category_group(o.category) == g]
-                    mask = np.isin(tg.instance, ids)
-                    if mask.any():
-                        a[g]["wp"].append(_psnr(iw, tg.image, mask)); a[g]["rp"].append(_psnr(ir, tg.image, mask))
-                for o in st.objects:
-                    sl = slice(o.splat_start, o.splat_start + o.splat_count)
-                    g = category_group(o.category)
-                    true_c = tg.dest[sl].mean(0)
-                    a[g]["wc"].append(float(np.linalg.norm(mw[sl].mean(0) - true_c)))
-                    a[g]["rc"].append(float(np.linalg.norm(mr[sl].mean(0) - true_c)))
-                    a[g]["n_obj"] += 1
-    out = {"horizons": {}, "meta": {"sequences": [s.sid for s in seqs], "data": str(data), "stride": stride,
+                rows = np.arange(o.splat_start, o.splat_start + o.splat_count)
+                rows = rows[scored[rows]]
+                if not len(rows):
+                    continue
+                g = category_group(o.category)
+                true_c = tg.dest[rows].mean(0)
+                a[g]["wc"].append(float(np.linalg.norm(mw[rows].mean(0) - true_c)))
+                a[g]["rc"].append(float(np.linalg.norm(mr[rows].mean(0) - true_c)))
+                a[g]["n_obj"] += 1
+    out = {"horizons": {}, "meta": {"sequences": sids, "data": str(data), "stride": stride,
                                     "world_step_s_mean": float(np.mean(step_s)) if step_s else None}}
     for h in horizons:
         res = {}
