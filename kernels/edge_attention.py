@@ -58,6 +58,7 @@ import warp as wp
 from wamwarp import _warp
 
 from ._threads import run_dynamic, run_parallel, split_by_cost, split_guided
+from .edge_attention_simd import EDGE8_COND, EDGE8_PROBE, EDGE8_SNIPPET
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -576,6 +577,61 @@ for _s in (wp.float32, wp.float64):
                                    "g_bo": _a1})
 
 
+_F32 = wp.array2d(dtype=wp.float32)
+_I32 = wp.array(dtype=wp.int32)
+
+
+@wp.func_native(EDGE8_SNIPPET.replace("WW_EDGE8", EDGE8_COND))
+def _forward8_group(g: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
+                    lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
+                    ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32), weights: _F32,
+                    out: wp.array3d(dtype=wp.float32)) -> int:
+    """Group ``g`` of :func:`_forward_kernel` (float32) on 8-wide AVX2 vectors, the same bits
+    (:mod:`kernels.edge_attention_simd`); returns 0 where the body is not compiled in (nothing written)."""
+    ...
+
+
+@wp.func_native(EDGE8_PROBE.replace("WW_EDGE8", EDGE8_COND))
+def _edge8_compiled() -> int:
+    """1 where :func:`_forward8_group`'s AVX2 body is compiled in (an AVX2 CPU), else 0."""
+    ...
+
+
+@wp.kernel(enable_backward=False)
+def _forward8_kernel(g_begin: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
+                     lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
+                     ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32),
+                     acc0: wp.array(dtype=_ACC[wp.float32][0]), pd0: wp.array(dtype=_ACC[wp.float32][1]),
+                     weights: _F32, out: wp.array3d(dtype=wp.float32)):
+    """:func:`_forward_kernel`'s float32 launch on AVX2 CPUs (the same inputs; acc0 and pd0 unused): one group
+    per thread, by :func:`_forward8_group`. Launched only where :func:`_edge8_compiled` says the body is there."""
+    _forward8_group(g_begin + wp.tid(), keep_weights, full, heads, lane_seg, lane_first, lane_count, merged, dst,
+                    src, q, V, vn, pd, ps, we, wo, bo, weights, out)
+
+
+@wp.kernel(enable_backward=False)
+def _edge8_probe_kernel(flag: wp.array(dtype=wp.int32)):
+    flag[0] = _edge8_compiled()
+
+
+EDGE8 = True
+"""The float32 CPU forward on 8-wide AVX2 vectors (:func:`_forward8_group`) where the CPU has them. False runs the
+Warp kernel there too: the same outputs, bit for bit (``tests/test_edge_attention.py`` compares the two), slower."""
+_EDGE8_COMPILED: dict = {}  # device alias → whether the AVX2 body is compiled in (probed once)
+
+
+def _use_edge8(device, dtype) -> bool:
+    """Whether a forward launch of ``dtype`` on ``device`` takes :func:`_forward8_kernel`."""
+    if not EDGE8 or dtype != torch.float32 or not device.is_cpu:
+        return False
+    key = str(device)
+    if key not in _EDGE8_COMPILED:
+        flag = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(_edge8_probe_kernel, dim=1, inputs=[flag], device=device, record_tape=False)
+        _EDGE8_COMPILED[key] = bool(flag.numpy()[0])
+    return _EDGE8_COMPILED[key]
+
+
 _TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 
 THREADS = 2
@@ -675,16 +731,18 @@ def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]
     return split_guided(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
 
 
-def _launch_jobs(jobs, threads, head, tail, device) -> None:
-    """The forward's launches (``jobs``: group ranges) on ``threads`` launch threads, each taking the next range
-    not yet taken (:func:`kernels._threads.run_dynamic`); inputs ``[g0, *head, *tail]``."""
+def _launch_jobs(jobs, threads, head, tail, device, kernel=None) -> None:
+    """The forward's launches (``jobs``: group ranges) of ``kernel`` (default :func:`_forward_kernel`) on ``threads``
+    launch threads, each taking the next range not yet taken (:func:`kernels._threads.run_dynamic`); inputs
+    ``[g0, *head, *tail]``."""
+    kernel = _forward_kernel if kernel is None else kernel
     if len(jobs) > 1:
-        wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
+        wp.load_module(kernel.module, device=device)  # compile / load once, before the threads race to it
     spent: dict[int, float] = {}
 
     def job(j):
         t = time.thread_time()
-        wp.launch(_forward_kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
+        wp.launch(kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
         me = threading.get_ident()
         spent[me] = spent.get(me, 0.0) + time.thread_time() - t
 
@@ -717,7 +775,8 @@ class _EdgeAttention(torch.autograd.Function):
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
             threads = 1 if device.is_cuda else threads
-            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device)
+            kernel = _forward8_kernel if _use_edge8(device, q.dtype) else _forward_kernel
+            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device, kernel)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)

@@ -184,3 +184,40 @@ def test_channel_norms_given_by_the_caller_are_used_and_checked():
             edge_attention(off, dst, src, *xs, channel_norms=vn[:, :2].contiguous())
     with pytest.raises(ValueError, match="channel_norms: only without a gradient"):
         edge_attention(off, dst, src, *xs, channel_norms=vn)
+
+
+@pytest.mark.parametrize("heads,hidden", [(4, 16), (3, 5), (1, 12), (2, 32)])
+def test_avx2_forward_body_equals_the_warp_kernel(monkeypatch, heads, hidden):
+    # the float32 CPU forward's 8-wide AVX2 body (kernels.edge_attention.EDGE8) against the Warp kernel (forced by
+    # EDGE8 = False): the same bits on every path — short segments (one per lane, masked steps), a long merged
+    # segment, one-edge groups, an empty segment, the full and colour forms, kept and skipped weights
+    import kernels.edge_attention as ea
+
+    (off, dst, src), xs = _graph(n_nodes=70, hidden=hidden, heads=heads, dtype=torch.float32, seed=17,
+                                 long_segment=True)
+    xs = [x.detach() for x in xs]
+    one_edge = torch.arange(8)  # a graph of one-edge segments only (the MLP is skipped: steps = 1)
+    single = (torch.arange(9), one_edge, (one_edge + 1) % 8)
+    colour = [x.clone() for x in xs]
+    colour[4][:, 1:] = 0
+    runs = {}
+    for edge8 in (True, False):
+        monkeypatch.setattr(ea, "EDGE8", edge8)
+        got = [edge_attention(off, dst, src, *xs), edge_attention(off, dst, src, *xs, threads=1),
+               edge_attention(*single, *[x[:8] for x in xs[:4]], *xs[4:]),
+               edge_attention(off, dst, src, *colour, need_weights=False, colour_only=True)]
+        runs[edge8] = [t for pair in got for t in pair if t is not None]
+    if ea._EDGE8_COMPILED.get("cpu"):
+        for a, b in zip(runs[True], runs[False]):
+            assert torch.equal(a, b)
+    ref, wr = edge_attention_reference(off, dst, src, *xs)
+    assert torch.allclose(runs[True][0], ref, atol=1e-4, rtol=1e-4) and torch.allclose(runs[True][1], wr, atol=1e-5)
+    assert float(runs[True][0].abs().max()) > 0.1 and torch.all(runs[True][0][-1] == 0)
+
+
+def test_avx2_forward_body_is_compiled_in_on_this_cpu():
+    # on an AVX2 CPU the body must be there (else the test above compares the Warp kernel with itself)
+    import kernels.edge_attention as ea
+    with open("/proc/cpuinfo") as f:
+        avx2 = " avx2" in f.read()
+    assert ea._use_edge8(ea._warp.device_of(torch.zeros(1)), torch.float32) == avx2
