@@ -58,7 +58,7 @@ import warp as wp
 from wamwarp import _warp
 
 from ._threads import run_dynamic, run_parallel, split_by_cost, split_guided
-from .edge_attention_simd import EDGE8_COND, EDGE8_PROBE, EDGE8_SNIPPET
+from .edge_attention_simd import edge8_compiled, forward8_kernel
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -577,59 +577,16 @@ for _s in (wp.float32, wp.float64):
                                    "g_bo": _a1})
 
 
-_F32 = wp.array2d(dtype=wp.float32)
-_I32 = wp.array(dtype=wp.int32)
-
-
-@wp.func_native(EDGE8_SNIPPET.replace("WW_EDGE8", EDGE8_COND))
-def _forward8_group(g: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
-                    lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
-                    ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32), weights: _F32,
-                    out: wp.array3d(dtype=wp.float32)) -> int:
-    """Group ``g`` of :func:`_forward_kernel` (float32) on 8-wide AVX2 vectors, the same bits
-    (:mod:`kernels.edge_attention_simd`); returns 0 where the body is not compiled in (nothing written)."""
-    ...
-
-
-@wp.func_native(EDGE8_PROBE.replace("WW_EDGE8", EDGE8_COND))
-def _edge8_compiled() -> int:
-    """1 where :func:`_forward8_group`'s AVX2 body is compiled in (an AVX2 CPU), else 0."""
-    ...
-
-
-@wp.kernel(enable_backward=False)
-def _forward8_kernel(g_begin: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
-                     lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
-                     ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32),
-                     acc0: wp.array(dtype=_ACC[wp.float32][0]), pd0: wp.array(dtype=_ACC[wp.float32][1]),
-                     weights: _F32, out: wp.array3d(dtype=wp.float32)):
-    """:func:`_forward_kernel`'s float32 launch on AVX2 CPUs (the same inputs; acc0 and pd0 unused): one group
-    per thread, by :func:`_forward8_group`. Launched only where :func:`_edge8_compiled` says the body is there."""
-    _forward8_group(g_begin + wp.tid(), keep_weights, full, heads, lane_seg, lane_first, lane_count, merged, dst,
-                    src, q, V, vn, pd, ps, we, wo, bo, weights, out)
-
-
-@wp.kernel(enable_backward=False)
-def _edge8_probe_kernel(flag: wp.array(dtype=wp.int32)):
-    flag[0] = _edge8_compiled()
-
-
 EDGE8 = True
-"""The float32 CPU forward on 8-wide AVX2 vectors (:func:`_forward8_group`) where the CPU has them. False runs the
+"""The float32 CPU forward on 8-wide AVX2 vectors (:mod:`kernels.edge_attention_simd`) where the CPU has them. False runs the
 Warp kernel there too: the same outputs, bit for bit (``tests/test_edge_attention.py`` compares the two), slower."""
-_EDGE8_COMPILED: dict = {}  # device alias → whether the AVX2 body is compiled in (probed once)
 
 
 def _use_edge8(device, dtype) -> bool:
-    """Whether a forward launch of ``dtype`` on ``device`` takes :func:`_forward8_kernel`."""
+    """Whether a forward launch of ``dtype`` on ``device`` takes :func:`kernels.edge_attention_simd.forward8_kernel`."""
     if not EDGE8 or dtype != torch.float32 or not device.is_cpu:
         return False
-    key = str(device)
-    if key not in _EDGE8_COMPILED:
-        flag = wp.zeros(1, dtype=wp.int32, device=device)
-        wp.launch(_edge8_probe_kernel, dim=1, inputs=[flag], device=device, record_tape=False)
-        _EDGE8_COMPILED[key] = bool(flag.numpy()[0])
-    return _EDGE8_COMPILED[key]
+    return edge8_compiled(device)
 
 
 _TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
@@ -775,7 +732,9 @@ class _EdgeAttention(torch.autograd.Function):
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
             threads = 1 if device.is_cuda else threads
-            kernel = _forward8_kernel if _use_edge8(device, q.dtype) else _forward_kernel
+            kernel = forward8_kernel if _use_edge8(device, q.dtype) else _forward_kernel
+            if kernel is forward8_kernel:
+                tail = tail[:10] + tail[12:]  # without the Warp kernel's zero accumulators acc0 and pd0
             _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device, kernel)
         ctx.threads = threads
         if grad:

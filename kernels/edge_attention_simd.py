@@ -12,9 +12,16 @@ elsewhere the snippet returns 0 and the caller runs the Warp kernel (``EDGE8_PRO
 
 Parameters (the stub's names): ``g`` the group; ``keep_weights``, ``full``, ``heads``, the lane tables and the
 node / weight arrays as the Warp kernel's (all contiguous float32 / int32); returns 1 where compiled in.
+
+A Warp module of its own (a change here recompiles only this), with :func:`forward8_kernel` (the launch) and
+:func:`edge8_compiled` (the probe).
 """
 
-__all__ = ["EDGE8_COND", "EDGE8_SNIPPET", "EDGE8_PROBE"]
+import warp as wp
+
+from wamwarp import _warp  # noqa: F401  (kernel cache)
+
+__all__ = ["EDGE8_COND", "EDGE8_SNIPPET", "EDGE8_PROBE", "forward8_kernel", "edge8_compiled"]
 
 EDGE8_COND = "(defined(__AVX2__) && !defined(__CUDA_ARCH__))"
 
@@ -39,14 +46,21 @@ EDGE8_SNIPPET = r"""
     auto wmax = [&](f8 a, f8 b) { return sel(a >= b, a, sel(b == b, b, a)); };
     auto wmin = [&](f8 a, f8 b) { return sel(a <= b, a, sel(b == b, b, a)); };
     // _exp of kernels.edge_attention, per lane and for one float
-    const f8 K_lo = zero8 - 87.0f, K_hi = zero8 + 88.0f, K_log2e = zero8 + (float)1.4426950408889634,
+    f8 K_lo = zero8 - 87.0f, K_hi = zero8 + 88.0f, K_log2e = zero8 + (float)1.4426950408889634,
              K_ln2a = zero8 + (float)0.693145751953125, K_ln2b = zero8 + (float)1.428606765330187e-06,
              K_c2 = zero8 + (float)0.5, K_c3 = zero8 + (float)0.16666667, K_c4 = zero8 + (float)0.041666668,
              K_c5 = zero8 + (float)0.008333334, K_c6 = zero8 + (float)0.0013888889,
              K_c7 = zero8 + (float)0.0001984127;
-    const i8 K_127 = (i8){} + 127;
+    i8 K_127 = (i8){} + 127;
+    // the constants as opaque register values (the empty asm): kept in registers or spilled to the stack instead
+    // of reloaded from the constant pool through a 64-bit address at every use (two instructions each)
+#define WW_OPAQUE(x) __asm__("" : "+x"(x))
+    WW_OPAQUE(K_lo); WW_OPAQUE(K_hi); WW_OPAQUE(K_log2e); WW_OPAQUE(K_ln2a); WW_OPAQUE(K_ln2b); WW_OPAQUE(K_c2);
+    WW_OPAQUE(K_c3); WW_OPAQUE(K_c4); WW_OPAQUE(K_c5); WW_OPAQUE(K_c6); WW_OPAQUE(K_c7); WW_OPAQUE(K_127);
     auto exp8 = [&](f8 x) {
-        x = wmin(wmax(K_lo, x), K_hi);
+        // wp::clamp(x, lo, hi) = fmin(fmax(lo, x), hi): vmaxps(x, lo) is fmax(lo, x) with its NaN rule (a NaN x
+        // gives lo), and the result is never NaN, so vminps is fmin there
+        x = __builtin_ia32_minps256(__builtin_ia32_maxps256(x, K_lo), K_hi);
         const f8 n = __builtin_ia32_roundps256(x * K_log2e, 4);
         f8 f = x - n * K_ln2a;
         f = f - n * K_ln2b;
@@ -86,6 +100,33 @@ EDGE8_SNIPPET = r"""
         for (int l = 0; l < 8; ++l) r[l] = base[(long long)jl[l] * rs + c];
         return r;
     };
+    typedef float f8u __attribute__((vector_size(32), aligned(4)));
+    // rows r[l] (8 floats each) → columns: t[k][l] = r[l][k] (the 8×8 transpose)
+    auto transpose8 = [](const f8* r, f8* t) {
+        f8 a[8], b[8];
+        for (int i = 0; i < 8; i += 2) {
+            a[i] = __builtin_shufflevector(r[i], r[i + 1], 0, 8, 1, 9, 4, 12, 5, 13);
+            a[i + 1] = __builtin_shufflevector(r[i], r[i + 1], 2, 10, 3, 11, 6, 14, 7, 15);
+        }
+        for (int i = 0; i < 8; i += 4)
+            for (int h = 0; h < 2; ++h) {
+                b[i + h] = __builtin_shufflevector(a[i + h], a[i + h + 2], 0, 1, 8, 9, 4, 5, 12, 13);
+                b[i + h + 2] = __builtin_shufflevector(a[i + h], a[i + h + 2], 2, 3, 10, 11, 6, 7, 14, 15);
+            }
+        // b[0]: columns 0 (low half) / 4 (high half) of rows 0–3; b[4]: of rows 4–7; b[2]: 1 / 5, b[1]: 2 / 6 …
+        const int col[4] = {0, 2, 1, 3};
+        for (int c = 0; c < 4; ++c) {
+            t[c] = __builtin_shufflevector(b[col[c]], b[4 + col[c]], 0, 1, 2, 3, 8, 9, 10, 11);
+            t[c + 4] = __builtin_shufflevector(b[col[c]], b[4 + col[c]], 4, 5, 6, 7, 12, 13, 14, 15);
+        }
+    };
+    // columns c0 … c0 + 7 of the rows jl[l] of a row-major array: 8 row loads and a transpose
+    auto load_cols8 = [&](const float* base, long long rs, const int* jl, int c0, f8* t) {
+        f8 r[8];
+        for (int l = 0; l < 8; ++l) r[l] = *(const f8u*)(base + (long long)jl[l] * rs + c0);
+        transpose8(r, t);
+    };
+    const int hh8 = (ps.shape[1] / 8) * 8;  // hidden units whose ps columns are read 8 at a time (in-row loads)
     int seg[8], first[8], count[8];
     int steps = 0;
     f8 qi0 = zero8, qi1 = zero8, qi2 = zero8, w0 = zero8, w1 = zero8, w2 = zero8, w3 = zero8, w4 = zero8,
@@ -135,11 +176,15 @@ EDGE8_SNIPPET = r"""
         const f8 dx = gather(Q, qs, jl, 0) - qi0;
         const f8 dy = gather(Q, qs, jl, 1) - qi1;
         const f8 dz = gather(Q, qs, jl, 2) - qi2;
-        const f8 u0 = gather(VV, vs, jl, 0), u1 = gather(VV, vs, jl, 1), u2 = gather(VV, vs, jl, 2);
+        f8 u0, u1, u2;
         if (full != 0) {
-            u3 = gather(VV, vs, jl, 3); u4 = gather(VV, vs, jl, 4); u5 = gather(VV, vs, jl, 5);
-            u6 = gather(VV, vs, jl, 6); u7 = gather(VV, vs, jl, 7); u8 = gather(VV, vs, jl, 8);
+            f8 ut[8];
+            load_cols8(VV, vs, jl, 0, ut);  // V_j's entries 0 … 7 (a row has 9)
+            u0 = ut[0]; u1 = ut[1]; u2 = ut[2]; u3 = ut[3]; u4 = ut[4]; u5 = ut[5]; u6 = ut[6]; u7 = ut[7];
+            u8 = gather(VV, vs, jl, 8);
             nj0 = gather(VN, vns, jl, 0); nj1 = gather(VN, vns, jl, 1); nj2 = gather(VN, vns, jl, 2);
+        } else {
+            u0 = gather(VV, vs, jl, 0); u1 = gather(VV, vs, jl, 1); u2 = gather(VV, vs, jl, 2);
         }
         const f8 dn = __builtin_elementwise_sqrt(dx * dx + dy * dy + dz * dz);
         f8 x1 = zero8, x2 = zero8, x3 = zero8, x4 = zero8, x5 = zero8, x6 = zero8, x7 = zero8, x8 = zero8,
@@ -157,8 +202,10 @@ EDGE8_SNIPPET = r"""
         }
         f8 lg[4] = {zero8 + BO[0], zero8 + BO[1], zero8 + BO[2], zero8 + BO[3]};
         if (steps > 1) {  // one-edge segments' weights are 1 whatever their logits
+            f8 pst[8];
             for (int k = 0; k < hh; ++k) {
-                const f8 pk = gather(PS, pss, jl, k);
+                if (k < hh8 && k % 8 == 0) load_cols8(PS, pss, jl, k, pst);
+                const f8 pk = k < hh8 ? pst[k % 8] : gather(PS, pss, jl, k);
                 const float* wk = WE + (long long)k * wes;
                 f8 h;
                 if (full != 0)
@@ -245,3 +292,53 @@ EDGE8_SNIPPET = r"""
     return 0;
 #endif
 """
+
+
+_F32 = wp.array2d(dtype=wp.float32)
+_I32 = wp.array(dtype=wp.int32)
+
+
+@wp.func_native(EDGE8_SNIPPET.replace("WW_EDGE8", EDGE8_COND))
+def _forward8_group(g: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
+                    lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
+                    ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32), weights: _F32,
+                    out: wp.array3d(dtype=wp.float32)) -> int:
+    """Group ``g`` of the edge kernel's forward (float32) on 8-wide AVX2 vectors, the Warp kernel's bits (module
+    docstring); returns 0 where the body is not compiled in (nothing written)."""
+    ...
+
+
+@wp.func_native(EDGE8_PROBE.replace("WW_EDGE8", EDGE8_COND))
+def _edge8_present() -> int:
+    """1 where :func:`_forward8_group`'s AVX2 body is compiled in (an AVX2 CPU), else 0."""
+    ...
+
+
+@wp.kernel(enable_backward=False)
+def forward8_kernel(g_begin: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
+                    lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
+                    ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32), weights: _F32,
+                    out: wp.array3d(dtype=wp.float32)):
+    """The float32 forward launch on AVX2 CPUs: ``kernels.edge_attention._forward_kernel``'s inputs without its
+    zero accumulators (acc0, pd0); group ``g_begin + tid`` per thread, by :func:`_forward8_group`. Launch it only
+    where :func:`edge8_compiled` is True (elsewhere it writes nothing)."""
+    _forward8_group(g_begin + wp.tid(), keep_weights, full, heads, lane_seg, lane_first, lane_count, merged, dst,
+                    src, q, V, vn, pd, ps, we, wo, bo, weights, out)
+
+
+@wp.kernel(enable_backward=False)
+def _probe_kernel(flag: wp.array(dtype=wp.int32)):
+    flag[0] = _edge8_present()
+
+
+_COMPILED: dict = {}  # device alias → whether the AVX2 body is compiled in (probed once)
+
+
+def edge8_compiled(device) -> bool:
+    """Whether :func:`forward8_kernel`'s AVX2 body is compiled in on Warp CPU ``device`` (probed at the first call)."""
+    key = str(device)
+    if key not in _COMPILED:
+        flag = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(_probe_kernel, dim=1, inputs=[flag], device=device, record_tape=False)
+        _COMPILED[key] = bool(flag.numpy()[0])
+    return _COMPILED[key]

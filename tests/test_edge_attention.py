@@ -207,7 +207,7 @@ def test_avx2_forward_body_equals_the_warp_kernel(monkeypatch, heads, hidden):
                edge_attention(*single, *[x[:8] for x in xs[:4]], *xs[4:]),
                edge_attention(off, dst, src, *colour, need_weights=False, colour_only=True)]
         runs[edge8] = [t for pair in got for t in pair if t is not None]
-    if ea._EDGE8_COMPILED.get("cpu"):
+    if ea.edge8_compiled(ea._warp.device_of(xs[0])):
         for a, b in zip(runs[True], runs[False]):
             assert torch.equal(a, b)
     ref, wr = edge_attention_reference(off, dst, src, *xs)
