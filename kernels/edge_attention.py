@@ -578,12 +578,14 @@ for _s in (wp.float32, wp.float64):
 
 
 EDGE8 = True
-"""The float32 CPU forward on 8-wide AVX2 vectors (:mod:`kernels.edge_attention_simd`) where the CPU has them. False runs the
-Warp kernel there too: the same outputs, bit for bit (``tests/test_edge_attention.py`` compares the two), slower."""
+"""The float32 CPU forward on 8-wide AVX2 vectors (:mod:`kernels.edge_attention_simd`) where the CPU has them.
+False runs the Warp kernel there too: the same outputs, bit for bit (``tests/test_edge_attention.py`` compares the
+two), slower."""
 
 
 def _use_edge8(device, dtype) -> bool:
-    """Whether a forward launch of ``dtype`` on ``device`` takes :func:`kernels.edge_attention_simd.forward8_kernel`."""
+    """Whether a forward launch of ``dtype`` on ``device`` takes the AVX2 body
+    (:func:`kernels.edge_attention_simd.forward8_kernel`)."""
     if not EDGE8 or dtype != torch.float32 or not device.is_cpu:
         return False
     return edge8_compiled(device)

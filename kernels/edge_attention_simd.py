@@ -37,6 +37,7 @@ EDGE8_SNIPPET = r"""
 #if WW_EDGE8
     typedef float f8 __attribute__((vector_size(32)));
     typedef int i8 __attribute__((vector_size(32)));
+    typedef float f8u __attribute__((vector_size(32), aligned(4)));
     const f8 zero8 = {};
     const f8 one8 = zero8 + 1.0f;
     const f8 big8 = zero8 + (float)-3.0e38;
@@ -91,16 +92,24 @@ EDGE8_SNIPPET = r"""
     float* WT = weights.data;
     float* OUT = out.data;
     const long long qs = q.strides[0] / 4, vs = V.strides[0] / 4, vns = vn.strides[0] / 4, pds = pd.strides[0] / 4,
-                    pss = ps.strides[0] / 4, wes = we.strides[0] / 4, wos = wo.strides[0] / 4,
-                    wts = weights.strides[0] / 4;
+                    pss = ps.strides[0] / 4, wes = we.strides[0] / 4, wos = wo.strides[0] / 4;
     const int hh = we.shape[0];
+    // a lane's weights, edges e0 … e0 + n − 1 ([E, 4] contiguous: an edge's 4 heads side by side): the logits held
+    // there → exp(logit − sub[m]) · mul[m], 8 floats (2 edges) at a time
+    auto normalise = [&](long long e0, int n, const float* sub, const float* mul) {
+        float* w = WT + e0 * 4;
+        f8 s8, m8;
+        for (int j = 0; j < 8; ++j) { s8[j] = sub[j % 4]; m8[j] = mul[j % 4]; }
+        int i = 0;
+        for (; i + 8 <= 4 * n; i += 8) *(f8u*)(w + i) = exp8(*(const f8u*)(w + i) - s8) * m8;
+        for (; i < 4 * n; ++i) w[i] = exp1(w[i] - sub[i % 4]) * mul[i % 4];
+    };
     const int* SRC = src.data;
     auto gather = [&](const float* base, long long rs, const int* jl, int c) {
         f8 r;
         for (int l = 0; l < 8; ++l) r[l] = base[(long long)jl[l] * rs + c];
         return r;
     };
-    typedef float f8u __attribute__((vector_size(32), aligned(4)));
     // rows r[l] (8 floats each) → columns: t[k][l] = r[l][k] (the 8×8 transpose)
     auto transpose8 = [](const f8* r, f8* t) {
         f8 a[8], b[8];
@@ -224,11 +233,27 @@ EDGE8_SNIPPET = r"""
         }
         const f8 vals[22] = {dx, dy, dz, u0, u1, u2, u3, u4, u5, u6, u7, u8, dn, x1, x2, x3, x4, x5, x6, x7, x8, x9};
         const f8 invalid = one8 - valid;
+        if (keep_weights != 0) {  // the 4 heads' logits of each lane's edge t: one 4-float store
+            typedef float f4u __attribute__((vector_size(16), aligned(4)));
+            const f8 a = __builtin_shufflevector(lg[0], lg[1], 0, 8, 1, 9, 4, 12, 5, 13);
+            const f8 b = __builtin_shufflevector(lg[2], lg[3], 0, 8, 1, 9, 4, 12, 5, 13);
+            const f8 c = __builtin_shufflevector(lg[0], lg[1], 2, 10, 3, 11, 6, 14, 7, 15);
+            const f8 d = __builtin_shufflevector(lg[2], lg[3], 2, 10, 3, 11, 6, 14, 7, 15);
+            f8 rows[4];  // rows[r]: lanes (0, 1), (4, 5), (2, 3), (6, 7) for r = 0 … 3, 4 heads each
+            rows[0] = __builtin_shufflevector(a, b, 0, 1, 8, 9, 2, 3, 10, 11);
+            rows[1] = __builtin_shufflevector(a, b, 4, 5, 12, 13, 6, 7, 14, 15);
+            rows[2] = __builtin_shufflevector(c, d, 0, 1, 8, 9, 2, 3, 10, 11);
+            rows[3] = __builtin_shufflevector(c, d, 4, 5, 12, 13, 6, 7, 14, 15);
+            const int row_of[8] = {0, 0, 2, 2, 1, 1, 3, 3};
+            for (int l = 0; l < 8; ++l)
+                if (t < count[l]) {
+                    const f8 r = rows[row_of[l]];
+                    *(f4u*)(WT + (long long)(first[l] + t) * 4) = (l & 1) ? __builtin_shufflevector(r, r, 4, 5, 6, 7)
+                                                                           : __builtin_shufflevector(r, r, 0, 1, 2, 3);
+                }
+        }
         for (int m = 0; m < 4; ++m) {
             if (m < heads) {
-                if (keep_weights != 0)
-                    for (int l = 0; l < 8; ++l)
-                        if (t < count[l]) WT[(long long)(first[l] + t) * wts + m] = lg[m][l];
                 const f8 lgm = lg[m] * valid + big8 * invalid;
                 const f8 nw = wmax(mx[m], lgm);
                 const f8 scale = exp8(mx[m] - nw);
@@ -247,6 +272,7 @@ EDGE8_SNIPPET = r"""
         f8 used = zero8;
         for (int l = 0; l < 8; ++l)
             if (count[l] > 0) used[l] = 1.0f;
+        float tops[4], invs[4];
         for (int m = 0; m < 4; ++m) {
             float top = big8[0];
             for (int l = 0; l < 8; ++l)
@@ -263,28 +289,25 @@ EDGE8_SNIPPET = r"""
                 for (int l = 0; l < 8; ++l) d += acc[22 * m + c][l] * f[l];
                 OUT[(sg * 4 + m) * 22 + c] = d * inv_total;
             }
-            if (keep_weights != 0)
-                for (int l = 0; l < 8; ++l)
-                    for (int t = 0; t < count[l]; ++t) {
-                        const long long e = (long long)(first[l] + t) * wts + m;
-                        WT[e] = m < heads ? exp1(WT[e] - top) * inv_total : 0.0f;
-                    }
+            tops[m] = top;
+            invs[m] = inv_total;  // 0 for an unused head: its weights become exp(·)·0 = 0 (exp clamps: finite)
         }
+        if (keep_weights != 0)
+            for (int l = 0; l < 8; ++l) normalise(first[l], count[l], tops, invs);
         return 1;
     }
     for (int l = 0; l < 8; ++l) {
         const long long sg = seg[l];
         if (sg >= 0) {
+            float subs[4], invs[4];
             for (int m = 0; m < 4; ++m) {
                 float inv_total = 0.0f;  // an empty segment's outputs are 0 (and an unused head's)
                 if (count[l] > 0 && m < heads) inv_total = 1.0f / total[m][l];
                 for (int c = 0; c < 22; ++c) OUT[(sg * 4 + m) * 22 + c] = acc[22 * m + c][l] * inv_total;
-                if (keep_weights != 0)
-                    for (int t = 0; t < count[l]; ++t) {
-                        const long long e = (long long)(first[l] + t) * wts + m;
-                        WT[e] = m < heads ? exp1(WT[e] - mx[m][l]) * inv_total : 0.0f;
-                    }
+                subs[m] = mx[m][l];
+                invs[m] = inv_total;
             }
+            if (keep_weights != 0) normalise(first[l], count[l], subs, invs);
         }
     }
     return 1;
