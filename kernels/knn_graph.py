@@ -1,12 +1,15 @@
-"""Per-object k-nearest-neighbour graph of splats on a ``wp.HashGrid`` (the world model's splat–splat edges).
+"""Per-object k-nearest-neighbour graph of splats on dense per-object cell grids (the world model's splat–splat
+edges).
 
 For every splat ``i`` of object ``o`` (``group[i] = o``), ``neighbours[i]`` lists the ``k`` nearest *other*
 splats of the same object by Euclidean distance, nearest first (ties broken by the lower index, or by a given
 key), padded with
 ``-1`` when the object has fewer than ``k + 1`` splats.
 
-One hash grid holds every splat of every object; each query walks the radius ``radius[i]`` and keeps the
-``k`` best candidates of its own group by insertion into the output row. A row that found fewer than the
+Each object has a dense grid of cubic cells over its bounding box (cell = its first query radius, see
+:func:`knn_graph`); the points are sorted by cell (torch), so the cells that a query's box [p − r, p + r] touches
+are one contiguous run of points per (y, z) row of cells — no other object's points, no hash collisions. Each
+query keeps the ``k`` best candidates within ``radius[i]`` by insertion into a row held in local vectors. A row that found fewer than the
 ``min(k, n_o − 1)`` neighbours its object can supply is queried again with twice the radius (only those
 rows), so the result is the exact kNN: once ``k`` points lie inside the radius, the ``k`` nearest do too.
 
@@ -17,7 +20,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 import warp as wp
 
@@ -31,9 +33,15 @@ KNN_MAX = 32
 """Largest supported ``k`` (the paper uses 16)."""
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def _knn_query_kernel(
-    grid: wp.uint64,
+    cell_start: wp.array(dtype=wp.int32),  # [C + 1] first sorted point of each cell (all groups' grids, in order)
+    sorted_points: wp.array(dtype=wp.vec3),  # [N] the points in cell order
+    sorted_ids: wp.array(dtype=wp.int32),  # [N] their indices
+    grid_lo: wp.array(dtype=wp.vec3),  # [G] each group's grid corner
+    grid_cell: wp.array(dtype=wp.float32),  # [G] its cell size
+    grid_dims: wp.array(dtype=wp.vec3i),  # [G] its cells per axis
+    grid_base: wp.array(dtype=wp.int32),  # [G] its first cell
     points: wp.array(dtype=wp.vec3),  # [N]
     group: wp.array(dtype=wp.int32),  # [N] object index
     radius: wp.array(dtype=wp.float32),  # [N] query radius
@@ -41,41 +49,96 @@ def _knn_query_kernel(
     key: wp.array(dtype=wp.int32),  # [N] tie-break key of each point (equal distances: the lower key first)
     k: int,
     neighbours: wp.array2d(dtype=wp.int32),  # [N, k] out, nearest first, -1 padded
-    dist2: wp.array2d(dtype=wp.float32),  # [N, k] out, squared distances (scratch for the insertion)
     found: wp.array(dtype=wp.int32),  # [N] out, number of neighbours kept (≤ k)
 ):
+    """Row ``todo[tid]``: the points of its group's cells that the box [p − r, p + r] touches (one contiguous run
+    of sorted points per (y, z) row of cells), the ``k`` best within ``r`` (distance, then key) kept sorted in
+    local vectors by insertion; a candidate that cannot enter the full row is rejected by one comparison."""
     t = wp.tid()
     i = todo[t]
     p = points[i]
     g = group[i]
     r = radius[i]
     r2 = r * r
-    for s in range(k):
-        neighbours[i, s] = -1
-        dist2[i, s] = 3.0e38
+    lo = grid_lo[g]
+    c = grid_cell[g]
+    dims = grid_dims[g]
+    base = grid_base[g]
+    rb = r * 1.0001 + c * 1.0e-5  # the cell range with a margin (rounding of the cell coordinates)
+    x0 = wp.clamp(int(wp.floor((p[0] - rb - lo[0]) / c)), 0, dims[0] - 1)
+    x1 = wp.clamp(int(wp.floor((p[0] + rb - lo[0]) / c)), 0, dims[0] - 1)
+    y0 = wp.clamp(int(wp.floor((p[1] - rb - lo[1]) / c)), 0, dims[1] - 1)
+    y1 = wp.clamp(int(wp.floor((p[1] + rb - lo[1]) / c)), 0, dims[1] - 1)
+    z0 = wp.clamp(int(wp.floor((p[2] - rb - lo[2]) / c)), 0, dims[2] - 1)
+    z1 = wp.clamp(int(wp.floor((p[2] + rb - lo[2]) / c)), 0, dims[2] - 1)
+    bd = wp.vector(wp.float32(3.0e38), length=KNN_MAX)  # the row's squared distances (3e38: empty)
+    bj = wp.vector(wp.int32(-1), length=KNN_MAX)  # and point indices (-1: empty)
     count = int(0)
-    query = wp.hash_grid_query(grid, p, r)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j != i and group[j] == g:
-            d = points[j] - p
-            dd = wp.dot(d, d)
-            if dd <= r2:
-                # insertion into the sorted row (distance, then key)
-                last = k - 1
-                kj = key[j]
-                nl = neighbours[i, last]
-                if nl < 0 or dd < dist2[i, last] or (dd == dist2[i, last] and kj < key[wp.max(nl, 0)]):
-                    s = last
-                    while s > 0 and (dd < dist2[i, s - 1] or (dd == dist2[i, s - 1] and kj < key[wp.max(neighbours[i, s - 1], 0)])):
-                        dist2[i, s] = dist2[i, s - 1]
-                        neighbours[i, s] = neighbours[i, s - 1]
-                        s = s - 1
-                    dist2[i, s] = dd
-                    neighbours[i, s] = j
-                    if count < k:
-                        count = count + 1
+    last = k - 1
+    for z in range(z0, z1 + 1):
+        for y in range(y0, y1 + 1):
+            row = base + (z * dims[1] + y) * dims[0]
+            for s in range(cell_start[row + x0], cell_start[row + x1 + 1]):
+                d = sorted_points[s] - p
+                dd = wp.dot(d, d)
+                if dd <= r2:
+                    j = sorted_ids[s]
+                    if j != i:
+                        nl = bj[last]
+                        take = nl < 0 or dd < bd[last]
+                        if not take:
+                            if dd == bd[last]:
+                                take = key[j] < key[nl]
+                        if take:
+                            kj = key[j]
+                            q = last
+                            while q > 0:  # shift the worse entries down (an empty one: 3e38 > dd)
+                                dq = bd[q - 1]
+                                move = dd < dq
+                                if not move:
+                                    if dd == dq:
+                                        move = kj < key[bj[q - 1]]
+                                if not move:
+                                    break
+                                bd[q] = dq
+                                bj[q] = bj[q - 1]
+                                q = q - 1
+                            bd[q] = dd
+                            bj[q] = j
+                            if count < k:
+                                count = count + 1
+    for q in range(k):
+        neighbours[i, q] = bj[q]
     found[i] = count
+
+
+MAX_CELLS_PER_POINT = 4
+"""A group's grid has at most this many cells per point (+ 64): where its first radius would give more (points
+on a line or a plane in a large box), the cells are doubled until it does not (the query visits more points)."""
+
+
+def _cell_grids(pts: torch.Tensor, gl: torch.Tensor, lo: torch.Tensor, ext: torch.Tensor, r0: torch.Tensor,
+                counts: torch.Tensor):
+    """Each group's dense grid of cubic cells (the first radius, or larger: :data:`MAX_CELLS_PER_POINT`) over its
+    bounding box, and the points sorted by cell: ``(cell_start [C + 1], order [N], cell [G], dims [G, 3],
+    base [G])``, cells numbered x fastest, groups one after the other."""
+    cell = r0.clone()
+    for _ in range(64):  # r0 ≥ 1e-6 of the box diagonal: at most ~60 doublings
+        dims = (torch.floor(ext / cell[:, None]) + 1).clamp(min=1)
+        big = dims.prod(1) > MAX_CELLS_PER_POINT * counts + 64
+        if not bool(big.any()):
+            break
+        cell = torch.where(big, cell * 2, cell)
+    dims = dims.long()
+    cells = dims.prod(1)
+    base = torch.cumsum(cells, 0) - cells
+    ijk = torch.floor((pts - lo[gl]) / cell[gl, None]).long()
+    ijk = torch.minimum(ijk.clamp(min=0), dims[gl] - 1)
+    lin = base[gl] + (ijk[:, 2] * dims[gl, 1] + ijk[:, 1]) * dims[gl, 0] + ijk[:, 0]
+    order = torch.argsort(lin)
+    per_cell = torch.bincount(lin, minlength=int(cells.sum()))
+    cell_start = torch.cat([per_cell.new_zeros(1), torch.cumsum(per_cell, 0)])
+    return cell_start.to(torch.int32), order, cell, dims.to(torch.int32), base.to(torch.int32)
 
 
 def knn_graph(
@@ -147,26 +210,25 @@ def knn_graph(
     radius = r0[gl].contiguous()
     want = torch.clamp(counts[gl] - 1, max=k).to(torch.int32)
 
-    cell = float(torch.median(r0[counts > 0]).item())
-    dims = int(np.clip(np.ceil(np.cbrt(n / 2.0)), 8, 128))
-    grid = wp.HashGrid(dims, dims, dims, device=device)
-    wp_points = wp.from_torch(pts, dtype=wp.vec3)
-    grid.build(wp_points, cell)
-
+    cell_start, order, cell, dims, base = _cell_grids(pts, gl, lo, ext, r0, counts)
+    sorted_points = pts[order].contiguous()
+    sorted_ids = order.to(torch.int32)
     neighbours = torch.full((n, k), -1, dtype=torch.int32, device=pts.device)
-    dist2 = torch.empty(n, k, dtype=torch.float32, device=pts.device)
     found = torch.zeros(n, dtype=torch.int32, device=pts.device)
-    todo = torch.arange(n, dtype=torch.int32, device=pts.device)
+    todo = sorted_ids  # the rows in cell order (neighbouring queries read the same cells)
     wp.load_module(_knn_query_kernel.module, device=device)  # before the launch threads race to load it
-    common = [wp.from_torch(grp), wp.from_torch(radius)]
+    v3 = lambda x: wp.from_torch(x.contiguous(), dtype=wp.vec3)  # noqa: E731
+    head = [wp.from_torch(cell_start), v3(sorted_points), wp.from_torch(sorted_ids), v3(lo),
+            wp.from_torch(cell.contiguous()), wp.from_torch(dims.contiguous(), dtype=wp.vec3i),
+            wp.from_torch(base.contiguous()), v3(pts), wp.from_torch(grp)]
     wp_key = wp.from_torch(key)
-    outs = [wp.from_torch(neighbours), wp.from_torch(dist2), wp.from_torch(found)]
+    outs = [wp.from_torch(neighbours), wp.from_torch(found)]
     threads = 1 if device.is_cuda else threads
     for _ in range(max_rounds):
-        common[1] = wp.from_torch(radius)
+        wp_radius = wp.from_torch(radius)
         # rows are independent (each writes only its own row): the todo list split over the launch threads
         run_parallel([(lambda b=b, e=e: wp.launch(
-            _knn_query_kernel, dim=e - b, inputs=[grid.id, wp_points, *common, wp.from_torch(todo[b:e]), wp_key, k],
+            _knn_query_kernel, dim=e - b, inputs=[*head, wp_radius, wp.from_torch(todo[b:e]), wp_key, k],
             outputs=outs, device=device)) for b, e in split_range(todo.shape[0], threads)])
         short = found < want
         if not bool(short.any()):

@@ -1,4 +1,5 @@
-"""The world model's remaining Warp ops: the HashGrid kNN graph (vs brute force) and appearance transport."""
+"""The world model's remaining Warp ops: the per-object cell-grid kNN graph (vs brute force) and appearance
+transport."""
 
 import pytest
 import torch
@@ -57,6 +58,27 @@ def test_knn_graph_threads_and_surface_clouds():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="threads"):
             knn_graph(pts, grp, k=16, threads=bad)
+
+
+def test_knn_graph_degenerate_clouds_cap_the_cells_and_stay_exact():
+    # points on a line and a plane of a large box (the surface estimate is 0: the first radius is tiny, so the
+    # grid would have ~10⁶ cells a side without the cap), duplicated points (ties by index), a single far point
+    import kernels.knn_graph as kg
+
+    g = torch.Generator().manual_seed(6)
+    line = torch.zeros(300, 3)
+    line[:, 0] = torch.rand(300, generator=g) * 40
+    plane = torch.rand(400, 3, generator=g) * torch.tensor([5.0, 5.0, 0.0])
+    dup = torch.randn(20, 3, generator=g).repeat(3, 1)
+    pts = torch.cat([line, plane, dup, torch.tensor([[1e3, -1e3, 5.0]])])
+    grp = torch.cat([torch.zeros(300), torch.ones(400), torch.full((60,), 2), torch.full((1,), 1)]).long()
+    assert torch.equal(knn_graph(pts, grp, k=16), knn_graph_reference(pts, grp, k=16))
+    counts = torch.bincount(grp)
+    r0 = torch.full((3,), 1e-5)
+    lo, hi = (torch.stack([f(pts[grp == o], 0) for o in range(3)]) for f in (torch.amin, torch.amax))
+    start, order, cell, dims, base = kg._cell_grids(pts, grp, lo, hi - lo, r0, counts)
+    assert torch.all(dims.long().prod(1) <= kg.MAX_CELLS_PER_POINT * counts + 64) and torch.all(cell > r0)
+    assert int(start[-1]) == pts.shape[0] and torch.equal(torch.sort(order).values, torch.arange(pts.shape[0]))
 
 
 def test_knn_graph_tie_key_makes_a_reordering_give_the_same_graph():
