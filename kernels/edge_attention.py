@@ -30,7 +30,9 @@ float32 — `_exp`, within float32 rounding of libm's; float64 uses libm). One t
 each (shorter segments masked), or one long segment (a part's splats) split into 8 contiguous parts whose
 per-lane online softmaxes are merged at the end. Each lane keeps its own running max, total and weighted values,
 so nothing is summed across lanes per step. The hidden units run four at a time (independent dependency chains);
-a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated by one thread with its own
+a one-edge segment skips the MLP (its weights are 1). Warp compiles these lane loops mostly to scalar code, so on
+an AVX2 CPU the float32 forward runs the same arithmetic, operation for operation, as a native 8-wide body
+(:mod:`kernels.edge_attention_simd`, switched by :data:`EDGE8`; the same bits, tested). Every segment is evaluated by one thread with its own
 lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
 inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
@@ -40,7 +42,8 @@ one free (``kernels._threads``' pool; a thread slowed by a busy core takes fewer
 backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
 adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
 0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
-loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs).
+loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs); the AVX2 body at H = 16
+≈ 0.10 µs (0.17 µs for the Warp lane loops, same run, load 5).
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
