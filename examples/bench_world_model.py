@@ -96,7 +96,7 @@ def stage_profile(times: dict):
         return run
 
     in_layer = []
-    patches = [(wm, "build_typed_graph", "graph: CSR assembly"), (wm, "knn_graph", "graph: kNN (HashGrid)"),
+    patches = [(wm, "build_typed_graph", "graph: CSR assembly"), (wm, "knn_graph", "graph: kNN (cell grids)"),
                (wm, "farthest_point_seeds", "centres, seeds"), (wm, "object_centers", "centres, seeds"),
                (wm, "blend_part_twists", "blend + transport"), (wm, "transport_splats", "blend + transport"),
                (wm, "edge_attention", lambda *a: "layers: edge kernel" if in_layer else "appearance: colour kernel"),

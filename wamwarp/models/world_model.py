@@ -31,7 +31,7 @@ transport and the appearance head, 128 for the decoder and SwiGLU;
 the twist decoder reads its vector inputs in a per-part frame built from V_k by Gram–Schmidt and maps its
 output back, so W stays SE(3)-equivariant with the componentwise 0.2·tanh bound of the paper.
 
-The Warp kernels: :func:`kernels.knn_graph.knn_graph` (HashGrid kNN), :func:`kernels.edge_attention.edge_attention`
+The Warp kernels: :func:`kernels.knn_graph.knn_graph` (kNN on per-object cell grids), :func:`kernels.edge_attention.edge_attention`
 (each layer's fused per-edge invariants, attention MLP, segment softmax and aggregation; gradients into V, the
 node projections, the MLP weights and through the weights w),
 :func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
@@ -289,7 +289,7 @@ def build_typed_graph(y: torch.Tensor, splat_object: torch.Tensor, part_object: 
     dev = y.device
     n, p = y.shape[0], part_object.shape[0]
     obj = splat_object.long()
-    # splat ← splat kNN (HashGrid kernel); rows are nearest first with -1 padding at the end
+    # splat ← splat kNN (cell-grid kernel); rows are nearest first with -1 padding at the end
     nbr = knn_graph(y, obj, k=k, tie_key=tie_key, index_dtype=index_dtype)  # ties: by tie_key (default the index)
     full = bool((nbr[:, -1] >= 0).all())  # every row full (objects of > k splats): no mask, no per-row counts
     if full:
