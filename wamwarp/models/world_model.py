@@ -31,7 +31,7 @@ transport and the appearance head, 128 for the decoder and SwiGLU;
 the twist decoder reads its vector inputs in a per-part frame built from V_k by Gram–Schmidt and maps its
 output back, so W stays SE(3)-equivariant with the componentwise 0.2·tanh bound of the paper.
 
-The Warp kernels: :func:`kernels.knn_graph.knn_graph` (kNN on per-object cell grids), :func:`kernels.edge_attention.edge_attention`
+The Warp kernels: :func:`kernels.knn_graph.knn_graph` (cell-grid kNN), :func:`kernels.edge_attention.edge_attention`
 (each layer's fused per-edge invariants, attention MLP, segment softmax and aggregation; gradients into V, the
 node projections, the MLP weights and through the weights w),
 :func:`kernels.blend.blend_part_twists` (blend + composition, differentiable in w_ik),
