@@ -1,6 +1,7 @@
 """The AVX2 body of the edge-attention forward (:mod:`kernels.edge_attention`): C++ text for ``wp.func_native``.
 
-``EDGE8_SNIPPET`` evaluates one group of 8 lanes of ``_forward_kernel`` (float32) on real 8-wide vectors (clang
+``EDGE8_SNIPPET`` (with the 8-lane types, wp::max / wp::min and the 8×8 transpose of
+:mod:`kernels.raster_common` filled in) evaluates one group of 8 lanes of ``_forward_kernel`` (float32) on real 8-wide vectors (clang
 vector extensions and x86 builtins; Warp's JIT has no ``<immintrin.h>``): the same per-lane arithmetic as the Warp
 code, operation for operation and in its order — the sums as the Warp expressions group them, divisions as
 divisions, ``_exp`` (clamp, rint, the two-part ln 2, the degree-7 Taylor polynomial, the exponent bits) and the
@@ -21,6 +22,8 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
+from .raster_common import F8_MINMAX, F8_TRANSPOSE, F8_TYPES
+
 __all__ = ["EDGE8_COND", "EDGE8_SNIPPET", "EDGE8_PROBE", "forward8_kernel", "edge8_compiled"]
 
 EDGE8_COND = "(defined(__AVX2__) && !defined(__CUDA_ARCH__))"
@@ -35,17 +38,12 @@ EDGE8_PROBE = r"""
 
 EDGE8_SNIPPET = r"""
 #if WW_EDGE8
-    typedef float f8 __attribute__((vector_size(32)));
-    typedef int i8 __attribute__((vector_size(32)));
-    typedef float f8u __attribute__((vector_size(32), aligned(4)));
+WW_F8_TYPES
     const f8 zero8 = {};
     const f8 one8 = zero8 + 1.0f;
     const f8 big8 = zero8 + (float)-3.0e38;
     const f8 eps8 = zero8 + (float)1e-06;
-    // wp::max / wp::min on the CPU: (a >= b) ? a : ((b == b) ? b : a), (a <= b) ? a : ((b == b) ? b : a)
-    auto sel = [](i8 m, f8 a, f8 b) { return __builtin_ia32_blendvps256(b, a, (f8)m); };
-    auto wmax = [&](f8 a, f8 b) { return sel(a >= b, a, sel(b == b, b, a)); };
-    auto wmin = [&](f8 a, f8 b) { return sel(a <= b, a, sel(b == b, b, a)); };
+WW_F8_MINMAX
     // _exp of kernels.edge_attention, per lane and for one float
     f8 K_lo = zero8 - 87.0f, K_hi = zero8 + 88.0f, K_log2e = zero8 + (float)1.4426950408889634,
              K_ln2a = zero8 + (float)0.693145751953125, K_ln2b = zero8 + (float)1.428606765330187e-06,
@@ -110,30 +108,11 @@ EDGE8_SNIPPET = r"""
         for (int l = 0; l < 8; ++l) r[l] = base[(long long)jl[l] * rs + c];
         return r;
     };
-    // rows r[l] (8 floats each) → columns: t[k][l] = r[l][k] (the 8×8 transpose)
-    auto transpose8 = [](const f8* r, f8* t) {
-        f8 a[8], b[8];
-        for (int i = 0; i < 8; i += 2) {
-            a[i] = __builtin_shufflevector(r[i], r[i + 1], 0, 8, 1, 9, 4, 12, 5, 13);
-            a[i + 1] = __builtin_shufflevector(r[i], r[i + 1], 2, 10, 3, 11, 6, 14, 7, 15);
-        }
-        for (int i = 0; i < 8; i += 4)
-            for (int h = 0; h < 2; ++h) {
-                b[i + h] = __builtin_shufflevector(a[i + h], a[i + h + 2], 0, 1, 8, 9, 4, 5, 12, 13);
-                b[i + h + 2] = __builtin_shufflevector(a[i + h], a[i + h + 2], 2, 3, 10, 11, 6, 7, 14, 15);
-            }
-        // b[0]: columns 0 (low half) / 4 (high half) of rows 0–3; b[4]: of rows 4–7; b[2]: 1 / 5, b[1]: 2 / 6 …
-        const int col[4] = {0, 2, 1, 3};
-        for (int c = 0; c < 4; ++c) {
-            t[c] = __builtin_shufflevector(b[col[c]], b[4 + col[c]], 0, 1, 2, 3, 8, 9, 10, 11);
-            t[c + 4] = __builtin_shufflevector(b[col[c]], b[4 + col[c]], 4, 5, 6, 7, 12, 13, 14, 15);
-        }
-    };
+WW_F8_TRANSPOSE
     // columns c0 … c0 + 7 of the rows jl[l] of a row-major array: 8 row loads and a transpose
     auto load_cols8 = [&](const float* base, long long rs, const int* jl, int c0, f8* t) {
-        f8 r[8];
-        for (int l = 0; l < 8; ++l) r[l] = *(const f8u*)(base + (long long)jl[l] * rs + c0);
-        transpose8(r, t);
+        for (int l = 0; l < 8; ++l) t[l] = *(const f8u*)(base + (long long)jl[l] * rs + c0);
+        tr8(t);
     };
     const int hh8 = (ps.shape[1] / 8) * 8;  // hidden units whose ps columns are read 8 at a time (in-row loads)
     int seg[8], first[8], count[8];
@@ -321,7 +300,8 @@ _F32 = wp.array2d(dtype=wp.float32)
 _I32 = wp.array(dtype=wp.int32)
 
 
-@wp.func_native(EDGE8_SNIPPET.replace("WW_EDGE8", EDGE8_COND))
+@wp.func_native(EDGE8_SNIPPET.replace("WW_EDGE8", EDGE8_COND).replace("WW_F8_TYPES\n", F8_TYPES[1:])
+                 .replace("WW_F8_MINMAX\n", F8_MINMAX[1:]).replace("WW_F8_TRANSPOSE\n", F8_TRANSPOSE[1:]))
 def _forward8_group(g: int, keep_weights: int, full: int, heads: int, lane_seg: _I32, lane_first: _I32,
                     lane_count: _I32, merged: _I32, dst: _I32, src: _I32, q: _F32, V: _F32, vn: _F32, pd: _F32,
                     ps: _F32, we: _F32, wo: _F32, bo: wp.array(dtype=wp.float32), weights: _F32,

@@ -15,7 +15,7 @@ import warp as wp
 
 from wamwarp import _warp  # noqa: F401  (kernel cache)
 
-__all__ = ["PROJECT8_HELPERS", "PROJECT8_PROJECTION", "PROJECT8_SH_ROWS16", "project8_snippet", "EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "PREFETCH_GATHER", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
+__all__ = ["F8_TYPES", "F8_MINMAX", "F8_TRANSPOSE", "PROJECT8_HELPERS", "PROJECT8_PROJECTION", "PROJECT8_SH_ROWS16", "project8_snippet", "EXP_LANE", "EXP8", "ROW8_COND", "ROW8_TYPES", "TILE_TAKE", "TILE_SET_READY", "PREFETCH_ENTRY", "PREFETCH_GRAD_OF_ENTRY", "PREFETCH_GATHER", "TILE_TAKE_BWD", "STOLEN_DONE", "MERGE_STOLEN", "ZERO_SLOTS", "LIST_PREFETCH", "TILE_SIZE", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "COV2D_EPS", "SIGMA_EXTENT", "SH_C0", "ROW_MARGIN",
            "DEPTH_KEY_CULLED", "common", "stage_module"]
 
 TILE_SIZE = 16
@@ -91,16 +91,47 @@ ROW8_TYPES = r"""
 # the 8×8 transpose), the group's lanes (WW_GATHER / WW_SCATTER: lanes past ``end`` repeat the last Gaussian, and
 # store nothing), and the transposed load of 16-coefficient SH rows (six 8-float loads per Gaussian, the next
 # groups' rows prefetched). Both snippets take the parameters sh, i0 and end.
-PROJECT8_HELPERS = r"""
+#
+# The 8-lane vector types (clang/gcc vector extensions), wp::max / wp::min with their NaN rule, and the 8×8
+# transpose: C++ text shared by PROJECT8_HELPERS and kernels.edge_attention_simd's body (each piece starts with a
+# newline, dropped where it is joined).
+F8_TYPES = r"""
     typedef float f8 __attribute__((vector_size(32)));
     typedef int i8 __attribute__((vector_size(32)));
     typedef float f8u __attribute__((vector_size(32), aligned(4)));
-    const f8 zero = {};
-    const f8 one = zero + 1.0f;
+"""
+F8_MINMAX = r"""
     // wp::max / wp::min on the CPU: (a >= b) ? a : ((b == b) ? b : a), (a <= b) ? a : ((b == b) ? b : a)
     auto sel = [](i8 m, f8 a, f8 b) { return __builtin_ia32_blendvps256(b, a, (f8)m); };
     auto wmax = [&](f8 a, f8 b) { return sel(a >= b, a, sel(b == b, b, a)); };
     auto wmin = [&](f8 a, f8 b) { return sel(a <= b, a, sel(b == b, b, a)); };
+"""
+F8_TRANSPOSE = r"""
+    // 8×8 transpose of r[0..7] (unpack, shuffle, 128-bit lane swap): r[j][l] becomes the old r[l][j]
+    auto tr8 = [](f8* r) {
+        f8 t[8], u[8];
+        for (int p = 0; p < 4; ++p) {
+            t[2 * p] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 0, 8, 1, 9, 4, 12, 5, 13);
+            t[2 * p + 1] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 2, 10, 3, 11, 6, 14, 7, 15);
+        }
+        for (int p = 0; p < 2; ++p) {
+            const int o4 = 4 * p;
+            u[o4 + 0] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 0, 1, 8, 9, 4, 5, 12, 13);
+            u[o4 + 1] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 2, 3, 10, 11, 6, 7, 14, 15);
+            u[o4 + 2] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 0, 1, 8, 9, 4, 5, 12, 13);
+            u[o4 + 3] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 2, 3, 10, 11, 6, 7, 14, 15);
+        }
+        for (int j = 0; j < 4; ++j) {
+            r[j] = __builtin_shufflevector(u[j], u[j + 4], 0, 1, 2, 3, 8, 9, 10, 11);
+            r[j + 4] = __builtin_shufflevector(u[j], u[j + 4], 4, 5, 6, 7, 12, 13, 14, 15);
+        }
+    };
+"""
+_P8_ZERO = r"""
+    const f8 zero = {};
+    const f8 one = zero + 1.0f;
+"""
+_P8_MID = r"""
     auto fma8 = [](f8 a, f8 b, f8 c) { return __builtin_elementwise_fma(a, b, c); };  // muladd<float>: fmaf
     // one 3×3 matrix of 8-lane entries; mat-mat products as wp::mul (sum = fmaf(a_ik, b_kj, sum) from 0)
     struct M3 { f8 m[3][3]; };
@@ -134,25 +165,8 @@ PROJECT8_HELPERS = r"""
         return t;
     };
 
-    // 8×8 transpose of r[0..7] (unpack, shuffle, 128-bit lane swap): r[j][l] becomes the old r[l][j]
-    auto tr8 = [](f8* r) {
-        f8 t[8], u[8];
-        for (int p = 0; p < 4; ++p) {
-            t[2 * p] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 0, 8, 1, 9, 4, 12, 5, 13);
-            t[2 * p + 1] = __builtin_shufflevector(r[2 * p], r[2 * p + 1], 2, 10, 3, 11, 6, 14, 7, 15);
-        }
-        for (int p = 0; p < 2; ++p) {
-            const int o4 = 4 * p;
-            u[o4 + 0] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 0, 1, 8, 9, 4, 5, 12, 13);
-            u[o4 + 1] = __builtin_shufflevector(t[o4 + 0], t[o4 + 2], 2, 3, 10, 11, 6, 7, 14, 15);
-            u[o4 + 2] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 0, 1, 8, 9, 4, 5, 12, 13);
-            u[o4 + 3] = __builtin_shufflevector(t[o4 + 1], t[o4 + 3], 2, 3, 10, 11, 6, 7, 14, 15);
-        }
-        for (int j = 0; j < 4; ++j) {
-            r[j] = __builtin_shufflevector(u[j], u[j + 4], 0, 1, 2, 3, 8, 9, 10, 11);
-            r[j + 4] = __builtin_shufflevector(u[j], u[j + 4], 4, 5, 6, 7, 12, 13, 14, 15);
-        }
-    };
+"""
+_P8_TAIL = r"""
     const int cnt = end - i0 < 8 ? end - i0 : 8;
     int idx[8];
     for (int l = 0; l < 8; ++l) idx[l] = i0 + (l < cnt ? l : cnt - 1);  // lanes past the end repeat the last one
@@ -162,6 +176,7 @@ PROJECT8_HELPERS = r"""
 #define WW_SCATTER(src, lhs) { *(f8u*)buf = (src); for (int l = 0; l < cnt; ++l) { const int i = idx[l]; \
         lhs = buf[l]; } }
 """
+PROJECT8_HELPERS = "\n" + "".join(x[1:] for x in (F8_TYPES, _P8_ZERO, F8_MINMAX, _P8_MID, F8_TRANSPOSE, _P8_TAIL))
 PROJECT8_SH_ROWS16 = r"""
     if (rows16) {
         for (int l = 0; l < 8; ++l) {  // the next groups' rows
