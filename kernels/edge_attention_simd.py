@@ -275,20 +275,30 @@ WW_F8_TRANSPOSE
             for (int l = 0; l < 8; ++l) normalise(first[l], count[l], tops, invs);
         return 1;
     }
-    for (int l = 0; l < 8; ++l) {
-        const long long sg = seg[l];
-        if (sg >= 0) {
-            float subs[4], invs[4];
-            for (int m = 0; m < 4; ++m) {
-                float inv_total = 0.0f;  // an empty segment's outputs are 0 (and an unused head's)
-                if (count[l] > 0 && m < heads) inv_total = 1.0f / total[m][l];
-                for (int c = 0; c < 22; ++c) OUT[(sg * 4 + m) * 22 + c] = acc[22 * m + c][l] * inv_total;
-                subs[m] = mx[m][l];
-                invs[m] = inv_total;
-            }
-            if (keep_weights != 0) normalise(first[l], count[l], subs, invs);
-        }
+    // each lane's segment: out row = acc[c][l] · inv_total (0 for an empty segment or an unused head), the 88
+    // values of a lane contiguous in out: 11 blocks of 8 accumulator rows, scaled, transposed, stored per lane
+    f8 inv[4];
+    for (int m = 0; m < 4; ++m) {
+        const f8 r = one8 / total[m];  // (inf where total is 0: not selected)
+        for (int l = 0; l < 8; ++l) inv[m][l] = (count[l] > 0 && m < heads) ? r[l] : 0.0f;
     }
+    for (int b = 0; b < 88; b += 8) {
+        f8 t[8];
+        for (int i = 0; i < 8; ++i) t[i] = acc[b + i] * inv[(b + i) / 22];
+        tr8(t);
+        for (int l = 0; l < 8; ++l)
+            if (seg[l] >= 0) *(f8u*)(OUT + (long long)seg[l] * 88 + b) = t[l];
+    }
+    if (keep_weights != 0)
+        for (int l = 0; l < 8; ++l)
+            if (seg[l] >= 0) {
+                float subs[4], invs[4];
+                for (int m = 0; m < 4; ++m) {
+                    subs[m] = mx[m][l];
+                    invs[m] = inv[m][l];
+                }
+                normalise(first[l], count[l], subs, invs);
+            }
     return 1;
 #else
     return 0;
