@@ -30,7 +30,9 @@ float32 — `_exp`, within float32 rounding of libm's; float64 uses libm). One t
 each (shorter segments masked), or one long segment (a part's splats) split into 8 contiguous parts whose
 per-lane online softmaxes are merged at the end. Each lane keeps its own running max, total and weighted values,
 so nothing is summed across lanes per step. The hidden units run four at a time (independent dependency chains);
-a one-edge segment skips the MLP (its weights are 1). Every segment is evaluated by one thread with its own
+a one-edge segment skips the MLP (its weights are 1). Warp compiles these lane loops mostly to scalar code, so on
+an AVX2 CPU the float32 forward runs the same arithmetic, operation for operation, as a native 8-wide body
+(:mod:`kernels.edge_attention_simd`, switched by :data:`EDGE8`; the same bits, tested). Every segment is evaluated by one thread with its own
 lane, so the forward does not depend on the number of launch threads. ``colour_only`` (W's colour transport,
 inference) skips the invariants other than d, V_j's channels 1-2 and unused heads.
 
@@ -40,7 +42,8 @@ one free (``kernels._threads``' pool; a thread slowed by a busy core takes fewer
 backward (one thread per segment, scalar) gives each launch its own gradient buffers (CPU atomics are plain
 adds) and sums them. Inference (``need_weights=False``, no gradient) skips the normalised weights. About
 0.14 µs of CPU per edge forward at H = 8 and 0.24 µs at H = 32 (the 1.0 M edges of a 50k-splat layer,
-loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs).
+loaded machine; the fourth session's per-segment scalar kernel: 0.34 / 0.70 µs); the AVX2 body at H = 16
+≈ 0.10 µs (0.17 µs for the Warp lane loops, same run, load 5).
 :func:`edge_attention_reference` is the torch twin (the layer's former formulation, autograd); both are
 generic over float32/float64.
 """
@@ -58,6 +61,7 @@ import warp as wp
 from wamwarp import _warp
 
 from ._threads import run_dynamic, run_parallel, split_by_cost, split_guided
+from .edge_attention_simd import edge8_compiled, forward8_kernel
 
 __all__ = ["edge_attention", "edge_attention_reference", "N_VALUES", "N_INVARIANTS", "MAX_HEADS", "THREADS"]
 
@@ -576,6 +580,20 @@ for _s in (wp.float32, wp.float64):
                                    "g_bo": _a1})
 
 
+EDGE8 = True
+"""The float32 CPU forward on 8-wide AVX2 vectors (:mod:`kernels.edge_attention_simd`) where the CPU has them.
+False runs the Warp kernel there too: the same outputs, bit for bit (``tests/test_edge_attention.py`` compares the
+two), slower."""
+
+
+def _use_edge8(device, dtype) -> bool:
+    """Whether a forward launch of ``dtype`` on ``device`` takes the AVX2 body
+    (:func:`kernels.edge_attention_simd.forward8_kernel`)."""
+    if not EDGE8 or dtype != torch.float32 or not device.is_cpu:
+        return False
+    return edge8_compiled(device)
+
+
 _TYPES_SCALAR = {torch.float32: wp.float32, torch.float64: wp.float64}
 
 THREADS = 2
@@ -675,16 +693,18 @@ def _work_ranges(lane_count: torch.Tensor, threads: int) -> list[tuple[int, int]
     return split_guided(torch.cat([cost.new_zeros(1), torch.cumsum(cost, 0)]), threads)
 
 
-def _launch_jobs(jobs, threads, head, tail, device) -> None:
-    """The forward's launches (``jobs``: group ranges) on ``threads`` launch threads, each taking the next range
-    not yet taken (:func:`kernels._threads.run_dynamic`); inputs ``[g0, *head, *tail]``."""
+def _launch_jobs(jobs, threads, head, tail, device, kernel=None) -> None:
+    """The forward's launches (``jobs``: group ranges) of ``kernel`` (default :func:`_forward_kernel`) on ``threads``
+    launch threads, each taking the next range not yet taken (:func:`kernels._threads.run_dynamic`); inputs
+    ``[g0, *head, *tail]``."""
+    kernel = _forward_kernel if kernel is None else kernel
     if len(jobs) > 1:
-        wp.load_module(_forward_kernel.module, device=device)  # compile / load once, before the threads race to it
+        wp.load_module(kernel.module, device=device)  # compile / load once, before the threads race to it
     spent: dict[int, float] = {}
 
     def job(j):
         t = time.thread_time()
-        wp.launch(_forward_kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
+        wp.launch(kernel, dim=j[1] - j[0], inputs=[j[0], *head, *tail], device=device, record_tape=False)
         me = threading.get_ident()
         spent[me] = spent.get(me, 0.0) + time.thread_time() - t
 
@@ -717,7 +737,10 @@ class _EdgeAttention(torch.autograd.Function):
             tail = [_wp(dst), _wp(src), _wp(q), _wp(V), _wp(vn), _wp(pd), _wp(ps), _wp(we), _wp(wo), _wp(bo),
                     _wp(acc0, acc_t), _wp(pd0, pdm_t), w_out, _wp(out)]
             threads = 1 if device.is_cuda else threads
-            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device)
+            kernel = forward8_kernel if _use_edge8(device, q.dtype) else _forward_kernel
+            if kernel is forward8_kernel:
+                tail = tail[:10] + tail[12:]  # without the Warp kernel's zero accumulators acc0 and pd0
+            _launch_jobs(_cached_work_ranges(tables, threads), threads, head, tail, device, kernel)
         ctx.threads = threads
         if grad:
             ctx.save_for_backward(offsets, dst, src, q, V, vn, pd, ps, we, wo, weights)
