@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import threading
 
 import warp as wp
@@ -241,6 +242,17 @@ def _take_workers(n: int) -> list:
 def _give_workers(workers: list) -> None:
     with _WORKERS_LOCK:
         _WORKERS_FREE.extend(workers)
+
+
+def _forget_workers_after_fork() -> None:
+    """A forked child has none of the parent's threads: start afresh (its first parallel call starts new ones)."""
+    global _WORKERS_LOCK
+    _WORKERS_FREE.clear()
+    _WORKERS_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_workers_after_fork)
 
 
 @contextlib.contextmanager

@@ -119,3 +119,25 @@ def test_idle_launch_thread_spins_without_the_gil_and_then_sleeps(monkeypatch):
     out = []
     worker.post(lambda: out.append(1))
     assert worker.wait() is None and out == [1]
+
+
+def test_a_forked_child_starts_its_own_launch_threads():
+    import os
+
+    from kernels._threads import run_parallel
+
+    run_parallel([lambda: None, lambda: None])  # the parent now holds an idle launch thread
+    pid = os.fork()
+    if pid == 0:  # child: the parent's thread does not exist here; a parallel call must still finish
+        import signal
+
+        signal.alarm(30)  # a call waiting for the parent's thread would hang: SIGALRM ends the child instead
+        code = 1
+        try:
+            out = []
+            run_parallel([lambda: out.append(0), lambda: out.append(1)])
+            code = 0 if sorted(out) == [0, 1] else 1
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
