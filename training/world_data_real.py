@@ -294,19 +294,14 @@ def load_real_prefixes(folder, horizons=None) -> list[Prefix]:
 
 # ---------------------------------------------------------------------------------------------- the command
 def add_arguments(p) -> None:
-    from wamwarp._cli_args import add_sequence_arguments
+    from wamwarp._cli_args import add_sequence_arguments, add_streaming_arguments
 
     add_sequence_arguments(p)
     p.add_argument("--out", required=True, type=Path, help="output folder (written whole at the end)")
     p.add_argument("--horizons", default="1,2,3", help="comma-separated horizons in frames (default 1,2,3)")
     p.add_argument("--warmup", type=int, default=8, help="frames observed before the first prefix (default 8)")
     p.add_argument("--every", type=int, default=2, help="frames between prefixes (default 2)")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="reconstruction: refinement iterations before each prefix's state (default 150, as "
-                        "eval-future)")
-    p.add_argument("--min-object-pixels", type=int, default=None,
-                   help="reconstruction: an instance mask with fewer pixels stays in the static bank (default: "
-                        "ReconstructionConfig.min_object_pixels)")
+    add_streaming_arguments(p, point="each prefix's state")
     p.add_argument("--max-object-splats", type=int, default=None,
                    help="keep a seeded random subset of each larger object's splats")
     p.add_argument("--min-matches", type=int, default=MIN_MATCHES,

@@ -30,3 +30,14 @@ def parse_frames(text: str) -> tuple[int, int]:
     if a < 0 or b < a:
         raise UsageError(f"--frames: need 0 ≤ A ≤ B, got {text!r}")
     return a, b
+
+
+def add_streaming_arguments(p: argparse.ArgumentParser, *, point: str) -> None:
+    """The streaming reconstruction's ``--iterations`` and ``--min-object-pixels`` (``eval-future``,
+    ``world-data``); ``point`` names what each refinement precedes (e.g. "each prediction")."""
+    p.add_argument("--iterations", type=int, default=None,
+                   help=f"reconstruction: refinement iterations before {point} (default 150; docs/evaluation.md "
+                        "measures 60 against 150 on the raw drive)")
+    p.add_argument("--min-object-pixels", type=int, default=None,
+                   help="reconstruction: an instance mask with fewer pixels stays in the static bank (default: "
+                        "ReconstructionConfig.min_object_pixels, 150)")
