@@ -10,11 +10,13 @@ import contextlib
 import ctypes
 import os
 import threading
-
-import warp as wp
+from concurrent.futures import ThreadPoolExecutor
 
 __all__ = ["run_parallel", "run_dynamic", "one_torch_thread", "split_range", "split_by_cost", "split_guided",
            "pause_openmp"]
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
 
 # torch's OpenMP workers (libgomp in torch's Linux wheels) spin after each parallel torch op before they sleep:
 # ~8 ms of a core per op with libgomp's defaults (measured: docs/rasterizer.md, issue 13's seventh session, second
@@ -50,209 +52,35 @@ def pause_openmp() -> bool:
     return bool(_OMP_PAUSE) and _OMP_PAUSE(1) == 0  # 1: omp_pause_soft
 
 
+def _forget_pool_after_fork() -> None:
+    """A forked child has none of the parent's pool threads (the executor would wait for them for ever): it
+    starts a pool of its own on its first parallel call."""
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
 def run_parallel(jobs) -> None:
-    """Run callables concurrently: the first on this thread, the rest on idle launch threads of the pool (torch's
-    OpenMP workers ended first while ``PAUSE_OPENMP`` is set). Returns when all have finished; the first exception
-    a job raised is raised here then."""
+    """Run callables concurrently: the first on this thread, the rest on the persistent pool (torch's OpenMP
+    workers ended first while ``PAUSE_OPENMP`` is set)."""
+    global _POOL
     if len(jobs) == 1:
         jobs[0]()
         return
     if PAUSE_OPENMP:
         pause_openmp()
-    if SPIN_WAIT_S > 0 and _SPIN is None:
-        _spin_kernel()  # built here, before the jobs start (a first build compiles for a few seconds)
-    workers = _take_workers(len(jobs) - 1)
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=7, thread_name_prefix="wamwarp-raster")
+    futures = [_POOL.submit(job) for job in jobs[1:]]
     try:
-        for worker, job in zip(workers, jobs[1:]):
-            worker.post(job)
-        error = None
-        try:
-            jobs[0]()
-        except BaseException as e:  # still wait for the others: they may be writing this call's outputs
-            error = e
-        for worker in workers:
-            e = worker.wait()
-            error = error or e
-        if error is not None:
-            raise error
+        jobs[0]()
     finally:
-        _give_workers(workers)
-
-
-# --------------------------------------------------------------------------------------------- the launch threads
-# An idle launch thread spins (in native code, the GIL released, with the x86 `pause` hint) for up to
-# SPIN_WAIT_S before it sleeps on a condition variable, and so does a caller waiting for a launch thread to finish.
-# Why: on this project's 2-vCPU KVM machine a vCPU that goes idle between two parallel sections (a few ms of
-# serial Python, or the other job's tail) comes back slow: the rasterizer's 2-thread forward took 62 ms with
-# sleeping threads and 45 ms with both vCPUs kept busy (scene (a), paired against the 1-thread forward in the same
-# run: 2-thread speed-up 1.47 → 1.88; two independent renders on two threads of one process, with no idle gaps,
-# slowed each other by 0.5 %), measured in docs/rasterizer.md (eighth session). Spinning costs a core only while
-# a section is about to start or end; OpenMP runtimes do the same (GOMP_SPINCOUNT, KMP_BLOCKTIME).
-SPIN_WAIT_S = 0.002
-_WORKERS_FREE: list = []
-_WORKERS_LOCK = threading.Lock()
-_SPIN_LOCK = threading.Lock()
-_SPIN = None  # (spin kernel, TSC ticks per second) once built; False where native spinning is unavailable
-
-
-def _spin_kernel():
-    """The native spin-wait kernel and the TSC rate, built on first use (x86 only; None elsewhere)."""
-    global _SPIN
-    with _SPIN_LOCK:
-        if _SPIN is None:
-            try:
-                _SPIN = _build_spin()
-            except Exception:  # no x86 TSC / no CPU compiler: callers sleep at once instead of spinning
-                _SPIN = False
-    return _SPIN or None
-
-
-_SPIN_SNIPPET = r"""
-#if defined(__x86_64__) || defined(__i386__)
-    const unsigned long long t0 = __builtin_ia32_rdtsc();
-    while (__atomic_load_n(flag.data + index, __ATOMIC_ACQUIRE) == value) {
-        if (__builtin_ia32_rdtsc() - t0 > (unsigned long long)ticks) return 0;
-        __builtin_ia32_pause();
-    }
-    return 1;
-#else
-    return __atomic_load_n(flag.data + index, __ATOMIC_ACQUIRE) != value;
-#endif
-"""
-_TSC_SNIPPET = r"""
-#if defined(__x86_64__) || defined(__i386__)
-    return (long long)__builtin_ia32_rdtsc();
-#else
-    return (long long)0;
-#endif
-"""
-
-
-def _build_spin():
-    import time
-
-    module = wp.get_module("kernels._threads.spin")
-
-    @wp.func_native(_SPIN_SNIPPET)
-    def spin_while_equal(flag: wp.array(dtype=wp.int32), index: int, value: int, ticks: wp.int64) -> int:
-        """Spin while ``flag[index] == value``, at most ``ticks`` TSC ticks; 1 once it differs, else 0."""
-        ...
-
-    @wp.func_native(_TSC_SNIPPET)
-    def read_tsc() -> wp.int64:
-        """The time-stamp counter (0 where there is none)."""
-        ...
-
-    @wp.kernel(module=module)
-    def spin(flag: wp.array(dtype=wp.int32), index: int, value: int, ticks: wp.int64):
-        spin_while_equal(flag, index, value, ticks)
-
-    @wp.kernel(module=module)
-    def tsc(out: wp.array(dtype=wp.int64)):
-        out[0] = read_tsc()
-
-    out = wp.zeros(1, dtype=wp.int64, device="cpu")
-    view = out.numpy()
-
-    def sample():
-        wp.launch(tsc, dim=1, inputs=[out], device="cpu")
-        return int(view[0]), time.perf_counter()
-
-    sample()  # compiles the module (or loads it from the kernel cache)
-    (c0, t0) = sample()
-    time.sleep(0.005)
-    (c1, t1) = sample()
-    if c1 <= c0:
-        return False  # no TSC on this CPU
-    return spin, (c1 - c0) / (t1 - t0)
-
-
-class _Worker:
-    """One launch thread: runs the jobs posted to it, one at a time. ``flags[0]`` counts the jobs posted and
-    ``flags[1]`` those finished (mod 2³¹, what the native spin reads); ``posted`` / ``done`` the same in Python,
-    under ``cond``, which the sleeping side waits on."""
-
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.posted = self.done = 0
-        self.job = self.error = None
-        self.sleeping = self.caller_sleeping = False
-        self.flags = wp.zeros(2, dtype=wp.int32, device="cpu")
-        self.flags_np = self.flags.numpy()  # a view of the same memory
-        threading.Thread(target=self._loop, name="wamwarp-launch", daemon=True).start()
-
-    def post(self, job) -> None:
-        with self.cond:
-            self.job, self.error = job, None
-            self.posted += 1
-            self.flags_np[0] = self.posted & 0x7FFFFFFF
-            if self.sleeping:
-                self.cond.notify_all()
-
-    def wait(self):
-        """Wait for the job posted last; returns the exception it raised (None when it did not)."""
-        if self.done != self.posted:
-            _spin(self.flags, 1, (self.posted - 1) & 0x7FFFFFFF)
-            with self.cond:
-                while self.done != self.posted:
-                    self.caller_sleeping = True
-                    self.cond.wait()
-                self.caller_sleeping = False
-        error, self.job, self.error = self.error, None, None
-        return error
-
-    def _loop(self) -> None:
-        seen = 0
-        while True:
-            _spin(self.flags, 0, seen & 0x7FFFFFFF)
-            with self.cond:
-                while self.posted == seen:
-                    self.sleeping = True
-                    self.cond.wait()
-                self.sleeping = False
-                seen, job = self.posted, self.job
-            try:
-                job()
-            except BaseException as e:
-                self.error = e
-            with self.cond:
-                self.done = seen
-                self.flags_np[1] = seen & 0x7FFFFFFF
-                if self.caller_sleeping:
-                    self.cond.notify_all()
-
-
-def _spin(flags, index: int, value: int) -> None:
-    """Spin natively (the GIL released) while ``flags[index] == value``, for at most SPIN_WAIT_S."""
-    spin = (_SPIN if _SPIN is not None else _spin_kernel()) if SPIN_WAIT_S > 0 else None
-    spin = spin or None
-    if spin is not None:
-        kernel, rate = spin
-        wp.launch(kernel, dim=1, inputs=[flags, index, value, int(SPIN_WAIT_S * rate)], device="cpu",
-                  record_tape=False)
-
-
-def _take_workers(n: int) -> list:
-    """``n`` idle launch threads (started as needed; a job that runs ``run_parallel`` itself gets others)."""
-    with _WORKERS_LOCK:
-        taken = [_WORKERS_FREE.pop() for _ in range(min(n, len(_WORKERS_FREE)))]
-    return taken + [_Worker() for _ in range(n - len(taken))]
-
-
-def _give_workers(workers: list) -> None:
-    with _WORKERS_LOCK:
-        _WORKERS_FREE.extend(workers)
-
-
-def _forget_workers_after_fork() -> None:
-    """A forked child has none of the parent's threads: start afresh (its first parallel call starts new ones)."""
-    global _WORKERS_LOCK
-    _WORKERS_FREE.clear()
-    _WORKERS_LOCK = threading.Lock()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_workers_after_fork)
+        for f in futures:
+            f.result()
 
 
 @contextlib.contextmanager

@@ -90,37 +90,6 @@ def test_run_parallel_raises_the_first_error_after_every_job_has_finished():
     assert finished == ["slow", "slow"]
 
 
-def test_idle_launch_thread_spins_without_the_gil_and_then_sleeps(monkeypatch):
-    import time
-
-    import kernels._threads as T
-
-    if T._spin_kernel() is None:
-        pytest.skip("no native spin-wait on this CPU (x86 time-stamp counter only)")
-    monkeypatch.setattr(T, "SPIN_WAIT_S", 2.0)
-    worker = T._Worker()
-    flags_np = worker.flags_np
-    # the spin returns as soon as the flag moves, and the GIL is free meanwhile (this thread sets the flag)
-    returned = []
-    spinner = threading.Thread(target=lambda: (T._spin(worker.flags, 1, 0), returned.append(time.perf_counter())))
-    t0 = time.perf_counter()
-    spinner.start()
-    time.sleep(0.05)
-    flags_np[1] = 7
-    spinner.join(1.5)
-    assert returned and returned[0] - t0 < 1.0
-    flags_np[1] = 0
-    # a job posted after the spin has timed out wakes the sleeping thread
-    monkeypatch.setattr(T, "SPIN_WAIT_S", 0.01)
-    worker.post(lambda: None)
-    assert worker.wait() is None
-    time.sleep(0.1)
-    assert worker.sleeping
-    out = []
-    worker.post(lambda: out.append(1))
-    assert worker.wait() is None and out == [1]
-
-
 def test_a_forked_child_starts_its_own_launch_threads():
     import os
 
