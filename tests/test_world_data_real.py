@@ -251,7 +251,7 @@ def test_world_data_command_bad_input(tmp_path, capsys):
     assert "world_data.json" in capsys.readouterr().err
 
 
-def test_teacher_cuts_gross_errors_but_keeps_articulation(monkeypatch):
+def test_teacher_cuts_gross_errors_but_keeps_articulation():
     import training.world_data_real as wdr
 
     rng = np.random.default_rng(1)
@@ -259,9 +259,8 @@ def test_teacher_cuts_gross_errors_but_keeps_articulation(monkeypatch):
     dest = means + [0.3, 0, 0.1]  # the body moves rigidly ...
     dest[:6] += [0.4, 0, 0]  # ... a limb 0.4 m further (articulation: kept)
     dest[6:9] += [0, 3.0, 0]  # ... three correspondences across the silhouette (gross: cut)
-    monkeypatch.setattr(wdr, "chain_correspondences", lambda seq, m, tid, t, h: (dest.copy(), np.ones(len(m))))
     centre = means.mean(0)
-    d, q, action = wdr._object_target(None, means, 1, centre, 0, 1, 8)
+    d, q, action = wdr._object_target(means, dest, np.ones(60), centre, 8)
     assert (q[6:9] == 0).all() and (q[:6] == 1).all() and (q[9:] == 1).all()
     np.testing.assert_allclose(action, [0.3, 0, 0.1, 0, 0, 0], atol=1e-9)  # the robust fit follows the body
-    assert wdr._object_target(None, means[:7], 1, centre, 0, 1, 8) is None  # fewer than min_matches
+    assert wdr._object_target(means[:7], dest[:7], np.ones(7), centre, 8) is None  # fewer than min_matches

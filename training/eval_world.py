@@ -79,9 +79,7 @@ def evaluate(model, data, horizons, *, stride: int = 2) -> dict:
     from wamwarp import Engine
 
     from .world_data import category_group
-    from .world_data_real import is_real_data
 
-    real = is_real_data(data)
     sids, prefixes = _prefixes(data, horizons, stride)
     model.eval()
     rigid, world = Engine(world_model=None), Engine(world_model=model)
@@ -107,8 +105,9 @@ def evaluate(model, data, horizons, *, stride: int = 2) -> dict:
                 ir = rigid.render(sr, cam, background=bg).rgb.numpy()
             mw, mr = sw.dynamic.means.numpy().astype(np.float64), sr.dynamic.means.numpy().astype(np.float64)
             ew, er = np.linalg.norm(mw - tg.dest, axis=1), np.linalg.norm(mr - tg.dest, axis=1)
-            # real frames: only the splats with a correspondence (q > 0) are scored; synthetic ones all are
-            scored = tg.conf > 0 if real else np.ones(len(tg.conf), bool)
+            # only the splats with a correspondence (q > 0) are scored: on real frames those the cues carried to
+            # t + h; a synthetic splat always has one (q = 1 or 0.5)
+            scored = tg.conf > 0
             a = acc[tg.h]
             for g in GROUPS:
                 sel = (groups == g) & scored

@@ -3,7 +3,8 @@ appendix "Training Objectives", implementation details).
 
 One example = one observed prefix (sequence, frame t) with its horizons h ∈ ``--horizons`` (default 1,2,3;
 ``training.world_data``; on real frames the prefixes of a ``wamwarp world-data`` folder,
-``training.world_data_real``: reconstruction states, flow + depth correspondences). Per prefix, through the differentiable engine step and the rasterizer::
+``training.world_data_real``: reconstruction states, flow + depth correspondences). Per prefix, through the
+differentiable engine step and the rasterizer::
 
     L_W = E_h[ L_photo + 0.2·L_miss + 0.5·L_splat + 0.5·L_center ] + 0.05·L_anchor
 

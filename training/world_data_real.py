@@ -9,7 +9,7 @@ exact part poses. On real data both come from perception, as the paper's trainin
 * **3D correspondences** x_j → x_j + f_j for every object splat, by chaining the flow cue (DIS) and the depth
   cue frame by frame: the splat's mean is projected into frame s; where it is the visible surface of its own
   object there (the depth cue within ``max(5 % of z, 0.3 m)`` of the splat's depth and the mask's id its
-  object's), the flow at that pixel and the depth at the landing pixel of frame s + 1, inside the same object's
+  object's), the flow there (bilinear) and the depth at the landing pixel of frame s + 1, inside the same object's
   mask, lift it into frame s + 1; ``q_j`` = the product over the steps of the photometric agreement
   exp(−|I_s(p) − I_{s+1}(p')| / 0.05) (the reconstruction's own correspondence confidence), 0 where a step
   fails (occluded, out of the image, no depth, flow inconsistent forward–backward, left the mask);
@@ -42,7 +42,7 @@ from wamwarp.errors import UsageError
 
 from .world_data import Prefix, Target, keep_objects, teacher_action
 
-__all__ = ["chain_correspondences", "rigid_fit", "build_real_prefixes", "save_real_prefixes", "load_real_prefixes",
+__all__ = ["chain_correspondences", "chain_correspondence_steps", "rigid_fit", "build_real_prefixes", "save_real_prefixes", "load_real_prefixes",
            "is_real_data", "robust_rigid_fit", "MARKER"]
 
 MARKER = "world_data.json"
@@ -51,45 +51,49 @@ PHOTO_SCALE = 0.05  # the reconstruction's correspondence confidence exp(−|ΔI
 MIN_MATCHES = 8
 
 
-def _sample(img: np.ndarray, ui: np.ndarray, vi: np.ndarray) -> np.ndarray:
-    return img[vi, ui]
+def chain_correspondence_steps(seq, points: np.ndarray, track_ids, t: int, h: int):
+    """Carry world points ``[n, 3]`` of objects ``track_ids`` (one id, or ``[n]``) from frame ``t`` through the
+    flow and depth cues of ``seq`` (an :class:`~wamwarp.reconstruction.ObservedSequence`), one frame at a time up
+    to ``t + h``. Yields, after each step, ``dest [n, 3]`` (world, metres; the start where a step failed) and the
+    confidence ``q [n]`` in [0, 1] (0 where a step failed; see the module docstring)."""
+    from wamwarp.perception.geometry import sample_bilinear, sample_nearest
 
-
-def chain_correspondences(seq, points: np.ndarray, track_id: int, t: int, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """Carry world points ``[n, 3]`` of object ``track_id`` from frame ``t`` to ``t + h`` through the flow and
-    depth cues of ``seq`` (an :class:`~wamwarp.reconstruction.ObservedSequence`). Returns ``dest [n, 3]`` (world,
-    metres; the input where a step failed) and confidence ``q [n]`` in [0, 1] (0 where a step failed; see the
-    module docstring)."""
-    x = np.asarray(points, np.float64).reshape(-1, 3).copy()
-    q = np.ones(len(x))
     if h < 1:
         raise ValueError(f"h: must be ≥ 1, got {h}")
+    x = np.asarray(points, np.float64).reshape(-1, 3).copy()
+    q = np.ones(len(x))
+    ids = np.broadcast_to(np.asarray(track_ids), (len(x),))
     W, H = seq.size
+
+    def inside(xy):  # pixel-index coordinates (pixel centres at integers)
+        return np.isfinite(xy).all(1) & (xy[:, 0] >= -0.5) & (xy[:, 0] < W - 0.5) & (xy[:, 1] >= -0.5) & \
+            (xy[:, 1] < H - 0.5)
+
     for s in range(t, t + h):
-        cam_s, cam_n = seq.camera(s), seq.camera(s + 1)
-        dm_s, dm_n = seq.depth(s), seq.depth(s + 1)
-        ids_s, ids_n = seq.masks(s).ids, seq.masks(s + 1).ids
-        fl = seq.flow(s, s + 1)
-        img_s, img_n = seq.image(s), seq.image(s + 1)
-        uv, z = cam_s.project(x)
-        ok = (q > 0) & np.isfinite(uv).all(1) & (z > 0)
-        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        ui = np.clip(np.floor(np.nan_to_num(uv[:, 0])).astype(int), 0, W - 1)
-        vi = np.clip(np.floor(np.nan_to_num(uv[:, 1])).astype(int), 0, H - 1)
-        d_s = _sample(dm_s.depth, ui, vi)
-        ok &= _sample(dm_s.valid, ui, vi) & (np.abs(d_s - z) <= np.maximum(0.05 * z, 0.3))  # visible, not occluded
-        ok &= _sample(ids_s, ui, vi) == track_id
-        ok &= _sample(fl.valid, ui, vi)
-        uv2 = uv + _sample(fl.flow, ui, vi).astype(np.float64)
-        ok &= np.isfinite(uv2).all(1) & (uv2[:, 0] >= 0) & (uv2[:, 0] < W) & (uv2[:, 1] >= 0) & (uv2[:, 1] < H)
-        u2 = np.clip(np.floor(np.nan_to_num(uv2[:, 0])).astype(int), 0, W - 1)
-        v2 = np.clip(np.floor(np.nan_to_num(uv2[:, 1])).astype(int), 0, H - 1)
-        ok &= _sample(dm_n.valid, u2, v2) & (_sample(ids_n, u2, v2) == track_id)
-        x_next = cam_n.unproject(uv2, _sample(dm_n.depth, u2, v2))
-        photo = np.exp(-np.abs(_sample(img_s, ui, vi) - _sample(img_n, u2, v2)).mean(-1) / PHOTO_SCALE)
+        cam_n, dm_s, dm_n, fl = seq.camera(s + 1), seq.depth(s), seq.depth(s + 1), seq.flow(s, s + 1)
+        uv, z = seq.camera(s).project(x)  # pixel centres at integer + ½
+        xy = np.nan_to_num(uv - 0.5)
+        d_s = sample_nearest(dm_s.depth, xy)
+        ok = (q > 0) & inside(uv - 0.5) & (z > 0) & sample_nearest(dm_s.valid, xy)
+        ok &= np.abs(d_s - z) <= np.maximum(0.05 * z, 0.3)  # the visible surface there, not occluded
+        ok &= (sample_nearest(seq.masks(s).ids, xy) == ids) & sample_nearest(fl.valid, xy)
+        xy2 = xy + sample_bilinear(fl.flow, xy).astype(np.float64)
+        ok &= inside(xy2)
+        xy2 = np.nan_to_num(xy2)
+        ok &= sample_nearest(dm_n.valid, xy2) & (sample_nearest(seq.masks(s + 1).ids, xy2) == ids)
+        x_next = cam_n.unproject(xy2 + 0.5, sample_nearest(dm_n.depth, xy2))
+        photo = np.exp(-np.abs(sample_nearest(seq.image(s), xy) - sample_nearest(seq.image(s + 1), xy2)).mean(-1)
+                       / PHOTO_SCALE)
         q = np.where(ok, q * photo, 0.0)
         x = np.where(ok[:, None], x_next, x)
-    return x, q
+        yield x, q
+
+
+def chain_correspondences(seq, points: np.ndarray, track_ids, t: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """``dest``, ``q`` at ``t + h`` of :func:`chain_correspondence_steps`."""
+    for dest, q in chain_correspondence_steps(seq, points, track_ids, t, h):
+        pass
+    return dest, q
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,12 +134,11 @@ def robust_rigid_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray, *, rounds:
 GROSS_ERROR_M = 1.0
 
 
-def _object_target(seq, means: np.ndarray, track_id: int, centre: np.ndarray, t: int, h: int, min_matches: int):
-    """(dest ``[n, 3]``, conf ``[n]``, teacher action 6-vector) of one object at horizon ``h``, or None when
-    fewer than ``min_matches`` correspondences agree on a rigid motion (no teacher: the object is left out)."""
+def _object_target(means: np.ndarray, dest: np.ndarray, q: np.ndarray, centre: np.ndarray, min_matches: int):
+    """(dest ``[n, 3]``, conf ``[n]``, teacher action 6-vector) of one object from its chained correspondences
+    ``dest``, ``q``, or None when fewer than ``min_matches`` of them agree on a rigid motion (no teacher)."""
     from wamwarp.lift import _yaw_about_vertical
 
-    dest, q = chain_correspondences(seq, means, track_id, t, h)
     if (q > 0).sum() < min_matches:
         return None
     R, tr, inlier = robust_rigid_fit(means, dest, q)
@@ -149,15 +152,22 @@ def _object_target(seq, means: np.ndarray, track_id: int, centre: np.ndarray, t:
 
 
 def _prefix(seq, state, t: int, horizons, min_matches: int) -> Prefix | None:
-    """The prefix at ``t``: objects without a teacher action at some horizon left out (None if none is left)."""
+    """The prefix at ``t``: objects without a teacher action at some horizon left out (None if none is left).
+    Every object splat is chained once, all objects together, to ``t + max(horizons)``."""
     from wamwarp.engine import _object_pivots
 
     means = state.dynamic.means.numpy().astype(np.float64)
     pivots = _object_pivots(state)
+    ids = np.concatenate([np.full(o.splat_count, o.id) for o in state.objects])
+    chained = {}
+    for h, step in enumerate(chain_correspondence_steps(seq, means, ids, t, max(horizons)), start=1):
+        if h in horizons:
+            chained[h] = step
     per_object = {}
     for k, o in enumerate(state.objects):
         rows = slice(o.splat_start, o.splat_start + o.splat_count)
-        res = [_object_target(seq, means[rows], o.id, pivots[k], t, h, min_matches) for h in horizons]
+        res = [_object_target(means[rows], chained[h][0][rows], chained[h][1][rows], pivots[k], min_matches)
+               for h in horizons]
         if all(r is not None for r in res):
             per_object[o.id] = res
     kept = [o for o in state.objects if o.id in per_object]
@@ -310,7 +320,10 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    import sys
     import time
+
+    from tqdm import tqdm
 
     from wamwarp._cli_args import parse_frames
     from wamwarp._io import check_writable_dir
@@ -338,9 +351,10 @@ def run(args) -> int:
                                         size=size, iterations=args.iterations,
                                         min_object_pixels=args.min_object_pixels)
     print(f"world-data: {source.name}; {len(points)} prefixes at t = {points}, horizons {list(horizons)}", flush=True)
-    prefixes = build_real_prefixes(source, points, horizons, max_object_splats=args.max_object_splats,
-                                   min_matches=args.min_matches,
-                                   progress=lambda t: print(f"  t = {t}: {time.time() - t0:.0f} s", flush=True))
+    with tqdm(total=len(points), desc="world-data", unit="prefix", file=sys.stderr) as bar:
+        prefixes = build_real_prefixes(source, points, horizons, max_object_splats=args.max_object_splats,
+                                       min_matches=args.min_matches,
+                                       progress=lambda t: (bar.update(1), bar.set_postfix_str(f"t={t}")))
     stats = _statistics(prefixes)
     save_real_prefixes(prefixes, out, description={
         "data": str(Path(args.data).resolve()), "drive": args.drive, "sequence": args.sequence,
