@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from wamwarp.errors import UsageError
+from wamwarp.reconstruction.reconstructor import PHOTO_SCALE  # the reconstruction's exp(−|ΔI| / 0.05)
 
 from .world_data import Prefix, Target, keep_objects, teacher_action
 
@@ -47,7 +48,6 @@ __all__ = ["chain_correspondences", "chain_correspondence_steps", "rigid_fit", "
 
 MARKER = "world_data.json"
 FORMAT = "wamwarp-world-data-real/1"
-PHOTO_SCALE = 0.05  # the reconstruction's correspondence confidence exp(−|ΔI| / 0.05)
 MIN_MATCHES = 8
 
 

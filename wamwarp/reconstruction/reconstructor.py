@@ -45,6 +45,9 @@ __all__ = ["ReconstructionConfig", "Reconstructor", "STATIC", "FAR"]
 STATIC = -1
 FAR = -2
 _PARAMS = ("means", "quats", "log_scales", "opacity", "sh0", "shN")
+# a flow correspondence's confidence: exp(−|I_t − I_t2| / PHOTO_SCALE), the mean absolute colour difference of
+# its two ends (training.world_data_real uses the same for its chained correspondences)
+PHOTO_SCALE = 0.05
 
 
 @dataclass
@@ -785,7 +788,7 @@ class Reconstructor:
                           np.clip(corr.uv_t[:, 0].round().astype(int), 0, seq.size[0] - 1)]
         b = seq.image(t1)[np.clip(corr.uv_t2[:, 1].round().astype(int), 0, seq.size[1] - 1),
                           np.clip(corr.uv_t2[:, 0].round().astype(int), 0, seq.size[0] - 1)]
-        conf = np.exp(-np.abs(a - b).mean(1) / 0.05).astype(np.float32)
+        conf = np.exp(-np.abs(a - b).mean(1) / PHOTO_SCALE).astype(np.float32)
         self.flow_correspondences.append({"t": t0, "t2": t1, "x": corr.x.astype(np.float32),
                                           "f": corr.f.astype(np.float32), "track": corr.track.astype(np.int64),
                                           "confidence": conf, "provider": corr.provider})
