@@ -227,22 +227,30 @@ def _thread_cpu_ms(prepare, timed, repeats: int, threads: int = 1) -> float:
     return 1e3 * min(out)
 
 
-def _paired_speedup(one, two, pairs: int) -> dict:
+def _paired_speedup(one, two, pairs: int, warm: bool = False) -> dict:
     """2-thread speed-up from interleaved pairs: ``one()`` / ``two()`` return the seconds of one 1-thread /
     2-thread call; they alternate (ABBA order), so that the machine's drifting speed (this VM's fixed work reads
-    up to 2× apart minutes apart) hits both alike. Returns the median of the per-pair ratios, the ratio of the
-    fastest calls and the medians, in ms."""
+    up to 2× apart minutes apart) hits both alike. ``warm``: each timed call follows an untimed one of its own
+    kind, as in a loop of renders; without it a 2-thread call follows a 1-thread one, during which the second
+    core sat idle (on this VM its first 2-thread call then runs ~10 % slower: the idle vCPU comes back cold).
+    Returns the median of the per-pair ratios, the ratio of the fastest calls and the medians, in ms."""
     one(), two()  # warm-up
     t1, t2 = [], []
+
+    def timed(fn, out):
+        if warm:
+            fn()
+        out.append(fn())
+
     for p in range(pairs):
         if p % 2 == 0:
-            t1.append(one()), t2.append(two())
+            timed(one, t1), timed(two, t2)
         else:
-            t2.append(two()), t1.append(one())
+            timed(two, t2), timed(one, t1)
     return {"speedup_median_of_pairs": round(statistics.median(a / b for a, b in zip(t1, t2)), 3),
             "speedup_of_fastest": round(min(t1) / min(t2), 3),
             "ms_1thread": round(1e3 * statistics.median(t1), 2), "ms_2threads": round(1e3 * statistics.median(t2), 2),
-            "pairs": pairs}
+            "pairs": pairs, "warm": warm}
 
 
 def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
@@ -318,6 +326,10 @@ def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
     res["thread_speedup_forward_paired"] = _paired_speedup(lambda: forward_s(1), lambda: forward_s(2), pairs)
     res["thread_speedup_backward_paired"] = _paired_speedup(lambda: backward_once(1)[0], lambda: backward_once(2)[0],
                                                             pairs)
+    res["thread_speedup_forward_paired_warm"] = _paired_speedup(lambda: forward_s(1), lambda: forward_s(2), pairs,
+                                                                warm=True)
+    res["thread_speedup_backward_paired_warm"] = _paired_speedup(lambda: backward_once(1)[0],
+                                                                 lambda: backward_once(2)[0], pairs, warm=True)
     f2p, b2p = res["thread_speedup_forward_paired"]["ms_2threads"], res["thread_speedup_backward_paired"]["ms_2threads"]
     res["fwd_plus_bwd_over_fwd_paired"] = round((f2p + b2p) / f2p, 3)  # the 2-thread medians of the pairs above
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
@@ -391,15 +403,13 @@ def _adam_variants_ms(leaves: dict, steps: int = 10) -> dict:
     return out
 
 
-def bench_training_loop(scene, cam, iterations: int, adam: str = "fused") -> dict:
-    """A training-shaped loop: ``iterations`` × (render, L1 + alpha loss against a fixed target, backward, Adam
-    step) on all Gaussian parameters, with torch's Adam in the ``adam`` variant of :data:`ADAM_VARIANTS` (the
-    loop's Adam steps are also timed in every variant, on the loop's last gradients). The target is the scene rendered with its colours jittered, so the
-    Gaussians stay near where they are (the per-iteration work stays that of the scene). Wall and CPU time per
-    iteration and per part, α evaluations at the start and the end, and the Warp arrays allocated during the
-    loop (the array pool should allocate none after the first two iterations)."""
-    from kernels.raster import POOL
-
+def _training_loop(scene, cam, adam: str = "fused"):
+    """The training-shaped loop's state: returns ``(step, leaves, parts)``; ``step(threads=2)`` runs one
+    iteration (render with ``threads`` launch threads, L1 + alpha loss against a fixed target, backward, Adam
+    step) and adds its wall and CPU seconds per part to ``parts`` ({"render", "loss+backward", "adam"} → [wall,
+    CPU]); it returns (loss, α evaluations, render wall s, loss+backward wall s). The target is the scene rendered
+    with its colours jittered, so the Gaussians stay near where they are (the per-iteration work stays that of
+    the scene)."""
     leaves = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
     opt = torch.optim.Adam(list(leaves.values()), lr=1e-3, **ADAM_VARIANTS[adam])
     g = torch.Generator().manual_seed(3)
@@ -414,18 +424,32 @@ def bench_training_loop(scene, cam, iterations: int, adam: str = "fused") -> dic
         parts[name][1] += c - c0
         return t, c
 
-    def step():
-        t, c = time.perf_counter(), time.process_time()
-        out = wamwarp.render(leaves, cam)
+    def step(threads=2):
+        t0 = time.perf_counter()
+        t, c = t0, time.process_time()
+        out = wamwarp.render(leaves, cam, threads=threads)
         t, c = lap("render", t, c)
+        t1 = t
         loss = (out.rgb - target).abs().mean() + 0.1 * (1 - out.alpha).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         t, c = lap("loss+backward", t, c)
         opt.step()
         lap("adam", t, c)
-        return loss.item(), out.stats["alpha_evaluations"]
+        return loss.item(), out.stats["alpha_evaluations"], t1 - t0, t - t1
 
+    return step, leaves, parts
+
+
+def bench_training_loop(scene, cam, iterations: int, adam: str = "fused") -> dict:
+    """A training-shaped loop (:func:`_training_loop`): ``iterations`` × (render, L1 + alpha loss against a fixed
+    target, backward, Adam step) on all Gaussian parameters, with torch's Adam in the ``adam`` variant of
+    :data:`ADAM_VARIANTS` (the loop's Adam steps are also timed in every variant, on the loop's last gradients).
+    Wall and CPU time per iteration and per part, α evaluations at the start and the end, and the Warp arrays
+    allocated during the loop (the array pool should allocate none after the first two iterations)."""
+    from kernels.raster import POOL
+
+    step, leaves, parts = _training_loop(scene, cam, adam)
     step()
     step()
     for v in parts.values():
@@ -441,6 +465,34 @@ def bench_training_loop(scene, cam, iterations: int, adam: str = "fused") -> dic
             "pool_arrays_allocated_in_loop": POOL.allocations - allocated_before,
             "loss_first": round(history[0][0], 5), "loss_last": round(history[-1][0], 5),
             "alpha_evaluations_first": history[0][1], "alpha_evaluations_last": history[-1][1]}
+
+
+def bench_loop_threads(scene, cam, blocks: int, per_block: int) -> dict:
+    """The 2-thread speed-up where the rasterizer spends its time: the training-shaped loop of
+    :func:`_training_loop` run in blocks of ``per_block`` iterations, alternately with 1 and 2 launch threads (ABBA
+    order, ``blocks`` of each; the first iteration of a block, the one after the switch, untimed). Per block the
+    median render wall time (the forward) and loss+backward wall time (the backward; the loss is a few torch ops);
+    the speed-ups are the medians over the block pairs of the 1-thread / 2-thread block medians, and the ratio
+    of the fastest iterations."""
+    step, _, _ = _training_loop(scene, cam)
+    step(1), step(2)
+    fwd = {1: [], 2: []}
+    bwd = {1: [], 2: []}
+    for b in range(blocks):
+        for threads in ((1, 2) if b % 2 == 0 else (2, 1)):
+            step(threads)
+            runs = [step(threads) for _ in range(per_block)]
+            fwd[threads].append([r[2] for r in runs])
+            bwd[threads].append([r[3] for r in runs])
+
+    def speedup(times):
+        med = {k: [statistics.median(x) for x in v] for k, v in times.items()}
+        return {"speedup_median_of_block_pairs": round(statistics.median(a / b for a, b in zip(med[1], med[2])), 3),
+                "speedup_of_fastest": round(min(map(min, times[1])) / min(map(min, times[2])), 3),
+                "ms_1thread": round(1e3 * statistics.median(med[1]), 2),
+                "ms_2threads": round(1e3 * statistics.median(med[2]), 2)}
+
+    return {"blocks": blocks, "iterations_per_block": per_block, "forward": speedup(fwd), "backward": speedup(bwd)}
 
 
 def bench_twin(scene, cam, chunk_elements: float, time_limit_s: float) -> dict:
@@ -496,6 +548,10 @@ def _bars(a: dict, b: dict, loop: dict | None) -> list[dict]:
                                  "backward wall": r["thread_speedup_backward"],
                                  "forward wall, paired": r["thread_speedup_forward_paired"]["speedup_median_of_pairs"],
                                  "backward wall, paired": r["thread_speedup_backward_paired"]["speedup_median_of_pairs"],
+                                 "forward wall, paired warm": r["thread_speedup_forward_paired_warm"]["speedup_median_of_pairs"],
+                                 "backward wall, paired warm": r["thread_speedup_backward_paired_warm"]["speedup_median_of_pairs"],
+                                 "forward in the training loop": r["loop_threads"]["forward"]["speedup_median_of_block_pairs"],
+                                 "backward in the training loop": r["loop_threads"]["backward"]["speedup_median_of_block_pairs"],
                                  "forward critical path": r["thread_speedup_forward_cpu"],
                                  "backward critical path": r["thread_speedup_backward_cpu"]},
                      "at_least": 1.7})
@@ -521,6 +577,8 @@ def main(argv=None):
     ap.add_argument("--pairs", type=int, default=12,
                     help="interleaved 1-thread / 2-thread pairs for the paired speed-ups (scene (b): half)")
     ap.add_argument("--train-iterations", type=int, default=100, help="iterations of the training-shaped loop")
+    ap.add_argument("--loop-blocks", type=int, default=6,
+                    help="blocks of each thread count for the training loop's 2-thread speed-up (scene (b): 4)")
     ap.add_argument("--twin-chunk", type=float, default=2e7,
                     help="N·pixels the dense twin evaluates at once (memory: ~60 bytes per element)")
     ap.add_argument("--torch-threads", type=int, default=1,
@@ -544,6 +602,8 @@ def main(argv=None):
         result["source"] = source
         r = bench_scene(key, scene, cam, args.repeats if key == "a" else max(3, args.repeats // 2),
                         pairs=args.pairs if key == "a" else max(4, args.pairs // 2))
+        r["loop_threads"] = bench_loop_threads(scene, cam, blocks=args.loop_blocks if key == "a" else
+                                               max(2, 2 * args.loop_blocks // 3), per_block=6 if key == "a" else 4)
         result["scenes"][key] = r
         print(f"[{key}] {n} Gaussians {w}×{h}: forward {r['forward_ms']:.1f} ms wall / {r['forward_cpu_ms']:.1f} ms CPU "
               f"({r['forward_cores_used']:.2f} cores used); 1 thread {r['forward_1thread_ms']:.1f} ms "
@@ -568,10 +628,18 @@ def main(argv=None):
                   f"imbalance {wb['imbalance']:.1f}; {wb['sections']} parallel sections; CPU of the process's "
                   f"other threads (torch's pool) {wb['other_threads_cpu']:.1f}")
         for part in ("forward", "backward"):
-            pr = r[f"thread_speedup_{part}_paired"]
-            print(f"     {part}, {pr['pairs']} interleaved 1-/2-thread pairs: {pr['ms_1thread']} / {pr['ms_2threads']} ms "
-                  f"(medians); 2-thread speed-up ×{pr['speedup_median_of_pairs']:.2f} (median of the pairs' ratios), "
-                  f"×{pr['speedup_of_fastest']:.2f} (fastest calls)")
+            for tail, how in (("", "interleaved 1-/2-thread pairs"),
+                              ("_warm", "interleaved warm pairs (each timed call after one of its own)")):
+                pr = r[f"thread_speedup_{part}_paired{tail}"]
+                print(f"     {part}, {pr['pairs']} {how}: {pr['ms_1thread']} / {pr['ms_2threads']} ms (medians); "
+                      f"2-thread speed-up ×{pr['speedup_median_of_pairs']:.2f} (median of the pairs' ratios), "
+                      f"×{pr['speedup_of_fastest']:.2f} (fastest calls)")
+        lt = r["loop_threads"]
+        print(f"     in the training loop ({lt['blocks']} blocks of {lt['iterations_per_block']} iterations per thread "
+              f"count, alternating): " + "; ".join(
+                  f"{part} {lt[part]['ms_1thread']} / {lt[part]['ms_2threads']} ms, 2-thread speed-up "
+                  f"×{lt[part]['speedup_median_of_block_pairs']:.2f} (median of the block pairs), "
+                  f"×{lt[part]['speedup_of_fastest']:.2f} (fastest iterations)" for part in ("forward", "backward")))
         print(f"     fwd+bwd = {r['fwd_plus_bwd_over_fwd']:.2f}× fwd wall, {r['fwd_plus_bwd_over_fwd_cpu']:.2f}× in "
               f"1-thread CPU time, {r['fwd_plus_bwd_over_fwd_critical_path']:.2f}× over the 2-thread critical paths")
         print(f"     forward stages, wall, 2 threads, scatter: {r['forward_stages_ms']}")

@@ -112,6 +112,10 @@ ROW8 = True
 # scalar Warp kernel everywhere: the same gradients, bit for bit (tested). It also switches project_fwd's 8-lane body
 # (kernels.raster_project.PROJECT_FWD8_SNIPPET: the same outputs, bit for bit, tested).
 PROJECT8 = True
+# CPU compositing keeps its per-pixel running state in one scratch block per launch thread, reused tile after tile
+# (it stays in L1); False gives every tile a block of its own, as on CUDA: the same images and gradients, bit for
+# bit (tested), only more memory traffic (on scene (b) of the bench 9.6 MB forward, 15 MB backward).
+SCRATCH_PER_JOB = True
 _PROJECT8_COMPILED = None  # whether the 8-lane body is compiled in on this CPU (known after its first launch)
 _PROJECT8_FWD_COMPILED = None  # the same for project_fwd8 (kernels.raster_project.PROJECT_FWD8_SNIPPET)
 _FWD8_DONE = {}  # device → project_fwd8's done flag (1 element; read after the first launch only)
@@ -581,8 +585,11 @@ def rasterize_forward(
     attribution = _output("attribution", (plan.attr_count, H, W), dtype, tdev)
     stop = take(keep, "stop", P, wp.int32)
     tile_stats = take(keep, "tile_stats", T, wp.vec2i)
-    pixel_state = take(tmp, "pixel_state", T * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
-    row_live = take(tmp, "row_live", T * TILE_SIZE, wp.int32)
+    jobs_n = min(nthreads, T)
+    per_job = int(SCRATCH_PER_JOB and dev.is_cpu)
+    blocks = jobs_n if per_job else T
+    pixel_state = take(tmp, "pixel_state", max(blocks, 1) * 5 * TILE_SIZE * TILE_SIZE, real)  # SoA planes
+    row_live = take(tmp, "row_live", max(blocks, 1) * TILE_SIZE, wp.int32)
     entry_live = take(keep, "entry_live", lists_len, wp.uint8)  # the backward skips the entries marked 0
     # the AVX2 bodies' per-entry row blend masks (composite_fwd writes, composite_bwd reads; 32 bytes per entry)
     row_masks = (take(keep, "row_masks", 16 * lists_len, wp.uint16) if ROW8 and dev.is_cpu and real == wp.float32
@@ -595,7 +602,6 @@ def rasterize_forward(
         _wp(trans_t.view(P))
     w_depth_n = _wp(depth_n.view(P))
     args_head = [tile_start, lists, splats, W, H, plan.tiles_x]
-    jobs_n = min(nthreads, T)
 
     # the compositing tile queue (TILE_TAKE): counters zero; each tile set ready once its lists are (the
     # scatter marks its own set; without a scatter, every set is ready from the start)
@@ -608,7 +614,7 @@ def rasterize_forward(
                 K.bin_scatter, dim=1,
                 inputs=[rect_sorted, n, plan.tiles_x, T, j, jobs_n, tile_start, cursor, lists, queue], device=dev))
         timer.step("composite", lambda: _launch(
-            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, int(ROW8), bg],
+            K.composite_fwd, dim=T, inputs=args_head + [j, jobs_n, queue, T, per_job, int(ROW8), bg],
             outputs=[w_rgb, w_trans, w_alpha, w_depth, w_depth_n, stop, w_attr, plan.attr_count, tile_stats,
                      pixel_state, row_live, entry_live, row_masks],
             device=dev))
@@ -679,9 +685,11 @@ def rasterize_backward(
     grad2d = POOL.take(tmp, "grad2d", 2 * n + (saved.total if n_jobs > 1 else 0), K.vec10, dev)
     queue = POOL.take(tmp, "bwd_queue", 16, wp.int32, dev, zero=True)
     claims = POOL.take(tmp, "bwd_claims", T, wp.int32, dev, zero=True)
-    scratch = [POOL.take(tmp, "bwd_state", T * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes, tile-major
-               POOL.take(tmp, "bwd_stop", T * TILE_SIZE * TILE_SIZE, wp.int32, dev),
-               POOL.take(tmp, "bwd_row_stop", T * TILE_SIZE, wp.int32, dev)]
+    per_job = bool(SCRATCH_PER_JOB and not dev.is_cuda)
+    blocks = n_jobs if per_job else T  # scratch blocks: one per launch (reused tile after tile) or one per tile
+    scratch = [POOL.take(tmp, "bwd_state", blocks * 7 * TILE_SIZE * TILE_SIZE, real, dev),  # SoA planes
+               POOL.take(tmp, "bwd_stop", blocks * TILE_SIZE * TILE_SIZE, wp.int32, dev),
+               POOL.take(tmp, "bwd_row_stop", blocks * TILE_SIZE, wp.int32, dev)]
     dummy = _dummy_1d(real, dev)
     flags = sum(bit for bit, g in ((1, v_rgb), (2, v_alpha), (4, v_depth_sum), (8, v_depth)) if g is not None)
     w_vrgb = _wp(v_rgb.reshape(P, 3), K.vec3) if v_rgb is not None else _dummy_1d(K.vec3, dev)
@@ -695,13 +703,13 @@ def rasterize_backward(
     tail = [n, stolen_at, saved.bg, w_trans, saved.stop, w_vrgb, w_valpha, w_vdepth, w_vdepth_n, w_depth_sum, flags,
             w_vattr] + scratch + [grad2d, int(ROW8 and saved.row8), saved.row_masks]
 
-    def composite(own, steal):
-        _launch(K.composite_bwd, dim=T, inputs=head + [own, steal] + tail, device=dev)
+    def composite(own, steal, job=0):
+        _launch(K.composite_bwd, dim=T, inputs=head + [own, steal, job if per_job else -1] + tail, device=dev)
 
     def composite_job(j):
         if j < 2:
             grad2d[j * n:(j + 1) * n].zero_()
-        composite(j if j < 2 else -1, 1)
+        composite(j if j < 2 else -1, 1, j)
         if j < 2:
             _launch(K.merge_stolen, dim=1, inputs=[saved.tile_start, saved.lists, saved.splats, queue, T, j, n,
                                                   stolen_at, grad2d], device=dev)

@@ -731,6 +731,8 @@ def build(real) -> SimpleNamespace:
         own: int,  # the tile class this launch owns (0, 1), −1: none (a pure thief), −2: tile = thread index (CUDA;
         #   on the CPU one launch doing every tile in order)
         steal: int,  # 1: steal from the other class once the own class is done
+        scratch_block: int,  # ≥ 0: the scratch block of this launch (a CPU launch runs its tiles one after another,
+        #   so one block reused tile after tile stays in L1); −1: one block per tile (CUDA: tiles run concurrently)
         n: int,  # N: class c's buffer is grad2d[c·N : (c + 1)·N]
         stolen_at: int,  # the slot of a stolen tile's list entry k is grad2d[stolen_at + k]
         background: vec3,
@@ -743,10 +745,11 @@ def build(real) -> SimpleNamespace:
         depth_sum: wp.array(dtype=real),  # [H·W] forward depth_sum (for ∂depth/∂alpha)
         grad_flags: int,  # which of v_rgb (1), v_alpha (2), v_depth_sum (4), v_depth (8) are given
         v_attr: wp.array2d(dtype=real),  # [A, H·W] ∂L/∂attribution
-        state: wp.array(dtype=real),  # [T·7·256] scratch, tile-major SoA planes: ∂L/∂rgb (3), ∂L/∂depth_sum, T in
+        state: wp.array(dtype=real),  # [S·7·256] scratch (S blocks: the launches with scratch_block ≥ 0, else T),
+        #   block-major SoA planes: ∂L/∂rgb (3), ∂L/∂depth_sum, T in
         #   front of the current Gaussian, S = Σ_{j behind} (f_j·v) w_j / T_behind, T_final (∂L/∂alpha − bg·∂L/∂rgb)
-        stop_tile: wp.array(dtype=wp.int32),  # [T·256] scratch: stop index per tile pixel (−1 outside the image)
-        row_stop: wp.array(dtype=wp.int32),  # [T·16] scratch: entries at or beyond this blend into none of the row
+        stop_tile: wp.array(dtype=wp.int32),  # [S·256] scratch: stop index per tile pixel (−1 outside the image)
+        row_stop: wp.array(dtype=wp.int32),  # [S·16] scratch: entries at or beyond this blend into none of the row
         grad2d: wp.array(dtype=vec10),  # [2·N + pairs] out: the two classes' buffers, by Gaussian: (u, v, conic a, b, c,
         #   opacity, rgb, depth), then the stolen tiles' slots by list entry
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
@@ -780,9 +783,12 @@ def build(real) -> SimpleNamespace:
         y_end = wp.min(y_begin + TILE_SIZE, height)
         k_begin = tile_start[tile]
         k_stop = tile_start[tile + 1]
-        state_base = tile * (7 * PLANE)
-        pix_base = tile * PLANE
-        row_base = tile * TILE_SIZE
+        block = tile
+        if scratch_block >= 0:
+            block = scratch_block
+        state_base = block * (7 * PLANE)
+        pix_base = block * PLANE
+        row_base = block * TILE_SIZE
         k_end = tile_setup_bwd(stop, trans_final, v_rgb, v_alpha, v_depth_sum, v_depth, depth_sum, grad_flags,
                                background[0], background[1], background[2], state, state_base, stop_tile, pix_base,
                                row_stop, row_base, k_begin, k_stop, x_begin, y_begin, x_end - x_begin,

@@ -292,6 +292,8 @@ def build(real) -> SimpleNamespace:
         tile_set: int, tile_sets: int,  # this launch's own tile set (a band of tile rows, see TILE_TAKE) and the count
         queue: wp.array(dtype=wp.int32),  # [2·tile_sets] the tile queue (TILE_TAKE), shared by the launches
         tile_count: int,
+        scratch_per_job: int,  # 1: ``state`` / ``row_live`` hold one block per launch (a CPU launch runs its tiles
+        #   one after another, so the block stays in L1); 0: one block per tile (CUDA: the tiles run concurrently)
         row8: int,  # 1: the AVX2 pair body where it is compiled in (ROW8_COND); 0: the 16-lane loop everywhere
         background: vec3,
         rgb: wp.array(dtype=vec3),  # [H·W] out
@@ -303,8 +305,9 @@ def build(real) -> SimpleNamespace:
         attribution: wp.array2d(dtype=real),  # [A, H·W] out
         attr_count: int,
         tile_stats: wp.array(dtype=wp.vec2i),  # [T] out: (α evaluations, list entries walked)
-        state: wp.array(dtype=real),  # [T·5·256] scratch: running (r, g, b, depth_sum, T), tile-major SoA planes
-        row_live: wp.array(dtype=wp.int32),  # [T·16] scratch: running pixels of each tile row
+        state: wp.array(dtype=real),  # [S·5·256] scratch: running (r, g, b, depth_sum, T), block-major SoA planes;
+        #   S = tile_sets blocks with scratch_per_job, else T
+        row_live: wp.array(dtype=wp.int32),  # [S·16] scratch: running pixels of each tile row
         entry_live: wp.array(dtype=wp.uint8),  # [M] out: 1 where list entry k had a running pixel in its footprint
         #   (for every entry the walk reaches; composite_bwd skips the others, whose pairs change nothing)
         row_masks: wp.array(dtype=wp.uint16),  # [16·M] out (the AVX2 body, where this holds more than one element):
@@ -322,11 +325,16 @@ def build(real) -> SimpleNamespace:
         y_begin = ty * TILE_SIZE
         x_end = wp.min(x_begin + TILE_SIZE, width)
         y_end = wp.min(y_begin + TILE_SIZE, height)
-        # the running state is stored tile by tile (one contiguous, cache-line aligned block per tile), so the
-        # two threads, which composite neighbouring tiles at the same time, never share a cache line of it
-        state_base = tile * (5 * PLANE)
+        # the running state: one contiguous, cache-line aligned block per launch on the CPU (reused tile after tile:
+        # it stays in L1 instead of streaming T blocks through the caches), per tile on CUDA; either way two
+        # threads never share a cache line of it
+        slot = tile
+        if scratch_per_job != 0:
+            slot = tile_set
+        state_base = slot * (5 * PLANE)
+        live_base = slot * TILE_SIZE
         for py in range(y_begin, y_end):
-            row_live[tile * TILE_SIZE + py - y_begin] = x_end - x_begin  # running pixels per row
+            row_live[live_base + py - y_begin] = x_end - x_begin  # running pixels per row
             for px in range(x_begin, x_end):
                 idx = py * width + px
                 si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
@@ -355,7 +363,7 @@ def build(real) -> SimpleNamespace:
             live = int(0)
             if py_lo <= py_hi:
                 col = sp.color
-                packed = composite_pair(state, state_base, row_live, tile * TILE_SIZE, stop, width, k, x_begin,
+                packed = composite_pair(state, state_base, row_live, live_base, stop, width, k, x_begin,
                                         y_begin, x_end - x_begin, py_lo, py_hi, sp.uv[0], v, sp.conic[0],
                                         sp.conic[1], sp.conic[2], sp.opacity, r, sp.tau, col[0], col[1], col[2],
                                         sp.depth, sp.slot, attribution, c_alpha_max, c_t_min, row8, row_masks)

@@ -330,6 +330,35 @@ def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
         assert torch.equal(a, b)
 
 
+
+@pytest.mark.parametrize("seed,kind,threads", [(94, "mixed", 1), (95, "overlap", 2), (96, "aniso", 3)])
+def test_scratch_block_per_launch_gives_the_per_tile_bits(monkeypatch, seed, kind, threads):
+    """CPU compositing reuses one scratch block per launch thread tile after tile (``kernels.raster.SCRATCH_PER_JOB``,
+    forward and backward) instead of a block per tile (CUDA's layout): bit-identical images, attribution and
+    gradients, with partial tiles (61×45; their out-of-image lanes hold the previous tile's values then), the
+    AVX2 bodies and the 16-lane loops, 1–3 threads. Fails when a tile reads state that an earlier tile of its
+    launch left behind (e.g. a row count or a stop index not reset)."""
+    import kernels.raster as kr
+
+    scene, cam = make_scene(1500, seed, kind=kind, sh_degree=2, n_objects=2, width=61, height=45)
+    for row8 in (True, False):
+        monkeypatch.setattr(kr, "ROW8", row8)
+        runs = []
+        for per_job in (True, False):
+            monkeypatch.setattr(kr, "SCRATCH_PER_JOB", per_job)
+            leaves = {k: scene[k].clone().requires_grad_(True) for k in PARAMS}
+            out = wamwarp.render(dict(leaves, object_id=scene["object_id"]), cam, attribution_ids=[-1, 0, 1],
+                                 threads=threads)
+            g = torch.Generator().manual_seed(seed)
+            loss = sum((x * torch.randn(x.shape, generator=g)).sum()
+                       for x in (out.rgb, out.alpha, out.depth_sum, out.attribution)) + 0.01 * out.depth.sum()
+            loss.backward()
+            runs.append([out.rgb, out.alpha, out.depth, out.depth_sum, out.attribution]
+                        + [leaves[k].grad for k in PARAMS])
+        assert runs[0][0].abs().sum() > 0 and runs[0][5].abs().sum() > 0
+        for a, b in zip(*runs):
+            assert torch.equal(a, b)
+
 def _cpu_flags() -> set:
     try:
         with open("/proc/cpuinfo") as f:
