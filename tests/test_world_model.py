@@ -390,3 +390,45 @@ def test_shipped_world_model_articulates_people_and_keeps_vehicles_rigid():
     assert moved.max() > 1e-3  # trained: the person's parts twist
     extent = np.linalg.norm(rigid[sl(person)] - rigid[sl(person)].mean(0), axis=1).max()
     assert moved.max() <= 0.2 * (1 + extent) * 1.8  # |δ| ≤ 0.2 per component: rotation + translation bound
+
+
+def test_wider_last_attention_keeps_the_function_and_trains_its_new_units(tmp_path):
+    # attn_hidden_last sets the last layer's attention width only; widen_last_attention starts the new units with
+    # zero output weights, so W computes exactly the old function (inference and autograd paths) until trained,
+    # and the new units receive a gradient; the width travels with the checkpoint's config
+    from wamwarp.models.world_model import widen_last_attention
+
+    m, bt = _model(5), _batch()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    wide = widen_last_attention(m, 24, seed=1)
+    assert wide.config.attn_hidden_last == 24 and wide.config.layer_attn_hidden(0) == 16
+    assert [lay.attn_dst.out_features for lay in wide.layers] == [16, 16, 16, 24]
+    extra = sum(p.numel() for p in wide.parameters()) - sum(p.numel() for p in m.parameters())
+    assert extra == 8 * (128 + 1 + 128 + 10 + 4)  # dst (+ bias), src, edge rows; out columns
+    assert float(wide.layers[-1].attn_dst.weight[16:].detach().abs().max()) > 0  # fresh inputs, not zeros
+    with torch.no_grad():
+        a, b = m(bt), wide(bt)
+    for name in ("means", "rotations", "part_twists", "part_weights", "sh_dc"):
+        assert float((getattr(a, name) - getattr(b, name)).abs().max()) < 1e-12, name
+    wide.train()
+    for lay in wide.layers:
+        lay.dropout.p = 0.0
+    slow = wide(bt)
+    assert float((slow.part_weights.detach() - a.part_weights).abs().max()) < 1e-12
+    (slow.part_weights[:, 1] * torch.linspace(0, 1, slow.part_weights.shape[0], dtype=torch.float64)).sum().backward()
+    g = wide.layers[-1].attn_out.weight.grad
+    assert float(g[:, 16:].abs().max()) > 1e-8  # the new units' output weights learn
+    wide.eval().float().save(tmp_path / "wide.safetensors")
+    back = WorldModel.load(tmp_path / "wide.safetensors")
+    assert back.config.attn_hidden_last == 24 and back.layers[-1].attn_out.weight.shape == (4, 24)
+    with pytest.raises(ValueError, match="hidden: must be in 16"):
+        widen_last_attention(m, 8)
+    with pytest.raises(ValueError, match="hidden: must be in 16"):
+        widen_last_attention(m, 64)
+    with pytest.raises(ValueError, match="attn_hidden_last"):
+        WorldModelConfig(attn_hidden_last=-1).validate()
+    with pytest.raises(ValueError, match="attn_hidden_last"):
+        WorldModel(WorldModelConfig(attn_hidden_last=40))
+    assert widen_last_attention(m, 16).config.attn_hidden_last == 0  # same width: the plain config

@@ -60,13 +60,13 @@ from kernels.blend import MAX_PARTS, blend_part_twists
 from kernels.edge_attention import edge_attention
 from kernels.knn_graph import knn_graph
 from kernels._threads import one_torch_thread, run_dynamic, run_parallel, split_range
-from kernels.edge_attention import THREADS as EDGE_THREADS
+from kernels.edge_attention import HIDDEN as EDGE_HIDDEN_MAX, THREADS as EDGE_THREADS
 from kernels.node_mix import node_mix_prepare, node_mix_update
 from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
 __all__ = ["WorldModel", "WorldModelConfig", "ObjectBatch", "WorldOutput", "parts_for_category",
-           "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model", "DEFAULT_WORLD_MODEL_PATH",
+           "widen_last_attention", "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model", "DEFAULT_WORLD_MODEL_PATH",
            "TWIST_BOUND", "APPEARANCE_BOUNDS", "OPACITY_CLAMP"]
 
 SH_C0 = 0.28209479177387814
@@ -108,6 +108,7 @@ class WorldModelConfig:
     dropout: float = 0.05
     knn_k: int = 16
     attn_hidden: int = 16     # 32 / 256 until the fifth session: 1.29 s per 50k-splat step, 16 / 128 0.91 s
+    attn_hidden_last: int = 0  # the last layer's attention MLP width (its w_ik route the twists); 0: attn_hidden
     swiglu_hidden: int = 128
     decoder_hidden: int = 128
     appearance_hidden: int = 32
@@ -119,6 +120,17 @@ class WorldModelConfig:
                      "appearance_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
+        if not 0 <= int(self.attn_hidden_last) <= EDGE_HIDDEN_MAX:
+            raise ValueError(f"attn_hidden_last: must be in 0…{EDGE_HIDDEN_MAX} (0: attn_hidden; the edge kernel's "
+                             f"largest width), got {self.attn_hidden_last}")
+
+    def layer_attn_hidden(self, index: int) -> int:
+        """The attention MLP's hidden width of layer ``index`` (0 … layers − 1): ``attn_hidden_last`` for the
+        last layer when set, else ``attn_hidden``."""
+        if not 0 <= index < self.layers:
+            raise ValueError(f"layer index {index} outside 0…{self.layers - 1}")
+        last = index == self.layers - 1 and int(self.attn_hidden_last) > 0
+        return int(self.attn_hidden_last) if last else int(self.attn_hidden)
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 
@@ -385,15 +397,17 @@ def _segment_mix(gate_a: torch.Tensor, gate_b: torch.Tensor) -> torch.Tensor:
 class TypedTensorLayer(nn.Module):
     """One typed geometric tensor layer (module docstring)."""
 
-    def __init__(self, cfg: WorldModelConfig):
+    def __init__(self, cfg: WorldModelConfig, attn_hidden: int | None = None):
+        """``attn_hidden``: this layer's attention MLP width (default ``cfg.attn_hidden``)."""
         super().__init__()
         w, m, c = cfg.width, cfg.heads, cfg.vector_channels
+        ah = cfg.attn_hidden if attn_hidden is None else int(attn_hidden)
         self.heads = m
         # MLP_attn([φ_i; φ_j; e_ij]): its first linear layer split per input block
-        self.attn_dst = nn.Linear(w, cfg.attn_hidden)
-        self.attn_src = nn.Linear(w, cfg.attn_hidden, bias=False)
-        self.attn_edge = nn.Linear(N_INVARIANTS, cfg.attn_hidden, bias=False)
-        self.attn_out = nn.Linear(cfg.attn_hidden, m)
+        self.attn_dst = nn.Linear(w, ah)
+        self.attn_src = nn.Linear(w, ah, bias=False)
+        self.attn_edge = nn.Linear(N_INVARIANTS, ah, bias=False)
+        self.attn_out = nn.Linear(ah, m)
         # gates a^m_τ, b^m_τ per edge type, head and vector channel
         self.gate_a = nn.Parameter(torch.randn(N_EDGE_TYPES, m, c) * 0.1)
         self.gate_b = nn.Parameter(torch.ones(N_EDGE_TYPES, m, c) / m)
@@ -655,7 +669,7 @@ class WorldModel(nn.Module):
         self.config = cfg
         w = cfg.width
         self.embed = nn.Linear(3 + 3 + 1 + 1, w)  # Emb([log sc; rgb; α; h])
-        self.layers = nn.ModuleList([TypedTensorLayer(cfg) for _ in range(cfg.layers)])
+        self.layers = nn.ModuleList([TypedTensorLayer(cfg, cfg.layer_attn_hidden(i)) for i in range(cfg.layers)])
         dec_in = w + 9 + 3 + 3 + 3 + 1
         self.twist_mlp = nn.Sequential(nn.Linear(dec_in, cfg.decoder_hidden), nn.SiLU(),
                                        nn.Linear(cfg.decoder_hidden, 6))
@@ -836,14 +850,23 @@ class WorldModel(nn.Module):
         nn_, dt, dev = node_in.shape[0], node_in.dtype, node_in.device
         blocks = _node_blocks(node_obj, n, TypedTensorLayer.INFERENCE_ROWS)
         phi = _workspace(ws, "phi", (nn_, self.config.width), dt, dev)
-        pd = _workspace(ws, "pd", (nn_, self.config.attn_hidden), dt, dev)
-        ps = _workspace(ws, "ps", (nn_, self.config.attn_hidden), dt, dev)
+        # the attention projections of the layer to come ([Nn, its width]: the last layer's may differ)
+        proj = {}
+
+        def pd_ps(layer):
+            hid = layer.attn_dst.out_features
+            if hid not in proj:
+                proj[hid] = (_workspace(ws, f"pd{hid}", (nn_, hid), dt, dev),
+                             _workspace(ws, f"ps{hid}", (nn_, hid), dt, dev))
+            return proj[hid]
         ah = self.config.appearance_hidden
         t_pd, t_ps = _workspace(ws, "t_pd", (n, ah), dt, dev), _workspace(ws, "t_ps", (n, ah), dt, dev)
         raw = _workspace(ws, "raw", (n, self.appearance_head[-1].out_features), dt, dev)
         head0, head1 = self.appearance_head[0], self.appearance_head[-1]
 
         def projections(layer):
+            pd, ps = pd_ps(layer)
+
             def after(a, b):
                 x = phi[a:b]
                 torch.addmm(layer.attn_dst.bias, x, layer.attn_dst.weight.T, out=pd[a:b])
@@ -874,7 +897,7 @@ class WorldModel(nn.Module):
         for li, layer in enumerate(self.layers):
             # only the last layer's weights are read (w_ik); inference skips the others'
             after = projections(self.layers[li + 1]) if li < last else appearance
-            weights = layer.forward_inference(phi, V, q, pd, ps, iota_obj, graph, blocks, workers,
+            weights = layer.forward_inference(phi, V, q, *pd_ps(layer), iota_obj, graph, blocks, workers,
                                               need_weights=li == last, out_buffer=buf, after=after,
                                               vn=vn)
         return phi, weights, t_pd, t_ps, raw
@@ -985,6 +1008,37 @@ class WorldModel(nn.Module):
         model.load_state_dict(tensors)
         model.checkpoint_meta = meta
         return model.eval()
+
+
+def widen_last_attention(model: WorldModel, hidden: int, *, seed: int = 0) -> WorldModel:
+    """A copy of ``model`` whose last layer's attention MLP has ``hidden`` units (≥ its current width, ≤ the
+    edge kernel's 32), computing the same function: the old units keep their weights, the new ones get fresh
+    input weights (``nn.Linear``'s initialisation, seeded by ``seed``) and zero output weights (``attn_out``'s
+    new columns), so they start contributing only once trained. Its config records ``attn_hidden_last``."""
+    old = model.layers[-1].attn_dst.out_features
+    if not old <= int(hidden) <= EDGE_HIDDEN_MAX:
+        raise ValueError(f"hidden: must be in {old}…{EDGE_HIDDEN_MAX} (the current width … the edge kernel's), "
+                         f"got {hidden}")
+    cfg = dataclasses.replace(model.config, attn_hidden_last=int(hidden))
+    cfg = dataclasses.replace(cfg, attn_hidden_last=0) if int(hidden) == cfg.attn_hidden else cfg
+    torch.manual_seed(seed)
+    wide = WorldModel(cfg).to(next(model.parameters()).dtype)
+    own, new = model.state_dict(), wide.state_dict()
+    last = f"layers.{len(model.layers) - 1}."
+    with torch.no_grad():
+        for k, v in own.items():
+            if not k.startswith(last + "attn_"):
+                new[k].copy_(v)
+            elif k == last + "attn_out.weight":  # [M, hidden]: the old columns, zeros for the new units
+                new[k].zero_()
+                new[k][:, :old].copy_(v)
+            elif k == last + "attn_out.bias":
+                new[k].copy_(v)
+            else:  # attn_dst / attn_src / attn_edge: [hidden, ·], the old rows (and bias entries) first
+                new[k][:old].copy_(v)
+    wide.load_state_dict(new)
+    wide.train(model.training)
+    return wide
 
 
 def load_default_world_model() -> WorldModel | None:
