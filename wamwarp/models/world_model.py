@@ -26,8 +26,9 @@ Each layer (Eqs. edge-geometry … scalar-update), for an edge i ← j of type �
 Choices the paper leaves open (documented in docs/world_model.md): the softmax runs per (node, edge type),
 which makes Σ_k w_ik = 1 hold exactly; ⟨a, b⟩_n = a·b / (|a||b| + 1e-6); the attention MLP's first layer is
 split per input block (the same function as a linear layer on the concatenation, without materialising
-it per edge), hidden widths are 16 for the attention MLP (it runs on ~17 edges per splat), 32 for the colour
-transport and the appearance head, 128 for the decoder and SwiGLU;
+it per edge), hidden widths are 16 for the attention MLP (it runs on ~17 edges per splat; the last layer's
+can be set apart, ``WorldModelConfig.attn_hidden_last``), 32 for the colour transport and the appearance
+head, 128 for the decoder and SwiGLU;
 the twist decoder reads its vector inputs in a per-part frame built from V_k by Gram–Schmidt and maps its
 output back, so W stays SE(3)-equivariant with the componentwise 0.2·tanh bound of the paper.
 
