@@ -432,3 +432,16 @@ def test_wider_last_attention_keeps_the_function_and_trains_its_new_units(tmp_pa
     with pytest.raises(ValueError, match="attn_hidden_last"):
         WorldModel(WorldModelConfig(attn_hidden_last=40))
     assert widen_last_attention(m, 16).config.attn_hidden_last == 0  # same width: the plain config
+    state = torch.random.get_rng_state()
+    widen_last_attention(m, 20, seed=5)
+    assert torch.equal(torch.random.get_rng_state(), state)  # the caller's random stream is left alone
+
+
+@pytest.mark.parametrize("field,value", [("dropout", 1.0), ("dropout", -0.1), ("width", 0), ("knn_k", 0),
+                                         ("vector_channels", 2)])
+def test_config_rejects_out_of_range_settings(field, value):
+    """Each setting outside its range is an error naming it, when the config is checked and when W is built."""
+    with pytest.raises(ValueError, match=field):
+        WorldModelConfig(**{field: value}).validate()
+    with pytest.raises(ValueError, match=field):
+        WorldModel(WorldModelConfig(**{field: value}))

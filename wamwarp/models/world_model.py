@@ -124,6 +124,8 @@ class WorldModelConfig:
         if not 0 <= int(self.attn_hidden_last) <= EDGE_HIDDEN_MAX:
             raise ValueError(f"attn_hidden_last: must be in 0…{EDGE_HIDDEN_MAX} (0: attn_hidden; the edge kernel's "
                              f"largest width), got {self.attn_hidden_last}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 
     def layer_attn_hidden(self, index: int) -> int:
         """The attention MLP's hidden width of layer ``index`` (0 … layers − 1): ``attn_hidden_last`` for the
@@ -132,8 +134,6 @@ class WorldModelConfig:
             raise ValueError(f"layer index {index} outside 0…{self.layers - 1}")
         last = index == self.layers - 1 and int(self.attn_hidden_last) > 0
         return int(self.attn_hidden_last) if last else int(self.attn_hidden)
-        if not 0 <= self.dropout < 1:
-            raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 
 
 # ---------------------------------------------------------------------------------------------- inputs / outputs
@@ -1022,8 +1022,9 @@ def widen_last_attention(model: WorldModel, hidden: int, *, seed: int = 0) -> Wo
                          f"got {hidden}")
     cfg = dataclasses.replace(model.config, attn_hidden_last=int(hidden))
     cfg = dataclasses.replace(cfg, attn_hidden_last=0) if int(hidden) == cfg.attn_hidden else cfg
-    torch.manual_seed(seed)
-    wide = WorldModel(cfg).to(next(model.parameters()).dtype)
+    with torch.random.fork_rng(devices=[]):  # the caller's random stream stays where it was
+        torch.manual_seed(seed)
+        wide = WorldModel(cfg).to(next(model.parameters()).dtype)
     own, new = model.state_dict(), wide.state_dict()
     last = f"layers.{len(model.layers) - 1}."
     with torch.no_grad():
