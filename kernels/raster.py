@@ -105,8 +105,9 @@ def get_kernels(real=wp.float32) -> SimpleNamespace:
 
 # ---------------------------------------------------------------------------------------------- host side
 # The compositing snippets' AVX2 bodies (8-lane windows, kernels.raster_common.ROW8_COND: float32 on AVX2 CPUs
-# without AVX-512). False runs their 16-lane loops there too: the same images and gradients, bit for bit (the test
-# of the AVX2 bodies compares the two), only slower.
+# without AVX-512), and composite_fwd's per-tile set-up and finish as C lane loops on any CPU (TILE_INIT_SNIPPET,
+# TILE_FINISH_SNIPPET). False runs their 16-lane loops / Warp loops there too: the same images and gradients, bit for
+# bit (the test of the AVX2 bodies compares the two), only slower.
 ROW8 = True
 # project_bwd 8 Gaussians at a time on the same CPUs (kernels.raster_backward.PROJECT_BWD8_SNIPPET). False runs the
 # scalar Warp kernel everywhere: the same gradients, bit for bit (tested). It also switches project_fwd's 8-lane body

@@ -236,6 +236,59 @@ EXP8
 """
 
 
+# The per-tile set-up and finish of composite_fwd on the CPU, a tile row of 16 pixels at a time as plain C lane
+# loops (the compiler vectorises them; the Warp loops they replace index every element through the array
+# structs, ~23 ns per pixel). The same operations, one per statement, as those Warp loops (bit-identical, tested):
+# set-up: the five SoA planes (r, g, b, depth_sum = 0, T = 1), the row's running count, stop = 2³¹ − 1, the
+# attribution channels 0; finish: T = |T| (a negative T marks a stopped pixel), alpha = 1 − T, depth_sum,
+# depth = depth_sum / max(1 − T, 1e-10), rgb = (r, g, b) + T·background. Return 1 (0 on CUDA: the Warp loops run).
+TILE_INIT_SNIPPET = r"""
+#if !defined(__CUDA_ARCH__)
+    for (int ry = 0; ry < ny; ++ry) {
+        row_live.data[live_base + ry] = nx;
+        REAL* p = state.data + base + ry * 16;
+        int* st = stop.data + (long long)(y0 + ry) * width + x0;
+        for (int l = 0; l < nx; ++l) {
+            p[l] = (REAL)0; p[l + 256] = (REAL)0; p[l + 512] = (REAL)0; p[l + 768] = (REAL)0; p[l + 1024] = (REAL)1;
+            st[l] = 2147483647;
+        }
+        for (int c = 0; c < attr_count; ++c) {
+            REAL* ap = attribution.data + (long long)c * attribution.shape[1] + (long long)(y0 + ry) * width + x0;
+            for (int l = 0; l < nx; ++l) ap[l] = (REAL)0;
+        }
+    }
+    return 1;
+#else
+    return 0;
+#endif
+"""
+TILE_FINISH_SNIPPET = r"""
+#if !defined(__CUDA_ARCH__)
+    for (int ry = 0; ry < ny; ++ry) {
+        const REAL* p = state.data + base + ry * 16;
+        const long long row = (long long)(y0 + ry) * width + x0;
+        REAL* o_t = trans.data + row; REAL* o_a = alpha.data + row; REAL* o_ds = depth_sum.data + row;
+        REAL* o_d = depth.data + row; REAL* o_rgb = (REAL*)rgb.data + 3 * row;
+        for (int l = 0; l < nx; ++l) {
+            const REAL tv = p[l + 1024];
+            const REAL t = wp::abs(tv);
+            const REAL d_sum = p[l + 768];
+            o_t[l] = t;
+            o_a[l] = (REAL)1 - t;
+            o_ds[l] = d_sum;
+            const REAL one_minus = (REAL)1 - t;
+            o_d[l] = d_sum / wp::max(one_minus, (REAL)1.0e-10);
+            o_rgb[3 * l] = p[l] + t * bg0;
+            o_rgb[3 * l + 1] = p[l + 256] + t * bg1;
+            o_rgb[3 * l + 2] = p[l + 512] + t * bg2;
+        }
+    }
+    return 1;
+#else
+    return 0;
+#endif
+"""
+
 def build(real) -> SimpleNamespace:
     """This stage's kernels for scalar type ``real`` (see :func:`kernels.raster.get_kernels`)."""
     C = common(real)
@@ -275,6 +328,26 @@ def build(real) -> SimpleNamespace:
     def prefetch_entry(lists: wp.array(dtype=wp.int32), splats: wp.array(dtype=Splat), k: int, k_lo: int,
                        k_hi: int) -> int:
         """Prefetch the Splat of list entry k when k_lo ≤ k < k_hi (CPU only; changes no value). Returns 0."""
+        ...
+
+    init_snippet = TILE_INIT_SNIPPET.replace("REAL", ctype)
+    finish_snippet = TILE_FINISH_SNIPPET.replace("REAL", ctype)
+
+    @wp.func_native(init_snippet)
+    def tile_init_rows(state: wp.array(dtype=real), base: int, row_live: wp.array(dtype=wp.int32), live_base: int,
+                       stop: wp.array(dtype=wp.int32), attribution: wp.array2d(dtype=real), attr_count: int,
+                       width: int, x0: int, y0: int, nx: int, ny: int) -> int:
+        """The tile's running state, row counts, stop indices and attribution before its walk (TILE_INIT_SNIPPET);
+        1 on the CPU, 0 on CUDA (the caller's Warp loops run there)."""
+        ...
+
+    @wp.func_native(finish_snippet)
+    def tile_finish_rows(state: wp.array(dtype=real), base: int, trans: wp.array(dtype=real),
+                         alpha: wp.array(dtype=real), depth_sum: wp.array(dtype=real), depth: wp.array(dtype=real),
+                         rgb: wp.array(dtype=vec3), bg0: real, bg1: real, bg2: real, width: int, x0: int, y0: int,
+                         nx: int, ny: int) -> int:
+        """The tile's output pixels from its running state after the walk (TILE_FINISH_SNIPPET); 1 on the CPU,
+        0 on CUDA."""
         ...
 
     @wp.func_native(TILE_TAKE)
@@ -333,19 +406,24 @@ def build(real) -> SimpleNamespace:
             slot = tile_set
         state_base = slot * (5 * PLANE)
         live_base = slot * TILE_SIZE
-        for py in range(y_begin, y_end):
-            row_live[live_base + py - y_begin] = x_end - x_begin  # running pixels per row
-            for px in range(x_begin, x_end):
-                idx = py * width + px
-                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
-                state[si] = real(0.0)
-                state[si + PLANE] = real(0.0)
-                state[si + 2 * PLANE] = real(0.0)
-                state[si + 3 * PLANE] = real(0.0)
-                state[si + 4 * PLANE] = real(1.0)  # T = 1; a negative T marks a pixel that has stopped
-                stop[idx] = 2147483647
-                for s in range(attr_count):
-                    attribution[s, idx] = real(0.0)
+        ready = int(0)
+        if row8 != 0:  # the CPU's lane loops (the same values; ROW8 = False keeps these Warp loops, for the tests)
+            ready = tile_init_rows(state, state_base, row_live, live_base, stop, attribution, attr_count, width,
+                                   x_begin, y_begin, x_end - x_begin, y_end - y_begin)
+        if ready == 0:
+            for py in range(y_begin, y_end):
+                row_live[live_base + py - y_begin] = x_end - x_begin  # running pixels per row
+                for px in range(x_begin, x_end):
+                    idx = py * width + px
+                    si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                    state[si] = real(0.0)
+                    state[si + PLANE] = real(0.0)
+                    state[si + 2 * PLANE] = real(0.0)
+                    state[si + 3 * PLANE] = real(0.0)
+                    state[si + 4 * PLANE] = real(1.0)  # T = 1; a negative T marks a pixel that has stopped
+                    stop[idx] = 2147483647
+                    for s in range(attr_count):
+                        attribution[s, idx] = real(0.0)
         n_pixels = (x_end - x_begin) * (y_end - y_begin)
         n_done = int(0)
         n_eval = int(0)
@@ -373,17 +451,23 @@ def build(real) -> SimpleNamespace:
                     live = 1
             entry_live[k] = wp.uint8(live)
             k += 1
-        for py in range(y_begin, y_end):
-            for px in range(x_begin, x_end):
-                idx = py * width + px
-                si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
-                t = wp.abs(state[si + 4 * PLANE])
-                d_sum = state[si + 3 * PLANE]
-                trans[idx] = t
-                alpha[idx] = real(1.0) - t
-                depth_sum[idx] = d_sum
-                depth[idx] = d_sum / wp.max(real(1.0) - t, real(1.0e-10))
-                rgb[idx] = vec3(state[si], state[si + PLANE], state[si + 2 * PLANE]) + t * background
+        done = int(0)
+        if row8 != 0:
+            done = tile_finish_rows(state, state_base, trans, alpha, depth_sum, depth, rgb, background[0],
+                                    background[1], background[2], width, x_begin, y_begin, x_end - x_begin,
+                                    y_end - y_begin)
+        if done == 0:
+            for py in range(y_begin, y_end):
+                for px in range(x_begin, x_end):
+                    idx = py * width + px
+                    si = state_base + (py - y_begin) * TILE_SIZE + px - x_begin
+                    t = wp.abs(state[si + 4 * PLANE])
+                    d_sum = state[si + 3 * PLANE]
+                    trans[idx] = t
+                    alpha[idx] = real(1.0) - t
+                    depth_sum[idx] = d_sum
+                    depth[idx] = d_sum / wp.max(real(1.0) - t, real(1.0e-10))
+                    rgb[idx] = vec3(state[si], state[si + PLANE], state[si + 2 * PLANE]) + t * background
         tile_stats[tile] = wp.vec2i(n_eval, k - k_begin)
 
 

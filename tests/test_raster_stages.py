@@ -305,7 +305,7 @@ def _tile_stats(out):
 @pytest.mark.parametrize("seed,kind,deg,threads", [(91, "mixed", 3, 2), (92, "overlap", 1, 1), (93, "aniso", 2, 2)])
 def test_avx2_rows_give_the_16_lane_bits(monkeypatch, seed, kind, deg, threads):
     """The compositing snippets' AVX2 bodies (8-lane windows, ``kernels.raster.ROW8``; float32 on AVX2 CPUs without
-    AVX-512) against their 16-lane loops: bit-identical images, attribution and gradients of every input, the pose
+    AVX-512) and composite_fwd's C set-up / finish lane loops (any CPU) against their 16-lane loops / Warp loops: bit-identical images, attribution and gradients of every input, the pose
     and the background, with attribution on and a partial tile column and row (61×45). Where the AVX2 bodies are
     not compiled in (other CPUs) both runs take the 16-lane loop and the test checks nothing beyond determinism."""
     import kernels.raster as kr
