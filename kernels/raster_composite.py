@@ -270,14 +270,13 @@ TILE_FINISH_SNIPPET = r"""
         REAL* o_t = trans.data + row; REAL* o_a = alpha.data + row; REAL* o_ds = depth_sum.data + row;
         REAL* o_d = depth.data + row; REAL* o_rgb = (REAL*)rgb.data + 3 * row;
         for (int l = 0; l < nx; ++l) {
-            const REAL tv = p[l + 1024];
-            const REAL t = wp::abs(tv);
+            const REAL t = wp::abs(p[l + 1024]);
+            const REAL a = (REAL)1 - t;
             const REAL d_sum = p[l + 768];
             o_t[l] = t;
-            o_a[l] = (REAL)1 - t;
+            o_a[l] = a;
             o_ds[l] = d_sum;
-            const REAL one_minus = (REAL)1 - t;
-            o_d[l] = d_sum / wp::max(one_minus, (REAL)1.0e-10);
+            o_d[l] = d_sum / wp::max(a, (REAL)1.0e-10);
             o_rgb[3 * l] = p[l] + t * bg0;
             o_rgb[3 * l + 1] = p[l + 256] + t * bg1;
             o_rgb[3 * l + 2] = p[l + 512] + t * bg2;

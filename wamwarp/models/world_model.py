@@ -1020,8 +1020,9 @@ def widen_last_attention(model: WorldModel, hidden: int, *, seed: int = 0) -> Wo
     if not old <= int(hidden) <= EDGE_HIDDEN_MAX:
         raise ValueError(f"hidden: must be in {old}…{EDGE_HIDDEN_MAX} (the current width … the edge kernel's), "
                          f"got {hidden}")
-    cfg = dataclasses.replace(model.config, attn_hidden_last=int(hidden))
-    cfg = dataclasses.replace(cfg, attn_hidden_last=0) if int(hidden) == cfg.attn_hidden else cfg
+    # the plain config (0: attn_hidden) when the width is every layer's
+    cfg = dataclasses.replace(model.config,
+                              attn_hidden_last=0 if int(hidden) == model.config.attn_hidden else int(hidden))
     with torch.random.fork_rng(devices=[]):  # the caller's random stream stays where it was
         torch.manual_seed(seed)
         wide = WorldModel(cfg).to(next(model.parameters()).dtype)
