@@ -253,6 +253,49 @@ def _paired_speedup(one, two, pairs: int, warm: bool = False) -> dict:
             "pairs": pairs, "warm": warm}
 
 
+def _machine_capacity(one, one_other, two, triples: int) -> dict:
+    """What the two cores give right now, as a reference for the 2-thread speed-up measured in the same minute.
+
+    Per triple (order rotating): ``one()`` alone, ``one()`` and ``one_other()`` at once on two Python threads
+    (independent 1-thread calls: the same work on both cores with nothing shared, no split, no hand-off), and
+    ``two()``; each returns its seconds (the concurrent pair: the slower of the two). The capacity ×2·t₁/t_both is
+    the speed-up a perfect split could reach in that moment (2 on dedicated cores; less when the host's other
+    tenants slow one core or both, or when two renders slow each other through the shared L3 and memory), so the
+    2-thread speed-up t₁/t₂ is at most about that, and t₁/t₂ ÷ capacity is the share of it the split captures.
+    Returns the medians over the triples, and in how many of them the capacity itself reached 1.7."""
+    import threading
+
+    def both():
+        box = {}
+        th = threading.Thread(target=lambda: box.setdefault("b", one_other()))
+        th.start()
+        a = one()
+        th.join()
+        return max(a, box["b"])
+
+    fns = (one, both, two)
+    for fn in fns:  # warm-up
+        fn()
+    rows = []
+    for t in range(triples):
+        got = {}
+        for i in range(3):
+            k = (i + t) % 3
+            fns[k]()  # untimed call of its own kind first (warm pairs, as _paired_speedup(warm=True))
+            got[k] = fns[k]()
+        rows.append((got[0], got[1], got[2]))
+    capacity = [2 * a / b for a, b, _ in rows]
+    speedup = [a / c for a, _, c in rows]
+    return {"capacity_median": round(statistics.median(capacity), 3),
+            "capacity_min_max": [round(min(capacity), 3), round(max(capacity), 3)],
+            "triples_with_capacity_at_least_1_7": sum(c >= 1.7 for c in capacity),
+            "speedup_median": round(statistics.median(speedup), 3),
+            "share_of_capacity_median": round(statistics.median(s / c for s, c in zip(speedup, capacity)), 3),
+            "ms_1thread_alone": round(1e3 * statistics.median(r[0] for r in rows), 2),
+            "ms_two_1thread_at_once": round(1e3 * statistics.median(r[1] for r in rows), 2),
+            "ms_2threads": round(1e3 * statistics.median(r[2] for r in rows), 2), "triples": triples}
+
+
 def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
     from kernels.raster import RasterPlan, plain_composite_forward, rasterize_forward
 
@@ -290,7 +333,7 @@ def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
     w_rgb = torch.randn(cam.height, cam.width, 3, generator=g)
     w_alpha = torch.randn(cam.height, cam.width, generator=g)
 
-    def backward_once(threads, timings=None):
+    def backward_once(threads, timings=None, leaves=leaves):
         for v in leaves.values():
             v.grad = None
         o = wamwarp.render(leaves, cam, threads=threads, timings=timings)
@@ -330,6 +373,20 @@ def bench_scene(name, scene, cam, repeats: int, pairs: int = 12) -> dict:
                                                                 warm=True)
     res["thread_speedup_backward_paired_warm"] = _paired_speedup(lambda: backward_once(1)[0],
                                                                  lambda: backward_once(2)[0], pairs, warm=True)
+    # the reference for those: two independent 1-thread calls at once (what a perfect split could get, now)
+    scene_other = {k: v.clone() for k, v in scene.items()}
+    leaves_other = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
+
+    def forward_other_s():
+        t0 = time.perf_counter()
+        wamwarp.render(scene_other, cam, threads=1)
+        return time.perf_counter() - t0
+
+    res["machine_capacity_forward"] = _machine_capacity(lambda: forward_s(1), forward_other_s, lambda: forward_s(2),
+                                                        pairs)
+    res["machine_capacity_backward"] = _machine_capacity(
+        lambda: backward_once(1)[0], lambda: backward_once(1, leaves=leaves_other)[0], lambda: backward_once(2)[0],
+        pairs)
     f2p, b2p = res["thread_speedup_forward_paired"]["ms_2threads"], res["thread_speedup_backward_paired"]["ms_2threads"]
     res["fwd_plus_bwd_over_fwd_paired"] = round((f2p + b2p) / f2p, 3)  # the 2-thread medians of the pairs above
     res["fwd_plus_bwd_over_fwd"] = round((fwd2 + res["backward_ms"]) / fwd2, 3)
@@ -553,8 +610,15 @@ def _bars(a: dict, b: dict, loop: dict | None) -> list[dict]:
                                  "forward in the training loop": r["loop_threads"]["forward"]["speedup_median_of_block_pairs"],
                                  "backward in the training loop": r["loop_threads"]["backward"]["speedup_median_of_block_pairs"],
                                  "forward critical path": r["thread_speedup_forward_cpu"],
-                                 "backward critical path": r["thread_speedup_backward_cpu"]},
-                     "at_least": 1.7})
+                                 "backward critical path": r["thread_speedup_backward_cpu"],
+                                 "forward wall, capacity triples": r["machine_capacity_forward"]["speedup_median"],
+                                 "backward wall, capacity triples": r["machine_capacity_backward"]["speedup_median"]},
+                     "at_least": 1.7,
+                     # not figures of the bar: what the machine itself gave in the same minute (see _machine_capacity)
+                     "context": {f"{part} capacity (two independent 1-thread calls at once)":
+                                 r[f"machine_capacity_{part}"]["capacity_median"] for part in ("forward", "backward")}
+                     | {f"{part} speed-up / capacity": r[f"machine_capacity_{part}"]["share_of_capacity_median"]
+                        for part in ("forward", "backward")}})
     bars.append({"bar": "a: blends/s >= 3e8 on two cores",
                  "figures": {"wall": a["blends_per_s"], "critical path": a["blends_per_s_critical_path"]},
                  "at_least": 3e8})
@@ -634,6 +698,13 @@ def main(argv=None):
                 print(f"     {part}, {pr['pairs']} {how}: {pr['ms_1thread']} / {pr['ms_2threads']} ms (medians); "
                       f"2-thread speed-up ×{pr['speedup_median_of_pairs']:.2f} (median of the pairs' ratios), "
                       f"×{pr['speedup_of_fastest']:.2f} (fastest calls)")
+            mc = r[f"machine_capacity_{part}"]
+            print(f"     {part}, the machine's own 2-core capacity ({mc['triples']} triples: one 1-thread call alone, "
+                  f"two independent ones at once, one 2-thread call): {mc['ms_1thread_alone']} / "
+                  f"{mc['ms_two_1thread_at_once']} / {mc['ms_2threads']} ms (medians); capacity "
+                  f"×{mc['capacity_median']:.2f} (range {mc['capacity_min_max'][0]:.2f}–{mc['capacity_min_max'][1]:.2f}, "
+                  f"≥ 1.7 in {mc['triples_with_capacity_at_least_1_7']} of {mc['triples']}), 2-thread speed-up "
+                  f"×{mc['speedup_median']:.2f}: {100 * mc['share_of_capacity_median']:.0f} % of the capacity")
         lt = r["loop_threads"]
         print(f"     in the training loop ({lt['blocks']} blocks of {lt['iterations_per_block']} iterations per thread "
               f"count, alternating): " + "; ".join(
@@ -681,6 +752,8 @@ def main(argv=None):
         verdict = ("met on all" if not missed else "NOT met on all" if not met
                    else f"met on {', '.join(met)}; NOT met on {', '.join(missed)}")
         print(f"bar {bar['bar']}: {figures} -> {verdict}")
+        if "context" in bar:
+            print("    in the same run: " + " | ".join(f"{k} {v:.3g}" for k, v in bar["context"].items()))
     print("load average start/end:", result["machine"]["load_avg_at_start"], result["machine"]["load_avg_at_end"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))

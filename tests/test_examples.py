@@ -50,3 +50,26 @@ def test_bench_world_model_stages_widths_and_torch_twin(capsys):
         with pytest.raises(SystemExit):
             bench.main(["--splats", "300", flag, bad])
         assert flag in capsys.readouterr().err
+
+
+def test_bench_raster_machine_capacity_reference():
+    """bench_raster's same-run reference for the 2-thread speed-up: two independent 1-thread calls at once (the
+    slower of the two counts), capacity = 2·t₁ / t_both, the split's share = (t₁ / t₂) / capacity. Fed calls that
+    report fixed seconds, so the figures are exact: a capacity from the sum of the pair (not the slower one) or a
+    share against 2 instead of the measured capacity would read differently."""
+    bench = _example("bench_raster")
+    calls = {"one": 0, "other": 0, "two": 0}
+
+    def report(name, seconds):
+        def fn():
+            calls[name] += 1
+            return seconds
+        return fn
+
+    out = bench._machine_capacity(report("one", 0.100), report("other", 0.125), report("two", 0.0625), triples=4)
+    assert out["capacity_median"] == 1.6 and out["capacity_min_max"] == [1.6, 1.6]  # 2·0.100 / max(0.100, 0.125)
+    assert out["triples_with_capacity_at_least_1_7"] == 0
+    assert out["speedup_median"] == 1.6 and out["share_of_capacity_median"] == 1.0
+    assert (out["ms_1thread_alone"], out["ms_two_1thread_at_once"], out["ms_2threads"]) == (100.0, 125.0, 62.5)
+    # warm-up + per triple an untimed and a timed call of each kind; one() also runs inside each pair
+    assert calls == {"one": 1 + 1 + 2 * 4 + 2 * 4, "other": 1 + 2 * 4, "two": 1 + 2 * 4}
