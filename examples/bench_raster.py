@@ -23,6 +23,7 @@ import os
 import platform
 import statistics
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -263,7 +264,6 @@ def _machine_capacity(one, one_other, two, triples: int) -> dict:
     tenants slow one core or both, or when two renders slow each other through the shared L3 and memory), so the
     2-thread speed-up t₁/t₂ is at most about that, and t₁/t₂ ÷ capacity is the share of it the split captures.
     Returns the medians over the triples, and in how many of them the capacity itself reached 1.7."""
-    import threading
 
     def both():
         box = {}

@@ -10,7 +10,7 @@ import contextlib
 import ctypes
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 __all__ = ["run_parallel", "run_dynamic", "one_torch_thread", "split_range", "split_by_cost", "split_guided",
            "pause_openmp"]
@@ -65,7 +65,8 @@ if hasattr(os, "register_at_fork"):
 
 def run_parallel(jobs) -> None:
     """Run callables concurrently: the first on this thread, the rest on the persistent pool (torch's OpenMP
-    workers ended first while ``PAUSE_OPENMP`` is set)."""
+    workers ended first while ``PAUSE_OPENMP`` is set). Returns once every job has finished (they may be writing
+    this call's outputs); then the first job's exception, else the first of the others', is raised."""
     global _POOL
     if len(jobs) == 1:
         jobs[0]()
@@ -76,11 +77,15 @@ def run_parallel(jobs) -> None:
         if _POOL is None:
             _POOL = ThreadPoolExecutor(max_workers=7, thread_name_prefix="wamwarp-raster")
     futures = [_POOL.submit(job) for job in jobs[1:]]
+    error = None
     try:
         jobs[0]()
-    finally:
-        for f in futures:
-            f.result()
+    except BaseException as e:
+        error = e
+    wait(futures)
+    error = error or next((f.exception() for f in futures if f.exception() is not None), None)
+    if error is not None:
+        raise error
 
 
 @contextlib.contextmanager

@@ -88,6 +88,15 @@ def test_run_parallel_raises_the_first_error_after_every_job_has_finished():
     with pytest.raises(ValueError, match="job 1"):
         run_parallel([bad, slow])
     assert finished == ["slow", "slow"]
+    with pytest.raises(ValueError, match="job 1"):  # a pool job's error still waits for the later pool jobs
+        run_parallel([lambda: None, bad, slow])
+    assert finished == ["slow"] * 3
+
+    def other():
+        raise KeyError("job 0")
+
+    with pytest.raises(KeyError, match="job 0"):  # the caller's own job's error comes first
+        run_parallel([other, bad])
 
 
 def test_a_forked_child_starts_its_own_launch_threads():

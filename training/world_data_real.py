@@ -43,8 +43,8 @@ from wamwarp.reconstruction.reconstructor import PHOTO_SCALE  # the reconstructi
 
 from .world_data import Prefix, Target, keep_objects, teacher_action
 
-__all__ = ["chain_correspondences", "chain_correspondence_steps", "rigid_fit", "build_real_prefixes", "save_real_prefixes", "load_real_prefixes",
-           "is_real_data", "robust_rigid_fit", "MARKER"]
+__all__ = ["chain_correspondences", "chain_correspondence_steps", "rigid_fit", "build_real_prefixes",
+           "save_real_prefixes", "load_real_prefixes", "is_real_data", "robust_rigid_fit", "MARKER"]
 
 MARKER = "world_data.json"
 FORMAT = "wamwarp-world-data-real/1"

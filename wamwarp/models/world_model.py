@@ -67,8 +67,8 @@ from kernels.transport import transport_splats
 from wamwarp.models._layers import RMSNorm
 
 __all__ = ["WorldModel", "WorldModelConfig", "ObjectBatch", "WorldOutput", "parts_for_category",
-           "widen_last_attention", "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model", "DEFAULT_WORLD_MODEL_PATH",
-           "TWIST_BOUND", "APPEARANCE_BOUNDS", "OPACITY_CLAMP"]
+           "widen_last_attention", "PARTS_BY_CATEGORY", "object_centers", "load_default_world_model",
+           "DEFAULT_WORLD_MODEL_PATH", "TWIST_BOUND", "APPEARANCE_BOUNDS", "OPACITY_CLAMP"]
 
 SH_C0 = 0.28209479177387814
 TWIST_BOUND = 0.2
@@ -1026,7 +1026,7 @@ def widen_last_attention(model: WorldModel, hidden: int, *, seed: int = 0) -> Wo
     with torch.random.fork_rng(devices=[]):  # the caller's random stream stays where it was
         torch.manual_seed(seed)
         wide = WorldModel(cfg).to(next(model.parameters()).dtype)
-    own, new = model.state_dict(), wide.state_dict()
+    own, new = model.state_dict(), wide.state_dict()  # new: views of wide's parameters, written in place
     last = f"layers.{len(model.layers) - 1}."
     with torch.no_grad():
         for k, v in own.items():
@@ -1039,7 +1039,6 @@ def widen_last_attention(model: WorldModel, hidden: int, *, seed: int = 0) -> Wo
                 new[k].copy_(v)
             else:  # attn_dst / attn_src / attn_edge: [hidden, ·], the old rows (and bias entries) first
                 new[k][:old].copy_(v)
-    wide.load_state_dict(new)
     wide.train(model.training)
     return wide
 
